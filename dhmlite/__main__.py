@@ -1,0 +1,5 @@
+import sys
+
+from dhmlite.cli import main
+
+sys.exit(main())

@@ -1,0 +1,213 @@
+"""The hand model: template mesh, skeleton, skinning weights and bind poses.
+
+Conventions (see DESIGN.md): millimetres; right hand; DeepHandMesh's 22 joints in
+:data:`JOINT_NAMES` order; ``bind[j]`` maps joint ``j``'s frame to the world at rest, and a
+joint frame's negative x-axis points at its child, its y-axis lies in the joint's
+rotation plane (flexion is a rotation about z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dhmlite.checks import check_finite, check_shape
+from dhmlite.errors import InputError
+
+#: DeepHandMesh's 22 joints, in the order of its ``skeleton.txt``.
+JOINT_NAMES: tuple[str, ...] = (
+    "b_r_wrist",
+    "b_r_thumb0", "b_r_thumb1", "b_r_thumb2", "b_r_thumb3", "b_r_thumb_null",
+    "b_r_index1", "b_r_index2", "b_r_index3", "b_r_index_null",
+    "b_r_middle1", "b_r_middle2", "b_r_middle3", "b_r_middle_null",
+    "b_r_ring1", "b_r_ring2", "b_r_ring3", "b_r_ring_null",
+    "b_r_pinky1", "b_r_pinky2", "b_r_pinky3", "b_r_pinky_null",
+)  # fmt: skip
+
+#: Parent of each joint in :data:`JOINT_NAMES` (-1 for the root, ``b_r_wrist``).
+PARENTS: tuple[int, ...] = (
+    -1,
+    0, 1, 2, 3, 4,
+    0, 6, 7, 8,
+    0, 10, 11, 12,
+    0, 14, 15, 16,
+    0, 18, 19, 20,
+)  # fmt: skip
+
+#: DeepHandMesh's 21 keypoints in its ``.pts`` row order (every joint but ``b_r_thumb0``).
+KEYPOINT_NAMES: tuple[str, ...] = (
+    "b_r_thumb_null", "b_r_thumb3", "b_r_thumb2", "b_r_thumb1",
+    "b_r_index_null", "b_r_index3", "b_r_index2", "b_r_index1",
+    "b_r_middle_null", "b_r_middle3", "b_r_middle2", "b_r_middle1",
+    "b_r_ring_null", "b_r_ring3", "b_r_ring2", "b_r_ring1",
+    "b_r_pinky_null", "b_r_pinky3", "b_r_pinky2", "b_r_pinky1",
+    "b_r_wrist",
+)  # fmt: skip
+
+#: For each keypoint, the index of its joint in :data:`JOINT_NAMES`.
+KEYPOINT_TO_JOINT: tuple[int, ...] = tuple(JOINT_NAMES.index(n) for n in KEYPOINT_NAMES)
+
+#: The digits: name -> joint indices from the base of the digit to its tip.
+DIGITS: dict[str, tuple[int, ...]] = {
+    "thumb": (1, 2, 3, 4, 5),
+    "index": (6, 7, 8, 9),
+    "middle": (10, 11, 12, 13),
+    "ring": (14, 15, 16, 17),
+    "pinky": (18, 19, 20, 21),
+}
+
+WRIST = 0
+N_JOINTS = 22
+N_KEYPOINTS = 21
+
+
+def tree_levels(parents) -> list[np.ndarray]:
+    """Group joints by depth in the tree: ``levels[d]`` holds the joints at depth ``d``.
+
+    Used to vectorise forward kinematics per level (a hand has at most 6 levels).
+    """
+    parents = np.asarray(parents, dtype=np.int64)
+    depth = np.full(len(parents), -1, dtype=np.int64)
+    for _ in range(len(parents) + 1):
+        root = parents < 0
+        depth[root] = 0
+        known = (~root) & (depth[np.maximum(parents, 0)] >= 0)
+        depth[known] = depth[parents[known]] + 1
+        if np.all(depth >= 0):
+            break
+    if np.any(depth < 0):
+        raise InputError("the skeleton has a cycle or a parent outside the tree", "parents")
+    return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+
+
+@dataclass
+class HandModel:
+    """A rigged template hand.
+
+    Attributes:
+        verts: ``(V, 3)`` float64, mm, rest pose.
+        faces: ``(F, 3)`` int64, counter-clockwise seen from outside.
+        joint_names: ``J`` names; DeepHandMesh's 22 for a hand of this toolkit.
+        parents: ``(J,)`` int64, parent index per joint, -1 for the root.
+        bind: ``(J, 4, 4)`` float64, joint-to-world transforms at rest (translation in mm).
+        weights: ``(V, J)`` float64, dense skinning weights, rows sum to 1.
+        uv: optional ``(T, 2)`` texture coordinates.
+        face_uv: optional ``(F, 3)`` int64 indices into ``uv``.
+    """
+
+    verts: np.ndarray
+    faces: np.ndarray
+    joint_names: list[str]
+    parents: np.ndarray
+    bind: np.ndarray
+    weights: np.ndarray
+    uv: np.ndarray | None = None
+    face_uv: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.verts = np.asarray(self.verts, dtype=np.float64)
+        self.faces = np.asarray(self.faces, dtype=np.int64)
+        self.joint_names = [str(n) for n in self.joint_names]
+        self.parents = np.asarray(self.parents, dtype=np.int64)
+        self.bind = np.asarray(self.bind, dtype=np.float64)
+        self.weights = np.asarray(self.weights, dtype=np.float64)
+        if self.uv is not None:
+            self.uv = np.asarray(self.uv, dtype=np.float64)
+        if self.face_uv is not None:
+            self.face_uv = np.asarray(self.face_uv, dtype=np.int64)
+
+    # ------------------------------------------------------------------ checks
+    def validate(self, where: str = "hand model", weight_tol: float = 1e-3) -> HandModel:
+        """Check shapes, indices, the tree and the weights; raise :class:`InputError`."""
+        sizes = check_shape(self.verts, ("V", 3), f"{where}: verts")
+        check_shape(self.faces, ("F", 3), f"{where}: faces")
+        J = len(self.joint_names)
+        check_shape(self.parents, (J,), f"{where}: parents")
+        check_shape(self.bind, (J, 4, 4), f"{where}: bind")
+        check_shape(self.weights, (sizes["V"], J), f"{where}: weights")
+        check_finite(self.verts, f"{where}: verts")
+        check_finite(self.bind, f"{where}: bind")
+        check_finite(self.weights, f"{where}: weights")
+        if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= len(self.verts)):
+            raise InputError(
+                f"face indices must lie in [0, {len(self.verts) - 1}], got "
+                f"[{self.faces.min()}, {self.faces.max()}]",
+                where,
+            )
+        if len(set(self.joint_names)) != J:
+            raise InputError("joint names are not unique", where)
+        if (self.parents < 0).sum() != 1:
+            raise InputError(f"expected exactly one root joint, got {(self.parents < 0).sum()}", where)
+        if self.parents.max() >= J:
+            raise InputError(f"a parent index is >= the joint count {J}", where)
+        tree_levels(self.parents)
+        if (self.weights < -1e-9).any():
+            raise InputError("skinning weights must be >= 0", where)
+        sums = self.weights.sum(axis=1)
+        bad = np.flatnonzero(np.abs(sums - 1.0) > weight_tol)
+        if len(bad):
+            raise InputError(
+                f"skinning weights of {len(bad)} vertices do not sum to 1 "
+                f"(vertex {bad[0]} sums to {sums[bad[0]]:.6g})",
+                where,
+            )
+        return self
+
+    # --------------------------------------------------------------- geometry
+    @property
+    def n_verts(self) -> int:
+        return len(self.verts)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def joint_positions(self) -> np.ndarray:
+        """``(J, 3)`` joint positions at rest, mm."""
+        return self.bind[:, :3, 3].copy()
+
+    def local_bind(self) -> np.ndarray:
+        """``(J, 4, 4)`` bind transform of each joint relative to its parent."""
+        local = self.bind.copy()
+        child = self.parents >= 0
+        local[child] = np.linalg.inv(self.bind[self.parents[child]]) @ self.bind[child]
+        return local
+
+    def joint_index(self, name: str) -> int:
+        try:
+            return self.joint_names.index(name)
+        except ValueError:
+            raise InputError(f"no joint named {name!r}", "joint name") from None
+
+    def bone_lengths(self) -> np.ndarray:
+        """``(J,)`` distance of each joint to its parent at rest (0 for the root), mm."""
+        p = self.joint_positions
+        out = np.zeros(self.n_joints)
+        child = self.parents >= 0
+        out[child] = np.linalg.norm(p[child] - p[self.parents[child]], axis=1)
+        return out
+
+    def tensors(self, dtype=None, device=None) -> dict:
+        """The arrays as torch tensors (``verts, faces, parents, bind, weights``)."""
+        import torch
+
+        dtype = dtype or torch.float32
+        return {
+            "verts": torch.as_tensor(self.verts, dtype=dtype, device=device),
+            "faces": torch.as_tensor(self.faces, dtype=torch.int64, device=device),
+            "parents": torch.as_tensor(self.parents, dtype=torch.int64, device=device),
+            "bind": torch.as_tensor(self.bind, dtype=dtype, device=device),
+            "weights": torch.as_tensor(self.weights, dtype=dtype, device=device),
+        }
+
+    def copy(self) -> HandModel:
+        return HandModel(
+            self.verts.copy(), self.faces.copy(), list(self.joint_names), self.parents.copy(),
+            self.bind.copy(), self.weights.copy(),
+            None if self.uv is None else self.uv.copy(),
+            None if self.face_uv is None else self.face_uv.copy(),
+            dict(self.meta),
+        )  # fmt: skip

@@ -1,0 +1,223 @@
+"""Forward kinematics and skinning as small pure tensor functions (in the manner of smplx's
+``lbs``): forward kinematics vectorised per tree level, linear blend skinning as one
+einsum, dual-quaternion skinning (Kavan et al. 2007) behind the same interface.
+
+Conventions (DESIGN.md): ``bind (J, 4, 4)`` joint-to-world at rest; local rotations act
+in each joint's own frame after its bind transform::
+
+    posed_local_j  = bind_local_j @ R_j,     bind_local_j = bind_parent^-1 @ bind_j
+    posed_global_j = posed_global_parent @ posed_local_j
+
+``R = I`` everywhere is the bind pose. Skinning transforms are
+``posed_global_j @ bind_j^-1``. Dtype and device follow the inputs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dhmlite.hand import tree_levels
+
+
+def _levels(parents) -> list[torch.Tensor]:
+    p = parents.detach().cpu().numpy() if torch.is_tensor(parents) else np.asarray(parents)
+    return [torch.as_tensor(lv, dtype=torch.long) for lv in tree_levels(p)]
+
+
+def local_bind(bind: torch.Tensor, parents) -> torch.Tensor:
+    """``(J, 4, 4)`` bind transform of each joint relative to its parent (root: its bind)."""
+    p = torch.as_tensor(np.asarray(parents if not torch.is_tensor(parents) else parents.cpu()))
+    child = p >= 0
+    out = bind.clone()
+    out[child] = torch.linalg.inv(bind[p[child]]) @ bind[child]
+    return out
+
+
+def homogeneous(rot: torch.Tensor, trans: torch.Tensor | None = None) -> torch.Tensor:
+    """``(..., 3, 3)`` rotations (and ``(..., 3)`` translations) -> ``(..., 4, 4)``."""
+    top = torch.cat([rot, (torch.zeros_like(rot[..., :1]) if trans is None else trans[..., None])], -1)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], -2)
+
+
+def forward_kinematics(
+    rotations: torch.Tensor,
+    bind: torch.Tensor,
+    parents,
+    root: torch.Tensor | None = None,
+    bind_local: torch.Tensor | None = None,
+    levels: list[torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """Posed joint-to-world transforms.
+
+    Args:
+        rotations: ``(B, J, 3, 3)`` local rotations.
+        bind: ``(J, 4, 4)`` joint-to-world at rest.
+        parents: ``(J,)`` parent indices (-1 root).
+        root: optional ``(B, 3)`` world position of the root joint (mm); None keeps the
+            bind position.
+        bind_local, levels: optional precomputed :func:`local_bind` and tree levels.
+
+    Returns:
+        ``(B, J, 4, 4)`` posed global transforms.
+    """
+    B, J = rotations.shape[:2]
+    if bind_local is None:
+        bind_local = local_bind(bind, parents)
+    if levels is None:
+        levels = _levels(parents)
+    p = torch.as_tensor(np.asarray(parents if not torch.is_tensor(parents) else parents.cpu()))
+    # posed local transforms: bind_local @ [R 0; 0 1] (rotation block times, translation kept)
+    L_rot = bind_local[None, :, :3, :3] @ rotations  # (B, J, 3, 3)
+    L_t = bind_local[None, :, :3, 3].expand(B, J, 3)
+    G_rot = L_rot
+    G_t = L_t
+    if root is not None:
+        r = levels[0]
+        G_t = G_t.index_copy(1, r.to(G_t.device), root[:, None, :].expand(B, len(r), 3).to(G_t.dtype))
+    for lv in levels[1:]:
+        lv = lv.to(rotations.device)
+        par = p[lv.cpu()].to(rotations.device)
+        pr, pt = G_rot[:, par], G_t[:, par]
+        new_rot = pr @ L_rot[:, lv]
+        new_t = (pr @ L_t[:, lv, :, None])[..., 0] + pt
+        G_rot = G_rot.index_copy(1, lv, new_rot)
+        G_t = G_t.index_copy(1, lv, new_t)
+    return homogeneous(G_rot, G_t)
+
+
+def skinning_transforms(global_transforms: torch.Tensor, bind: torch.Tensor,
+                        bind_inv: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, J, 4, 4)`` transforms that carry rest-pose points to posed points."""
+    if bind_inv is None:
+        bind_inv = torch.linalg.inv(bind)
+    return global_transforms @ bind_inv
+
+
+def lbs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning.
+
+    Args:
+        verts: ``(B, V, 3)`` or ``(V, 3)`` rest-pose vertices.
+        weights: ``(V, J)`` skinning weights (rows sum to 1).
+        transforms: ``(B, J, 4, 4)`` skinning transforms (:func:`skinning_transforms`).
+
+    Returns:
+        ``(B, V, 3)`` posed vertices.
+    """
+    if verts.dim() == 2:
+        verts = verts[None].expand(transforms.shape[0], -1, -1)
+    T = torch.einsum("vj,bjk->bvk", weights, transforms[:, :, :3, :].flatten(2)).view(
+        verts.shape[0], verts.shape[1], 3, 4
+    )
+    return (T[..., :3] @ verts[..., None])[..., 0] + T[..., 3]
+
+
+# ----------------------------------------------------------------- quaternions
+def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3)`` rotations -> ``(..., 4)`` unit quaternions (w, x, y, z), w >= 0.
+
+    Shepperd's method, branch-free (the largest of the four candidates is used), so it is
+    exact near 180 degrees and exports to ONNX.
+    """
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    cand = torch.stack([
+        1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22,
+    ], -1)  # fmt: skip  # 4 w^2, 4 x^2, 4 y^2, 4 z^2
+    d21, d02, d10 = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
+    s21, s02, s10 = R[..., 2, 1] + R[..., 1, 2], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 0] + R[..., 0, 1]
+    rows = torch.stack([
+        torch.stack([cand[..., 0], d21, d02, d10], -1),
+        torch.stack([d21, cand[..., 1], s10, s02], -1),
+        torch.stack([d02, s10, cand[..., 2], s21], -1),
+        torch.stack([d10, s02, s21, cand[..., 3]], -1),
+    ], -2)  # fmt: skip  # row k = 4 q_k q
+    k = cand.argmax(-1)
+    q = torch.gather(rows, -2, k[..., None, None].expand(*k.shape, 1, 4))[..., 0, :]
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
+    return canonical_quaternion(q)
+
+
+def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:
+    """Flip ``(..., 4)`` quaternions (w, x, y, z) so that w >= 0."""
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """``(..., 4)`` quaternions (w, x, y, z; normalised here) -> ``(..., 3, 3)`` rotations."""
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
+
+
+def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of ``(..., 4)`` quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], -1)  # fmt: skip
+
+
+def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """Dual-quaternion skinning (Kavan et al. 2007), same interface as :func:`lbs`.
+
+    Each skinning transform becomes a unit dual quaternion; per vertex the joints'
+    quaternions are brought into the hemisphere of the vertex's most weighted joint,
+    blended linearly, normalised, and applied. Rigid transforms are kept rigid, so bends
+    and twists keep their volume where LBS collapses them.
+    """
+    if verts.dim() == 2:
+        verts = verts[None].expand(transforms.shape[0], -1, -1)
+    qr = matrix_to_quaternion(transforms[:, :, :3, :3])  # (B, J, 4)
+    t = transforms[:, :, :3, 3]
+    tq = torch.cat([torch.zeros_like(t[..., :1]), t], -1)
+    qd = 0.5 * quaternion_multiply(tq, qr)  # (B, J, 4)
+    pivot = weights.argmax(1)  # (V,)
+    sign = torch.sign((qr[:, None, :, :] * qr[:, pivot][:, :, None, :]).sum(-1))  # (B, V, J)
+    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+    ws = weights[None] * sign  # (B, V, J)
+    br = torch.einsum("bvj,bjk->bvk", ws, qr)
+    bd = torch.einsum("bvj,bjk->bvk", ws, qd)
+    n = torch.linalg.vector_norm(br, dim=-1, keepdim=True).clamp_min(1e-12)
+    br, bd = br / n, bd / n
+    w, v = br[..., :1], br[..., 1:]
+    dw, dv = bd[..., :1], bd[..., 1:]
+    x = verts
+    rotated = x + 2 * torch.cross(v, torch.cross(v, x, dim=-1) + w * x, dim=-1)
+    trans = 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
+    return rotated + trans
+
+
+SKINNING = {"lbs": lbs, "dqs": dqs}
+
+
+def skin(verts, weights, transforms, method: str = "lbs") -> torch.Tensor:
+    """Skin with ``method`` (``"lbs"`` or ``"dqs"``); see :func:`lbs`."""
+    try:
+        fn = SKINNING[method]
+    except KeyError:
+        from dhmlite.errors import InputError
+
+        raise InputError(f"unknown skinning method {method!r} (use 'lbs' or 'dqs')", "skinning") from None
+    return fn(verts, weights, transforms)
+
+
+def pose_mesh(hand_tensors: dict, rotations: torch.Tensor, root: torch.Tensor | None = None,
+              verts: torch.Tensor | None = None, method: str = "lbs") -> torch.Tensor:
+    """Pose a template: ``hand_tensors`` from :meth:`HandModel.tensors`, ``rotations
+    (B, J, 3, 3)`` local; ``verts`` overrides the rest vertices (``(V, 3)`` or ``(B, V, 3)``).
+    Returns ``(B, V, 3)``."""
+    G = forward_kinematics(rotations, hand_tensors["bind"], hand_tensors["parents"], root)
+    A = skinning_transforms(G, hand_tensors["bind"])
+    v = hand_tensors["verts"] if verts is None else verts
+    return skin(v, hand_tensors["weights"], A, method)
