@@ -190,6 +190,33 @@ class HandModel:
         out[child] = np.linalg.norm(p[child] - p[self.parents[child]], axis=1)
         return out
 
+    def with_bone_lengths(self, lengths) -> HandModel:
+        """This template re-proportioned to other bone lengths (a personalised skeleton).
+
+        ``lengths (J,)`` mm, distance of each joint to its parent (the root's is ignored).
+        Each joint moves along its bind bone direction so its bone gets the new length
+        (children follow their parents); the joint frames keep their orientation. The
+        mesh follows by skinning with the joints' translations (``v + sum_j w_vj d_j``),
+        so a vertex between two joints is stretched with its bone.
+        """
+        lengths = np.asarray(lengths, dtype=np.float64)
+        check_shape(lengths, (self.n_joints,), "lengths")
+        check_finite(lengths, "lengths")
+        child = self.parents >= 0
+        if (lengths[child] <= 0).any():
+            raise InputError("bone lengths must be > 0", "lengths")
+        p = self.joint_positions
+        new = p.copy()
+        for level in tree_levels(self.parents)[1:]:
+            par = self.parents[level]
+            d = p[level] - p[par]
+            n = np.linalg.norm(d, axis=1, keepdims=True)
+            new[level] = new[par] + d / np.maximum(n, 1e-12) * lengths[level, None]
+        out = self.copy()
+        out.bind[:, :3, 3] = new
+        out.verts = self.verts + self.weights @ (new - p)
+        return out
+
     def tensors(self, dtype=None, device=None) -> dict:
         """The arrays as torch tensors (``verts, faces, parents, bind, weights``)."""
         import torch
