@@ -110,10 +110,10 @@ def read_obj(path: str | os.PathLike):
 def write_obj(path, verts, faces, uv=None, face_uv=None) -> None:
     """Write an OBJ in DeepHandMesh's line format (``f a/at b/bt c/ct`` when uv is given)."""
     with open(path, "w", encoding="utf-8") as f:
-        for v in verts:
+        for v in np.asarray(verts, dtype=np.float64).tolist():  # tolist: Python floats, exact repr
             f.write(f"v {v[0]!r} {v[1]!r} {v[2]!r}\n")
         if uv is not None:
-            for t in uv:
+            for t in np.asarray(uv, dtype=np.float64).tolist():
                 f.write(f"vt {t[0]!r} {t[1]!r}\n")
         if uv is not None and face_uv is not None:
             for a, b in zip(faces + 1, face_uv + 1, strict=True):
@@ -210,17 +210,24 @@ def read_weights(path: str | os.PathLike, names, n_verts: int, tol: float = 1e-3
     return w
 
 
-def load_hand_model(folder: str | os.PathLike, check_poses: bool = True) -> HandModel:
+def load_hand_model(
+    folder: str | os.PathLike, check_poses: bool = True, n_joints: int | None = None
+) -> HandModel:
     """Load a DeepHandMesh ``hand_model/`` folder (cm on disk) into a :class:`HandModel` (mm).
 
     ``bind`` comes from ``global_pose.txt``. With ``check_poses`` the three pose files must
     agree (global = parent's global @ local; global_inv = global^-1) to 1e-3 relative.
+    ``n_joints``: the joint count the caller needs (22 for DeepHandMesh's skeleton).
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError("not a folder (expected a DeepHandMesh hand_model/ folder)", folder)
     verts, faces, uv, face_uv = read_obj(folder / "hand.obj")
     names, parents = read_skeleton(folder / "skeleton.txt")
+    if n_joints is not None and len(names) != n_joints:
+        raise InputError(
+            f"has {len(names)} joints, expected {n_joints} (DeepHandMesh's skeleton)", folder / "skeleton.txt"
+        )
     weights = read_weights(folder / "skinning_weight.txt", names, len(verts))
     bind = _scale_translation(read_matrices(folder / "global_pose.txt", names), CM_TO_MM)
     if check_poses:
@@ -270,7 +277,7 @@ def save_hand_model(hand: HandModel, folder: str | os.PathLike, weight_eps: floa
         with open(tmp / "skinning_weight.txt", "w", encoding="utf-8") as f:
             for v, row in enumerate(hand.weights):
                 nz = np.flatnonzero(row > weight_eps)
-                f.write(f"{v} " + " ".join(f"{hand.joint_names[j]} {row[j]!r}" for j in nz) + "\n")
+                f.write(f"{v} " + " ".join(f"{hand.joint_names[j]} {float(row[j])!r}" for j in nz) + "\n")
         bind_cm = _scale_translation(hand.bind, 1.0 / CM_TO_MM)
         local_cm = _scale_translation(hand.local_bind(), 1.0 / CM_TO_MM)
         inv_cm = np.linalg.inv(bind_cm)

@@ -96,8 +96,8 @@ def write_pts(path: str | os.PathLike, keypoints, valid=None, scores=None, num_v
     num_view = np.where(valid, 10, 0) if num_view is None else np.asarray(num_view)
     with atomic_open(path, "w", encoding="utf-8") as f:
         for i in range(N_KEYPOINTS):
-            x, y, z = kp[i]
-            f.write(f"{i} {x!r} {y!r} {z!r} {scores[i]!r} {int(num_view[i])}\n")
+            x, y, z = kp[i].tolist()
+            f.write(f"{i} {x!r} {y!r} {z!r} {float(scores[i])!r} {int(num_view[i])}\n")
 
 
 def _check_array(kp, path):

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import HandModel
+from dhmlite.hand import N_JOINTS, HandModel
 from dhmlite.io.atomic import write_json
 from dhmlite.io.hand_model import load_hand_model
 from dhmlite.io.keypoints import load_keypoints
@@ -150,7 +150,7 @@ def load_subject(folder: str | os.PathLike, hand: HandModel | None = None) -> Su
         manifest = load_manifest(root)
     else:
         manifest = {"name": root.name, "frames": _discover_frames(root)}
-    hand = hand if hand is not None else load_hand_model(root / "hand_model")
+    hand = hand if hand is not None else load_hand_model(root / "hand_model", n_joints=N_JOINTS)
     frames = []
     for fr in manifest["frames"]:
         kp_path = root / fr["keypoints"]
