@@ -1,5 +1,6 @@
 """Stage 2: kinematics (FK, LBS, DQS), pose from keypoints, decoder, losses, training."""
 
+from dhmlite.model.decoder import Decoder, DecoderSpec
 from dhmlite.model.kinematics import (
     canonical_quaternion,
     dqs,
@@ -16,3 +17,7 @@ __all__ = [
     "canonical_quaternion", "dqs", "forward_kinematics", "lbs", "matrix_to_quaternion",
     "pose_mesh", "quaternion_to_matrix", "skin", "skinning_transforms",
 ]  # fmt: skip
+from dhmlite.model.run import load_run, open_run  # noqa: E402
+
+__all__ += ["Decoder", "DecoderSpec", "load_run", "open_run"]  # decoder and runs (issue 7)
+

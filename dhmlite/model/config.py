@@ -1,0 +1,245 @@
+"""Training settings: one typed dataclass, read from TOML or YAML, overridable per field.
+
+Precedence (later wins): the defaults below (the paper's configuration) < a preset
+(``--quick`` loads ``configs/quick.toml``) < ``--config FILE`` < ``--set key=value`` and
+the per-field flags (``--lr 1e-4``). Files are flat tables of the field names below (an
+optional ``[train]`` table is read the same way). An unknown key or a value of the wrong
+type raises :class:`~dhmlite.errors.InputError` naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from dhmlite.errors import InputError
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+CHOICES = {
+    "frames": ("selection", "all", "random"),
+    "depth_mask": ("union", "intersection"),
+    "correctives": ("both", "identity", "none"),
+    "skinning": ("lbs", "dqs"),
+    "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
+}
+
+
+def _f(default, help: str):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class TrainConfig:
+    """How to train a decoder. Defaults are the paper's configuration."""
+
+    # ------------------------------------------------------------- data
+    frames: str = _f("selection", "training frames: 'selection' (selection.json), 'all' training frames, "
+                     "or 'random' (n_random of them, drawn with seed)")
+    n_random: int = _f(24, "how many random training frames when frames = 'random'")
+    repeats: int = _f(3, "times each training frame appears per epoch (24 x 3 = 72 items)")
+    batch_size: int = _f(8, "items per optimisation step (the global batch, over all processes)")
+    views: int = _f(60, "random views per item per step, drawn from the frame's view bank")
+    stride: int = _f(1, "use every stride-th pixel of the view bank's depth maps (1 = full size)")
+    val_frames: int = _f(0, "held-out (test) frames to validate on, evenly spaced (0 = all)")
+    # ------------------------------------------------------------- model
+    correctives: str = _f("both", "'both' (identity + pose), 'identity' only, or 'none' (LBS only)")
+    skinning: str = _f("lbs", "skinning method: 'lbs' or 'dqs'")
+    code_dim: int = _f(32, "length of the identity code alpha")
+    hidden: int = _f(256, "hidden width of the corrective MLPs")
+    init_scale: float = _f(1e-3, "std of the corrective MLPs' last-layer initial weights")
+    # ------------------------------------------------------------- loss
+    depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper) or "
+                         "'intersection' (DeepHandMesh's)")
+    wrist_mask: bool = _f(True, "mask the forearm out of the ground-truth depth (13x13 opening)")
+    w_depth: float = _f(1.0, "weight of L_DM")
+    w_penetration: float = _f(1.0, "weight of L_P")
+    w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
+    # ------------------------------------------------------------- optimisation
+    epochs: int = _f(25, "epochs")
+    lr: float = _f(1e-3, "Adam learning rate")
+    seed: int = _f(0, "seed of the identity code, the initialisation, the shuffling and the views")
+    device: str = _f("auto", "'auto' (cuda if available), 'cpu', 'cuda', 'cuda:N'")
+    threads: int = _f(0, "torch CPU threads per process (0 = torch's default, split among processes)")
+    checkpoint_every: int = _f(1, "write the last checkpoint every N epochs (and always at the end)")
+
+    def validate(self, where: str = "config") -> TrainConfig:
+        """Check ranges and choices; raise :class:`InputError` naming the key."""
+        for name, choices in CHOICES.items():
+            v = getattr(self, name)
+            if choices is not None and v not in choices:
+                raise InputError(f"{name}: expected one of {choices}, got {v!r}", where)
+        if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
+            raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}", where)
+        minimum = {"n_random": 1, "repeats": 1, "batch_size": 1, "views": 1, "stride": 1,
+                   "val_frames": 0, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
+                   "checkpoint_every": 1}  # fmt: skip
+        for name, lo in minimum.items():
+            if getattr(self, name) < lo:
+                raise InputError(f"{name}: expected an integer >= {lo}, got {getattr(self, name)!r}", where)
+        for name in ("lr", "init_scale"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
+        for name in ("w_depth", "w_penetration", "w_laplacian"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}", where)
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> TrainConfig:
+        return apply_values(self, changes, "overrides")
+
+
+FIELDS = {f.name: f for f in fields(TrainConfig)}
+
+
+def _type_of(name: str) -> type:
+    return {"str": str, "int": int, "float": float, "bool": bool}[FIELDS[name].type]
+
+
+def coerce(name: str, value, where: str):
+    """``value`` as the type of field ``name`` (ints are accepted for floats; nothing else
+    is converted: a string where a number belongs is an error)."""
+    if name not in FIELDS:
+        raise InputError(f"unknown key {name!r} (known: {', '.join(FIELDS)})", where)
+    t = _type_of(name)
+    ok = (isinstance(value, bool) if t is bool else
+          isinstance(value, (int, float)) and not isinstance(value, bool) if t is float else
+          isinstance(value, int) and not isinstance(value, bool) if t is int else
+          isinstance(value, str))  # fmt: skip
+    if not ok:
+        raise InputError(f"{name}: expected {t.__name__}, got {type(value).__name__} {value!r}", where)
+    return float(value) if t is float else value
+
+
+def parse_value(name: str, text: str, where: str = "--set"):
+    """Parse a command-line string as field ``name``'s type (``true``/``false`` for bools)."""
+    if name not in FIELDS:
+        raise InputError(f"unknown key {name!r} (known: {', '.join(FIELDS)})", where)
+    t = _type_of(name)
+    try:
+        if t is bool:
+            low = text.strip().lower()
+            if low not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                raise ValueError
+            return low in ("true", "1", "yes", "on")
+        return t(text)
+    except ValueError:
+        raise InputError(f"{name}: expected {t.__name__}, got {text!r}", where) from None
+
+
+def apply_values(config: TrainConfig, values: dict, where: str) -> TrainConfig:
+    """A copy of ``config`` with ``values`` (already typed) applied and validated."""
+    typed = {k: coerce(k, v, where) for k, v in values.items()}
+    return dataclasses.replace(config, **typed).validate(where)
+
+
+def read_config_file(path: str | os.PathLike) -> dict:
+    """The key/value table of a TOML (``.toml``) or YAML (``.yaml``/``.yml``) file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("config file not found", path) from None
+    except (IsADirectoryError, UnicodeDecodeError):
+        raise InputError("not a text file", path) from None
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        try:
+            obj = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise InputError(f"not valid TOML ({e})", path) from None
+    elif suffix in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            obj = yaml.safe_load(text) or {}
+        except yaml.YAMLError as e:
+            raise InputError(f"not valid YAML ({str(e).splitlines()[0]})", path) from None
+    else:
+        raise InputError("expected a .toml, .yaml or .yml file", path)
+    if not isinstance(obj, dict):
+        raise InputError("expected a table of settings", path)
+    if set(obj) == {"train"} and isinstance(obj["train"], dict):
+        obj = obj["train"]
+    return obj
+
+
+def load_config(*paths: str | os.PathLike, base: TrainConfig | None = None) -> TrainConfig:
+    """The defaults (or ``base``) updated by each file in turn."""
+    config = (base or TrainConfig()).validate("defaults")
+    for p in paths:
+        config = apply_values(config, read_config_file(p), str(p))
+    return config
+
+
+def preset(name: str) -> Path:
+    """The path of a bundled preset (``paper``, ``quick``)."""
+    path = CONFIG_DIR / f"{name}.toml"
+    if not path.exists():
+        known = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+        raise InputError(f"no preset {name!r} (known: {', '.join(known)})", "preset")
+    return path
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """``["lr=1e-4", "wrist_mask=false"]`` -> typed ``{"lr": 0.0001, "wrist_mask": False}``."""
+    out = {}
+    for item in items or []:
+        key, sep, text = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep:
+            raise InputError(f"expected key=value, got {item!r}", "--set")
+        out[key] = parse_value(key, text.strip(), "--set")
+    return out
+
+
+def add_config_arguments(parser) -> None:
+    """Add ``--config``, ``--set`` and one ``--<field>`` flag per field to ``parser``."""
+    g = parser.add_argument_group("settings (defaults: the paper's configuration)")
+    g.add_argument("--config", type=Path, action="append", metavar="FILE",
+                   help="TOML or YAML file of settings (may be repeated; later files win)")
+    g.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
+                   help="override one setting, e.g. --set lr=1e-4 (may be repeated)")
+    for f in fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        metavar = {"bool": "BOOL", "int": "N", "float": "X", "str": "TEXT"}[f.type]
+        choices = CHOICES.get(f.name)
+        if choices:
+            metavar = "{" + ",".join(choices) + "}"
+        g.add_argument(flag, dest=f"cfg_{f.name}", metavar=metavar, default=None,
+                       help=f"{f.metadata['help']} (default {f.default!r})")
+
+
+def config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
+    """The configuration an argparse namespace from :func:`add_config_arguments` asks for:
+    ``base`` (or the defaults) < ``--config`` files < ``--set`` < per-field flags."""
+    config = load_config(*(getattr(args, "config", None) or []), base=base)
+    values = parse_overrides(getattr(args, "overrides", None))
+    for name in FIELDS:
+        text = getattr(args, f"cfg_{name}", None)
+        if text is not None:
+            values[name] = parse_value(name, text, "--" + name.replace("_", "-"))
+    return apply_values(config, values, "command line")
+
+
+def save_config(config: TrainConfig, path: str | os.PathLike, header: dict | None = None) -> None:
+    """Write ``config`` as TOML (atomically), with ``header`` entries as a leading comment."""
+    from dhmlite.io.atomic import atomic_open
+
+    lines = [f"# {k}: {v}" for k, v in (header or {}).items()]
+    for k, v in config.to_dict().items():
+        if isinstance(v, bool):
+            text = "true" if v else "false"
+        elif isinstance(v, str):
+            text = '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        else:
+            text = repr(v)
+        lines.append(f"{k} = {text}")
+    with atomic_open(path, "w", encoding="utf-8") as f:
+        f.write("\n".join(lines) + "\n")

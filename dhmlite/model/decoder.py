@@ -1,0 +1,285 @@
+"""The hand decoder: template + identity corrective + pose corrective, then skinning.
+
+The paper's Eq. 1 (after DeepHandMesh's decoder)::
+
+    M(theta) = W( T + D_id(alpha) + D_pose(q(theta)), J, theta, w )
+
+``T (V, 3)`` the template re-proportioned to the subject's bone lengths, ``alpha (32,)`` a
+fixed standard-normal identity code, ``D_id`` = Linear(32, 256)-ReLU-Linear(256, 3V),
+``q`` the 88-vector of canonical quaternions (w >= 0) of the 22 local joint rotations,
+``D_pose`` = Linear(88, 256)-ReLU-Linear(256, 3V), ``W`` linear blend skinning (or
+dual-quaternion skinning) with the template's weights. Both correctives are in mm and
+start near zero, so an untrained decoder is the template posed by skinning alone.
+
+The pure functions (:func:`corrected_rest`, :func:`decode`) do the work; :class:`Decoder`
+holds the buffers and the two MLPs. The decoder is a function of the quaternions alone
+(rotation matrices come from :func:`~dhmlite.model.kinematics.quaternion_to_matrix`), so it
+traces and exports to ONNX as one graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from dhmlite.checks import check_shape
+from dhmlite.errors import InputError
+from dhmlite.hand import HandModel, tree_levels
+from dhmlite.model.kinematics import (
+    SKINNING,
+    canonical_quaternion,
+    forward_kinematics,
+    local_bind,
+    quaternion_to_matrix,
+    skin,
+)
+
+CORRECTIVES = ("both", "identity", "none")
+
+
+@dataclass(frozen=True)
+class DecoderSpec:
+    """What a decoder is made of, besides its template (saved in checkpoints).
+
+    Attributes:
+        correctives: ``"both"`` (identity + pose, the paper), ``"identity"`` (identity
+            corrective only: a personalised rest shape, no pose dependence) or ``"none"``
+            (the template posed by skinning alone: the LBS baseline).
+        skinning: ``"lbs"`` (the paper) or ``"dqs"`` (dual quaternions).
+        code_dim: length of the identity code alpha (32).
+        hidden: hidden width of both MLPs (256).
+        seed: seed of alpha's standard-normal draw and of the MLPs' initialisation.
+        init_scale: standard deviation of the last layers' initial weights (their biases
+            start at 0), so the correctives start within about a millimetre of zero.
+    """
+
+    correctives: str = "both"
+    skinning: str = "lbs"
+    code_dim: int = 32
+    hidden: int = 256
+    seed: int = 0
+    init_scale: float = 1e-3
+
+    def __post_init__(self):
+        if self.correctives not in CORRECTIVES:
+            raise InputError(f"expected one of {CORRECTIVES}, got {self.correctives!r}", "correctives")
+        if self.skinning not in SKINNING:
+            raise InputError(f"expected one of {tuple(SKINNING)}, got {self.skinning!r}", "skinning")
+        for name in ("code_dim", "hidden"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"expected an integer >= 1, got {getattr(self, name)!r}", name)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------ pure functions
+def pose_vector(quaternions: torch.Tensor) -> torch.Tensor:
+    """``(B, J, 4)`` quaternions (w, x, y, z; any norm, any sign) -> ``(B, 4 J)`` the
+    pose vector: unit quaternions canonicalised to w >= 0, flattened (88 for 22 joints)."""
+    q = quaternions / torch.linalg.vector_norm(quaternions, dim=-1, keepdim=True).clamp_min(1e-12)
+    return canonical_quaternion(q).flatten(1)
+
+
+def corrected_rest(template: torch.Tensor, identity: torch.Tensor | None,
+                   pose: torch.Tensor | None) -> torch.Tensor:
+    """The rest-pose mesh with its correctives: ``template (V, 3)`` + ``identity (V, 3)``
+    + ``pose (B, V, 3)`` (either corrective may be None). Returns ``(V, 3)`` when there is
+    no pose corrective, else ``(B, V, 3)``; mm."""
+    rest = template if identity is None else template + identity
+    return rest if pose is None else rest[None] + pose
+
+
+def decode(rest: torch.Tensor, rotations: torch.Tensor, bind: torch.Tensor, bind_inv: torch.Tensor,
+           bind_local: torch.Tensor, parents, levels, weights: torch.Tensor,
+           root: torch.Tensor | None = None, method: str = "lbs") -> torch.Tensor:
+    """Pose a (corrected) rest mesh by skinning.
+
+    Args:
+        rest: ``(V, 3)`` or ``(B, V, 3)`` rest-pose vertices, mm.
+        rotations: ``(B, J, 3, 3)`` local joint rotations.
+        bind, bind_inv, bind_local: ``(J, 4, 4)`` joint-to-world at rest, its inverse, and
+            each joint's bind transform relative to its parent.
+        parents, levels: the tree (``(J,)`` parent indices; joints grouped by depth).
+        weights: ``(V, J)`` skinning weights.
+        root: optional ``(B, 3)`` world position of the root joint, mm (None: bind position).
+        method: ``"lbs"`` or ``"dqs"``.
+
+    Returns:
+        ``(B, V, 3)`` posed vertices, mm.
+    """
+    G = forward_kinematics(rotations, bind, parents, root, bind_local=bind_local, levels=levels)
+    return skin(rest, weights, G @ bind_inv, method)
+
+
+def _mlp(n_in: int, hidden: int, n_out: int, init_scale: float, gen: torch.Generator) -> nn.Sequential:
+    first, last = nn.Linear(n_in, hidden), nn.Linear(hidden, n_out)
+    with torch.no_grad():
+        bound = 1.0 / np.sqrt(n_in)  # PyTorch's default, drawn from our generator
+        first.weight.uniform_(-bound, bound, generator=gen)
+        first.bias.uniform_(-bound, bound, generator=gen)
+        last.weight.normal_(0.0, init_scale, generator=gen)
+        last.bias.zero_()
+    return nn.Sequential(first, nn.ReLU(), last)
+
+
+# ------------------------------------------------------------------ the module
+class Decoder(nn.Module):
+    """The personalised hand decoder (see the module docstring).
+
+    Args:
+        hand: the template, already re-proportioned to the subject's bone lengths
+            (``hand.with_bone_lengths(mean_bone_lengths)``, docs/contracts.md).
+        spec: a :class:`DecoderSpec` (or keyword arguments for one: ``correctives``,
+            ``skinning``, ``code_dim``, ``hidden``, ``seed``, ``init_scale``).
+        bone_lengths: optional ``(J,)`` mm, the subject's bone lengths the template was
+            re-proportioned to; kept as a buffer so a trained run carries what the pose
+            solver needs (default: the template's own).
+        dtype: of the buffers and weights (default: torch's default, float32); buffers are
+            built from the float64 template, so ``dtype=torch.float64`` loses nothing.
+
+    Buffers: ``template (V, 3)``, ``faces (F, 3)``, ``weights (V, J)``, ``bind``,
+    ``bind_inv``, ``bind_local (J, 4, 4)``, ``parents (J,)``, ``bone_lengths (J,)``,
+    ``alpha (code_dim,)``. Call: ``decoder(quaternions (B, J, 4), root=None) -> (B, V, 3)``.
+    """
+
+    def __init__(self, hand: HandModel, spec: DecoderSpec | None = None, *,
+                 bone_lengths=None, dtype: torch.dtype | None = None, **spec_kwargs):
+        super().__init__()
+        if spec is None:
+            spec = DecoderSpec(**spec_kwargs)
+        elif spec_kwargs:
+            raise TypeError("give either spec or its keyword arguments, not both")
+        hand.validate("decoder template")
+        self.spec = spec
+        self.joint_names = list(hand.joint_names)
+        V, J = hand.n_verts, hand.n_joints
+        self.n_verts, self.n_joints = V, J
+        dt = dtype or torch.get_default_dtype()
+        bind = torch.as_tensor(hand.bind, dtype=torch.float64)
+        self.register_buffer("template", torch.as_tensor(hand.verts, dtype=dt))
+        self.register_buffer("faces", torch.as_tensor(hand.faces, dtype=torch.int64))
+        self.register_buffer("weights", torch.as_tensor(hand.weights, dtype=dt))
+        self.register_buffer("parents", torch.as_tensor(hand.parents, dtype=torch.int64))
+        self.register_buffer("bind", bind.to(dt))
+        self.register_buffer("bind_inv", torch.linalg.inv(bind).to(dt))
+        self.register_buffer("bind_local", local_bind(bind, hand.parents).to(dt))
+        bl = hand.bone_lengths() if bone_lengths is None else np.asarray(bone_lengths, dtype=np.float64)
+        check_shape(bl, (J,), "bone_lengths")
+        self.register_buffer("bone_lengths", torch.as_tensor(bl, dtype=dt))
+        self._levels = [torch.as_tensor(lv, dtype=torch.long) for lv in tree_levels(hand.parents)]
+        self._parents_np = np.asarray(hand.parents)
+
+        gen = torch.Generator().manual_seed(int(spec.seed))
+        self.register_buffer("alpha", torch.randn(spec.code_dim, generator=gen).to(dt))
+        self.identity_mlp = (_mlp(spec.code_dim, spec.hidden, 3 * V, spec.init_scale, gen)
+                             if spec.correctives in ("both", "identity") else None)
+        self.pose_mlp = (_mlp(4 * J, spec.hidden, 3 * V, spec.init_scale, gen)
+                         if spec.correctives == "both" else None)
+        self._id_cache: tuple | None = None
+        self.to(dt)
+
+    # -------------------------------------------------------------- pieces
+    def hand(self) -> HandModel:
+        """The template as a :class:`HandModel` (NumPy, float64), e.g. for the pose solver."""
+        return HandModel(
+            verts=self.template.detach().cpu().double().numpy(),
+            faces=self.faces.cpu().numpy(), joint_names=list(self.joint_names),
+            parents=self.parents.cpu().numpy(), bind=self.bind.detach().cpu().double().numpy(),
+            weights=self.weights.detach().cpu().double().numpy(),
+        )  # fmt: skip
+
+    def identity_corrective(self) -> torch.Tensor | None:
+        """``(V, 3)`` mm, the identity corrective D_id(alpha) (None if switched off).
+
+        Without autograd (inference) it is computed once and cached until the weights
+        change (an optimiser step or ``load_state_dict`` bumps their version counters).
+        """
+        if self.identity_mlp is None:
+            return None
+        if torch.is_grad_enabled() or torch.jit.is_tracing():
+            return self.identity_mlp(self.alpha).view(self.n_verts, 3)
+        key = tuple((p._version, p.data_ptr(), p.dtype, p.device) for p in self.identity_mlp.parameters())
+        if self._id_cache is None or self._id_cache[0] != key:
+            self._id_cache = (key, self.identity_mlp(self.alpha).view(self.n_verts, 3))
+        return self._id_cache[1]
+
+    def pose_corrective(self, quaternions: torch.Tensor) -> torch.Tensor | None:
+        """``(B, V, 3)`` mm, the pose corrective D_pose(q) (None if switched off)."""
+        if self.pose_mlp is None:
+            return None
+        return self.pose_mlp(pose_vector(quaternions)).view(quaternions.shape[0], self.n_verts, 3)
+
+    def rest(self, quaternions: torch.Tensor | None = None) -> torch.Tensor:
+        """The corrected rest-pose mesh, before skinning: ``(V, 3)`` without quaternions or
+        pose corrective, else ``(B, V, 3)``; mm."""
+        pose = None if quaternions is None else self.pose_corrective(quaternions)
+        return corrected_rest(self.template, self.identity_corrective(), pose)
+
+    def forward(self, quaternions: torch.Tensor, root: torch.Tensor | None = None) -> torch.Tensor:
+        """Decode poses into meshes.
+
+        Args:
+            quaternions: ``(B, J, 4)`` local joint rotations as quaternions (w, x, y, z);
+                normalised and canonicalised here.
+            root: optional ``(B, 3)`` mm, where the wrist goes (None: its bind position).
+
+        Returns:
+            ``(B, V, 3)`` posed vertices, mm, dtype and device of the decoder's buffers.
+        """
+        if not torch.jit.is_tracing():
+            check_shape(quaternions, ("B", self.n_joints, 4), "quaternions")
+            if root is not None:
+                check_shape(root, (quaternions.shape[0], 3), "root")
+        quaternions = quaternions.to(self.template.dtype)
+        rotations = quaternion_to_matrix(quaternions)
+        if root is not None:
+            root = root.to(self.template.dtype)
+        return decode(self.rest(quaternions), rotations, self.bind, self.bind_inv, self.bind_local,
+                      self._parents_np, self._levels, self.weights, root, self.spec.skinning)
+
+    def extra_repr(self) -> str:
+        s = self.spec
+        return (f"verts={self.n_verts}, joints={self.n_joints}, correctives={s.correctives!r}, "
+                f"skinning={s.skinning!r}, code_dim={s.code_dim}, hidden={s.hidden}")
+
+    # -------------------------------------------------------------- (de)serialisation
+    def describe(self) -> dict:
+        """What :meth:`from_state` needs besides the state dict (JSON-able)."""
+        return {"spec": self.spec.to_dict(), "joint_names": list(self.joint_names),
+                "n_verts": self.n_verts, "n_faces": int(self.faces.shape[0])}
+
+    @classmethod
+    def from_state(cls, description: dict, state_dict: dict) -> Decoder:
+        """Rebuild a decoder from :meth:`describe` and ``state_dict()`` (a checkpoint)."""
+        try:
+            spec = DecoderSpec(**description["spec"])
+            hand = HandModel(
+                verts=state_dict["template"].double().numpy(), faces=state_dict["faces"].numpy(),
+                joint_names=description["joint_names"], parents=state_dict["parents"].numpy(),
+                bind=state_dict["bind"].double().numpy(), weights=state_dict["weights"].double().numpy(),
+            )  # fmt: skip
+            bone_lengths = state_dict["bone_lengths"].double().numpy()
+        except (KeyError, TypeError, AttributeError) as e:
+            raise InputError(f"not a decoder checkpoint (missing or bad entry: {e})", "checkpoint") from None
+        dec = cls(hand, spec, bone_lengths=bone_lengths, dtype=state_dict["template"].dtype)
+        dec.load_state_dict(state_dict)
+        return dec
+
+
+def lbs_baseline(decoder_or_hand, skinning: str | None = None, dtype: torch.dtype | None = None) -> Decoder:
+    """A decoder with no correctives on the same template: the LBS-only baseline.
+
+    From a :class:`Decoder` it keeps the template, bone lengths, skinning method, dtype and
+    device (``skinning``/``dtype`` override); from a :class:`HandModel` it wraps it as is.
+    """
+    if isinstance(decoder_or_hand, Decoder):
+        src = decoder_or_hand
+        spec = DecoderSpec(correctives="none", skinning=skinning or src.spec.skinning)
+        out = Decoder(src.hand(), spec, bone_lengths=src.bone_lengths.cpu().double().numpy(),
+                      dtype=dtype or src.template.dtype)
+        return out.to(src.template.device)
+    return Decoder(decoder_or_hand, DecoderSpec(correctives="none", skinning=skinning or "lbs"), dtype=dtype)
