@@ -1,0 +1,470 @@
+"""Training the decoder: the sampling plan, one step, validation, the loop, and ``train``.
+
+The pieces, each a small function:
+
+- :func:`epoch_batches` / :func:`item_views`: which frames and which views each step sees.
+  A pure function of ``(seed, epoch, step, slot)``, so a resumed run and a run split over
+  several processes see exactly what one uninterrupted process would have seen.
+- An *objective* maps predicted meshes ``(B, V, 3)`` and a batch to per-item loss terms
+  ``{name: (B,)}`` (:class:`dhmlite.model.data.DepthObjective` is the paper's:
+  L_DM, L_P, L_L); the step minimises the batch mean of ``sum_k w_k term_k``.
+- A *source* turns frame indices (and view indices) into a :class:`~dhmlite.model.data.Batch`
+  (:class:`dhmlite.model.data.ViewBankSource` reads the depth view bank).
+- :func:`fit` runs the epochs: Adam, a tqdm bar with the running losses, a CSV row per
+  step, validation every epoch, atomic ``last``/``best`` checkpoints, ``resume``, and data
+  parallelism over ``torch.distributed`` (each process takes its slice of every global
+  batch; DDP averages the gradients, so the update equals one process's on the whole batch).
+- :func:`train` builds all of it from a subject folder and a :class:`TrainConfig`.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dhmlite.errors import CheckpointError, InputError
+from dhmlite.model.config import TrainConfig
+from dhmlite.model.decoder import Decoder, lbs_baseline
+from dhmlite.model.run import (
+    create_run_folder,
+    load_checkpoint,
+    read_run_json,
+    save_checkpoint,
+    update_run_json,
+)
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------ sampling plan
+def epoch_batches(n_frames: int, repeats: int, batch_size: int, seed: int, epoch: int,
+                  min_batch: int = 1) -> list[np.ndarray]:
+    """The global batches of one epoch: every frame ``repeats`` times, shuffled (a fresh
+    permutation each epoch, seeded by ``(seed, epoch)``), cut into ``batch_size`` items.
+
+    A last batch smaller than ``min_batch`` (the number of processes) is dropped.
+    Returns a list of ``(b,)`` int64 frame indices.
+    """
+    rng = np.random.default_rng([int(seed), int(epoch), 0x5EED])
+    items = rng.permutation(np.repeat(np.arange(n_frames), repeats))
+    batches = [items[i:i + batch_size] for i in range(0, len(items), batch_size)]
+    return [b for b in batches if len(b) >= min_batch]
+
+
+def item_views(seed: int, epoch: int, step: int, slot: int, n_available: int, k: int) -> np.ndarray:
+    """``(k,)`` distinct view indices in ``[0, n_available)`` for item ``slot`` of ``step``
+    (all of them, in order, if ``k >= n_available``)."""
+    if k >= n_available:
+        return np.arange(n_available)
+    rng = np.random.default_rng([int(seed), int(epoch), int(step), int(slot), 0x71E3])
+    return np.sort(rng.choice(n_available, size=k, replace=False))
+
+
+def shard(items: np.ndarray, rank: int, world: int) -> slice:
+    """The contiguous slice of a global batch that process ``rank`` of ``world`` takes."""
+    bounds = np.linspace(0, len(items), world + 1).round().astype(int)
+    return slice(int(bounds[rank]), int(bounds[rank + 1]))
+
+
+# ------------------------------------------------------------------ distributed
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a ``torch.distributed`` job (world 1: no job)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def all_sum(self, x: torch.Tensor) -> torch.Tensor:
+        """Sum ``x`` over the processes (identity in a single process)."""
+        if self.world > 1:
+            x = x.clone()
+            torch.distributed.all_reduce(x)
+        return x
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch.distributed.barrier()
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``"auto"``: ``cuda:<local_rank>`` if CUDA is available, else the CPU."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        name = f"cuda:{local_rank}"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"device {name!r} asked for, but CUDA is not available", "device")
+    return torch.device(name)
+
+
+def init_distributed(device_name: str = "auto") -> Dist:
+    """Join the process group that ``torchrun`` describes in the environment (``RANK``,
+    ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``/``PORT``): NCCL on GPUs, gloo on CPUs.
+    Without those variables (a plain run) returns world 1 and starts nothing."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    dev = resolve_device(device_name, local)
+    if not torch.distributed.is_initialized():
+        backend = "nccl" if dev.type == "cuda" else "gloo"
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)
+        torch.distributed.init_process_group(backend=backend)
+    return Dist(rank=rank, world=world, local_rank=local)
+
+
+# ------------------------------------------------------------------ one step
+def total_loss(terms: dict, weights: dict) -> torch.Tensor:
+    """``(B,)`` per-item ``sum_k weights[k] * terms[k]`` (terms without a weight count 0)."""
+    out = None
+    for k, w in weights.items():
+        if k in terms and w:
+            out = w * terms[k] if out is None else out + w * terms[k]
+    if out is None:
+        raise InputError("the objective gave none of the weighted loss terms", "objective")
+    return out
+
+
+def train_step(model, optimizer, batch, objective, global_batch: int, world: int = 1) -> dict:
+    """One optimisation step on this process's slice of a global batch.
+
+    The loss is ``sum(items) * world / global_batch``; DDP averages gradients over the
+    ``world`` processes, so the update is that of the mean over the whole global batch.
+    Returns per-item terms and totals (detached) for logging.
+    """
+    verts = model(batch.quaternions, batch.root)
+    terms = objective(verts, batch)
+    total = total_loss(terms, objective.weights)
+    loss = total.sum() * (world / global_batch)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return {"loss": total.detach(), **{k: v.detach() for k, v in terms.items()}}
+
+
+@torch.no_grad()
+def evaluate(decoder: Decoder, source, objective, dist: Dist = Dist(), batch_size: int = 8,
+             device=None) -> dict[str, float]:
+    """Mean of each per-item term of ``objective`` over all of ``source``'s frames (its
+    fixed views), the frames shared among the processes. Returns ``{term: mean}``."""
+    device = device or decoder.template.device
+    was = decoder.training
+    decoder.eval()
+    mine = np.arange(source.n_frames)[dist.rank::dist.world]
+    sums: dict[str, torch.Tensor] = {}
+    for i in range(0, len(mine), batch_size):
+        batch = source.batch(mine[i:i + batch_size], None, device, decoder.template.dtype)
+        terms = objective(decoder(batch.quaternions, batch.root), batch)
+        for k, v in terms.items():
+            sums[k] = sums.get(k, torch.zeros((), dtype=torch.float64, device=device)) + v.double().sum()
+    names = list(objective.names)
+    vec = torch.stack([sums.get(k, torch.zeros((), dtype=torch.float64, device=device)) for k in names])
+    vec = dist.all_sum(vec)
+    decoder.train(was)
+    return {k: float(v) / max(source.n_frames, 1) for k, v in zip(names, vec.tolist(), strict=True)}
+
+
+def compare_decoders(decoders: dict[str, Decoder], source, objective, dist: Dist = Dist(),
+                     batch_size: int = 8) -> dict[str, dict[str, float]]:
+    """:func:`evaluate` each named decoder on the same frames and views: the held-out
+    comparison (e.g. ``{"ours": ..., "lbs": lbs_baseline(ours), "identity": ...}``)."""
+    return {name: evaluate(dec, source, objective, dist, batch_size) for name, dec in decoders.items()}
+
+
+# ------------------------------------------------------------------ logs
+class StepLog:
+    """``log.csv``: one row per step (``epoch, step, items`` and every loss term)."""
+
+    def __init__(self, path: Path, names: list[str], keep_below_epoch: int | None):
+        self.path, self.names = path, ["epoch", "step", "items", "loss", *names, "lr", "seconds"]
+        rows = []
+        if keep_below_epoch is not None and path.exists():
+            with open(path, newline="", encoding="utf-8") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < keep_below_epoch]
+        from dhmlite.io.atomic import atomic_open
+
+        with atomic_open(path, "w", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, self.names, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+        self.f = open(path, "a", newline="", encoding="utf-8")
+        self.w = csv.DictWriter(self.f, self.names, extrasaction="ignore")
+
+    def write(self, row: dict) -> None:
+        self.w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def write_val_csv(path: Path, history: list[dict]) -> None:
+    from dhmlite.io.atomic import atomic_open
+
+    names = list(dict.fromkeys(k for row in history for k in row))
+    with atomic_open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, names)
+        w.writeheader()
+        for row in history:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def plot_curve(path: Path, history: list[dict], key: str, baselines: dict[str, float],
+               title: str = "validation") -> None:
+    """The validation curve (``key`` per epoch) with the baselines as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dhmlite.io.atomic import atomic_path
+
+    ep = [r["epoch"] for r in history if key in r]
+    val = [r[key] for r in history if key in r]
+    tr = [(r["epoch"], r["train_loss"]) for r in history if "train_loss" in r]
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
+    ax.plot(ep, val, "o-", color="C0", label=f"validation {key}")
+    if tr:
+        ax.plot(*zip(*tr, strict=True), "s--", color="C2", ms=3, alpha=0.7, label="training loss (total)")
+    for i, (name, v) in enumerate(baselines.items()):
+        ax.axhline(v, color=f"C{i + 3}", ls=":", label=f"{name}: {v:.4g}")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ the loop
+@dataclass
+class FitResult:
+    """What :func:`fit` did: the validation ``history`` (one dict per epoch, epoch 0 =
+    before training), the ``best`` validation value and its epoch, the baselines'
+    validation values, the seconds per epoch, and the run folder."""
+
+    history: list[dict]
+    best: float
+    best_epoch: int
+    baselines: dict[str, float] = field(default_factory=dict)
+    epoch_seconds: list[float] = field(default_factory=list)
+    folder: Path | None = None
+
+
+def _checkpoint_state(decoder, optimizer, config, epoch, step, best, best_epoch, history, metrics):
+    return {"decoder": decoder.describe(), "model": decoder.state_dict(),
+            "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step, "best": best,
+            "best_epoch": best_epoch, "history": history, "config": config.to_dict(),
+            "metrics": metrics}  # fmt: skip
+
+
+def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.PathLike | None, *,
+        val_source=None, val_objective=None, baselines: dict[str, Decoder] | None = None,
+        resume: str | os.PathLike | None = None, quiet: bool = False, dist: Dist | None = None,
+        run_meta: dict | None = None, val_key: str | None = None) -> FitResult:
+    """Train ``decoder`` in place (see the module docstring).
+
+    Args:
+        decoder: the model (its device is set here from ``config.device``).
+        source, objective: training data and per-item loss terms (weights in
+            ``objective.weights``).
+        config: epochs, lr, batch size, repeats, views, seed, device, ...
+        out: the run folder (None: nothing written, no checkpoints).
+        val_source, val_objective: validation data (fixed views) and its terms; the first
+            of ``val_objective.names`` (or ``val_key``) picks the best checkpoint.
+        baselines: decoders evaluated once on the validation data (e.g. LBS only).
+        resume: a checkpoint to continue from (``out/checkpoints/last.pt`` usually).
+        quiet: no progress bar.
+        dist: the process group (default: from the environment, see :func:`init_distributed`).
+    """
+    dist = dist or init_distributed(config.device)
+    device = resolve_device(config.device, dist.local_rank)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    elif dist.world > 1 and device.type == "cpu":
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", dist.world))))
+    torch.manual_seed(config.seed)
+    out = None if out is None else Path(out)
+    decoder.to(device).train()
+    model = decoder
+    if dist.world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(
+            decoder, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = torch.optim.Adam(decoder.parameters(), lr=config.lr)
+    val_key = val_key or (val_objective.names[0] if val_objective is not None else None)
+
+    start_epoch, step, best, best_epoch, history = 0, 0, math.inf, -1, []
+    if resume is not None:
+        state = load_checkpoint(resume)
+        try:
+            decoder.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise CheckpointError(f"does not fit this model ({str(e).splitlines()[0][:160]})", resume) from None
+        start_epoch, step = int(state["epoch"]), int(state["step"])
+        best, best_epoch = float(state["best"]), int(state["best_epoch"])
+        history = list(state.get("history", []))
+    if out is not None:
+        (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+
+    base_vals: dict[str, float] = {}
+    if val_source is not None:
+        for name, dec in (baselines or {}).items():
+            dec.to(device)
+            base_vals[name] = evaluate(dec, val_source, val_objective, dist, config.batch_size)[val_key]
+        if resume is None:
+            v0 = evaluate(decoder, val_source, val_objective, dist, config.batch_size)
+            history.append({"epoch": 0, **{f"val_{k}": x for k, x in v0.items()}})
+
+    steplog = None
+    if out is not None and dist.main:
+        steplog = StepLog(out / "log.csv", list(objective.names), start_epoch + 1 if resume else 0)
+        if val_source is not None and history:
+            write_val_csv(out / "val.csv", [{**r, **{f"baseline_{k}": v for k, v in base_vals.items()}}
+                                            for r in history])
+
+    from tqdm.auto import tqdm
+
+    epoch_seconds = [r["seconds"] for r in history if "seconds" in r]
+    plans = [epoch_batches(source.n_frames, config.repeats, config.batch_size, config.seed, e, dist.world)
+             for e in range(start_epoch, config.epochs)]
+    total_steps = sum(len(p) for p in plans)
+    bar = tqdm(total=total_steps, disable=quiet or not dist.main, dynamic_ncols=True, unit="step",
+               desc=f"train {start_epoch + 1}/{config.epochs}")
+    try:
+        for epoch, plan in zip(range(start_epoch, config.epochs), plans, strict=True):
+            t0 = time.perf_counter()
+            running: dict[str, float] = {}
+            n_items = 0
+            bar.set_description(f"epoch {epoch + 1}/{config.epochs}")
+            for b, items in enumerate(plan):
+                ts = time.perf_counter()
+                sl = shard(items, dist.rank, dist.world)
+                mine = items[sl]
+                views = [item_views(config.seed, epoch, b, sl.start + s, source.n_views(int(f)), config.views)
+                         for s, f in enumerate(mine)]
+                batch = source.batch(mine, views, device, decoder.template.dtype)
+                out_terms = train_step(model, optimizer, batch, objective, len(items), dist.world)
+                names = list(out_terms)
+                sums = dist.all_sum(torch.stack([out_terms[k].double().sum() for k in names]))
+                means = {k: float(v) / len(items) for k, v in zip(names, sums.tolist(), strict=True)}
+                step += 1
+                n_items += len(items)
+                for k, v in means.items():
+                    running[k] = running.get(k, 0.0) + v * len(items)
+                if steplog is not None:
+                    steplog.write({"epoch": epoch + 1, "step": step, "items": len(items), **means,
+                                   "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - ts})
+                bar.set_postfix({k: f"{v:.4g}" for k, v in means.items()}, refresh=False)
+                bar.update(1)
+            row = {"epoch": epoch + 1, "train_loss": running.get("loss", 0.0) / max(n_items, 1)}
+            for k in objective.names:
+                row[f"train_{k}"] = running.get(k, 0.0) / max(n_items, 1)
+            if val_source is not None:
+                v = evaluate(decoder, val_source, val_objective, dist, config.batch_size)
+                row.update({f"val_{k}": x for k, x in v.items()})
+                improved = v[val_key] < best
+            else:
+                improved = row["train_loss"] < best
+            row["seconds"] = time.perf_counter() - t0
+            epoch_seconds.append(row["seconds"])
+            history.append(row)
+            if improved:
+                best, best_epoch = (v[val_key] if val_source is not None else row["train_loss"]), epoch + 1
+            if not quiet and dist.main:
+                msg = " ".join(f"{k}={x:.4g}" for k, x in row.items() if k not in ("epoch",))
+                bar.write(f"epoch {epoch + 1}: {msg}" + (" (best)" if improved else ""))
+            if out is not None and dist.main:
+                metrics = {k: x for k, x in row.items() if k != "epoch"}
+                state = _checkpoint_state(decoder, optimizer, config, epoch + 1, step, best, best_epoch,
+                                          history, metrics)
+                if improved:
+                    save_checkpoint(out / "checkpoints" / "best.pt", state)
+                if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
+                    save_checkpoint(out / "checkpoints" / "last.pt", state)
+                rows = [{**r, **{f"baseline_{k}": x for k, x in base_vals.items()}} for r in history]
+                write_val_csv(out / "val.csv", rows)
+                if val_source is not None:
+                    plot_curve(out / "val_curve.png", history, f"val_{val_key}", base_vals,
+                               title=f"validation {val_key} (held-out frames, fixed views)")
+                if (out / "run.json").exists():
+                    update_run_json(out, progress={"epoch": epoch + 1, "epochs": config.epochs,
+                                                   "step": step, "best": best, "best_epoch": best_epoch,
+                                                   "seconds_per_epoch": epoch_seconds,
+                                                   "baselines": base_vals})
+            dist.barrier()
+    finally:
+        bar.close()
+        if steplog is not None:
+            steplog.close()
+    return FitResult(history=history, best=best, best_epoch=best_epoch, baselines=base_vals,
+                     epoch_seconds=epoch_seconds, folder=out)
+
+
+# ------------------------------------------------------------------ from a subject
+def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: str | os.PathLike | None = None,
+          *, resume: bool | str | os.PathLike = False, overwrite: bool = False, quiet: bool = False) -> FitResult:
+    """Train a decoder on a subject folder (curated: ``selection.json`` and ``views/``).
+
+    Args:
+        subject: the subject folder.
+        config: settings (default: the paper's configuration).
+        out: the run folder (default ``runs/<subject name>``).
+        resume: ``True`` continues from ``out/checkpoints/last.pt``; a path continues from
+            that checkpoint. The run's saved settings are used (``epochs`` may be raised).
+        overwrite: replace an existing run in ``out`` instead of refusing.
+        quiet: no progress bar.
+    """
+    from dhmlite.model import data
+
+    config = (config or TrainConfig()).validate()
+    subject = Path(subject)
+    out = Path(out) if out is not None else Path("runs") / subject.resolve().name
+    dist = init_distributed(config.device)
+    ckpt = None
+    if resume:
+        ckpt = out / "checkpoints" / "last.pt" if resume is True else Path(resume)
+        meta = read_run_json(out)
+        saved = TrainConfig(**{k: v for k, v in meta["config"].items()})
+        if config.epochs != saved.epochs:
+            saved = saved.replace(epochs=config.epochs)
+        config = saved
+        load_checkpoint(ckpt)  # fail early, with the file's name, if it is corrupt
+    elif (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")) and not overwrite:
+        raise InputError("already holds a run: continue it with --resume, or pass --overwrite "
+                         "(or choose another --out)", out)
+    setup = data.prepare(subject, config, quiet=quiet or not dist.main)
+    decoder = setup.decoder
+    if dist.main and not resume:
+        create_run_folder(out, config=config.to_dict(), subject=str(subject.resolve()), decoder=decoder,
+                          extra={"train_frames": setup.train_ids, "val_frames": setup.val_ids,
+                                 "world_size": dist.world, "views_source": setup.notes})
+    dist.barrier()
+    baselines = {"lbs": lbs_baseline(decoder)}
+    result = fit(decoder, setup.source, setup.objective, config, out, val_source=setup.val_source,
+                 val_objective=setup.val_objective, baselines=baselines, resume=ckpt, quiet=quiet, dist=dist)
+    return result
+
+
+__all__ = [
+    "Dist", "FitResult", "compare_decoders", "epoch_batches", "evaluate", "fit", "init_distributed",
+    "item_views", "plot_curve", "resolve_device", "shard", "total_loss", "train", "train_step",
+]  # fmt: skip
