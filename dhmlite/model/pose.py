@@ -1,0 +1,575 @@
+"""Joint poses from 3D keypoints (DeepHandMesh-Lite, section 3.3): 21 keypoints -> the 22
+local joint rotations of a template, bone-length normalisation, mirroring of left hands.
+
+The algorithm, per frame (all of it batched; no loop over joints or samples):
+
+1. **Wrist.** Its global rotation ``Q`` is the Kabsch/SVD fit of the palm points (wrist,
+   thumb CMC ``b_r_thumb1`` and the four MCPs) onto the template's bind positions of the
+   same joints. ``b_r_thumb0`` has no keypoint: it keeps its bind orientation (local
+   rotation = I) and sits where the template has it, rigidly attached to the palm
+   (``wrist + Q (bind_thumb0 - bind_wrist)``), i.e. between the wrist and the thumb CMC.
+2. **Digits.** Each of the 15 digit joints with a child (thumb1..3, and 1..3 of each
+   finger) is oriented so that its negative x-axis points at its child, then turned about
+   that x-axis so that its y-axis lies in the joint's rotation plane (z = x cross y is the
+   plane's normal, the flexion axis).
+
+   *Base joints* (thumb CMC and the four MCPs) take the anatomical plane of the paper:
+   first plane vector the bone, second plane vector ``v_d``, computed from the palm points
+   alone (wrist, thumb CMC, MCPs), roughly the palm normal on the palmar side at digit
+   ``d``::
+
+       v_Thumb = v9 x v11      v_Index  = v4 x (v7 + v8 + v12) / 3
+       v_Middle = v3 x (v6 + v7) / 2      v_Ring = v2 x (v5 + v6) / 2      v_Pinkie = v1 x v5
+
+   The paper's Figure 2 (which draws v1..v12) is not available; our reading, with W the
+   wrist, T1 the thumb CMC, T2 the thumb MCP and I, M, R, P the index..pinky MCPs:
+
+       v1 = P - W, v2 = R - W, v3 = M - W, v4 = I - W    (wrist -> MCP: metacarpal directions)
+       v5 = P - R, v6 = R - M, v7 = M - I                 (the knuckle line, towards the pinky)
+       v8 = I - T1                                        (thumb CMC -> index MCP)
+       v9 = T1 - W                                        (wrist -> thumb CMC)
+       v10 = T2 - T1                                      (the thumb metacarpal; drawn, unused)
+       v11 = M - T1, v12 = R - T1                         (thumb CMC -> middle / ring MCP)
+
+   For a right hand every ``v_d`` then points to the palmar side (v_Thumb tilted towards
+   the fingers, as the thumb's pad is), and spans with the bone the digit's flexion plane
+   (normal ``bone x v_d``). All of them are rigid with the palm: they follow its
+   orientation and, on real hands, its arching. The constant by which ``v_d`` differs
+   from the joint's bind y-axis at rest is added back in the palm's frame
+   (``unit(v_d) + Q (y_bind - unit(v_d, rest))``), so on a rigid palm the second vector
+   is exactly the bind y-axis carried by the palm, and an MCP posed as abduction about
+   the bind y then flexion about the new z (a universal joint) is recovered exactly.
+   Where a bone comes close to the second vector (an MCP flexed by ~90 degrees: there
+   abduction becomes twist and cannot be seen) the plane is degenerate; the base joint's
+   bind flexion axis, carried by ``Q``, fades in (weight up to ``fallback_weight``) to
+   keep it defined.
+
+   *Middle and distal joints* (thumb MCP and IP, PIPs and DIPs) take their plane directly
+   from the three points (parent, joint, child) once the joint is bent past a threshold:
+   the normal of the centred 3x3 matrix of the points (its third left singular vector),
+   computed in closed form as the cross product of the two bones (the same vector, tested
+   against the SVD). Below the threshold, where the three points are near collinear, the
+   parent's plane is kept. Between ``bend_range[0]`` and ``bend_range[1]`` degrees the
+   two blend smoothly (smoothstep), so a finger that slowly straightens never flips; the
+   three-point normal is signed to agree with the parent's plane (so hyperextension is a
+   negative flexion, not a flipped frame) and is faded out when it is perpendicular to it.
+3. **Calibration to the template.** The same construction run on the template's own bind
+   positions gives frames ``A_rest``; the constant ``C = A_rest^T bind_rot`` carries them
+   onto the template's bind frames. So the template's bind keypoints give identity
+   rotations exactly, and a template whose frames deviate a little from the contract
+   (docs/contracts.md) is still posed so that every bone points where its keypoints do.
+4. **Local rotations** (DESIGN.md convention, posed_local_j = bind_local_j @ R_j):
+   ``R_j = bind_local_rot_j^T  G_parent^T  G_j``; tips (``*_null``) take their parent's
+   orientation (R = I), as does ``b_r_thumb0``.
+
+Forward kinematics (:func:`dhmlite.model.kinematics.forward_kinematics`) of the returned
+rotations on ``hand.with_bone_lengths(bone_lengths)`` with ``root`` reproduces the
+direction of every digit bone exactly; the palm bones (wrist -> MCPs, -> thumb0 ->
+thumb1) are reproduced to the residual of the rigid palm fit.
+
+Flexion angle (:func:`flexion_angles`): ``atan2(R[1, 0], R[0, 0])``, the angle about z by
+which a joint's local rotation turns its x-axis, in radians. Under the contract's frames
+(child on -x, y palmar) a joint flexed towards the palm has a *negative* angle.
+
+Units: millimetres for points; the rotations do not depend on the hand's scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from dhmlite.checks import check_finite, check_shape
+from dhmlite.errors import InputError
+from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
+from dhmlite.model.kinematics import matrix_to_quaternion
+
+__all__ = [
+    "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
+    "normalize_bone_lengths", "bone_lengths_of", "flexion_angles", "mirror_points",
+    "PALM_JOINTS", "DIGIT_JOINTS",
+]  # fmt: skip
+
+_J = {n: i for i, n in enumerate(JOINT_NAMES)}
+W_, T0, T1, T2 = _J["b_r_wrist"], _J["b_r_thumb0"], _J["b_r_thumb1"], _J["b_r_thumb2"]
+I1, M1, R1, P1 = _J["b_r_index1"], _J["b_r_middle1"], _J["b_r_ring1"], _J["b_r_pinky1"]
+
+#: Joints whose keypoints fix the wrist's rotation (Kabsch against the bind positions).
+PALM_JOINTS: tuple[int, ...] = (W_, T1, I1, M1, R1, P1)
+_DIGIT_ORDER = ("thumb", "index", "middle", "ring", "pinky")
+#: ``(5, 3)`` the digit joints that get a frame from keypoints: base, middle, distal per
+#: digit (thumb: thumb1..3; fingers: 1..3), in thumb, index, middle, ring, pinky order.
+DIGIT_JOINTS: tuple[tuple[int, int, int], ...] = tuple(
+    tuple(DIGITS[d][-4:-1]) for d in _DIGIT_ORDER
+)
+_TIPS = tuple(DIGITS[d][-1] for d in _DIGIT_ORDER)
+
+
+def _second_vector_matrices() -> tuple[np.ndarray, np.ndarray]:
+    """``(5, 22)`` coefficient matrices ``A, C``: the second plane vector of digit d is
+    ``(A @ p)_d x (C @ p)_d`` for joint positions ``p (22, 3)`` (see the module text)."""
+    J = N_JOINTS
+
+    def vec(head, tail):  # head - tail
+        out = np.zeros(J)
+        out[head] += 1.0
+        out[tail] -= 1.0
+        return out
+
+    v = {
+        1: vec(P1, W_), 2: vec(R1, W_), 3: vec(M1, W_), 4: vec(I1, W_),
+        5: vec(P1, R1), 6: vec(R1, M1), 7: vec(M1, I1), 8: vec(I1, T1),
+        9: vec(T1, W_), 10: vec(T2, T1), 11: vec(M1, T1), 12: vec(R1, T1),
+    }  # fmt: skip
+    first = np.stack([v[9], v[4], v[3], v[2], v[1]])
+    second = np.stack([v[11], (v[7] + v[8] + v[12]) / 3, (v[6] + v[7]) / 2, (v[5] + v[6]) / 2, v[5]])
+    return first, second
+
+
+def _unit(x: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
+    return x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(eps)
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1, keepdim=True)
+
+
+def _frame(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """Frame with x-axis ``x`` (unit) and z-axis ``n`` made orthogonal to it; ``(..., 3, 3)``
+    with the axes as columns."""
+    z = _unit(n - _dot(n, x) * x)
+    y = torch.cross(z, x, dim=-1)
+    return torch.stack([x, y, z], -1)
+
+
+def kabsch(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Rotation ``Q (B, 3, 3)`` minimising ``sum_i |Q (s_i - s_bar) - (t_i - t_bar)|^2``.
+
+    ``source (P, 3)`` or ``(B, P, 3)``, ``target (B, P, 3)``. Reflections are excluded
+    (det Q = +1).
+    """
+    s = source - source.mean(-2, keepdim=True)
+    t = target - target.mean(-2, keepdim=True)
+    H = s.transpose(-1, -2) @ t  # (B, 3, 3) = sum_i s_i t_i^T
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(-1, -2)
+    d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    V = torch.cat([V[..., :2], V[..., 2:] * d[..., None, None]], -1)
+    return V @ U.transpose(-1, -2)
+
+
+def digit_frames(
+    bones: torch.Tensor,
+    second: torch.Tensor,
+    fallback: torch.Tensor | None = None,
+    fallback_weight: float = 0.1,
+    cos_range: tuple[float, float] = (0.98481, 0.93969),
+) -> torch.Tensor:
+    """Frames of the 15 digit joints (step 2 of the module text), pure and batched.
+
+    Args:
+        bones: ``(B, 5, 3, 3)`` vectors from each digit joint to its child (digit, level
+            base/middle/distal, xyz), in :data:`DIGIT_JOINTS` order, mm.
+        second: ``(B, 5, 3)`` the base joints' second plane vectors (about unit length).
+        fallback: optional ``(B, 5, 3)`` unit flexion axes that fade into the base joints'
+            plane normals where the bone nears the second vector (weight
+            ``fallback_weight (1 - |x cross v| / 0.3)^2``, 0 beyond 17 degrees).
+        cos_range: cosines of the bend angles (defaults 10 and 20 degrees) between which a
+            middle/distal joint passes from its parent's plane to its three-point plane
+            (smoothstep in the cosine).
+
+    Returns:
+        ``(B, 5, 3, 3, 3)`` frames (digit, level, 3x3 with the axes x, y, z as columns).
+    """
+    u = _unit(bones)  # unit bones; x = -u
+    x = -u
+    n_base = torch.cross(x[:, :, 0], second, dim=-1)  # x cross y, y ~ the second vector
+    if fallback is not None:
+        mag = torch.linalg.vector_norm(n_base, dim=-1, keepdim=True)
+        n_base = n_base + (fallback_weight * (1 - mag / 0.3).clamp_min(0).square()) * fallback
+    # three-point planes at the middle and distal joints: the normal of the centred
+    # (parent, joint, child) points = the cross product of the two bones
+    n3 = torch.cross(u[:, :, :2], u[:, :, 1:], dim=-1)  # (B, 5, 2, 3), |n3| = sin(bend)
+    cos = (u[:, :, :2] * u[:, :, 1:]).sum(-1, keepdim=True)
+    lo, hi = cos_range
+    t = ((lo - cos) / max(lo - hi, 1e-9)).clamp(0, 1)
+    w = t * t * (3 - 2 * t)  # (B, 5, 2, 1)
+    n3u = n3 / torch.linalg.vector_norm(n3, dim=-1, keepdim=True).clamp_min(1e-12)
+    # sign the three-point normals like the base plane; fade them where perpendicular
+    wc = w * (n3u * n_base[:, :, None]).sum(-1, keepdim=True) / torch.linalg.vector_norm(
+        n_base, dim=-1, keepdim=True
+    )[:, :, None].clamp_min(1e-12)
+    n_mid = (1 - w[:, :, 0]) * n_base + wc[:, :, 0] * n3u[:, :, 0]
+    n_dist = (1 - w[:, :, 1]) * n_mid + wc[:, :, 1] * n3u[:, :, 1]
+    n = torch.stack([n_base, n_mid, n_dist], 2)  # (B, 5, 3, 3)
+    return _frame(x, n)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """What :func:`keypoints_to_pose` returns (all tensors batched, dtype of the input).
+
+    Attributes:
+        rotations: ``(B, 22, 3, 3)`` local joint rotations (DESIGN.md: posed_local_j =
+            bind_local_j @ R_j), relative to the solver's template.
+        quaternions: ``(B, 22, 4)`` the same as unit quaternions (w, x, y, z), w >= 0.
+        root: ``(B, 3)`` mm, the wrist's world position (the wrist keypoint).
+        joints: ``(B, 22, 3)`` mm, joint positions (``b_r_thumb0`` placed), re-placed along
+            the observed bone directions with the given bone lengths (unchanged where
+            ``bone_lengths`` was None).
+        mirrored: True if the input was a left hand mirrored into right-hand space; then
+            ``root`` and ``joints`` are in the mirrored (right-hand) space too, use
+            :func:`mirror_points` to carry them, or posed meshes, back.
+    """
+
+    rotations: torch.Tensor
+    quaternions: torch.Tensor
+    root: torch.Tensor
+    joints: torch.Tensor
+    mirrored: bool = False
+
+    @property
+    def pose_vector(self) -> torch.Tensor:
+        """``(B, 88)`` the quaternions flattened (the decoder's pose input)."""
+        return self.quaternions.flatten(1)
+
+
+def mirror_points(points: torch.Tensor, axis: int = 0) -> torch.Tensor:
+    """Reflect ``(..., 3)`` points through the plane ``x_axis = 0`` (left <-> right hand).
+
+    Its own inverse. Keypoints of a left hand mirrored this way are a right hand; a mesh
+    posed for them is mirrored back with the same call (flip the faces' winding too).
+    """
+    sign = torch.ones(3, dtype=points.dtype, device=points.device)
+    sign[axis] = -1
+    return points * sign
+
+
+def _ancestors(parents) -> np.ndarray:
+    """``(J, J)``: ``A[j, k] = 1`` when bone k (k's link to its parent) lies on the path from
+    the root to j (k = j included, the root excluded)."""
+    parents = np.asarray(parents)
+    J = len(parents)
+    A = np.zeros((J, J))
+    for j in range(J):
+        k = j
+        while parents[k] >= 0:
+            A[j, k] = 1.0
+            k = parents[k]
+    return A
+
+
+_PARENTS_T = torch.as_tensor(PARENTS[1:])  # parents of joints 1..21
+_ANCESTORS = torch.as_tensor(_ancestors(PARENTS)[:, 1:])  # (22, 21)
+
+
+def bone_lengths_of(joints: torch.Tensor) -> torch.Tensor:
+    """``(..., 22, 3)`` joint positions -> ``(..., 22)`` each joint's distance to its parent
+    (0 for the root), mm."""
+    check_shape(joints, ("...", N_JOINTS, 3), "joints")
+    d = joints[..., 1:, :] - joints[..., _PARENTS_T.to(joints.device), :]
+    return torch.cat([torch.zeros_like(d[..., :1, 0]), torch.linalg.vector_norm(d, dim=-1)], -1)
+
+
+def normalize_bone_lengths(joints: torch.Tensor, bone_lengths: torch.Tensor) -> torch.Tensor:
+    """Re-place joints along their bone directions with new bone lengths.
+
+    Args:
+        joints: ``(B, 22, 3)`` joint positions, mm.
+        bone_lengths: ``(22,)`` or ``(B, 22)`` mm, each joint's distance to its parent (the
+            root's is ignored).
+
+    Returns:
+        ``(B, 22, 3)``: the root stays; each joint sits at its parent plus the unit
+        direction of its observed bone times its new length (one product with the tree's
+        ancestor matrix, no loop over levels).
+    """
+    check_shape(joints, ("B", N_JOINTS, 3), "joints")
+    L = torch.as_tensor(bone_lengths, dtype=joints.dtype, device=joints.device)
+    check_shape(L, ("...", N_JOINTS), "bone_lengths")
+    d = _unit(joints[:, 1:] - joints[:, _PARENTS_T.to(joints.device)])  # (B, 21, 3)
+    steps = d * L[..., 1:, None]
+    return joints[:, :1] + torch.einsum("jk,bkc->bjc", _ANCESTORS.to(joints), steps)
+
+
+class PoseSolver(nn.Module):
+    """Keypoints -> local rotations for one template (its bind frames held as buffers).
+
+    Args:
+        hand: a :class:`dhmlite.hand.HandModel` with DeepHandMesh's 22 joints (only its
+            skeleton is used).
+        bend_range: degrees, where middle/distal joints pass from the parent's plane to
+            their three-point plane (see the module text).
+        fallback_weight: weight of the palm-rigid bind flexion axis that fades into a base
+            joint's plane normal where its bone nears the second vector.
+        dtype: of the buffers (float32 default; float64 for references and gradchecks).
+
+    Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right") -> Pose``.
+    ``solver.to(device)`` moves it; inputs of another dtype/device are served by a
+    converted copy of the buffers (cached; convert the solver to avoid the copy).
+    """
+
+    def __init__(self, hand, bend_range: tuple[float, float] = (10.0, 20.0),
+                 fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32):  # fmt: skip
+        super().__init__()
+        if list(hand.joint_names) != list(JOINT_NAMES):
+            raise InputError("expected DeepHandMesh's 22 joints in JOINT_NAMES order", "hand")
+        if not (0 <= bend_range[0] < bend_range[1] <= 180):
+            raise InputError(f"expected 0 <= lo < hi <= 180 degrees, got {bend_range}", "bend_range")
+        self.bend_range = (float(bend_range[0]), float(bend_range[1]))
+        self.cos_range = tuple(float(np.cos(np.deg2rad(b))) for b in self.bend_range)
+        self.fallback_weight = float(fallback_weight)
+        bind = np.asarray(hand.bind, dtype=np.float64)
+        check_shape(bind, (N_JOINTS, 4, 4), "hand: bind")
+        check_finite(bind, "hand: bind")
+        local = np.asarray(hand.local_bind(), dtype=np.float64)
+        B_rot, bpos = bind[:, :3, :3], bind[:, :3, 3]
+        dj = np.asarray(DIGIT_JOINTS)  # (5, 3)
+        base = dj[:, 0]
+        kp_of = np.array([KEYPOINT_TO_JOINT.index(j) if j in KEYPOINT_TO_JOINT else -1
+                          for j in range(N_JOINTS)])  # fmt: skip
+        wrist_kp = int(kp_of[W_])
+
+        # every quantity linear in the keypoints, as one (25, 21) matrix: the 15 digit
+        # bones (joint -> child), then the 5 + 5 factors of the second plane vectors
+        def to_kp(rows_j):  # (K, 22) joint coefficients -> (K, 21) keypoint coefficients
+            out = np.zeros((len(rows_j), N_KEYPOINTS))
+            for j in range(N_JOINTS):
+                if kp_of[j] >= 0:
+                    out[:, kp_of[j]] += rows_j[:, j]
+            return out
+
+        bones_j = np.zeros((15, N_JOINTS))
+        bones_j[np.arange(15), dj.reshape(-1) + 1] += 1
+        bones_j[np.arange(15), dj.reshape(-1)] -= 1
+        a, c = _second_vector_matrices()
+        linear = to_kp(np.concatenate([bones_j, a, c]))
+        palm_kp = kp_of[list(PALM_JOINTS)]
+        bind_palm = bpos[list(PALM_JOINTS)]
+        centre = np.zeros((len(palm_kp), N_KEYPOINTS))
+        centre[np.arange(len(palm_kp)), palm_kp] = 1
+        centre -= centre.mean(0, keepdims=True)
+        kabsch_m = (bind_palm - bind_palm.mean(0)).T @ centre  # (3, 21): H = kabsch_m @ kp
+
+        # rest frames by the same construction, then the calibration onto the bind frames
+        f64 = torch.float64
+        rest_kp = torch.as_tensor(bpos[list(KEYPOINT_TO_JOINT)], dtype=f64)
+        lin = torch.as_tensor(linear) @ rest_kp
+        s_rest = _unit(torch.cross(lin[15:20], lin[20:25], dim=-1))
+        offset = torch.as_tensor(B_rot[base, :, 1]) - s_rest  # to the bind y-axes
+        zb = torch.as_tensor(B_rot[base, :, 2])  # bind flexion axes of the base joints
+        A0 = digit_frames(lin[None, :15].reshape(1, 5, 3, 3), (s_rest + offset)[None], None, 0.0, self.cos_range)
+        zb = torch.where((zb * A0[0, :, 0, :, 2]).sum(-1, keepdim=True) < 0, -zb, zb)
+        A_rest = digit_frames(lin[None, :15].reshape(1, 5, 3, 3), (s_rest + offset)[None], zb[None],
+                              self.fallback_weight, self.cos_range)[0]  # fmt: skip
+        calib = A_rest.transpose(-1, -2) @ torch.as_tensor(B_rot[dj])  # (5, 3, 3, 3)
+
+        order = [W_, T0, *dj.reshape(-1).tolist(), *_TIPS]  # joints in the order G is built
+
+        def buf(name, value, kind=None):
+            t = torch.as_tensor(np.asarray(value))
+            self.register_buffer(name, t.to(kind or dtype), persistent=False)
+
+        buf("linear", linear)
+        buf("kabsch_m", kabsch_m)
+        buf("offset_fallback", np.stack([offset.numpy(), zb.numpy()], -1))  # (5, 3, 2)
+        buf("calibration", calib.numpy())
+        buf("bind_rot_root", B_rot[[W_, T0]])  # (2, 3, 3) wrist, thumb0
+        buf("thumb0_offset", (bpos[T0] - bpos[W_])[:, None])
+        buf("local_rot_T", np.swapaxes(local[:, :3, :3], -1, -2))
+        buf("tip_local_rot", local[list(_TIPS), :3, :3])
+        buf("eye", np.eye(3)[None, None])
+        buf("ancestors", _ancestors(PARENTS)[:, 1:])
+        buf("kp_index", np.where(kp_of >= 0, kp_of, wrist_kp), torch.long)
+        buf("perm", np.argsort(order), torch.long)
+        buf("parents_ext", np.asarray(PARENTS) + 1, torch.long)  # into [I, G_0..G_21]
+        buf("parents_1", np.asarray(PARENTS[1:]), torch.long)
+        buf("tip_parent_slot", [3 * k + 2 for k in range(5)], torch.long)
+        buf("sign_last", np.array([1.0, 1.0, 0.0]))
+        self.wrist_kp = wrist_kp
+
+    # ---------------------------------------------------------------- pieces
+    def palm_rotation(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, 3)`` rotation of the palm points from the bind (Kabsch, det +1)."""
+        H = self.kabsch_m @ keypoints  # (B, 3, 3) = sum_i b_i x_i^T, both centred
+        U, _, Vh = torch.linalg.svd(H)
+        det = (torch.cross(H[:, 0], H[:, 1], dim=-1) * H[:, 2]).sum(-1)  # sign = det(U) det(V)
+        d = torch.where(det < 0, -1.0, 1.0).to(H.dtype)
+        return (Vh.transpose(-1, -2) * (self.sign_last + (1 - self.sign_last) * d[:, None, None])) @ U.transpose(-1, -2)
+
+    def joints_from_keypoints(self, keypoints: torch.Tensor, Q: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, 21, 3)`` keypoints -> ``(B, 22, 3)`` joints in JOINT_NAMES order, with
+        ``b_r_thumb0`` placed rigidly with the palm (``Q`` from :meth:`palm_rotation`)."""
+        if Q is None:
+            Q = self.palm_rotation(keypoints)
+        p = keypoints[:, self.kp_index]
+        t0 = p[:, :1] + (Q @ self.thumb0_offset).transpose(-1, -2)
+        return torch.cat([p[:, :1], t0, p[:, 2:]], 1)
+
+    def global_rotations(self, keypoints: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+        """``(B, 22, 3, 3)`` posed global joint orientations from keypoints and palm rotation."""
+        lin = self.linear @ keypoints  # (B, 25, 3)
+        of = Q[:, None] @ self.offset_fallback  # (B, 5, 3, 2)
+        second = _unit(torch.cross(lin[:, 15:20], lin[:, 20:25], dim=-1)) + of[..., 0]
+        A = digit_frames(lin[:, :15].unflatten(1, (5, 3)), second, of[..., 1], self.fallback_weight, self.cos_range)
+        Gd = (A @ self.calibration).flatten(1, 2)  # (B, 15, 3, 3)
+        G01 = Q[:, None] @ self.bind_rot_root  # (B, 2, 3, 3)
+        Gt = Gd[:, self.tip_parent_slot] @ self.tip_local_rot
+        return torch.cat([G01, Gd, Gt], 1)[:, self.perm]
+
+    def local_rotations(self, G: torch.Tensor) -> torch.Tensor:
+        """``(B, 22, 3, 3)`` global orientations -> local rotations (DESIGN.md convention)."""
+        Gp = torch.cat([self.eye.expand(G.shape[0], 1, 3, 3), G], 1)[:, self.parents_ext]
+        return self.local_rot_T @ (Gp.transpose(-1, -2) @ G)
+
+    def normalize(self, joints: torch.Tensor, bone_lengths: torch.Tensor) -> torch.Tensor:
+        """:func:`normalize_bone_lengths` with the solver's buffers."""
+        d = _unit(joints[:, 1:] - joints[:, self.parents_1])
+        return joints[:, :1] + self.ancestors @ (d * bone_lengths[..., 1:, None])
+
+    # ---------------------------------------------------------------- forward
+    def forward(self, keypoints, bone_lengths=None, side: str = "right") -> Pose:
+        ref = self.linear
+        if not torch.is_tensor(keypoints):
+            keypoints = torch.as_tensor(np.asarray(keypoints), dtype=ref.dtype, device=ref.device)
+        if keypoints.dim() == 2:
+            keypoints = keypoints[None]
+        check_shape(keypoints, ("B", N_KEYPOINTS, 3), "keypoints")
+        if not torch.isfinite(keypoints).all():
+            check_finite(keypoints, "keypoints")
+        if side not in ("right", "left"):
+            raise InputError(f"expected 'right' or 'left', got {side!r}", "side")
+        solver = self
+        if keypoints.dtype != ref.dtype or keypoints.device != ref.device:
+            if not keypoints.is_floating_point():
+                keypoints = keypoints.to(ref.dtype)
+            solver = _converted(self, keypoints.dtype, keypoints.device)
+        if side == "left":
+            keypoints = mirror_points(keypoints)
+        Q = solver.palm_rotation(keypoints)
+        R = solver.local_rotations(solver.global_rotations(keypoints, Q))
+        joints = solver.joints_from_keypoints(keypoints, Q)
+        if bone_lengths is not None:
+            L = torch.as_tensor(bone_lengths, dtype=joints.dtype, device=joints.device)
+            check_shape(L, ("...", N_JOINTS), "bone_lengths")
+            joints = solver.normalize(joints, L)
+        return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, side == "left")
+
+
+_CONVERTED: dict = {}
+
+
+def _converted(solver: PoseSolver, dtype, device) -> PoseSolver:
+    key = (id(solver), dtype, str(device))
+    hit = _CONVERTED.get(key)
+    if hit is None or hit[0] is not solver:
+        import copy
+
+        other = copy.copy(solver)
+        other._buffers = {k: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
+                          for k, v in solver._buffers.items()}  # fmt: skip
+        hit = (solver, other)
+        _CONVERTED[key] = hit
+    return hit[1]
+
+
+def keypoints_to_pose(
+    keypoints,
+    bone_lengths=None,
+    *,
+    hand=None,
+    solver: PoseSolver | None = None,
+    side: str = "right",
+) -> Pose:
+    """Joint poses from 21 keypoints (paper section 3.3); see the module text.
+
+    Args:
+        keypoints: ``(B, 21, 3)`` (or ``(21, 3)``) mm, DeepHandMesh keypoint order
+            (:data:`dhmlite.hand.KEYPOINT_NAMES`: thumb tip first, wrist last).
+        bone_lengths: optional ``(22,)`` mm, the bone lengths ``joints`` are normalised to
+            (e.g. :func:`mean_bone_lengths` of the training poses); None keeps the input's.
+        hand: the template (:class:`dhmlite.hand.HandModel`) whose bind frames the local
+            rotations refer to. Builds a :class:`PoseSolver` on each call: for many calls
+            build one solver and pass ``solver=`` (or call it).
+        solver: a prebuilt :class:`PoseSolver` (takes precedence over ``hand``).
+        side: ``"right"``, or ``"left"`` to mirror a left hand into right-hand space first.
+
+    Returns:
+        :class:`Pose` with ``rotations (B, 22, 3, 3)``, ``quaternions (B, 22, 4)``,
+        ``root (B, 3)``, ``joints (B, 22, 3)``.
+    """
+    if solver is None:
+        if hand is None:
+            raise InputError("the local rotations refer to a template's bind frames: pass hand= or solver=",
+                             "keypoints_to_pose")  # fmt: skip
+        f64 = torch.is_tensor(keypoints) and keypoints.dtype == torch.float64
+        solver = PoseSolver(hand, dtype=torch.float64 if f64 else torch.float32)
+    return solver(keypoints, bone_lengths, side=side)
+
+
+def keypoints_to_joints(keypoints, hand) -> torch.Tensor:
+    """``(B, 21, 3)`` keypoints -> ``(B, 22, 3)`` joints in :data:`JOINT_NAMES` order, with
+    ``b_r_thumb0`` placed as :class:`PoseSolver` does (rigidly with the palm of ``hand``,
+    or a prebuilt solver)."""
+    kp = torch.as_tensor(keypoints)
+    if not kp.is_floating_point():
+        kp = kp.double()
+    solver = hand if isinstance(hand, PoseSolver) else PoseSolver(hand, dtype=kp.dtype)
+    if kp.dim() == 2:
+        kp = kp[None]
+    check_shape(kp, ("B", N_KEYPOINTS, 3), "keypoints")
+    if kp.dtype != solver.linear.dtype or kp.device != solver.linear.device:
+        solver = _converted(solver, kp.dtype, kp.device)
+    return solver.joints_from_keypoints(kp)
+
+
+def mean_bone_lengths(keypoints, hand=None, valid=None) -> torch.Tensor:
+    """Mean length of each bone over poses: ``(N, 21, 3)`` keypoints (mm) -> ``(22,)`` mm.
+
+    Indexed as :data:`JOINT_NAMES` (each joint's distance to its parent, 0 for the root).
+    ``b_r_thumb0`` has no keypoint: with ``hand`` (template or :class:`PoseSolver`) it is
+    placed as :class:`PoseSolver` places it; without, at the midpoint of the wrist and the
+    thumb CMC. ``valid (N, 21)`` optional: a bone counts in a pose only where both of its
+    keypoints are valid.
+    """
+    kp = torch.as_tensor(np.asarray(keypoints) if not torch.is_tensor(keypoints) else keypoints)
+    if not kp.is_floating_point():
+        kp = kp.double()
+    check_shape(kp, ("N", N_KEYPOINTS, 3), "keypoints")
+    check_finite(kp, "keypoints")
+    if len(kp) == 0:
+        raise InputError("need at least one pose", "keypoints")
+    if hand is not None:
+        joints = keypoints_to_joints(kp, hand)
+    else:
+        idx = [KEYPOINT_TO_JOINT.index(j) if j in KEYPOINT_TO_JOINT else 0 for j in range(N_JOINTS)]
+        joints = kp[:, idx].clone()
+        joints[:, T0] = 0.5 * (joints[:, W_] + joints[:, T1])
+    lengths = bone_lengths_of(joints)  # (N, 22)
+    if valid is None:
+        return lengths.mean(0)
+    v = torch.as_tensor(np.asarray(valid), dtype=torch.bool)
+    check_shape(v, (kp.shape[0], N_KEYPOINTS), "valid")
+    jv = v[:, [KEYPOINT_TO_JOINT.index(j) if j in KEYPOINT_TO_JOINT else KEYPOINT_TO_JOINT.index(W_)
+               for j in range(N_JOINTS)]]  # fmt: skip
+    jv[:, T0] = v[:, KEYPOINT_TO_JOINT.index(W_)] & v[:, KEYPOINT_TO_JOINT.index(T1)]
+    par = torch.as_tensor([max(p, 0) for p in PARENTS])
+    ok = (jv & jv[:, par]).to(lengths.dtype)
+    ok[:, 0] = 1
+    count = ok.sum(0)
+    if (count[1:] == 0).any():
+        bad = JOINT_NAMES[int(torch.nonzero(count == 0)[0])]
+        raise InputError(f"no pose has both keypoints of the bone ending at {bad}", "valid")
+    return (lengths * ok).sum(0) / count
+
+
+def flexion_angles(rotations: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, 3)`` local rotations -> ``(...)`` flexion angle in radians:
+    ``atan2(R[1, 0], R[0, 0])``, the angle about z by which the rotation turns the joint's
+    x-axis (negative = towards the palmar side under the contract's frames)."""
+    check_shape(rotations, ("...", 3, 3), "rotations")
+    return torch.atan2(rotations[..., 1, 0], rotations[..., 0, 0])
