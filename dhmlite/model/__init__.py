@@ -21,3 +21,18 @@ from dhmlite.model.run import load_run, open_run  # noqa: E402
 
 __all__ += ["Decoder", "DecoderSpec", "load_run", "open_run"]  # decoder and runs (issue 7)
 
+from dhmlite.model.pose import (  # noqa: E402
+    Pose,
+    PoseSolver,
+    flexion_angles,
+    keypoints_to_joints,
+    keypoints_to_pose,
+    mean_bone_lengths,
+    mirror_points,
+    normalize_bone_lengths,
+)
+
+__all__ += [
+    "Pose", "PoseSolver", "flexion_angles", "keypoints_to_joints", "keypoints_to_pose",
+    "mean_bone_lengths", "mirror_points", "normalize_bone_lengths",
+]  # pose from keypoints (issue 4)
