@@ -48,7 +48,9 @@ class CleanSettings:
 
     Attributes:
         sor_neighbors: neighbours of Open3D's statistical outlier removal [16].
-        sor_std_ratio: its threshold, in standard deviations [3.0].
+        sor_std_ratio: its threshold, in standard deviations; 0 turns the step off [3.0].
+            It suits dense, evenly sampled scans; on a coarse, unevenly sampled mesh (an
+            artist's model) it takes vertices of sparse regions for outliers.
         fragment_fraction: components whose bounding-box diagonal is below this fraction of
             the largest component's are fragments [0.25].
         min_hand_diagonal: a scan whose largest component's diagonal is below this holds no
@@ -225,10 +227,12 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
     verts, faces = _arrays(ms)
 
     # 3. spikes and outliers: statistical outlier removal on the vertices
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(verts))
-    _, keep = pcd.remove_statistical_outlier(nb_neighbors=int(s.sor_neighbors), std_ratio=float(s.sor_std_ratio))
-    outlier = np.ones(len(verts), bool)
-    outlier[np.asarray(keep, np.int64)] = False
+    outlier = np.zeros(len(verts), bool)
+    if s.sor_std_ratio > 0:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(verts))
+        _, keep = pcd.remove_statistical_outlier(nb_neighbors=int(s.sor_neighbors), std_ratio=float(s.sor_std_ratio))
+        outlier[:] = True
+        outlier[np.asarray(keep, np.int64)] = False
     rep["outlier_verts_removed"] = int(outlier.sum())
     faces = faces[~outlier[faces].any(1)]
     if len(faces) == 0:

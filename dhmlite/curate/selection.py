@@ -27,7 +27,7 @@ SELECTION = "selection.json"
 def library_poses(subject, pose_source: str = "keypoints", split: str = "train"):
     """The pose library of ``subject``: ``(ids, quaternions (N, 22, 4) float64)``.
 
-    ``pose_source``: ``"keypoints"`` (``dhmlite.model.keypoints_to_pose`` of each frame's
+    ``pose_source``: ``"keypoints"`` (``dhmlite.model.pose.keypoints_to_pose`` of each frame's
     21 keypoints) or ``"truth"`` (``truth/poses.npz``, studio subjects only). Frames with
     an invalid keypoint are left out of a keypoint library.
     """
@@ -53,14 +53,14 @@ def library_poses(subject, pose_source: str = "keypoints", split: str = "train")
     if not frames:
         raise InputError(f"no {split} frame with all 21 keypoints valid", subject.root)
     try:
-        from dhmlite.model import keypoints_to_pose
+        from dhmlite.model.pose import PoseSolver
     except ImportError:
         raise InputError("dhmlite.model.keypoints_to_pose is not available in this install; "
                          "use --poses truth on a studio subject", "--poses") from None  # fmt: skip
     import torch
 
     kp = torch.as_tensor(np.stack([f.keypoints for f in frames]), dtype=torch.float64)
-    pose = keypoints_to_pose(kp)
+    pose = PoseSolver(subject.hand).double()(kp)  # rotations relative to the subject's template
     q = pose.quaternions
     q = q.detach().cpu().numpy() if hasattr(q, "detach") else np.asarray(q)
     return [f.id for f in frames], np.asarray(q, dtype=np.float64)
