@@ -1,11 +1,31 @@
 """Training data: batches of poses with their depth targets, the view-bank source, the
-paper's objective, and :func:`prepare` (everything ``train`` needs from a subject)."""
+paper's objective, and :func:`prepare` (everything ``train`` needs from a subject).
+
+- :class:`ViewBankSource`: frames of a subject with their poses (from keypoints) and
+  their ground-truth depth views (``views/<id>.npz``, :mod:`dhmlite.render.viewbank`);
+  a training batch draws given random views per item, a validation batch takes the 4
+  fixed views. Depth maps can be subsampled by an integer ``stride`` (the intrinsics are
+  scaled to match, exactly: new pixel ``[v, u]`` is old pixel ``[s v, s u]``).
+- :class:`DepthObjective`: the predicted meshes rendered with the ground truth's cameras
+  (:func:`dhmlite.render.diff.render_depth`), and per item L_DM (wrist-masked depth,
+  union or intersection of the silhouettes), L_P (penetration), L_L (Laplacian), plus
+  the vertex error to the true meshes where a studio subject has them (validation only).
+"""
 
 from __future__ import annotations
 
+import logging
+import os
+from collections import OrderedDict
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import numpy as np
 import torch
+
+from dhmlite.errors import InputError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -16,11 +36,272 @@ class Batch:
         frames: ``(B,)`` indices of the frames in their source.
         quaternions: ``(B, 22, 4)`` local joint rotations (w, x, y, z), canonical.
         root: ``(B, 3)`` mm, the wrist's world position.
-        targets: whatever the objective compares against (depth maps and cameras, true
-            vertices, ...), keyed by name.
+        targets: whatever the objective compares against, keyed by name; a
+            :class:`ViewBankSource` gives ``depth (B, N, H, W)`` mm (0 = background),
+            ``K (B, N, 3, 3)``, ``R (B, N, 3, 3)``, ``t (B, N, 3)``, ``size (H, W)`` and,
+            where the subject has them, ``truth (B, V, 3)`` true vertices, mm.
     """
 
     frames: torch.Tensor
     quaternions: torch.Tensor
     root: torch.Tensor
     targets: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------ frames and poses
+def training_frame_ids(subject, config) -> list[str]:
+    """The ids of the frames to train on: ``selection.json``'s (config.frames =
+    ``"selection"``), every training frame (``"all"``), or ``n_random`` of them drawn with
+    ``seed`` (``"random"``)."""
+    train = [f.id for f in subject.split("train")]
+    if not train:
+        raise InputError("has no training frames (split 'train' in manifest.json)", subject.root)
+    if config.frames == "all":
+        return train
+    if config.frames == "random":
+        if config.n_random > len(train):
+            raise InputError(f"n_random = {config.n_random} but the subject has only {len(train)} "
+                             "training frames", "n_random")
+        rng = np.random.default_rng([int(config.seed), 0xF4A3E5])
+        return [train[i] for i in np.sort(rng.choice(len(train), config.n_random, replace=False))]
+    path = subject.root / "selection.json"
+    if not path.exists():
+        raise InputError("no selection.json: run `curate select SUBJECT` first (or train with "
+                         "--frames all / --frames random)", path)
+    from dhmlite.curate.selection import read_selection
+
+    ids = read_selection(path, [f.id for f in subject.frames])
+    not_train = [i for i in ids if subject.frame(i).split != "train"]
+    if not_train:
+        raise InputError(f"selects test frame(s) {not_train[:3]}: training uses training frames only", path)
+    return ids
+
+
+def subject_bone_lengths(subject, hand) -> np.ndarray:
+    """``(22,)`` mm: the mean bone lengths over the keypoints of all training frames."""
+    from dhmlite.model.pose import mean_bone_lengths
+
+    frames = subject.split("train")
+    kp = np.stack([f.keypoints for f in frames])
+    valid = np.stack([f.valid for f in frames])
+    return mean_bone_lengths(torch.as_tensor(kp, dtype=torch.float64), hand, valid=valid).numpy()
+
+
+def frame_poses(subject, ids, solver) -> tuple[torch.Tensor, torch.Tensor]:
+    """Poses of frames ``ids`` from their keypoints: ``quaternions (N, 22, 4)``, ``root (N, 3)``
+    (float64), with ``solver`` a :class:`dhmlite.model.pose.PoseSolver` of the decoder's template."""
+    frames = [subject.frame(i) for i in ids]
+    bad = [f.id for f in frames if not bool(np.all(f.valid))]
+    if bad:
+        raise InputError(f"frame(s) {bad[:3]} lack valid keypoints (all 21 are needed to pose them)",
+                         subject.root)
+    kp = torch.as_tensor(np.stack([f.keypoints for f in frames]), dtype=torch.float64)
+    pose = solver(kp)
+    return pose.quaternions, pose.root
+
+
+# ------------------------------------------------------------------ the view bank
+def subsample_cameras(K: np.ndarray, H: int, W: int, stride: int):
+    """Intrinsics and size of every ``stride``-th pixel: ``K (..., 3, 3)`` -> scaled ``K``,
+    ``ceil(H / s)``, ``ceil(W / s)``."""
+    if stride == 1:
+        return K, H, W
+    K = K.copy()
+    K[..., :2, :] /= stride
+    return K, -(-H // stride), -(-W // stride)
+
+
+class ViewBankSource:
+    """Frames of a subject with poses and depth views (see the module docstring).
+
+    Args:
+        subject: a :class:`dhmlite.io.Subject`.
+        ids: frame ids.
+        quaternions, root: ``(N, 22, 4)`` and ``(N, 3)`` poses of those frames.
+        stride: pixel subsampling of the depth maps.
+        truth: load the true meshes (studio subjects) as ``targets["truth"]``.
+        cache_mb: how many megabytes of decoded view banks to keep in memory.
+    """
+
+    def __init__(self, subject, ids, quaternions, root, stride: int = 1, truth: bool = False,
+                 cache_mb: float = 2048):
+        from dhmlite.render.viewbank import load_views
+
+        self.subject, self.ids = subject, list(ids)
+        self.q = torch.as_tensor(quaternions)
+        self.root = torch.as_tensor(root)
+        self.stride = int(stride)
+        self.n_frames = len(self.ids)
+        self.cache: OrderedDict = OrderedDict()
+        self.cache_bytes = cache_mb * 2**20
+        self._load_views = load_views
+        self.paths = [subject.root / "views" / f"{i}.npz" for i in self.ids]
+        missing = [p for p in self.paths if not p.exists()]
+        if missing:
+            raise InputError(
+                f"no view bank for {len(missing)} of {len(self.paths)} frame(s) (first: {missing[0].name}): "
+                f"run `curate render {subject.root}` for them", subject.root / "views")  # fmt: skip
+        first = self._bank(0)
+        self.size = first.image_size
+        self._n_random = {0: len(first.random)}
+        self.truth = None
+        if truth:
+            self.truth = self._load_truth()
+
+    def _load_truth(self):
+        from dhmlite.io.meshes import load_mesh
+
+        frames = [self.subject.frame(i) for i in self.ids]
+        if not all(f.truth is not None and Path(f.truth).exists() for f in frames):
+            return None
+        return torch.as_tensor(np.stack([load_mesh(f.truth)[0] for f in frames]), dtype=torch.float32)
+
+    def _bank(self, i: int):
+        i = int(i)
+        if i in self.cache:
+            self.cache.move_to_end(i)
+            return self.cache[i]
+        bank = self._load_views(self.paths[i])
+        if bank.image_size != getattr(self, "size", bank.image_size):
+            raise InputError(f"image size {bank.image_size} differs from the other frames' {self.size}",
+                             self.paths[i])
+        if self.stride > 1:
+            bank.depth = np.ascontiguousarray(bank.depth[:, ::self.stride, ::self.stride])
+        self.cache[i] = bank
+        while len(self.cache) > 1 and sum(b.depth.nbytes for b in self.cache.values()) > self.cache_bytes:
+            self.cache.popitem(last=False)
+        return bank
+
+    def n_views(self, i: int) -> int:
+        """How many random (training) views frame ``i`` has."""
+        if i not in self._n_random:
+            self._n_random[i] = len(self._bank(i).random)
+        return self._n_random[i]
+
+    def batch(self, frames, views, device, dtype) -> Batch:
+        """``frames (B,)`` indices; ``views``: per item indices into that frame's random
+        views (all of the same length), or None for the 4 fixed views."""
+        frames = np.asarray(frames, dtype=np.int64)
+        banks = [self._bank(i) for i in frames]
+        sel = [b.fixed if views is None else b.random[v] for b, v in zip(banks, views or [None] * len(banks),
+                                                                          strict=True)]
+        if len({len(s) for s in sel}) > 1:
+            raise InputError("items of one batch must have as many views each", "views")
+        H, W = banks[0].image_size
+        K = np.stack([b.cameras.K[s] for b, s in zip(banks, sel, strict=True)])
+        K, H, W = subsample_cameras(K, H, W, self.stride)
+        R = np.stack([b.cameras.R[s] for b, s in zip(banks, sel, strict=True)])
+        t = np.stack([b.cameras.t[s] for b, s in zip(banks, sel, strict=True)])
+        depth = np.stack([b.depth[s] for b, s in zip(banks, sel, strict=True)])
+        f = torch.as_tensor(frames)
+        targets = {"depth": torch.as_tensor(depth).to(device, dtype),
+                   "K": torch.as_tensor(K).to(device, dtype), "R": torch.as_tensor(R).to(device, dtype),
+                   "t": torch.as_tensor(t).to(device, dtype), "size": (H, W)}  # fmt: skip
+        if self.truth is not None:
+            targets["truth"] = self.truth[f].to(device, dtype)
+        return Batch(f, self.q[f].to(device, dtype), self.root[f].to(device, dtype), targets)
+
+
+# ------------------------------------------------------------------ the objective
+class DepthObjective:
+    """Per-item loss terms of predicted meshes against a :class:`ViewBankSource` batch.
+
+    Terms (each ``(B,)``): ``depth`` (L_DM), ``penetration`` (L_P), ``laplacian`` (L_L);
+    with ``vertex_error=True`` and true meshes in the batch, also ``vertex_mm``: the mean
+    distance of the predicted vertices to the true ones (weight 0, for reporting).
+    ``weights`` holds the weights of the total (the paper: 1, 1, 5).
+    """
+
+    def __init__(self, hand, faces: torch.Tensor, config, terms=("depth", "penetration", "laplacian"),
+                 vertex_error: bool = False):
+        from dhmlite.model import losses
+
+        self.losses = losses
+        self.faces = faces
+        self.mask = config.depth_mask
+        self.wrist_mask = config.wrist_mask
+        self.terms = tuple(terms)
+        self.vertex_error = vertex_error
+        self.names = self.terms + (("vertex_mm",) if vertex_error else ())
+        w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian}
+        self.weights = {k: w[k] for k in self.terms}
+        self.parts = losses.prepare(hand, faces) if hasattr(losses, "prepare") else None
+
+    def render(self, verts, batch):
+        from dhmlite.render.diff import render_depth
+
+        T = batch.targets
+        return render_depth(verts, self.faces.to(verts.device), T["K"], T["R"], T["t"], *T["size"])
+
+    def __call__(self, verts: torch.Tensor, batch: Batch) -> dict[str, torch.Tensor]:
+        T = batch.targets
+        out = {}
+        if "depth" in self.terms:
+            pred = self.render(verts, batch)
+            out["depth"] = self.losses.depth_loss_per_item(pred, T["depth"], mask=self.mask,
+                                                           wrist_mask=self.wrist_mask)
+        if "penetration" in self.terms:
+            out["penetration"] = self.losses.penetration_loss_per_item(verts, batch, self.parts)
+        if "laplacian" in self.terms:
+            out["laplacian"] = self.losses.laplacian_loss_per_item(verts, self.parts)
+        if self.vertex_error and "truth" in T:
+            out["vertex_mm"] = (verts - T["truth"]).norm(dim=-1).mean(-1)
+        return out
+
+
+# ------------------------------------------------------------------ everything from a subject
+@dataclass
+class Setup:
+    """What :func:`prepare` builds: the decoder (untrained), training and validation
+    sources and objectives, the frame ids, and notes for run.json."""
+
+    decoder: object
+    source: ViewBankSource
+    objective: DepthObjective
+    val_source: ViewBankSource | None
+    val_objective: DepthObjective | None
+    train_ids: list[str]
+    val_ids: list[str]
+    bone_lengths: np.ndarray
+    notes: dict = field(default_factory=dict)
+
+
+def validation_ids(subject, n: int) -> list[str]:
+    """The held-out (test) frames, ``n`` of them evenly spaced (0 = all)."""
+    test = [f.id for f in subject.split("test")]
+    if n and n < len(test):
+        test = [test[i] for i in np.linspace(0, len(test) - 1, n).round().astype(int)]
+    return test
+
+
+def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> Setup:
+    """Load a curated subject and build the decoder, sources and objectives for ``config``."""
+    from dhmlite.io import load_subject
+    from dhmlite.model.decoder import Decoder, DecoderSpec
+    from dhmlite.model.pose import PoseSolver
+
+    subject = load_subject(subject_folder)
+    if not (subject.root / "views").is_dir():
+        raise InputError("no view bank (views/): run `curate render SUBJECT` first", subject.root)
+    ids = training_frame_ids(subject, config)
+    bl = subject_bone_lengths(subject, subject.hand)
+    template = subject.hand.with_bone_lengths(bl)
+    spec = DecoderSpec(correctives=config.correctives, skinning=config.skinning, code_dim=config.code_dim,
+                       hidden=config.hidden, seed=config.seed, init_scale=config.init_scale)
+    decoder = Decoder(template, spec, bone_lengths=bl)
+    solver = PoseSolver(template, dtype=torch.float64)
+    q, root = frame_poses(subject, ids, solver)
+    source = ViewBankSource(subject, ids, q, root, stride=config.stride)
+    objective = DepthObjective(template, decoder.faces, config)
+    val_ids = validation_ids(subject, config.val_frames)
+    val_source = val_objective = None
+    if val_ids:
+        vq, vroot = frame_poses(subject, val_ids, solver)
+        val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True)
+        val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
+                                       vertex_error=val_source.truth is not None)
+    else:
+        log.warning("%s: no test frames: training without validation", subject.root)
+    notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "image_size": list(source.size),
+             "stride": config.stride}  # fmt: skip
+    return Setup(decoder, source, objective, val_source, val_objective, ids, val_ids, bl, notes)

@@ -1,0 +1,66 @@
+"""``dhmlite train`` (also the ``train`` console script): argument parsing only; the work
+is :func:`dhmlite.model.train.train`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from dhmlite.model.config import add_config_arguments, config_from_args, load_config, preset
+
+DESCRIPTION = """\
+Train a personalised hand decoder on a curated subject folder (DeepHandMesh-Lite, the
+paper's configuration by default): the 24 poses of selection.json, each 3 times per
+epoch in batches of 8, 60 random depth views per pose from views/<id>.npz, Adam at 1e-3,
+25 epochs, L = L_P + L_DM + 5 L_L; validation every epoch on the held-out (test) frames
+at their 4 fixed views, beside the template posed by LBS alone.
+
+The subject needs selection.json (`curate select SUBJECT`) and a view bank for the
+training frames and the test frames (`curate render SUBJECT`).
+
+Writes RUN/ (default runs/<subject>): run.json and config.toml (settings and code
+version), checkpoints/best.pt and last.pt (atomic; --resume continues from last.pt and
+loses at most the epoch in progress), log.csv (every loss term per step), val.csv and
+val_curve.png.
+
+Settings: --config FILE (TOML/YAML), --set KEY=VALUE, or one flag per setting (below).
+
+Several processes (CPU: gloo; GPUs: NCCL), each taking its share of every batch:
+  torchrun --standalone --nproc_per_node=2 -m dhmlite train SUBJECT --out RUN
+
+Examples:
+  dhmlite train studio --out runs/studio
+  dhmlite train studio --quick --out runs/quick
+  dhmlite train studio --frames all --depth-mask intersection --out runs/all-inter
+  dhmlite train studio --correctives identity --set lr=1e-4 --out runs/id
+  dhmlite train studio --out runs/studio --resume
+"""
+
+
+def register(sub, formatter):
+    p = sub.add_parser("train", help="train a decoder on a curated subject (the paper's configuration)",
+                       description=DESCRIPTION, formatter_class=formatter)
+    p.add_argument("subject", type=Path, help="subject folder (with selection.json and views/)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<subject name>)")
+    p.add_argument("--quick", action="store_true",
+                   help="few views, small maps, few epochs (configs/quick.toml): a demo in under 2 minutes")
+    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="CHECKPOINT",
+                   help="continue the run in --out from checkpoints/last.pt (or from CHECKPOINT)")
+    p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+    add_config_arguments(p)
+    p.set_defaults(func=run_train)
+
+
+def run_train(args) -> int:
+    from dhmlite.model.train import train
+
+    base = load_config(preset("quick")) if args.quick else None
+    config = config_from_args(args, base=base)
+    resume = args.resume if args.resume is True or args.resume is False else Path(args.resume)
+    result = train(args.subject, config, args.out, resume=resume, overwrite=args.overwrite,
+                   quiet=getattr(args, "quiet", False))
+    if result.folder is not None:
+        base_txt = ", ".join(f"{k} {v:.4g}" for k, v in result.baselines.items())
+        print(f"{result.folder}: best validation {result.best:.4g} at epoch {result.best_epoch}"
+              + (f" ({base_txt})" if base_txt else "")
+              + f"; {sum(result.epoch_seconds):.0f} s for {len(result.epoch_seconds)} epochs")
+    return 0

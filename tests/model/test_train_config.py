@@ -1,0 +1,104 @@
+"""Training settings: files, overrides, bad input, presets, the CLI's flags."""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+
+import pytest
+
+from dhmlite.cli import main
+from dhmlite.errors import InputError
+from dhmlite.model.config import (
+    FIELDS,
+    TrainConfig,
+    add_config_arguments,
+    config_from_args,
+    load_config,
+    preset,
+    save_config,
+)
+
+
+def parse(argv):
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    return config_from_args(p.parse_args(argv))
+
+
+def test_defaults_are_the_paper():
+    c = TrainConfig()
+    assert (c.repeats, c.batch_size, c.views, c.epochs, c.lr) == (3, 8, 60, 25, 1e-3)
+    assert (c.w_depth, c.w_penetration, c.w_laplacian) == (1.0, 1.0, 5.0)
+    assert load_config(preset("paper")) == c
+
+
+def test_toml_and_yaml_files_and_precedence(tmp_path):
+    (tmp_path / "a.toml").write_text('lr = 1e-4\nepochs = 3\nskinning = "dqs"\n')
+    (tmp_path / "b.yaml").write_text("train:\n  epochs: 5\n  wrist_mask: false\n")
+    c = load_config(tmp_path / "a.toml", tmp_path / "b.yaml")
+    assert (c.lr, c.epochs, c.skinning, c.wrist_mask) == (1e-4, 5, "dqs", False)
+    c = parse(["--config", str(tmp_path / "a.toml"), "--set", "epochs=7", "--lr", "0.01",
+               "--set", "wrist_mask=no", "--depth-mask", "intersection"])
+    assert (c.lr, c.epochs, c.wrist_mask, c.depth_mask, c.skinning) == (0.01, 7, False, "intersection", "dqs")
+    assert parse(["--set", "lr=2"]).lr == 2.0  # an int where a float belongs is fine
+
+
+def test_every_field_has_a_flag():
+    p = argparse.ArgumentParser()
+    add_config_arguments(p)
+    flags = {a for act in p._actions for a in act.option_strings}
+    assert {"--" + n.replace("_", "-") for n in FIELDS} <= flags
+
+
+@pytest.mark.parametrize("text, match", [
+    ("learning_rate = 0.1\n", "unknown key 'learning_rate'"),
+    ('epochs = "ten"\n', "epochs: expected int"),
+    ("epochs = 2.5\n", "epochs: expected int"),
+    ("wrist_mask = 1\n", "wrist_mask: expected bool"),
+    ('skinning = "slerp"\n', "skinning: expected one of"),
+    ("epochs = 0\n", "epochs: expected an integer >= 1"),
+    ("lr = -1.0\n", "lr: expected a number > 0"),
+    ("lr = \n", "not valid TOML"),
+])  # fmt: skip
+def test_bad_files_name_the_key_and_file(tmp_path, text, match):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError, match=match) as e:
+        load_config(path)
+    assert str(path) in str(e.value)
+
+
+def test_bad_overrides():
+    with pytest.raises(InputError, match="unknown key 'lrr'"):
+        parse(["--set", "lrr=1"])
+    with pytest.raises(InputError, match="epochs: expected int"):
+        parse(["--epochs", "many"])
+    with pytest.raises(InputError, match="key=value"):
+        parse(["--set", "lr"])
+    with pytest.raises(InputError, match="wrist_mask: expected bool"):
+        parse(["--set", "wrist_mask=maybe"])
+
+
+def test_saved_config_round_trips(tmp_path):
+    c = TrainConfig(lr=3.5e-5, frames="random", wrist_mask=False)
+    save_config(c, tmp_path / "c.toml", header={"git_commit": "abc"})
+    text = (tmp_path / "c.toml").read_text()
+    assert text.startswith("# git_commit: abc")
+    tomllib.loads(text)
+    assert load_config(tmp_path / "c.toml") == c
+
+
+def test_cli_bad_config_is_one_line_exit_2(tmp_path, capsys):
+    (tmp_path / "bad.toml").write_text("nope = 1\n")
+    (tmp_path / "subject").mkdir()
+    assert main(["train", str(tmp_path / "subject"), "--config", str(tmp_path / "bad.toml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "unknown key 'nope'" in err and "bad.toml" in err
+
+
+def test_cli_help_explains(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
+    assert "selection.json" in out and "--resume" in out and "torchrun" in out and "--lr" in out
