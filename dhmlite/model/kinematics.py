@@ -116,28 +116,51 @@ def lbs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) ->
 
 
 # ----------------------------------------------------------------- quaternions
+def _shepperd_table() -> tuple[np.ndarray, np.ndarray]:
+    """``W (9, 16), b (16,)``: ``R.flatten() @ W + b`` is the 4x4 matrix whose row k is
+    ``4 q_k q`` (w, x, y, z) for the rotation ``R``."""
+    W, b = np.zeros((9, 4, 4)), np.zeros((4, 4))
+    m = lambda i, j: 3 * i + j  # noqa: E731
+
+    def put(r, c, terms, const=0.0):
+        for sign, i, j in terms:
+            W[m(i, j), r, c] += sign
+        b[r, c] += const
+
+    diag = {0: (1, 1, 1), 1: (1, -1, -1), 2: (-1, 1, -1), 3: (-1, -1, 1)}
+    for k, (a0, a1, a2) in diag.items():
+        put(k, k, [(a0, 0, 0), (a1, 1, 1), (a2, 2, 2)], 1.0)
+    off = {  # (row, col): terms; symmetric
+        (0, 1): [(1, 2, 1), (-1, 1, 2)], (0, 2): [(1, 0, 2), (-1, 2, 0)], (0, 3): [(1, 1, 0), (-1, 0, 1)],
+        (1, 2): [(1, 1, 0), (1, 0, 1)], (1, 3): [(1, 0, 2), (1, 2, 0)], (2, 3): [(1, 2, 1), (1, 1, 2)],
+    }  # fmt: skip
+    for (r, c), terms in off.items():
+        put(r, c, terms)
+        put(c, r, terms)
+    return W.reshape(9, 16), b.reshape(16)
+
+
+_SHEPPERD = _shepperd_table()
+_SHEPPERD_CACHE: dict = {}
+
+
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     """``(..., 3, 3)`` rotations -> ``(..., 4)`` unit quaternions (w, x, y, z), w >= 0.
 
-    Shepperd's method, branch-free (the largest of the four candidates is used), so it is
-    exact near 180 degrees and exports to ONNX.
+    Shepperd's method, branch-free: the four candidate rows ``4 q_k q`` are one linear map
+    of the matrix entries; the row with the largest diagonal ``4 q_k^2`` is normalised. Exact
+    near 180 degrees, few ops (it runs per frame at decode time), exports to ONNX.
     """
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    cand = torch.stack([
-        1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22,
-    ], -1)  # fmt: skip  # 4 w^2, 4 x^2, 4 y^2, 4 z^2
-    d21, d02, d10 = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
-    s21, s02, s10 = R[..., 2, 1] + R[..., 1, 2], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 0] + R[..., 0, 1]
-    rows = torch.stack([
-        torch.stack([cand[..., 0], d21, d02, d10], -1),
-        torch.stack([d21, cand[..., 1], s10, s02], -1),
-        torch.stack([d02, s10, cand[..., 2], s21], -1),
-        torch.stack([d10, s02, s21, cand[..., 3]], -1),
-    ], -2)  # fmt: skip  # row k = 4 q_k q
-    k = cand.argmax(-1)
-    q = torch.gather(rows, -2, k[..., None, None].expand(*k.shape, 1, 4))[..., 0, :]
-    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
-    return canonical_quaternion(q)
+    key = (R.dtype, R.device)
+    Wb = _SHEPPERD_CACHE.get(key)
+    if Wb is None:
+        Wb = tuple(torch.as_tensor(a, dtype=R.dtype, device=R.device) for a in _SHEPPERD)
+        _SHEPPERD_CACHE[key] = Wb
+    rows = torch.addmm(Wb[1], R.reshape(-1, 9), Wb[0]).view(-1, 4, 4)
+    k = rows.diagonal(dim1=-2, dim2=-1).argmax(-1)
+    q = rows[torch.arange(rows.shape[0], device=R.device), k]
+    q = q * torch.rsqrt((q * q).sum(-1, keepdim=True).clamp_min(1e-24))
+    return canonical_quaternion(q).view(*R.shape[:-2], 4)
 
 
 def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:

@@ -140,7 +140,8 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def _frame(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     """Frame with x-axis ``x`` (unit) and z-axis ``n`` made orthogonal to it; ``(..., 3, 3)``
     with the axes as columns."""
-    z = _unit(n - _dot(n, x) * x)
+    z = n - (n * x).sum(-1, keepdim=True) * x
+    z = z * torch.rsqrt((z * z).sum(-1, keepdim=True).clamp_min(1e-24))
     y = torch.cross(z, x, dim=-1)
     return torch.stack([x, y, z], -1)
 
@@ -185,28 +186,26 @@ def digit_frames(
     Returns:
         ``(B, 5, 3, 3, 3)`` frames (digit, level, 3x3 with the axes x, y, z as columns).
     """
-    u = _unit(bones)  # unit bones; x = -u
-    x = -u
-    n_base = torch.cross(x[:, :, 0], second, dim=-1)  # x cross y, y ~ the second vector
-    if fallback is not None:
-        mag = torch.linalg.vector_norm(n_base, dim=-1, keepdim=True)
-        n_base = n_base + (fallback_weight * (1 - mag / 0.3).clamp_min(0).square()) * fallback
-    # three-point planes at the middle and distal joints: the normal of the centred
-    # (parent, joint, child) points = the cross product of the two bones
-    n3 = torch.cross(u[:, :, :2], u[:, :, 1:], dim=-1)  # (B, 5, 2, 3), |n3| = sin(bend)
-    cos = (u[:, :, :2] * u[:, :, 1:]).sum(-1, keepdim=True)
+    u = bones * torch.rsqrt((bones * bones).sum(-1, keepdim=True).clamp_min(1e-18))  # unit bones
+    up, uc = u[:, :, :2], u[:, :, 1:]  # (B, 5, 2, 3) parent bone, own bone
+    nb = torch.cross(second, u[:, :, 0], dim=-1)  # base: x0 cross v, with x0 = -u0
+    if fallback is not None:  # fade in the bind flexion axis where the base plane degenerates
+        fade = (1 - (nb * nb).sum(-1, keepdim=True) * (1 / 0.09)).clamp_min(0)
+        nb = torch.addcmul(nb, fade.square() * fallback_weight, fallback)
+    # middle/distal: the normal of the centred (parent, joint, child) points, in closed
+    # form the cross product of the two bones; |n3| = sin(bend)
+    n = torch.cat([nb[:, :, None], torch.cross(up, uc, dim=-1)], 2)  # (B, 5, 3, 3)
+    n = n * torch.rsqrt((n * n).sum(-1, keepdim=True).clamp_min(1e-24))
     lo, hi = cos_range
-    t = ((lo - cos) / max(lo - hi, 1e-9)).clamp(0, 1)
-    w = t * t * (3 - 2 * t)  # (B, 5, 2, 1)
-    n3u = n3 / torch.linalg.vector_norm(n3, dim=-1, keepdim=True).clamp_min(1e-12)
-    # sign the three-point normals like the base plane; fade them where perpendicular
-    wc = w * (n3u * n_base[:, :, None]).sum(-1, keepdim=True) / torch.linalg.vector_norm(
-        n_base, dim=-1, keepdim=True
-    )[:, :, None].clamp_min(1e-12)
-    n_mid = (1 - w[:, :, 0]) * n_base + wc[:, :, 0] * n3u[:, :, 0]
-    n_dist = (1 - w[:, :, 1]) * n_mid + wc[:, :, 1] * n3u[:, :, 1]
-    n = torch.stack([n_base, n_mid, n_dist], 2)  # (B, 5, 3, 3)
-    return _frame(x, n)
+    k = 1.0 / max(lo - hi, 1e-9)
+    t = torch.add((up * uc).sum(-1, keepdim=True), -lo).mul_(-k).clamp_(0, 1)  # (B, 5, 2, 1)
+    w = t * t * torch.add(t, -1.5).mul_(-2)  # smoothstep
+    nb = n[:, :, 0]
+    # sign the three-point normals like the base plane, fade them where perpendicular
+    cn = (n[:, :, 1:] * nb[:, :, None]).sum(-1, keepdim=True) * n[:, :, 1:]
+    n_mid = torch.lerp(nb, cn[:, :, 0], w[:, :, 0])
+    n_dist = torch.lerp(n_mid, cn[:, :, 1], w[:, :, 1])
+    return _frame(-u, torch.stack([nb, n_mid, n_dist], 2))
 
 
 @dataclass(frozen=True)
@@ -390,6 +389,10 @@ class PoseSolver(nn.Module):
         buf("parents_1", np.asarray(PARENTS[1:]), torch.long)
         buf("tip_parent_slot", [3 * k + 2 for k in range(5)], torch.long)
         buf("sign_last", np.array([1.0, 1.0, 0.0]))
+        buf("base_parent_slot", [1, 0, 0, 0, 0], torch.long)  # thumb1 -> thumb0, MCPs -> wrist
+        buf("digit_local_rot_T", np.swapaxes(local[dj, :3, :3], -1, -2))
+        buf("perm_local", np.argsort([W_, *dj.reshape(-1).tolist(), T0, *_TIPS]), torch.long)
+        self.calibrated = bool(np.abs(calib.numpy() - np.eye(3)).max() > 1e-6)
         self.wrist_kp = wrist_kp
 
     # ---------------------------------------------------------------- pieces
@@ -421,6 +424,23 @@ class PoseSolver(nn.Module):
         Gt = Gd[:, self.tip_parent_slot] @ self.tip_local_rot
         return torch.cat([G01, Gd, Gt], 1)[:, self.perm]
 
+    def rotations(self, keypoints: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+        """``(B, 22, 3, 3)`` local rotations, the fast path: the same as
+        ``local_rotations(global_rotations(keypoints, Q))`` but with thumb0 and the tips set
+        to I directly (their local rotations are I by construction)."""
+        lin = self.linear @ keypoints  # (B, 25, 3)
+        of = Q[:, None] @ self.offset_fallback  # (B, 5, 3, 2)
+        second = _unit(torch.cross(lin[:, 15:20], lin[:, 20:25], dim=-1)) + of[..., 0]
+        A = digit_frames(lin[:, :15].unflatten(1, (5, 3)), second, of[..., 1], self.fallback_weight, self.cos_range)
+        if self.calibrated:
+            A = A @ self.calibration
+        G01 = Q[:, None] @ self.bind_rot_root  # (B, 2, 3, 3) wrist, thumb0
+        Gp = torch.cat([G01[:, self.base_parent_slot, None], A[:, :, :2]], 2)  # parents' frames
+        Rd = self.digit_local_rot_T @ (Gp.transpose(-1, -2) @ A)  # (B, 5, 3, 3, 3)
+        Rw = self.bind_rot_root[0].transpose(0, 1) @ G01[:, :1]  # wrist: B0^T Q B0
+        eye = self.eye.expand(keypoints.shape[0], 6, 3, 3)
+        return torch.cat([Rw, Rd.flatten(1, 2), eye], 1)[:, self.perm_local]
+
     def local_rotations(self, G: torch.Tensor) -> torch.Tensor:
         """``(B, 22, 3, 3)`` global orientations -> local rotations (DESIGN.md convention)."""
         Gp = torch.cat([self.eye.expand(G.shape[0], 1, 3, 3), G], 1)[:, self.parents_ext]
@@ -450,14 +470,23 @@ class PoseSolver(nn.Module):
             solver = _converted(self, keypoints.dtype, keypoints.device)
         if side == "left":
             keypoints = mirror_points(keypoints)
-        Q = solver.palm_rotation(keypoints)
-        R = solver.local_rotations(solver.global_rotations(keypoints, Q))
-        joints = solver.joints_from_keypoints(keypoints, Q)
         if bone_lengths is not None:
-            L = torch.as_tensor(bone_lengths, dtype=joints.dtype, device=joints.device)
-            check_shape(L, ("...", N_JOINTS), "bone_lengths")
-            joints = solver.normalize(joints, L)
-        return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, side == "left")
+            bone_lengths = torch.as_tensor(bone_lengths, dtype=keypoints.dtype, device=keypoints.device)
+            check_shape(bone_lengths, ("...", N_JOINTS), "bone_lengths")
+        if keypoints.requires_grad and torch.is_grad_enabled():
+            return solver._solve(keypoints, bone_lengths, side == "left")
+        with torch.inference_mode():  # no autograd bookkeeping; outputs cloned out of it
+            pose = solver._solve(keypoints, bone_lengths, side == "left")
+        return Pose(pose.rotations.clone(), pose.quaternions.clone(), pose.root.clone(), pose.joints.clone(),
+                    pose.mirrored)  # fmt: skip
+
+    def _solve(self, keypoints: torch.Tensor, bone_lengths, mirrored: bool) -> Pose:
+        Q = self.palm_rotation(keypoints)
+        R = self.rotations(keypoints, Q)
+        joints = self.joints_from_keypoints(keypoints, Q)
+        if bone_lengths is not None:
+            joints = self.normalize(joints, bone_lengths)
+        return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, mirrored)
 
 
 _CONVERTED: dict = {}
