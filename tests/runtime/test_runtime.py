@@ -1,0 +1,206 @@
+"""The fast decode path against the plain torch decoder and against a slow NumPy reference
+written here from DESIGN.md's equations (recursion over the tree, a loop over joints for
+skinning, float64)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dhmlite.errors import InputError
+from dhmlite.hand import HandModel
+from dhmlite.model.runtime import (
+    FastDecoder,
+    _level_plan,
+    _quat_outer_to_matrix,
+    precision_error,
+    random_quaternions,
+    stand_in_hand,
+)
+from tests.runtime.conftest import keypoints_of, make_decoder
+
+
+def _np_quat_to_matrix(q):
+    q = q / np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def reference_decode(decoder, q, root=None) -> np.ndarray:
+    """DESIGN.md by hand: rest = T + D_id + D_pose(q), FK by recursion, LBS joint by joint."""
+    T = decoder.template.double().numpy()
+    bind = decoder.bind.double().numpy()
+    parents = decoder.parents.numpy()
+    W = decoder.weights.double().numpy()
+    V, J = W.shape
+    out = []
+
+    def mlp(seq, x):
+        a = seq[0].weight.detach().double().numpy() @ x + seq[0].bias.detach().double().numpy()
+        return seq[2].weight.detach().double().numpy() @ np.maximum(a, 0) + seq[2].bias.detach().double().numpy()
+
+    for b in range(len(q)):
+        qb = q[b].double().numpy()
+        rest = T.copy()
+        if decoder.identity_mlp is not None:
+            rest += mlp(decoder.identity_mlp, decoder.alpha.double().numpy()).reshape(V, 3)
+        if decoder.pose_mlp is not None:
+            qn = qb / np.linalg.norm(qb, axis=1, keepdims=True)
+            qn = np.where(qn[:, :1] < 0, -qn, qn)
+            rest += mlp(decoder.pose_mlp, qn.reshape(-1)).reshape(V, 3)
+        G = [None] * J
+
+        def glob(j, qb=qb, G=G, b=b):
+            if G[j] is None:
+                Rj = np.eye(4)
+                Rj[:3, :3] = _np_quat_to_matrix(qb[j])
+                if parents[j] < 0:
+                    local = bind[j].copy()
+                    if root is not None:
+                        local[:3, 3] = root[b].double().numpy()
+                    G[j] = local @ Rj
+                else:
+                    G[j] = glob(parents[j]) @ (np.linalg.inv(bind[parents[j]]) @ bind[j]) @ Rj
+            return G[j]
+
+        posed = np.zeros((V, 3))
+        hom = np.concatenate([rest, np.ones((V, 1))], 1)
+        for j in range(J):
+            A = glob(j) @ np.linalg.inv(bind[j])
+            posed += W[:, j : j + 1] * (hom @ A.T)[:, :3]
+        out.append(posed)
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("correctives", ["both", "identity", "none"])
+def test_fast_matches_decoder_and_reference(small_hand, gen, correctives):
+    dec = make_decoder(small_hand, correctives)
+    fast = FastDecoder.from_decoder(dec)
+    q = random_quaternions(5, 22, 1.2, gen)
+    q[1] *= 3.0  # not normalised
+    q[2, 4] *= -1  # w < 0: the same rotation, the pose vector canonicalises it
+    root = torch.randn(5, 3, generator=gen) * 30
+    with torch.no_grad():
+        ref = dec(q, root).numpy()
+    got = fast(q, root).numpy()
+    slow = reference_decode(dec, q, root)
+    assert np.abs(got - ref).max() < 1e-3, np.abs(got - ref).max()
+    assert np.abs(got - slow).max() < 1e-3, np.abs(got - slow).max()
+    if correctives != "none":  # the correctives are really there (a few mm)
+        bare = reference_decode(make_decoder(small_hand, "none"), q, root)
+        assert np.abs(slow - bare).max() > 0.5
+
+
+def test_root_none_keeps_the_bind_position(small_decoder, gen):
+    fast = FastDecoder.from_decoder(small_decoder)
+    q = random_quaternions(2, 22, 0.8, gen)
+    with torch.no_grad():
+        ref = small_decoder(q).numpy()
+    assert np.abs(fast(q).numpy() - ref).max() < 1e-3
+    # identity rotations: the corrected rest mesh itself
+    ident = torch.tensor([1.0, 0, 0, 0]).repeat(1, 22, 1)
+    rest = small_decoder.rest(ident)[0].detach().numpy()
+    assert np.abs(fast(ident)[0].numpy() - rest).max() < 1e-3
+
+
+def test_out_buffer_and_workspaces_do_not_leak_between_calls(small_decoder, gen):
+    fast = FastDecoder.from_decoder(small_decoder)
+    qa = random_quaternions(3, 22, 1.0, gen)
+    qb = random_quaternions(1, 22, 1.0, gen)
+    a1 = fast(qa).clone()
+    out = torch.empty(1, fast.n_verts, 3)
+    b = fast(qb, out=out)
+    assert b.data_ptr() == out.data_ptr()
+    a2 = fast(qa)
+    assert torch.equal(a1, a2)
+    with torch.no_grad():
+        assert (b - small_decoder(qb)).abs().max() < 1e-3
+    with pytest.raises(InputError, match="out"):
+        fast(qa, out=torch.empty(2, fast.n_verts, 3))
+
+
+def test_quaternion_outer_product_map():
+    q = random_quaternions(50, 1, 3.0, torch.Generator().manual_seed(0))[:, 0].double()
+    q = q / q.norm(dim=-1, keepdim=True)
+    outer = (q[:, :, None] * q[:, None, :]).reshape(50, 16)
+    R = (outer @ _quat_outer_to_matrix()).view(50, 3, 3).numpy()
+    ref = np.stack([_np_quat_to_matrix(x) for x in q.numpy()])
+    assert np.abs(R - ref).max() < 1e-12
+
+
+def _shuffled(hand: HandModel, seed: int = 0) -> HandModel:
+    """The same hand with its joints stored in a random order (parents before children no
+    longer holds): the level plan's gather branch."""
+    rng = np.random.default_rng(seed)
+    J = hand.n_joints
+    order = rng.permutation(J)
+    new_of_old = np.empty(J, dtype=np.int64)
+    new_of_old[order] = np.arange(J)
+    parents = np.array([-1 if hand.parents[o] < 0 else new_of_old[hand.parents[o]] for o in order])
+    return HandModel(hand.verts, hand.faces, [f"j{o}" for o in order], parents, hand.bind[order],
+                     hand.weights[:, order])  # fmt: skip
+
+
+def test_any_joint_order(small_hand, gen):
+    hand = _shuffled(small_hand, 3)
+    perm, plan = _level_plan(hand.parents)
+    assert any(lv.parent_index is not None for lv in plan)
+    dec = make_decoder(hand)
+    fast = FastDecoder.from_decoder(dec)
+    q = random_quaternions(4, 22, 1.0, gen)
+    root = torch.randn(4, 3, generator=gen)
+    with torch.no_grad():
+        assert (fast(q, root) - dec(q, root)).abs().max() < 1e-3
+    back = fast.hand()  # the baked hand comes back in the original joint order
+    assert np.abs(back.bind - hand.bind).max() < 1e-4
+    assert np.abs(back.weights - hand.weights).max() < 1e-6
+
+
+def test_from_keypoints_matches_pose_solver_then_decoder(small_decoder, gen):
+    from dhmlite.model.pose import keypoints_to_pose
+
+    fast = FastDecoder.from_decoder(small_decoder)
+    q = random_quaternions(6, 22, 0.5, gen)
+    kp = keypoints_of(small_decoder, q, torch.randn(6, 3, generator=gen) * 10).float()
+    got = fast.from_keypoints(kp)
+    pose = keypoints_to_pose(kp, small_decoder.bone_lengths, hand=small_decoder.hand())
+    with torch.no_grad():
+        ref = small_decoder(pose.quaternions, pose.root)
+    assert (got - ref).abs().max() < 1e-3
+    # a left hand: mirrored in, mirrored back
+    mirror = torch.tensor([-1.0, 1.0, 1.0])
+    left = fast.from_keypoints(kp * mirror, side="left")
+    assert (left * mirror - got).abs().max() < 1e-3
+
+
+def test_bf16_moves_vertices_less_than_0_05_mm(small_hand):
+    # pose correctives up to ~7 mm (DeepHandMesh's are a few mm): bf16 rounding ~0.4% of it
+    err = precision_error(make_decoder(small_hand, scale=0.5), "bf16", n=16)
+    assert err["corrective_max_mm"] > 5.0  # a corrective that matters
+    assert err["max_mm"] < 0.05, err
+
+
+def test_bad_inputs(small_hand, small_decoder):
+    fast = FastDecoder.from_decoder(small_decoder)
+    with pytest.raises(InputError, match="quaternions"):
+        fast(torch.zeros(2, 21, 4))
+    with pytest.raises(InputError, match="root"):
+        fast(random_quaternions(2), torch.zeros(3, 3))
+    with pytest.raises(InputError, match="keypoints"):
+        fast.from_keypoints(torch.zeros(1, 20, 3))
+    with pytest.raises(InputError, match="precision"):
+        FastDecoder.from_decoder(small_decoder, "int3")
+    with pytest.raises(InputError, match="LBS"):
+        FastDecoder.from_decoder(make_decoder(small_hand).__class__(small_hand, skinning="dqs"))
+
+
+def test_stand_in_hand_is_a_valid_rig():
+    hand = stand_in_hand(12553)
+    assert abs(hand.n_verts - 12553) < 600
+    assert ((hand.weights > 0).sum(1) <= 4).all()
+    assert ((hand.weights > 0).sum(1) >= 2).mean() > 0.5  # blended, not rigid
