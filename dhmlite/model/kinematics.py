@@ -154,7 +154,8 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     key = (R.dtype, R.device)
     Wb = _SHEPPERD_CACHE.get(key)
     if Wb is None:
-        Wb = tuple(torch.as_tensor(a, dtype=R.dtype, device=R.device) for a in _SHEPPERD)
+        with torch.inference_mode(False):  # a normal tensor even if first made in inference mode
+            Wb = tuple(torch.as_tensor(a, dtype=R.dtype, device=R.device) for a in _SHEPPERD)
         _SHEPPERD_CACHE[key] = Wb
     rows = torch.addmm(Wb[1], R.reshape(-1, 9), Wb[0]).view(-1, 4, 4)
     k = rows.diagonal(dim1=-2, dim2=-1).argmax(-1)

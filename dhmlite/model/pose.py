@@ -6,8 +6,9 @@ The algorithm, per frame (all of it batched; no loop over joints or samples):
 1. **Wrist.** Its global rotation ``Q`` is the Kabsch/SVD fit of the palm points (wrist,
    thumb CMC ``b_r_thumb1`` and the four MCPs) onto the template's bind positions of the
    same joints. ``b_r_thumb0`` has no keypoint: it keeps its bind orientation (local
-   rotation = I) and sits where the template has it, rigidly attached to the palm
-   (``wrist + Q (bind_thumb0 - bind_wrist)``), i.e. between the wrist and the thumb CMC.
+   rotation = I) and sits where the template has it, rigidly attached to the palm and
+   scaled with the hand (``wrist + Q (bind_thumb0 - bind_wrist) |T1 - W| / |T1 - W|_bind``,
+   T1 the thumb CMC, W the wrist), i.e. between the wrist and the thumb CMC.
 2. **Digits.** Each of the 15 digit joints with a child (thumb1..3, and 1..3 of each
    finger) is oriented so that its negative x-axis points at its child, then turned about
    that x-axis so that its y-axis lies in the joint's rotation plane (z = x cross y is the
@@ -379,6 +380,7 @@ class PoseSolver(nn.Module):
         buf("calibration", calib.numpy())
         buf("bind_rot_root", B_rot[[W_, T0]])  # (2, 3, 3) wrist, thumb0
         buf("thumb0_offset", (bpos[T0] - bpos[W_])[:, None])
+        buf("thumb0_scale", 1.0 / max(np.linalg.norm(bpos[T1] - bpos[W_]), 1e-9))
         buf("local_rot_T", np.swapaxes(local[:, :3, :3], -1, -2))
         buf("tip_local_rot", local[list(_TIPS), :3, :3])
         buf("eye", np.eye(3)[None, None])
@@ -410,7 +412,8 @@ class PoseSolver(nn.Module):
         if Q is None:
             Q = self.palm_rotation(keypoints)
         p = keypoints[:, self.kp_index]
-        t0 = p[:, :1] + (Q @ self.thumb0_offset).transpose(-1, -2)
+        scale = torch.linalg.vector_norm(p[:, T1] - p[:, W_], dim=-1)[:, None, None] * self.thumb0_scale
+        t0 = p[:, :1] + (Q @ self.thumb0_offset).transpose(-1, -2) * scale
         return torch.cat([p[:, :1], t0, p[:, 2:]], 1)
 
     def global_rotations(self, keypoints: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,375 @@
+"""keypoints_to_pose / PoseSolver: recovery of known rotations on a hand skeleton built
+here (joint positions of a plausible right hand, bind frames per docs/contracts.md, forward
+kinematics of anatomical rotations), invariances, bone-length normalisation, mirroring,
+fallbacks, input errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from dhmlite.errors import InputError
+from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
+from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
+from dhmlite.model.pose import (
+    DIGIT_JOINTS,
+    PoseSolver,
+    bone_lengths_of,
+    digit_frames,
+    flexion_angles,
+    keypoints_to_joints,
+    keypoints_to_pose,
+    mean_bone_lengths,
+    mirror_points,
+    normalize_bone_lengths,
+)
+
+# --------------------------------------------------------------------------- skeleton
+# Right hand at rest, mm: x ulnar (towards the pinky), y distal, z dorsal; palm faces -z.
+_BASES = {"index": (-24.0, 88.0, 0.0), "middle": (-4.0, 92.0, 0.0), "ring": (14.0, 87.0, -1.0),
+          "pinky": (30.0, 78.0, -3.0)}  # fmt: skip
+_FAN = {"index": -7.0, "middle": -1.0, "ring": 6.0, "pinky": 12.0}
+_LENGTHS = {"index": (41.0, 25.0, 20.0), "middle": (45.0, 28.0, 21.0), "ring": (42.0, 27.0, 20.0),
+            "pinky": (33.0, 20.0, 18.0), "thumb": (43.0, 32.0, 26.0)}  # fmt: skip
+_CURL = 4.0  # degrees of palmar bend at each finger joint at rest (not collinear)
+
+
+def skeleton_joints() -> np.ndarray:
+    p = np.zeros((22, 3))
+    for d, base in _BASES.items():
+        idx = DIGITS[d]
+        p[idx[0]] = base
+        a = np.deg2rad(_FAN[d])
+        for k, L in enumerate(_LENGTHS[d]):
+            c = np.deg2rad(_CURL * (k + 1))
+            direction = np.array([np.sin(a) * np.cos(c), np.cos(a) * np.cos(c), -np.sin(c)])
+            p[idx[k + 1]] = p[idx[k]] + L * direction
+    t = DIGITS["thumb"]
+    p[t[0]] = (-12.0, 14.0, -8.0)
+    p[t[1]] = (-23.0, 26.0, -10.0)
+    d = np.array([-0.58, 0.76, -0.29])
+    d /= np.linalg.norm(d)
+    for k, L in enumerate(_LENGTHS["thumb"]):
+        p[t[k + 2]] = p[t[k + 1]] + L * d
+    return p
+
+
+def contract_bind(p: np.ndarray) -> np.ndarray:
+    """Bind frames per docs/contracts.md, built independently of the solver: x = -(child -
+    joint), y = the palmar direction made orthogonal, z = x cross y, tips as parents."""
+    child = {0: JOINT_NAMES.index("b_r_middle1")}
+    for j in range(1, 22):
+        if PARENTS[j] >= 1 and PARENTS[j] not in child:
+            child[PARENTS[j]] = j
+    palmar = {j: np.array([0.0, 0.0, -1.0]) for j in range(22)}
+    for j in DIGITS["thumb"]:
+        palmar[j] = np.array([0.5, 0.0, -0.866])
+    bind = np.tile(np.eye(4), (22, 1, 1))
+    for j in range(22):
+        if j in child:
+            x = -(p[child[j]] - p[j])
+            x /= np.linalg.norm(x)
+            y = palmar[j] - palmar[j] @ x * x
+            y /= np.linalg.norm(y)
+            bind[j, :3, :3] = np.stack([x, y, np.cross(x, y)], 1)
+        else:
+            bind[j, :3, :3] = bind[PARENTS[j], :3, :3]
+        bind[j, :3, 3] = p[j]
+    return bind
+
+
+def make_hand(bind=None) -> HandModel:
+    bind = contract_bind(skeleton_joints()) if bind is None else bind
+    return HandModel(np.zeros((0, 3)), np.zeros((0, 3), int), JOINT_NAMES, PARENTS, bind, np.zeros((0, 22)))
+
+
+def rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def ry(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
+
+
+def anatomical_rotations(n: int, seed: int = 0, flex=(-0.2, 1.4), abd=0.3) -> np.ndarray:
+    """``(n, 22, 3, 3)``: random wrist rotation; base joints abduction about y then flexion
+    about the new z (negative = palmar); middle/distal joints hinges about z."""
+    rng = np.random.default_rng(seed)
+    R = np.tile(np.eye(3), (n, 22, 1, 1))
+    R[:, 0] = Rotation.random(n, random_state=seed).as_matrix()
+    for digit in DIGIT_JOINTS:
+        for i in range(n):
+            R[i, digit[0]] = ry(rng.uniform(-abd, abd)) @ rz(-rng.uniform(*flex))
+            for j in digit[1:]:
+                R[i, j] = rz(-rng.uniform(*flex))
+    return R
+
+
+def pose_keypoints(hand: HandModel, R: np.ndarray, root=None):
+    R = torch.as_tensor(R)
+    root = torch.zeros(len(R), 3, dtype=R.dtype) if root is None else torch.as_tensor(root)
+    G = forward_kinematics(R, torch.as_tensor(hand.bind), hand.parents, root)
+    joints = G[:, :, :3, 3]
+    return joints[:, list(KEYPOINT_TO_JOINT)], joints
+
+
+def rotation_angle(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """Angle (degrees) of A^T B, via the quaternion (well conditioned near 0)."""
+    q = torch.as_tensor(Rotation.from_matrix((A.transpose(-1, -2) @ B).reshape(-1, 3, 3).numpy()).as_quat())
+    return torch.rad2deg(2 * torch.atan2(q[:, :3].norm(dim=-1), q[:, 3].abs())).reshape(A.shape[:-2])
+
+
+def bone_angles(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    par = list(PARENTS[1:])
+    da, db = a[:, 1:] - a[:, par], b[:, 1:] - b[:, par]
+    cross = torch.linalg.vector_norm(torch.cross(da, db, dim=-1), dim=-1)
+    return torch.rad2deg(torch.atan2(cross, (da * db).sum(-1)))
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return make_hand()
+
+
+@pytest.fixture(scope="module")
+def solver(hand):
+    return PoseSolver(hand, dtype=torch.float64)
+
+
+# --------------------------------------------------------------------------- recovery
+def test_bind_keypoints_give_identity(hand, solver):
+    kp = torch.as_tensor(hand.joint_positions[list(KEYPOINT_TO_JOINT)])
+    pose = solver(kp)
+    assert (pose.rotations[0] - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-9
+    assert torch.allclose(pose.quaternions[0], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(pose.root[0], torch.as_tensor(hand.joint_positions[0]))
+    assert torch.allclose(pose.joints[0], torch.as_tensor(hand.joint_positions), atol=1e-9)
+
+
+def test_recovers_anatomical_rotations(hand, solver):
+    R = anatomical_rotations(64, flex=(-0.2, 1.2))
+    root = np.random.default_rng(1).normal(size=(64, 3)) * 200
+    kp, joints = pose_keypoints(hand, R, root)
+    pose = solver(kp)
+    err = rotation_angle(pose.rotations, torch.as_tensor(R))  # (64, 22)
+    assert err.max() < 0.05, f"max rotation error {err.max():.3g} deg at joint {int(err.max(0).values.argmax())}"
+    assert torch.allclose(pose.root, torch.as_tensor(root))
+    assert torch.allclose(pose.joints, joints, atol=1e-9)
+    # quaternions are the rotations, canonical
+    assert (pose.quaternions[..., 0] >= 0).all()
+    assert torch.allclose(quaternion_to_matrix(pose.quaternions), pose.rotations, atol=1e-9)
+
+
+def test_fk_reproduces_every_digit_bone_direction(hand, solver):
+    """Exact for the digit bones even where flexion nears 90 degrees at the MCP (there
+    the fallback decides the twist, which does not move the bone)."""
+    R = anatomical_rotations(64, seed=3, flex=(-0.3, 1.65), abd=0.4)
+    kp, joints = pose_keypoints(hand, R)
+    pose = solver(kp)
+    G = forward_kinematics(pose.rotations, torch.as_tensor(hand.bind), hand.parents, pose.root)
+    ang = bone_angles(G[:, :, :3, 3], joints)
+    assert ang.max() < 1e-5
+
+
+def test_flexion_angles_of_hinges():
+    R = torch.as_tensor(np.stack([rz(a) for a in (-1.2, -0.3, 0.0, 0.7)]))
+    assert torch.allclose(flexion_angles(R), torch.tensor([-1.2, -0.3, 0.0, 0.7], dtype=torch.float64))
+
+
+def test_hyperextension_is_a_negative_flexion_not_a_flip(hand, solver):
+    R = np.tile(np.eye(3), (1, 22, 1, 1))
+    R[0, 7] = rz(0.4)  # index PIP bent dorsally by 23 degrees
+    R[0, 8] = rz(-0.6)  # DIP flexed
+    kp, _ = pose_keypoints(hand, R)
+    pose = solver(kp)
+    assert rotation_angle(pose.rotations, torch.as_tensor(R)).max() < 1e-4
+    assert flexion_angles(pose.rotations)[0, 7] == pytest.approx(0.4, abs=1e-6)
+
+
+def test_three_point_plane_equals_svd_normal():
+    """The closed-form three-point normal is the third left singular vector of the centred
+    (parent, joint, child) points."""
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(50, 3, 3)) * 30
+    centred = pts - pts.mean(1, keepdims=True)
+    U, _, _ = np.linalg.svd(np.swapaxes(centred, 1, 2))
+    normal = U[:, :, 2]
+    u0 = pts[:, 1] - pts[:, 0]
+    u1 = pts[:, 2] - pts[:, 1]
+    cross = np.cross(u0, u1)
+    cross /= np.linalg.norm(cross, axis=1, keepdims=True)
+    assert np.allclose(np.abs((cross * normal).sum(1)), 1, atol=1e-9)
+
+
+def test_digit_frames_plane_switch_is_continuous():
+    """Straightening a finger slowly through the bend threshold never jumps the frame."""
+    bones = torch.zeros(181, 5, 3, 3, dtype=torch.float64)
+    bones[..., 0, :] = torch.tensor([0, 1.0, 0])
+    bones[..., 1, :] = torch.tensor([0, 1.0, 0])
+    ang = torch.deg2rad(torch.linspace(0, 45, 181, dtype=torch.float64))
+    # distal bone bends in a plane tilted by 40 degrees from the base plane
+    tilt = np.deg2rad(40)
+    d = torch.stack([torch.sin(ang) * np.sin(tilt), torch.cos(ang), -torch.sin(ang) * np.cos(tilt)], -1)
+    bones[..., 2, :] = d[:, None]
+    second = torch.tensor([0, 0, -1.0], dtype=torch.float64).expand(181, 5, 3)
+    A = digit_frames(bones, second)
+    step = rotation_angle(A[:-1, 0, 2], A[1:, 0, 2])
+    # 0.25-degree input steps; the 40-degree plane change spreads over the 10-20 degree band
+    assert step.max() < 2.5, f"frame jumps by {step.max():.3g} deg in one step"
+    assert torch.isfinite(A).all()
+
+
+def test_flat_hand_falls_back_without_nan(hand, solver):
+    """Collinear fingers (a flat, fully straight hand) and even an MCP bent exactly onto
+    the second vector stay finite and orthonormal."""
+    p = hand.joint_positions.copy()
+    for d in ("index", "middle", "ring", "pinky"):
+        idx = DIGITS[d]
+        direction = p[idx[1]] - p[idx[0]]
+        direction /= np.linalg.norm(direction)
+        for k in range(1, 4):
+            p[idx[k]] = p[idx[0]] + direction * 25 * k
+    flat = HandModel(hand.verts, hand.faces, hand.joint_names, hand.parents, contract_bind(p), hand.weights)
+    s = PoseSolver(flat, dtype=torch.float64)
+    kp = torch.as_tensor(p[list(KEYPOINT_TO_JOINT)])[None]
+    R90 = np.tile(np.eye(3), (1, 22, 1, 1))
+    R90[0, 10] = rz(-np.pi / 2)  # middle MCP flexed by exactly 90 degrees
+    kp90, _ = pose_keypoints(flat, R90)
+    for k in (kp, kp90):
+        R = s(k).rotations
+        assert torch.isfinite(R).all()
+        eye = torch.eye(3, dtype=R.dtype)
+        assert (R.transpose(-1, -2) @ R - eye).abs().max() < 1e-9
+        assert (torch.linalg.det(R) - 1).abs().max() < 1e-9
+    assert (s(kp).rotations - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-9
+
+
+# --------------------------------------------------------------------------- invariances
+def test_rigid_motion_moves_the_result_rigidly(hand, solver):
+    R = anatomical_rotations(16, seed=7)
+    kp, _ = pose_keypoints(hand, R)
+    M = torch.as_tensor(Rotation.random(random_state=2).as_matrix())
+    t = torch.tensor([30.0, -400.0, 120.0], dtype=torch.float64)
+    a, b = solver(kp), solver(kp @ M.T + t)
+    # the wrist turns by M, every other local rotation is unchanged
+    B0 = torch.as_tensor(hand.bind[0, :3, :3])
+    assert torch.allclose(b.rotations[:, 0], B0.T @ M @ B0 @ a.rotations[:, 0], atol=1e-9)
+    assert torch.allclose(b.rotations[:, 1:], a.rotations[:, 1:], atol=1e-9)
+    assert torch.allclose(b.joints, a.joints @ M.T + t, atol=1e-9)
+
+
+def test_scale_changes_nothing_but_the_normalisation(hand, solver):
+    R = anatomical_rotations(8, seed=9)
+    kp, _ = pose_keypoints(hand, R)
+    L = torch.as_tensor(hand.bone_lengths())
+    a = solver(kp, bone_lengths=L)
+    b = solver(kp * 1.37, bone_lengths=L)
+    assert torch.allclose(a.rotations, b.rotations, atol=1e-9)
+    assert torch.allclose(b.joints - b.root[:, None], a.joints - a.root[:, None], atol=1e-9)
+    assert torch.allclose(bone_lengths_of(b.joints), L.expand(8, 22), atol=1e-9)
+
+
+def test_bone_length_normalisation_against_a_loop(hand):
+    rng = np.random.default_rng(11)
+    joints = torch.as_tensor(hand.joint_positions + rng.normal(size=(4, 22, 3)) * 3)
+    L = torch.as_tensor(rng.uniform(10, 50, 22))
+    out = normalize_bone_lengths(joints, L).numpy()
+    ref = joints.numpy().copy()
+    for b in range(4):  # slow obvious version: walk the tree from the root
+        for j in range(1, 22):  # parents come before their children in JOINT_NAMES
+            p = PARENTS[j]
+            d = joints[b, j].numpy() - joints[b, p].numpy()
+            ref[b, j] = ref[b, p] + d / np.linalg.norm(d) * L[j].item()
+    assert np.allclose(out, ref, atol=1e-9)
+
+
+def test_mean_bone_lengths(hand):
+    R = anatomical_rotations(10, seed=13)
+    kp, joints = pose_keypoints(hand, R)
+    L = mean_bone_lengths(kp, hand)
+    assert torch.allclose(L, torch.as_tensor(hand.bone_lengths()), atol=1e-9)
+    # valid masks: a bone counts only where both ends are valid
+    kp2 = kp.clone()
+    valid = torch.ones(10, 21, dtype=torch.bool)
+    kp2[0, 0] = 1e4  # thumb tip garbage in pose 0 ...
+    valid[0, 0] = False  # ... but marked invalid
+    assert torch.allclose(mean_bone_lengths(kp2, hand, valid=valid), L, atol=1e-9)
+    # without a template, thumb0 sits at the wrist-CMC midpoint
+    L0 = mean_bone_lengths(kp)
+    half = torch.linalg.vector_norm(joints[:, 2] - joints[:, 0], dim=-1).mean() / 2
+    assert L0[1] == pytest.approx(float(half)) and torch.allclose(L0[3:], L[3:])
+
+
+def test_left_hand_is_mirrored(hand, solver):
+    R = anatomical_rotations(6, seed=17)
+    kp, _ = pose_keypoints(hand, R, np.full((6, 3), 50.0))
+    right = solver(kp)
+    left = solver(mirror_points(kp), side="left")
+    assert left.mirrored and not right.mirrored
+    assert torch.allclose(left.rotations, right.rotations, atol=1e-9)
+    assert torch.allclose(mirror_points(left.joints), mirror_points(right.joints), atol=1e-9)
+    assert torch.allclose(mirror_points(mirror_points(kp)), kp)
+
+
+def test_template_off_contract_is_calibrated(hand):
+    """A template whose frames are twisted about their bones (and tilted) still gives the
+    bind identity and FK that reproduces every bone."""
+    bind = hand.bind.copy()
+    rng = np.random.default_rng(19)
+    for j in range(22):
+        bind[j, :3, :3] = bind[j, :3, :3] @ Rotation.from_rotvec(rng.normal(size=3) * 0.1).as_matrix()
+    odd = make_hand(bind)
+    s = PoseSolver(odd, dtype=torch.float64)
+    assert s.calibrated
+    kp0 = torch.as_tensor(odd.joint_positions[list(KEYPOINT_TO_JOINT)])
+    assert (s(kp0).rotations - torch.eye(3, dtype=torch.float64)).abs().max() < 1e-9
+    R = anatomical_rotations(16, seed=21)
+    kp, joints = pose_keypoints(hand, R)  # poses of the contract hand
+    pose = s(kp)
+    G = forward_kinematics(pose.rotations, torch.as_tensor(odd.bind), odd.parents, pose.root)
+    digit = [j for d in DIGIT_JOINTS for j in d]
+    assert bone_angles(G[:, :, :3, 3], joints)[:, [j for j in digit]].max() < 1e-5
+
+
+def test_float32_solver_and_keypoints_to_pose(hand, solver):
+    R = anatomical_rotations(8, seed=23)
+    kp, _ = pose_keypoints(hand, R)
+    ref = solver(kp)
+    p32 = keypoints_to_pose(kp.float(), hand=hand)
+    assert p32.rotations.dtype == torch.float32
+    assert (p32.rotations.double() - ref.rotations).abs().max() < 1e-4
+    s32 = PoseSolver(hand)
+    assert s32(kp).rotations.dtype == torch.float64  # converted copy follows the input
+    assert torch.allclose(keypoints_to_joints(kp, hand), ref.joints, atol=1e-9)
+    assert ref.pose_vector.shape == (8, 88)
+
+
+def test_gradients_flow_when_keypoints_require_grad(hand, solver):
+    R = anatomical_rotations(2, seed=29, flex=(0.4, 0.9))
+    kp, _ = pose_keypoints(hand, R)
+    kp = kp.clone().requires_grad_(True)
+    q = solver(kp).quaternions
+    assert q.requires_grad
+    q[..., 1:].sum().backward()
+    assert torch.isfinite(kp.grad).all() and kp.grad.abs().sum() > 0
+
+
+def test_input_errors(hand, solver):
+    with pytest.raises(InputError, match="keypoints"):
+        solver(torch.zeros(2, 20, 3))
+    bad = torch.zeros(1, 21, 3)
+    bad[0, 3, 1] = float("nan")
+    with pytest.raises(InputError, match="keypoints.*non-finite"):
+        solver(bad)
+    with pytest.raises(InputError, match="side"):
+        solver(torch.zeros(1, 21, 3), side="middle")
+    with pytest.raises(InputError, match="bone_lengths"):
+        solver(torch.zeros(1, 21, 3), bone_lengths=torch.ones(21))
+    with pytest.raises(InputError, match="hand="):
+        keypoints_to_pose(torch.zeros(1, 21, 3))
+    with pytest.raises(InputError, match="bend_range"):
+        PoseSolver(hand, bend_range=(20, 10))
