@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -155,3 +156,241 @@ def depth_loss(pred_depth: torch.Tensor, gt_depth: torch.Tensor,
     if settings.reduction == "masked":
         return per_pixel.sum() / mask.sum().clamp_min(1)
     return per_pixel.mean()
+
+
+# --------------------------------------------------------------------------- L_P
+#: DeepHandMesh's non-rigid joints (its indices 3 and 21 in its skeleton.txt order):
+#: the skin that the fingertips must not enter is the skin of these joints' segments.
+NON_RIGID_JOINTS: tuple[str, ...] = ("b_r_thumb1", "b_r_wrist")
+
+
+@dataclass
+class PenetrationSpheres:
+    """Spheres along the bones, made once from a rest skeleton and rest mesh
+    (:func:`penetration_spheres`); :func:`penetration_loss` moves them with the pose.
+
+    Attributes:
+        start, end: ``(P,)`` int64 the bone (joint indices) each sphere lies on.
+        step: ``(P,)`` float, the sphere's place along its bone, ``0 .. 1 - step_size``.
+        radius: ``(P,)`` float mm, the rest-pose distance from the sphere's centre to the
+            nearest mesh vertex (DeepHandMesh's radius).
+        bone_points: ``(nb, k)`` int64, the spheres of each bone, parent end first.
+        rigid_pairs: ``(Q, 2)`` int64 pairs of bones (rows of ``bone_points``) that share
+            no joint: their spheres must not overlap.
+        tip_bones: ``(T,)`` int64 the last bone of each finger but the thumb.
+        skin: ``(G, S)`` int64 vertex indices of the skin of each non-rigid joint's
+            segment (vertices whose largest skinning weight is that joint's), padded with
+            the segment's first vertex; ``skin_valid (G, S)`` bool marks the real ones.
+    """
+
+    start: torch.Tensor
+    end: torch.Tensor
+    step: torch.Tensor
+    radius: torch.Tensor
+    bone_points: torch.Tensor
+    rigid_pairs: torch.Tensor
+    tip_bones: torch.Tensor
+    skin: torch.Tensor
+    skin_valid: torch.Tensor
+
+    def to(self, device=None, dtype=None) -> PenetrationSpheres:
+        out = {}
+        for k, v in self.__dict__.items():
+            out[k] = v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device)
+        return PenetrationSpheres(**out)
+
+
+def _sphere_radius(centres: torch.Tensor, verts: torch.Tensor, chunk: int = 64) -> torch.Tensor:
+    """``(..., P)`` distance from each centre ``(..., P, 3)`` to its nearest vertex ``(..., V, 3)``."""
+    return torch.cat([torch.cdist(centres[..., s:s + chunk, :], verts).amin(-1)
+                      for s in range(0, centres.shape[-2], chunk)], -1)  # fmt: skip
+
+
+def penetration_spheres(rest_joints, rest_verts, parents, weights, joint_names,
+                        step_size: float = 0.1,
+                        non_rigid: tuple[str, ...] = NON_RIGID_JOINTS) -> PenetrationSpheres:
+    """Build DeepHandMesh's penetration spheres from a rest pose.
+
+    Args:
+        rest_joints: ``(J, 3)`` mm, joint positions at rest (the skeleton the decoder poses).
+        rest_verts: ``(V, 3)`` mm, the rest mesh (radii are distances to its vertices).
+        parents: ``(J,)`` parent indices, -1 for the root.
+        weights: ``(V, J)`` skinning weights (their argmax is DeepHandMesh's segmentation).
+        joint_names: the ``J`` names (to find the thumb and the non-rigid joints).
+        step_size: spacing of spheres along each bone (DeepHandMesh: 0.1, so 10 a bone).
+        non_rigid: joints whose skin the fingertips must not enter (:data:`NON_RIGID_JOINTS`).
+    """
+    rest_joints = torch.as_tensor(np.asarray(rest_joints), dtype=torch.float64)
+    rest_verts = torch.as_tensor(np.asarray(rest_verts), dtype=torch.float64)
+    parents = np.asarray(parents, dtype=np.int64)
+    weights = np.asarray(weights)
+    J = len(parents)
+    check_shape(rest_joints, (J, 3), "rest_joints")
+    check_shape(weights, (len(rest_verts), J), "weights")
+    names = list(joint_names)
+    child = np.flatnonzero(parents >= 0)
+    bones = np.stack([parents[child], child], 1)  # (nb, 2): start, end
+    steps = np.arange(0.0, 1.0 - 1e-9, step_size)
+    k = len(steps)
+    start = np.repeat(bones[:, 0], k)
+    end = np.repeat(bones[:, 1], k)
+    step = np.tile(steps, len(bones))
+    centres = rest_joints[start] + (rest_joints[end] - rest_joints[start]) * torch.as_tensor(step)[:, None]
+    radius = _sphere_radius(centres, rest_verts)
+    s1, e1 = bones[:, None, 0], bones[:, None, 1]
+    s2, e2 = bones[None, :, 0], bones[None, :, 1]
+    apart = ~((s1 == s2) | (s1 == e2) | (e1 == s2))
+    iu = np.triu_indices(len(bones), 1)
+    pairs = np.stack(iu, 1)[apart[iu]]
+    is_leaf = np.ones(J, dtype=bool)
+    is_leaf[parents[parents >= 0]] = False
+    tips = [i for i, (s, e) in enumerate(bones)
+            if is_leaf[e] and "thumb" not in names[s] and "thumb" not in names[e]]  # fmt: skip
+    seg = weights.argmax(1)
+    groups = [np.flatnonzero(seg == names.index(n)) for n in non_rigid if n in names]
+    groups = [g for g in groups if len(g)] or [np.zeros(1, dtype=np.int64)]
+    width = max(len(g) for g in groups)
+    skin = np.stack([np.concatenate([g, np.full(width - len(g), g[0])]) for g in groups])
+    valid = np.stack([np.arange(width) < len(g) for g in groups])
+    return PenetrationSpheres(
+        start=torch.as_tensor(start), end=torch.as_tensor(end),
+        step=torch.as_tensor(step, dtype=torch.float32), radius=radius.float(),
+        bone_points=torch.arange(len(start)).view(len(bones), k), rigid_pairs=torch.as_tensor(pairs),
+        tip_bones=torch.as_tensor(np.array(tips, dtype=np.int64)), skin=torch.as_tensor(skin),
+        skin_valid=torch.as_tensor(valid),
+    )  # fmt: skip
+
+
+def penetration_loss(joints: torch.Tensor, verts: torch.Tensor, spheres: PenetrationSpheres,
+                     rigid_weight: float = 1.0, non_rigid_weight: float = 5.0,
+                     reduction: str = "mean") -> torch.Tensor:
+    """L_P, DeepHandMesh's penetration loss, vectorised over the batch.
+
+    Rigid part: for every pair of bones that share no joint, the mean over their sphere
+    pairs of ``max(0, r_i + r_j - |c_i - c_j|)``, averaged over the bone pairs.
+    Non-rigid part: for each fingertip bone (not the thumb's) and each non-rigid joint's
+    skin, ``d_i`` = distance from sphere ``i`` to the nearest skin vertex; if some sphere
+    is inside the skin (``d_i < r_i``), ``|mean_{i >= first such}(d_i - r_i)|``, else 0;
+    averaged over fingers and skins. ``L_P = rigid_weight * rigid + non_rigid_weight *
+    non_rigid`` (DeepHandMesh's weights, 1 and 5).
+
+    Args:
+        joints: ``(B, J, 3)`` posed joint positions, mm.
+        verts: ``(B, V, 3)`` posed mesh, mm.
+        spheres: from :func:`penetration_spheres` (on the inputs' device).
+        reduction: ``"mean"`` (a scalar) or ``"none"`` (``(B,)``).
+    """
+    check_shape(joints, ("B", "J", 3), "joints")
+    check_shape(verts, (joints.shape[0], "V", 3), "verts")
+    sp = spheres
+    step = sp.step.to(joints.dtype)
+    centres = joints[:, sp.start] + (joints[:, sp.end] - joints[:, sp.start]) * step[:, None]  # (B, P, 3)
+    radius = sp.radius.to(joints.dtype)
+    # rigid: spheres of bone a against spheres of bone b, for the pairs that share no joint
+    ia = sp.bone_points[sp.rigid_pairs[:, 0]]  # (Q, k)
+    ib = sp.bone_points[sp.rigid_pairs[:, 1]]
+    ca, cb = centres[:, ia], centres[:, ib]  # (B, Q, k, 3)
+    dist = (ca[:, :, :, None] - cb[:, :, None, :]).norm(dim=-1)  # (B, Q, k, k)
+    thr = radius[ia][:, :, None] + radius[ib][:, None, :]
+    rigid = (thr - dist).clamp_min(0).mean((2, 3)).sum(1) / max(len(ia), 1)  # (B,)
+    # non-rigid: fingertip bones against the skin of the non-rigid joints
+    tip = sp.bone_points[sp.tip_bones]  # (T, k)
+    ct = centres[:, tip]  # (B, T, k, 3)
+    skin = verts[:, sp.skin]  # (B, G, S, 3)
+    d = torch.cdist(ct.reshape(len(joints), 1, -1, 3), skin)  # (B, G, T*k, S)
+    d = d.masked_fill(~sp.skin_valid[None, :, None, :], float("inf")).amin(-1)
+    d = d.view(len(joints), skin.shape[1], *tip.shape)  # (B, G, T, k)
+    r = radius[tip]  # (T, k)
+    inside = d < r
+    after = torch.cumsum(inside.int(), -1) > 0  # from the first sphere inside on
+    n_after = after.sum(-1)
+    gap = ((d - r) * after).sum(-1) / n_after.clamp_min(1)
+    non_rigid = torch.where(n_after > 0, gap.abs(), torch.zeros_like(gap)).flatten(1)
+    non_rigid = non_rigid.sum(1) / max(non_rigid.shape[1], 1)
+    loss = rigid_weight * rigid + non_rigid_weight * non_rigid
+    if reduction == "none":
+        return loss
+    if reduction != "mean":
+        raise InputError(f"expected 'mean' or 'none', got {reduction!r}", "reduction")
+    return loss.mean()
+
+
+# --------------------------------------------------------------------------- L_L
+def uniform_laplacian(faces, n_verts: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """DeepHandMesh's uniform Laplacian as a sparse ``(V, V)`` torch tensor (COO):
+    ``L = I - D^-1 A`` (``A`` the vertex adjacency, ``D`` the degrees); rows of isolated
+    vertices are 0. Built with scipy.sparse, never dense."""
+    import scipy.sparse as sps
+
+    faces = np.asarray(faces.cpu() if torch.is_tensor(faces) else faces, dtype=np.int64)
+    check_shape(faces, ("F", 3), "faces")
+    i = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1)
+    j = faces[:, [1, 0, 2, 1, 0, 2]].reshape(-1)
+    A = sps.coo_matrix((np.ones(len(i)), (i, j)), shape=(n_verts, n_verts)).tocsr()
+    A.data[:] = 1.0  # an edge of two faces counts once
+    deg = np.asarray(A.sum(1)).ravel()
+    inv = np.where(deg > 0, 1.0 / np.maximum(deg, 1), 0.0)
+    L = (sps.diags((deg > 0).astype(float)) - sps.diags(inv) @ A).tocoo()
+    idx = torch.as_tensor(np.stack([L.row, L.col]), dtype=torch.int64)
+    return torch.sparse_coo_tensor(idx, torch.as_tensor(L.data, dtype=dtype), (n_verts, n_verts),
+                                   device=device, check_invariants=False).coalesce()  # fmt: skip
+
+
+_LAPLACIAN_CACHE: dict = {}
+
+
+def _cached_laplacian(faces: torch.Tensor, n_verts: int, dtype, device) -> torch.Tensor:
+    key = (faces.data_ptr(), tuple(faces.shape), faces._version, n_verts, dtype, str(device))
+    if key not in _LAPLACIAN_CACHE:
+        if len(_LAPLACIAN_CACHE) > 8:
+            _LAPLACIAN_CACHE.clear()
+        _LAPLACIAN_CACHE[key] = uniform_laplacian(faces, n_verts, dtype, device)
+    return _LAPLACIAN_CACHE[key]
+
+
+def laplacian_loss(verts: torch.Tensor, laplacian: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
+    """L_L: DeepHandMesh's Laplacian loss, ``|L x|^2`` per vertex.
+
+    Args:
+        verts: ``(B, V, 3)`` mm (DeepHandMesh applies it to the posed output mesh).
+        laplacian: sparse ``(V, V)`` from :func:`uniform_laplacian`, or the ``(F, 3)``
+            integer faces (the Laplacian is then built once and cached).
+        reduction: ``"mean"`` over batch and vertices (a scalar, as DeepHandMesh's trainer
+            averages it) or ``"none"``: ``(B,)``, each sample's mean over its vertices.
+    """
+    B, V = check_shape(verts, ("B", "V", 3), "verts").values()
+    if not laplacian.is_sparse:
+        laplacian = _cached_laplacian(laplacian, V, verts.dtype, verts.device)
+    check_shape(laplacian, (V, V), "laplacian")
+    x = verts.permute(1, 0, 2).reshape(V, B * 3)
+    lx = torch.sparse.mm(laplacian.to(verts.dtype), x).view(V, B, 3).permute(1, 0, 2)
+    per_vertex = lx.pow(2).sum(-1)  # (B, V)
+    if reduction == "none":
+        return per_vertex.mean(1)
+    if reduction != "mean":
+        raise InputError(f"expected 'mean' or 'none', got {reduction!r}", "reduction")
+    return per_vertex.mean()
+
+
+# --------------------------------------------------------------------------- total
+LAPLACIAN_WEIGHT = 5.0
+
+
+@dataclass(frozen=True)
+class Losses:
+    """The terms and ``total = penetration + depth + laplacian_weight * laplacian``."""
+
+    total: torch.Tensor
+    penetration: torch.Tensor
+    depth: torch.Tensor
+    laplacian: torch.Tensor
+
+    def items(self) -> dict:
+        """Detached floats of every term (for logging)."""
+        return {k: float(getattr(self, k).detach()) for k in ("total", "penetration", "depth", "laplacian")}
+
+
+def total_loss(penetration: torch.Tensor, depth: torch.Tensor, laplacian: torch.Tensor,
+               laplacian_weight: float = LAPLACIAN_WEIGHT) -> Losses:
+    """``L = L_P + L_DM + 5 L_L`` (the paper's lambda = 5)."""
+    return Losses(penetration + depth + laplacian_weight * laplacian, penetration, depth, laplacian)
