@@ -1,0 +1,162 @@
+"""``dhmlite decode`` and ``dhmlite export``: file and streaming modes, bad frames that must
+not stop the stream, bad input that must exit 2 with one line."""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from dhmlite.cli import main
+from dhmlite.io import save_hand_model, write_pts
+from dhmlite.model.runtime import FastDecoder, random_quaternions
+from dhmlite.model.runtime_commands import StreamDecoder, load_model, read_frames
+from tests.runtime.conftest import keypoints_of
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory, small_hand):
+    folder = tmp_path_factory.mktemp("model") / "hand_model"
+    save_hand_model(small_hand, folder)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def fast_and_frames(model_dir):
+    dec = load_model(model_dir)
+    q = random_quaternions(5, 22, 0.5, torch.Generator().manual_seed(5))
+    kp = keypoints_of(dec, q, torch.randn(5, 3, generator=torch.Generator().manual_seed(6)) * 10).float()
+    fast = FastDecoder.from_decoder(dec)
+    return fast, kp.numpy().astype(np.float64), fast.from_keypoints(kp).numpy()
+
+
+def test_decode_file_writes_verts_and_meshes(model_dir, fast_and_frames, tmp_path):
+    fast, kp, ref = fast_and_frames
+    bad = kp.copy()
+    bad[2, 7] = np.nan
+    np.save(tmp_path / "kp.npy", bad)
+    out = tmp_path / "out"
+    assert main(["decode", str(model_dir), "--keypoints", str(tmp_path / "kp.npy"), "--out", str(out),
+                 "--meshes", "ply"]) == 0  # fmt: skip
+    data = np.load(out / "verts.npz")
+    v = data["verts"]
+    assert v.shape == (5, fast.n_verts, 3) and v.dtype == np.float32
+    good = [0, 1, 3, 4]
+    assert np.abs(v[good] - ref[good]).max() < 1e-3
+    assert np.isnan(v[2]).all()
+    summary = json.loads((out / "decode.json").read_text())
+    assert summary["decoded"] == 4 and summary["bad"][0]["frame"] == 2
+    assert "NaN" in summary["bad"][0]["error"] and "b_r_index1" in summary["bad"][0]["error"]
+    assert sorted(p.name for p in (out / "meshes").iterdir()) == [f"{i:06d}.ply" for i in good]
+
+
+def test_read_frames_formats(fast_and_frames, tmp_path):
+    _, kp, _ = fast_and_frames
+    (tmp_path / "a.json").write_text(json.dumps([k.tolist() for k in kp]))
+    (tmp_path / "b.json").write_text(json.dumps({"keypoints": kp[0].tolist(), "units": "mm"}))
+    np.savez(tmp_path / "c.npz", keypoints=kp, valid=np.ones((5, 21), bool))
+    (tmp_path / "pts").mkdir()
+    for i in range(2):
+        write_pts(tmp_path / "pts" / f"f{i}.pts", kp[i])
+    np.save(tmp_path / "m.npy", kp / 1000.0)  # metres: converted with a warning
+    for name, n in [("a.json", 5), ("b.json", 1), ("c.npz", 5), ("pts", 2)]:
+        got, valid, names = read_frames(tmp_path / name)
+        assert got.shape == (n, 21, 3) and valid.all() and len(names) == n
+        assert np.abs(got - kp[:n]).max() < 1e-6
+    with pytest.warns(UserWarning, match="m"):
+        got, _, _ = read_frames(tmp_path / "m.npy")
+    assert np.abs(got - kp).max() < 1e-6
+
+
+def test_stream_goes_on_after_bad_lines(fast_and_frames):
+    fast, kp, ref = fast_and_frames
+    nan = kp[1].tolist()
+    nan[4] = [float("nan")] * 3
+    missing = kp[2].tolist()
+    missing[0] = None
+    lines = [
+        json.dumps(kp[0].tolist()),
+        "{not json",
+        json.dumps(nan),  # NaN (Python's json writes it; so do browsers' JSON.stringify as null)
+        json.dumps(kp[1].tolist()[:20]),
+        json.dumps({"keypoints": missing, "id": "m"}),
+        "",
+        json.dumps({"keypoints": (kp[3] / 1000).tolist()}),  # metres without "units"
+        json.dumps({"keypoints": (kp[3] / 1000).tolist(), "units": "m", "id": 7}),
+        json.dumps(["a"] * 21),
+    ]
+    out, err = io.StringIO(), io.StringIO()
+    s = StreamDecoder(fast, "jsonl")
+    assert s.run(lines, out, err) == 6
+    recs = [json.loads(r) for r in out.getvalue().splitlines()]
+    assert [("verts" in r) for r in recs] == [True, False, False, False, False, False, True, False]
+    assert np.abs(np.array(recs[0]["verts"]) - ref[0]).max() < 2e-3
+    assert np.abs(np.array(recs[6]["verts"]) - ref[3]).max() < 2e-3 and recs[6]["id"] == 7
+    assert recs[4]["id"] == "m" and "b_r_thumb_null" in recs[4]["error"]
+    msgs = err.getvalue().splitlines()
+    assert len(msgs) == 6 and all(m.startswith("dhmlite decode: frame ") for m in msgs)
+    assert "JSON" in msgs[0] and "NaN" in msgs[1] and "21" in msgs[2] and "mm" in msgs[4]
+
+    bout = io.BytesIO()
+    s = StreamDecoder(fast, "f32")
+    s.run(lines, bout, io.StringIO())
+    frames = np.frombuffer(bout.getvalue(), dtype="<f4").reshape(-1, fast.n_verts, 3)
+    assert len(frames) == 8  # one frame out per line in
+    assert np.abs(frames[0] - ref[0]).max() < 1e-3 and np.isnan(frames[1]).all()
+
+
+def test_stream_through_the_cli(model_dir, fast_and_frames):
+    fast, kp, ref = fast_and_frames
+    text = "\n".join([json.dumps(kp[0].tolist()), "oops", json.dumps(kp[4].tolist())]) + "\n"
+    r = subprocess.run([sys.executable, "-m", "dhmlite", "decode", str(model_dir), "--keypoints", "-"],
+                       input=text.encode(), capture_output=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr.decode()
+    frames = np.frombuffer(r.stdout, dtype="<f4").reshape(-1, fast.n_verts, 3)
+    assert len(frames) == 3
+    assert np.abs(frames[2] - ref[4]).max() < 1e-3
+    assert "frame 1: not valid JSON" in r.stderr.decode()
+
+
+def test_export_command(model_dir, fast_and_frames, tmp_path, capsys):
+    _, kp, ref = fast_and_frames
+    np.save(tmp_path / "kp.npy", kp[:2])
+    assert main(["export", str(model_dir), "-f", "gltf", "-o", str(tmp_path / "h.glb"),
+                 "-k", str(tmp_path / "kp.npy")]) == 0  # fmt: skip
+    assert "animation of 2 frames" in capsys.readouterr().out
+    assert main(["export", str(model_dir), "-f", "obj", "-o", str(tmp_path / "objs"),
+                 "-k", str(tmp_path / "kp.npy")]) == 0  # fmt: skip
+    import trimesh
+
+    m = trimesh.load(tmp_path / "objs" / "000001.obj", process=False, force="mesh")
+    assert np.abs(np.asarray(m.vertices) - ref[1]).max() < 1e-3
+    assert main(["export", str(model_dir), "-f", "ply", "-o", str(tmp_path / "rest")]) == 0
+    assert (tmp_path / "rest" / "rest.ply").exists()
+
+
+def test_bad_input_exits_2_with_one_line(model_dir, tmp_path, capsys):
+    assert main(["decode", str(tmp_path / "nope"), "--keypoints", "x.npy"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope" in err[0]
+    np.save(tmp_path / "bad.npy", np.zeros((3, 20, 3)))
+    assert main(["decode", str(model_dir), "--keypoints", str(tmp_path / "bad.npy")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.npy" in err[0] and "21" in err[0]
+    (tmp_path / "bad.json").write_text("[1, 2")
+    assert main(["export", str(model_dir), "-f", "gltf", "-k", str(tmp_path / "bad.json"),
+                 "-o", str(tmp_path / "h.glb")]) == 2  # fmt: skip
+    assert "bad.json" in capsys.readouterr().err
+    assert not (tmp_path / "h.glb").exists()
+
+
+def test_help_explains():
+    r = subprocess.run([sys.executable, "-m", "dhmlite", "decode", "--help"], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0 and "Streaming" in r.stdout and "f32" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "dhmlite", "export", "--help"], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0 and "inverse bind matrices" in r.stdout
