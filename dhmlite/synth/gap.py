@@ -1,0 +1,62 @@
+"""The gap the learned correctives must close: linear blend skinning of the template,
+re-proportioned to the true bone lengths and driven by the true rotations, against the
+truth meshes.
+
+Split of the error at each vertex of each frame (all mm, Euclidean):
+
+- ``total``:    |LBS(template_bl) - truth|
+- ``identity``: |LBS(template_bl) - LBS(true rest)|, the identity part (the rest shapes
+  differ), carried through the pose;
+- ``pose``:     |LBS(true rest) - truth|, the pose-dependent part (what LBS of the right
+  rest shape still misses: DQS's volume, knuckles, creases, thenar bulge);
+- ``rest``:     |template_bl rest - true rest| at rest, for reference.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dhmlite.io import load_hand_model, load_mesh, load_subject
+from dhmlite.model.kinematics import pose_mesh
+
+
+def _summary(err: np.ndarray) -> dict:
+    """``err (N, V)`` -> mean (over vertices and frames), max, per-frame mean of means."""
+    return {"mean_mm": float(err.mean()), "max_mm": float(err.max()),
+            "p95_mm": float(np.percentile(err, 95))}
+
+
+def lbs_gap(subject_folder: str | os.PathLike, split: str = "test") -> dict:
+    """Measure the LBS gap on the frames of ``split`` of a studio folder.
+
+    Returns ``{"frames": n, "total": {...}, "identity": {...}, "pose": {...}, "rest": {...}}``,
+    each ``{"mean_mm", "max_mm", "p95_mm"}`` over all vertices of all frames.
+    """
+    folder = Path(subject_folder)
+    subject = load_subject(folder)
+    template = load_hand_model(folder / "hand_model")
+    z = np.load(folder / "truth" / "poses.npz")
+    ids = [str(i) for i in z["ids"]]
+    lengths = np.load(folder / "truth" / "bone_lengths.npy")
+    rest_true, _ = load_mesh(folder / "truth" / "rest.ply")
+    frames = [f for f in subject.frames if f.split == split]
+    index = {fid: k for k, fid in enumerate(ids)}
+    sel = np.array([index[f.id] for f in frames])
+    hand_bl = template.with_bone_lengths(lengths)
+    t = hand_bl.tensors(dtype=torch.float64)
+    R = torch.as_tensor(z["rotations"][sel])
+    root = torch.as_tensor(z["root"][sel])
+    lbs_t = pose_mesh(t, R, root).numpy()
+    lbs_r = pose_mesh(t, R, root, verts=torch.as_tensor(rest_true)).numpy()
+    truth = np.stack([load_mesh(f.truth)[0] for f in frames])
+    return {
+        "frames": len(frames),
+        "total": _summary(np.linalg.norm(lbs_t - truth, axis=-1)),
+        "identity": _summary(np.linalg.norm(lbs_t - lbs_r, axis=-1)),
+        "pose": _summary(np.linalg.norm(lbs_r - truth, axis=-1)),
+        "rest": _summary(np.linalg.norm(hand_bl.verts - rest_true, axis=-1)[None]),
+    }

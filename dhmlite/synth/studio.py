@@ -1,0 +1,244 @@
+"""``dhmlite synth``: write a synthetic subject folder whose truth is known.
+
+Stages (each seeded from ``(seed, stage)``, so parallel work stays deterministic):
+template (cached) -> hidden subject -> poses (grasp library + test sequences) -> truth
+meshes and joints -> keypoints (+ noise) -> raw scans (parallel workers) -> manifest.
+A rerun with the same settings into the same folder keeps the scans already written.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dhmlite.hand import KEYPOINT_TO_JOINT, PARENTS
+from dhmlite.io import save_hand_model, save_manifest, save_mesh, save_npz, write_json, write_pts
+from dhmlite.io.meshes import load_mesh
+from dhmlite.model.kinematics import forward_kinematics
+from dhmlite.synth import poses as P
+from dhmlite.synth.config import StudioConfig
+from dhmlite.synth.subject import TrueSubject, make_subject
+from dhmlite.synth.template import FINGER_RADII, THUMB_RADII, build_template
+
+log = logging.getLogger(__name__)
+STATE = ".synth.json"
+
+#: the seeds of each stage: np.random.default_rng([seed, STAGE])
+SUBJECT, TRAIN, TEST, GLOBAL, KEYPOINTS, SCANS = range(1, 7)
+
+
+@dataclass
+class PoseSet:
+    """Frames to generate: ``ids (N,)``, ``angles (N, 21)`` deg, ``rotations (N, 22, 3, 3)``
+    local (wrist included), ``root (N, 3)`` mm, ``split``, ``sequence`` (N,) names."""
+
+    ids: list
+    angles: np.ndarray
+    rotations: np.ndarray
+    root: np.ndarray
+    split: list
+    sequence: list
+
+
+def _rng(cfg: StudioConfig, stage: int, *more: int) -> np.random.Generator:
+    return np.random.default_rng([cfg.seed, stage, *more])
+
+
+def subject_capsules(subject: TrueSubject) -> P.Capsules:
+    th = subject.params["digit_thickness_scale"]
+    return P.hand_capsules(subject.joints, FINGER_RADII, THUMB_RADII, thickness=th)
+
+
+def sample_free_poses(rng, n, subject: TrueSubject, cfg, names=None, max_rounds: int = 20):
+    """``n`` library poses whose capsule interpenetration is within the tolerance:
+    ``(angles (n, 21), grasp names (n,))``; over-samples and rejects."""
+    caps = subject_capsules(subject)
+    pairs = P.capsule_pairs(caps)
+    names = list(P.GRASPS) if names is None else list(names)
+    got_a, got_g = [], []
+    need = n
+    for _ in range(max_rounds):
+        m = int(need * 1.6) + len(names)
+        a, g, _ = P.sample_grasps(rng, m, names, cfg.poses.jitter_deg)
+        R = P.angles_to_rotations(a, cfg.poses.thumb_twist)
+        ok = (P.penetration_depth(R, subject.bind, caps, pairs) <= cfg.poses.penetration_tol_mm).numpy()
+        got_a.append(a[ok])
+        got_g.append(g[ok])
+        need -= int(ok.sum())
+        if need <= 0:
+            break
+    a, g = np.concatenate(got_a), np.concatenate(got_g)
+    if len(a) < n:
+        raise RuntimeError(f"only {len(a)} of {n} poses passed the penetration test")
+    # keep the grasps balanced: take them in turn (the k-th pose of every grasp, then k+1 ...)
+    rank = np.zeros(len(g), dtype=int)
+    for k in np.unique(g):
+        rank[g == k] = np.arange((g == k).sum())
+    order = np.lexsort((g, rank))
+    return a[order][:n], [names[k] for k in g[order][:n]]
+
+
+def make_poses(cfg: StudioConfig, subject: TrueSubject) -> PoseSet:
+    """The training library and the test sequences."""
+    pc = cfg.poses
+    rng = _rng(cfg, TRAIN)
+    train_a, train_names = sample_free_poses(rng, pc.n_train, subject, cfg)
+    # test targets: grasps in turn, each far enough from every training pose
+    rng_t = _rng(cfg, TEST)
+    seq_names = [list(P.GRASPS)[(3 + 5 * s) % len(P.GRASPS)] for s in range(pc.n_test_sequences)]
+    targets = []
+    for name in seq_names:
+        for _ in range(50):
+            a, _ = sample_free_poses(rng_t, 1, subject, cfg, [name])
+            dist = np.sqrt(((train_a - a) ** 2).mean(1)).min()
+            if dist >= pc.min_test_distance_deg:
+                break
+        else:
+            raise RuntimeError(f"no test target for {name!r} far enough from the training poses")
+        targets.append(a[0])
+    ids, angles, split, seq, group = [], [], [], [], []
+    for i, (a, name) in enumerate(zip(train_a, train_names, strict=True)):
+        ids.append(f"train_{i:04d}")
+        angles.append(a)
+        split.append("train")
+        seq.append(name)
+        group.append(i)
+    for s, (tgt, name) in enumerate(zip(targets, seq_names, strict=True)):
+        T = int(rng_t.integers(pc.sequence_frames[0], pc.sequence_frames[1] + 1))
+        t = np.arange(0, T, pc.keep_every)
+        alpha = 0.5 - 0.5 * np.cos(2 * np.pi * t / (T - 1))  # rest -> target -> rest
+        for k, al in zip(t, alpha, strict=True):
+            ids.append(f"test_{s:02d}_{k:03d}")
+            angles.append(al * tgt)
+            split.append("test")
+            seq.append(f"seq{s:02d}_{name}")
+            group.append(pc.n_train + s)  # one global placement per sequence
+    angles = np.stack(angles)
+    R = P.angles_to_rotations(angles, pc.thumb_twist)
+    n_groups = pc.n_train + pc.n_test_sequences
+    rng_g = _rng(cfg, GLOBAL)
+    W = P.random_rotations(rng_g, n_groups, pc.wrist_rotation_deg)
+    roots = rng_g.uniform(-pc.root_jitter_mm, pc.root_jitter_mm, size=(n_groups, 3))
+    group = np.asarray(group)
+    R = P.with_wrist(R, W[group], subject.bind)
+    return PoseSet(ids, angles, R.numpy(), roots[group], split, seq)
+
+
+def _scan_job(args):
+    """Worker: one raw scan, written atomically. Returns ``(id, stats)``."""
+    from dhmlite.synth.scans import make_scan
+
+    torch.set_num_threads(1)
+    fid, verts, faces, wrist, seed, stage, index, scan_cfg, path = args
+    rng = np.random.default_rng([seed, stage, index])
+    v, f, stats = make_scan(verts, faces, wrist, rng, scan_cfg)
+    save_mesh(path, v.astype(np.float32), f)
+    return fid, stats
+
+
+def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True) -> dict:
+    """Write the subject folder ``out`` (see the module docstring); returns a summary."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    digest = cfg.digest()
+    state_path = out / STATE
+    old = json.loads(state_path.read_text()) if state_path.exists() else {}
+    resume = old.get("digest") == digest
+    template = build_template(cfg.template)
+    subject = make_subject(template, cfg.subject, _rng(cfg, SUBJECT))
+    ps = make_poses(cfg, subject)
+    N = len(ps.ids)
+    # truth
+    R = torch.as_tensor(ps.rotations)
+    root = torch.as_tensor(ps.root)
+    verts = np.zeros((N, template.n_verts, 3))
+    joints = np.zeros((N, 22, 3))
+    wrist = np.zeros((N, 4, 4))
+    bind = torch.as_tensor(subject.bind)
+    for s in range(0, N, 128):  # chunks bound the memory
+        v, j = subject.pose(R[s:s + 128], root[s:s + 128])
+        verts[s:s + 128], joints[s:s + 128] = v.numpy(), j.numpy()
+        wrist[s:s + 128] = forward_kinematics(R[s:s + 128], bind, PARENTS, root[s:s + 128])[:, 0].numpy()
+    save_hand_model(template, out / "hand_model")
+    truth = out / "truth"
+    save_mesh(truth / "rest.ply", subject.rest, subject.faces)
+    _save_npy(truth / "bone_lengths.npy", subject.bone_lengths())
+    save_npz(truth / "poses.npz", ids=np.array(ps.ids), rotations=ps.rotations, root=ps.root, joints=joints,
+             angles=ps.angles, angle_names=np.array(P.ANGLE_NAMES))
+    write_json(truth / "subject.json", {"params": subject.params, "config": cfg.to_dict()})
+    kp_rng = _rng(cfg, KEYPOINTS)
+    noise = kp_rng.normal(0.0, cfg.keypoints.noise_mm, size=(N, 21, 3))
+    frames = []
+    bar = tqdm(total=N, desc="truth + keypoints", disable=not progress, unit="frame")
+    for i, fid in enumerate(ps.ids):
+        save_mesh(truth / "meshes" / f"{fid}.ply", verts[i].astype(np.float32), template.faces)
+        write_pts(out / "keypoints" / f"{fid}.pts", joints[i][list(KEYPOINT_TO_JOINT)] + noise[i])
+        frames.append({"id": fid, "sequence": ps.sequence[i], "split": ps.split[i],
+                       "keypoints": f"keypoints/{fid}.pts", "scan": f"scans/raw/{fid}.ply",
+                       "truth": f"truth/meshes/{fid}.ply"})
+        bar.update()
+    bar.close()
+    # scans (the cost): parallel workers, resumable
+    stats_path = truth / "scans.json"
+    stats = json.loads(stats_path.read_text()) if (resume and stats_path.exists()) else {}
+    todo = [i for i, fid in enumerate(ps.ids)
+            if not (fid in stats and (out / "scans" / "raw" / f"{fid}.ply").exists())]
+    jobs = [(ps.ids[i], verts[i], template.faces, wrist[i], cfg.seed, SCANS, i, cfg.scans,
+             out / "scans" / "raw" / f"{ps.ids[i]}.ply") for i in todo]
+    write_json(state_path, {"digest": digest})
+    workers = cfg.workers or os.cpu_count() or 1
+    bar = tqdm(total=N, initial=N - len(todo), desc="scans", disable=not progress, unit="scan")
+    done = 0
+
+    def record(fid, st):
+        nonlocal done
+        stats[fid] = st
+        done += 1
+        bar.update()
+        if done % 50 == 0:
+            write_json(stats_path, stats)
+
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            for fid, st in ex.map(_scan_job, jobs, chunksize=4):
+                record(fid, st)
+    else:
+        for job in jobs:
+            record(*_scan_job(job))
+    bar.close()
+    write_json(stats_path, {k: stats[k] for k in ps.ids})
+    save_manifest(out, frames, name=cfg.name, generator="dhmlite synth", seed=cfg.seed,
+                  config_digest=digest)
+    n_test = sum(s == "test" for s in ps.split)
+    return {"folder": str(out), "frames": N, "train": N - n_test, "test": n_test,
+            "template_verts": template.n_verts, "digest": digest}
+
+
+def _save_npy(path: Path, arr) -> None:
+    from dhmlite.io.atomic import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, arr)
+
+
+def load_truth(folder: str | os.PathLike) -> dict:
+    """The ``truth/`` of a studio folder: ``ids``, ``rotations (N, 22, 3, 3)``, ``root (N, 3)``,
+    ``joints (N, 22, 3)``, ``bone_lengths (22,)``, ``rest (V, 3)``, ``meshes`` (id -> path)."""
+    folder = Path(folder)
+    z = np.load(folder / "truth" / "poses.npz")
+    rest, _ = load_mesh(folder / "truth" / "rest.ply")
+    ids = [str(i) for i in z["ids"]]
+    return {"ids": ids, "rotations": z["rotations"], "root": z["root"], "joints": z["joints"],
+            "bone_lengths": np.load(folder / "truth" / "bone_lengths.npy"), "rest": rest,
+            "meshes": {i: folder / "truth" / "meshes" / f"{i}.ply" for i in ids}}
