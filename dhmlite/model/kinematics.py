@@ -207,8 +207,8 @@ def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) ->
     tq = torch.cat([torch.zeros_like(t[..., :1]), t], -1)
     qd = 0.5 * quaternion_multiply(tq, qr)  # (B, J, 4)
     pivot = weights.argmax(1)  # (V,)
-    sign = torch.sign((qr[:, None, :, :] * qr[:, pivot][:, :, None, :]).sum(-1))  # (B, V, J)
-    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+    dots = qr @ qr.transpose(-1, -2)  # (B, J, J) quaternion dot products
+    sign = torch.where(dots[:, pivot] < 0, -1.0, 1.0).to(qr.dtype)  # (B, V, J) hemisphere of the pivot
     ws = weights[None] * sign  # (B, V, J)
     br = torch.einsum("bvj,bjk->bvk", ws, qr)
     bd = torch.einsum("bvj,bjk->bvk", ws, qd)
