@@ -90,44 +90,67 @@ def _level_plan(parents) -> tuple[np.ndarray, list[_Level]]:
     return perm, plan
 
 
+def _conjugation_maps(bind: np.ndarray) -> np.ndarray:
+    """``(J, 16, 12)``: flattened ``q_j q_j^T`` -> the top 3 rows of ``C_j = bind_j
+    [R(q_j) 0; 0 1] bind_j^-1`` (row-major 3 x 4), exact for unit quaternions.
+
+    ``C_j`` is joint j's rotation expressed in world space about its bind position; the
+    skinning transforms then follow the tree as ``A_j = A_parent(j) @ C_j`` (because
+    ``bind_parent @ bind_local_j = bind_j``), so FK runs directly on skinning transforms.
+    """
+    M = _quat_outer_to_matrix().numpy().reshape(16, 3, 3)
+    Rb = bind[:, :3, :3]
+    pos = bind[:, :3, 3]
+    rot = np.einsum("pbd,jab,jcd->jpac", M, Rb, Rb)  # (J, 16, 3, 3)
+    diag = np.zeros(16)
+    diag[[0, 5, 10, 15]] = 1.0  # ww + xx + yy + zz = 1 carries the constant terms
+    trans = diag[None, :, None] * pos[:, None, :] - np.einsum("jpac,jc->jpa", rot, pos)
+    return np.concatenate([rot, trans[..., None]], -1).reshape(len(bind), 16, 12)
+
+
 class FastDecoder(nn.Module):
     """A decoder baked for inference (see the module docstring).
 
-    Build it with :meth:`from_decoder`. Buffers (level order of joints, ``perm``):
+    Build it with :meth:`from_decoder`. Joints are kept in tree-level order (``perm``),
+    vertex coordinates component-major (x of every vertex, then y, then z). Buffers:
     ``rest (3V,)`` template + identity corrective + pose-MLP output bias, mm;
-    ``w1t (4J, H)`` and ``b1 (H,)`` the pose MLP's first layer (rows in level order);
-    ``w2t (H, 3V)`` its last layer (float32 or bfloat16); ``bind_local (J, 4, 4)``;
-    ``bind_inv (J, 4, 4)``; ``weights (V, J)``; ``quat_to_rot (16, 9)``.
+    ``w1t (4J, H)``, ``b1 (H,)`` the pose MLP's first layer; ``w2t (H, 3V)`` its last
+    layer (float32 or bfloat16); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
+    ``weights_t (J, V)``; ``bind (J, 4, 4)`` (original order, for :meth:`hand`).
     """
 
-    def __init__(self, rest, w1t, b1, w2t, bind_local, bind_inv, weights, parents, faces,
-                 bone_lengths, precision: str = "fp32"):
+    def __init__(self, rest, w1t, b1, w2t, bind, weights, parents, faces, bone_lengths,
+                 precision: str = "fp32", joint_names=None):
         super().__init__()
         if precision not in PRECISIONS:
             raise InputError(f"expected one of {PRECISIONS}, got {precision!r}", "precision")
         self.precision = precision
         parents = np.asarray(parents, dtype=np.int64)
         perm, self._plan = _level_plan(parents)
-        self.n_joints = len(parents)
-        self.n_verts = int(rest.numel() // 3)
+        self.n_joints = J = len(parents)
+        self.n_verts = V = int(rest.numel() // 3)
         dt = rest.dtype
         p = torch.as_tensor(perm)
+        soa = torch.arange(3 * V).view(V, 3).t().reshape(-1)  # interleaved -> component-major
         self.register_buffer("perm", p)
-        self.register_buffer("rest", rest.reshape(-1).clone())
+        self.register_buffer("rest", rest.reshape(-1)[soa].contiguous())
         self.has_pose = w2t is not None
         if self.has_pose:
             H = w2t.shape[0]
-            self.register_buffer("w1t", w1t.view(self.n_joints, 4, H)[p].reshape(-1, H).contiguous())
+            self.register_buffer("w1t", w1t.view(J, 4, H)[p].reshape(-1, H).contiguous())
             self.register_buffer("b1", b1.clone())
-            w2t = w2t.contiguous()
+            w2t = w2t[:, soa].contiguous()
             self.register_buffer("w2t", w2t.to(torch.bfloat16) if precision == "bf16" else w2t)
-        self.register_buffer("bind_local", bind_local[p].contiguous())
-        self.register_buffer("bind_inv", bind_inv[p].contiguous())
-        self.register_buffer("weights", weights[:, p].contiguous())
-        self.register_buffer("quat_to_rot", _quat_outer_to_matrix().to(dt))
+        bind64 = torch.as_tensor(bind, dtype=torch.float64).cpu()
+        self.register_buffer("bind", bind64.to(dt))
+        self.register_buffer("conj", torch.as_tensor(_conjugation_maps(bind64.numpy()[perm])).to(dt))
+        self.register_buffer("root_bind", bind64[perm[0], :3, 3].to(dt))
+        self.register_buffer("weights_t", weights[:, p].t().contiguous())
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64))
         self.register_buffer("bone_lengths", torch.as_tensor(bone_lengths, dtype=dt))
         self._parents = parents
+        self.joint_names = list(joint_names) if joint_names is not None else (
+            list(JOINT_NAMES) if J == len(JOINT_NAMES) else [f"joint{j}" for j in range(J)])
         self._ws: dict = {}
         self._solver = None
 
@@ -139,7 +162,7 @@ class FastDecoder(nn.Module):
 
         ``precision``: ``"fp32"`` (exact up to float32 rounding) or ``"bf16"`` (the pose
         corrective's last layer in bfloat16; use :func:`precision_error` to see how far
-        the vertices move — it is fast at batch 64 with AMX, not at batch 1).
+        the vertices move; it pays at large batches, with AMX).
         """
         if getattr(decoder.spec, "skinning", "lbs") != "lbs":
             raise InputError(f"the fast path does LBS only; this decoder skins with "
@@ -156,9 +179,9 @@ class FastDecoder(nn.Module):
             b1 = first.bias.detach().clone()
             w2t = last.weight.detach().t().contiguous()
             rest = rest + last.bias.detach().view(-1, 3)
-        fast = cls(rest.to(dt), w1t, b1, w2t, decoder.bind_local.detach(), decoder.bind_inv.detach(),
-                   decoder.weights.detach(), decoder.parents.cpu().numpy(), decoder.faces,
-                   decoder.bone_lengths.detach(), precision)
+        fast = cls(rest.to(dt), w1t, b1, w2t, decoder.bind.detach().double(), decoder.weights.detach(),
+                   decoder.parents.cpu().numpy(), decoder.faces, decoder.bone_lengths.detach(), precision,
+                   decoder.joint_names)
         return fast.to(decoder.template.device).eval()
 
     # ------------------------------------------------------------------ workspaces
@@ -169,15 +192,15 @@ class FastDecoder(nn.Module):
             if len(self._ws) >= 4:  # keep the few batch sizes in use
                 self._ws.pop(next(iter(self._ws)))
             J, V, dt = self.n_joints, self.n_verts, self.rest.dtype
-            hom = torch.zeros(B, J, 4, 4, dtype=dt, device=device)
-            hom[..., 3, 3] = 1
+            conj = torch.zeros(J, B, 4, 4, dtype=dt, device=device)
+            conj[..., 3, 3] = 1
             ws = {
-                "hom": hom,  # [R 0; 0 1]
-                "local": torch.empty(B, J, 4, 4, dtype=dt, device=device),
-                "glob": torch.empty(B, J, 4, 4, dtype=dt, device=device),
-                "skin": torch.empty(B, J, 4, 4, dtype=dt, device=device),
-                "x": torch.empty(B, 3 * V, dtype=dt, device=device),
-                "blend": torch.empty(B, V, 12, dtype=dt, device=device),
+                "c12": torch.empty(J, B, 12, dtype=dt, device=device),
+                "conj": conj,  # C_j as 4 x 4 (last row constant)
+                "skin": torch.empty(J, B, 4, 4, dtype=dt, device=device),  # A_j
+                "x": torch.empty(B, 3 * V, dtype=dt, device=device),  # component-major
+                "blend": torch.empty(B, 12, V, dtype=dt, device=device),
+                "soa": torch.empty(B, 3, V, dtype=dt, device=device),
             }
             self._ws[key] = ws
         return ws
@@ -201,12 +224,13 @@ class FastDecoder(nn.Module):
         B, J, V = quaternions.shape[0], self.n_joints, self.n_verts
         dt, dev = self.rest.dtype, self.rest.device
         ws = self._workspace(B, dev)
-        q = quaternions.to(device=dev, dtype=dt).index_select(1, self.perm)
+        # (J, B, 4) unit quaternions in level order
+        q = quaternions.to(device=dev, dtype=dt).transpose(0, 1).index_select(0, self.perm)
         q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min_(1e-12)
-        # corrected rest mesh x = rest + pose corrective (the bias is in rest)
+        # corrected rest mesh x = rest + pose corrective (its bias is in rest)
         x = ws["x"]
         if self.has_pose:
-            pv = torch.where(q[..., :1] < 0, -q, q).view(B, 4 * J)
+            pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(B, 4 * J)
             h = torch.addmm(self.b1, pv, self.w1t).relu_()
             if self.w2t.dtype == dt:
                 torch.addmm(self.rest, h, self.w2t, out=x)
@@ -214,33 +238,32 @@ class FastDecoder(nn.Module):
                 torch.add(self.rest, torch.mm(h.to(self.w2t.dtype), self.w2t), out=x)
         else:
             x.copy_(self.rest.expand(B, -1))
-        # local rotations from q q^T, then posed local transforms bind_local @ [R 0; 0 1]
-        hom = ws["hom"]
-        outer = (q[..., :, None] * q[..., None, :]).view(B * J, 16)
-        hom[..., :3, :3] = torch.mm(outer, self.quat_to_rot).view(B, J, 3, 3)
-        local = torch.matmul(self.bind_local, hom, out=ws["local"])
+        # C_j = bind_j R_j bind_j^-1, linear in q q^T; then A_j = A_parent @ C_j per level
+        outer = (q[..., :, None] * q[..., None, :]).view(J, B, 16)
+        conj, skin = ws["conj"], ws["skin"]
+        conj[..., :3, :] = torch.bmm(outer, self.conj, out=ws["c12"]).view(J, B, 3, 4)
         if root is not None:
-            local[:, 0, :3, 3] = root.to(device=dev, dtype=dt)
-        # forward kinematics, one product per tree level (joints in level order)
-        glob = ws["glob"]
-        glob[:, 0] = local[:, 0]
+            conj[0, :, :3, 3] += root.to(device=dev, dtype=dt) - self.root_bind
+        skin[0] = conj[0]
         for lv in self._plan:
+            n = lv.stop - lv.start
             if lv.parent is not None:
-                par = glob[:, lv.parent:lv.parent + (lv.stop - lv.start)]
+                par = skin[lv.parent:lv.parent + n]
             else:
-                par = glob.index_select(1, lv.parent_index)
-            glob[:, lv.start:lv.stop] = torch.matmul(par, local[:, lv.start:lv.stop])
-        skin = torch.matmul(glob, self.bind_inv, out=ws["skin"])
-        # LBS: per-vertex blended transform (B, V, 3, 4), applied with 4 multiply-adds
-        blend = torch.matmul(self.weights, skin[:, :, :3, :].reshape(B, J, 12), out=ws["blend"])
-        T = blend.view(B, V, 3, 4)
-        xv = x.view(B, V, 1, 3)
+                par = skin.index_select(0, lv.parent_index)
+            torch.matmul(par, conj[lv.start:lv.stop], out=skin[lv.start:lv.stop])
+        # LBS, component-major: blended transforms (B, 12, V), applied with 4 multiply-adds
+        a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B, 12, J)
+        blend = torch.matmul(a12, self.weights_t, out=ws["blend"]).view(B, 3, 4, V)
+        xs = x.view(B, 1, 3, V)
+        soa = ws["soa"]
+        soa.copy_(blend[:, :, 3])
+        soa.addcmul_(blend[:, :, 0], xs[:, :, 0])
+        soa.addcmul_(blend[:, :, 1], xs[:, :, 1])
+        soa.addcmul_(blend[:, :, 2], xs[:, :, 2])
         if out is None:
             out = torch.empty(B, V, 3, dtype=dt, device=dev)
-        out.copy_(T[..., 3])
-        out.addcmul_(T[..., 0], xv[..., 0])
-        out.addcmul_(T[..., 1], xv[..., 1])
-        out.addcmul_(T[..., 2], xv[..., 2])
+        out.copy_(soa.transpose(1, 2))
         return out
 
     # ------------------------------------------------------------------ keypoints
@@ -276,18 +299,15 @@ class FastDecoder(nn.Module):
             return verts
 
     def hand(self) -> HandModel:
-        """The baked rest mesh (template + identity corrective + bias) as a HandModel in
-        the original joint order (NumPy, float64), for exporters."""
+        """The baked rest mesh (template + identity corrective + output bias) as a
+        HandModel in the original joint order (NumPy, float64), for exporters."""
         perm = self.perm.cpu().numpy()
         inv = np.empty_like(perm)
         inv[perm] = np.arange(len(perm))
-        bind_inv = self.bind_inv.double().cpu().numpy()[inv]
         return HandModel(
-            verts=self.rest.view(-1, 3).double().cpu().numpy(), faces=self.faces.cpu().numpy(),
-            joint_names=list(JOINT_NAMES) if self.n_joints == len(JOINT_NAMES) else
-            [f"joint{j}" for j in range(self.n_joints)],
-            parents=self._parents, bind=np.linalg.inv(bind_inv),
-            weights=self.weights.double().cpu().numpy()[:, inv],
+            verts=self.rest.view(3, -1).t().double().cpu().numpy(), faces=self.faces.cpu().numpy(),
+            joint_names=list(self.joint_names), parents=self._parents, bind=self.bind.double().cpu().numpy(),
+            weights=self.weights_t.t().double().cpu().numpy()[:, inv],
         )  # fmt: skip
 
     def extra_repr(self) -> str:
