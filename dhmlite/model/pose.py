@@ -50,9 +50,9 @@ The algorithm, per frame (all of it batched; no loop over joints or samples):
    the normal of the centred 3x3 matrix of the points (its third left singular vector),
    computed in closed form as the cross product of the two bones (the same vector, tested
    against the SVD). Below the threshold, where the three points are near collinear, the
-   parent's plane is kept. Between ``bend_range[0]`` and ``bend_range[1]`` degrees the
+   parent's plane is kept. Between ``bend_range[0]`` and ``bend_range[1]`` degrees (default 20, 35) the
    two blend smoothly (smoothstep), so a finger that slowly straightens never flips; the
-   three-point normal is signed to agree with the parent's plane (so hyperextension is a
+   three-point normal is signed to agree with the digit's base plane (so hyperextension is a
    negative flexion, not a flipped frame) and is faded out when it is perpendicular to it.
 3. **Calibration to the template.** The same construction run on the template's own bind
    positions gives frames ``A_rest``; the constant ``C = A_rest^T bind_rot`` carries them
@@ -91,7 +91,7 @@ from dhmlite.model.kinematics import matrix_to_quaternion
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
     "normalize_bone_lengths", "bone_lengths_of", "flexion_angles", "mirror_points",
-    "PALM_JOINTS", "DIGIT_JOINTS",
+    "PALM_JOINTS", "DIGIT_JOINTS", "bone_direction_errors",
 ]  # fmt: skip
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
@@ -169,7 +169,7 @@ def digit_frames(
     second: torch.Tensor,
     fallback: torch.Tensor | None = None,
     fallback_weight: float = 0.1,
-    cos_range: tuple[float, float] = (0.98481, 0.93969),
+    cos_range: tuple[float, float] = (0.93969, 0.81915),
 ) -> torch.Tensor:
     """Frames of the 15 digit joints (step 2 of the module text), pure and batched.
 
@@ -180,7 +180,7 @@ def digit_frames(
         fallback: optional ``(B, 5, 3)`` unit flexion axes that fade into the base joints'
             plane normals where the bone nears the second vector (weight
             ``fallback_weight (1 - |x cross v| / 0.3)^2``, 0 beyond 17 degrees).
-        cos_range: cosines of the bend angles (defaults 10 and 20 degrees) between which a
+        cos_range: cosines of the bend angles (defaults 20 and 35 degrees) between which a
             middle/distal joint passes from its parent's plane to its three-point plane
             (smoothstep in the cosine).
 
@@ -313,7 +313,7 @@ class PoseSolver(nn.Module):
     converted copy of the buffers (cached; convert the solver to avoid the copy).
     """
 
-    def __init__(self, hand, bend_range: tuple[float, float] = (10.0, 20.0),
+    def __init__(self, hand, bend_range: tuple[float, float] = (20.0, 35.0),
                  fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32):  # fmt: skip
         super().__init__()
         if list(hand.joint_names) != list(JOINT_NAMES):
@@ -605,3 +605,32 @@ def flexion_angles(rotations: torch.Tensor) -> torch.Tensor:
     x-axis (negative = towards the palmar side under the contract's frames)."""
     check_shape(rotations, ("...", 3, 3), "rotations")
     return torch.atan2(rotations[..., 1, 0], rotations[..., 0, 0])
+
+
+def bone_direction_errors(pose: Pose, hand, reference_joints, bone_lengths=None) -> torch.Tensor:
+    """How well forward kinematics of a pose reproduces observed bones, in degrees.
+
+    Args:
+        pose: from :func:`keypoints_to_pose` for ``hand``.
+        hand: the template (:class:`dhmlite.hand.HandModel`) the rotations refer to.
+        reference_joints: ``(B, 22, 3)`` mm joints to compare with (e.g. the true joints,
+            or ``pose.joints``); only bone directions are compared.
+        bone_lengths: optional ``(22,)`` mm: FK runs on ``hand.with_bone_lengths(...)``
+            (directions do not depend on it unless the bind bones are not along x).
+
+    Returns:
+        ``(B, 21)`` angle between each FK bone (joints 1..21 to their parents, in
+        JOINT_NAMES order) and the same bone of ``reference_joints``.
+    """
+    from dhmlite.model.kinematics import forward_kinematics
+
+    h = hand if bone_lengths is None else hand.with_bone_lengths(np.asarray(torch.as_tensor(bone_lengths).cpu(), dtype=np.float64))
+    R = pose.rotations
+    bind = torch.as_tensor(h.bind, dtype=R.dtype, device=R.device)
+    joints = forward_kinematics(R, bind, h.parents, pose.root)[:, :, :3, 3]
+    ref = torch.as_tensor(reference_joints, dtype=R.dtype, device=R.device)
+    check_shape(ref, (R.shape[0], N_JOINTS, 3), "reference_joints")
+    par = _PARENTS_T.to(R.device)
+    a, b = joints[:, 1:] - joints[:, par], ref[:, 1:] - ref[:, par]
+    cross = torch.linalg.vector_norm(torch.cross(a, b, dim=-1), dim=-1)
+    return torch.rad2deg(torch.atan2(cross, (a * b).sum(-1)))

@@ -216,7 +216,7 @@ def test_digit_frames_plane_switch_is_continuous():
     d = torch.stack([torch.sin(ang) * np.sin(tilt), torch.cos(ang), -torch.sin(ang) * np.cos(tilt)], -1)
     bones[..., 2, :] = d[:, None]
     second = torch.tensor([0, 0, -1.0], dtype=torch.float64).expand(181, 5, 3)
-    A = digit_frames(bones, second)
+    A = digit_frames(bones, second, cos_range=(float(np.cos(np.deg2rad(10))), float(np.cos(np.deg2rad(20)))))
     step = rotation_angle(A[:-1, 0, 2], A[1:, 0, 2])
     # 0.25-degree input steps; the 40-degree plane change spreads over the 10-20 degree band
     assert step.max() < 2.5, f"frame jumps by {step.max():.3g} deg in one step"

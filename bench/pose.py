@@ -1,0 +1,217 @@
+"""Benchmark and accuracy report of the pose solver (21 keypoints -> 22 local rotations).
+
+    python bench/pose.py [--studio DIR] [--real DIR] [--repeats 200] [--threads 1 2] [--skip-timing]
+
+Timing: one frame and 1000 frames batched (float32, CPU), median of ``--repeats`` calls
+per thread count, for the full ``Pose`` (rotations, quaternions, joints) and for
+rotations only.
+
+Accuracy (if the folders exist):
+- ``--studio DIR``: a folder written by ``dhmlite synth DIR [--quick]``; the template is
+  DIR/hand_model, the truth DIR/truth/poses.npz. Noise-free keypoints are the true joints;
+  noisy ones the studio's keypoints/*.pts. Bones normalised to the mean lengths of the
+  keypoints; FK of the recovered rotations on ``template.with_bone_lengths(...)`` is
+  compared with the true bones; flexion angles (``flexion_angles``, angle about z) of the
+  15 digit joints with the true ones.
+- ``--real DIR``: ../shared/data/real (Handy.js 55 poses, Leap sequences), posed on the
+  studio template (or the synth module's template when no studio is given): finite
+  orthonormal rotations, the largest rotation change of any joint between consecutive
+  frames (Leap), bone-direction reproduction error vs the input bones.
+
+The machine may be shared: figures are medians; the JSON line at the end has them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
+from dhmlite.model.pose import (
+    DIGIT_JOINTS,
+    PoseSolver,
+    bone_direction_errors,
+    flexion_angles,
+    mean_bone_lengths,
+)
+
+DIGIT = [j for d in DIGIT_JOINTS for j in d]  # the 15 joints with a flexion
+PALM_BONES = [JOINT_NAMES.index(n) - 1 for n in ("b_r_thumb0", "b_r_thumb1", "b_r_index1", "b_r_middle1",
+                                                   "b_r_ring1", "b_r_pinky1")]  # fmt: skip
+DIGIT_BONES = [j - 1 for j in range(1, 22) if j - 1 not in PALM_BONES]
+
+
+def summary(x) -> dict:
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    return {"mean": float(x.mean()), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
+            "max": float(x.max())}  # fmt: skip
+
+
+def geodesic_deg(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    q = torch.as_tensor(np.asarray(A.transpose(-1, -2) @ B))
+    c = ((q.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    s = torch.linalg.vector_norm(q - q.transpose(-1, -2), dim=(-2, -1)) / (2 * np.sqrt(2))
+    return torch.rad2deg(torch.atan2(s, c))
+
+
+def template_hand(studio: Path | None) -> HandModel:
+    if studio is not None and (studio / "hand_model").is_dir():
+        from dhmlite.io import load_hand_model
+
+        return load_hand_model(studio / "hand_model")
+    from dhmlite.synth.skeleton import template_bind
+
+    return HandModel(np.zeros((0, 3)), np.zeros((0, 3), int), JOINT_NAMES, PARENTS, template_bind(), np.zeros((0, 22)))
+
+
+def studio_accuracy(folder: Path, bend_range=(20.0, 35.0)) -> dict:
+    from dhmlite.io import load_hand_model, load_subject
+
+    hand = load_hand_model(folder / "hand_model")
+    truth = np.load(folder / "truth" / "poses.npz")
+    ids = [str(i) for i in truth["ids"]]
+    R_true = torch.as_tensor(truth["rotations"])
+    J_true = torch.as_tensor(truth["joints"])
+    subject = load_subject(folder)
+    noisy = {f.id: f.keypoints for f in subject.frames}
+    solver = PoseSolver(hand, dtype=torch.float64, bend_range=bend_range)
+    out = {"frames": len(ids), "bend_range": list(bend_range)}
+    for name, kp in (("noise-free", J_true[:, list(KEYPOINT_TO_JOINT)]),
+                     ("noisy", torch.as_tensor(np.stack([noisy[i] for i in ids])))):  # fmt: skip
+        L = mean_bone_lengths(kp, solver)
+        pose = solver(kp, bone_lengths=L)
+        bone = bone_direction_errors(pose, hand, J_true, L)  # vs the true bones
+        flex = torch.rad2deg(flexion_angles(pose.rotations[:, DIGIT]) - flexion_angles(R_true[:, DIGIT])).abs()
+        rot = geodesic_deg(pose.rotations, R_true)
+        # the floor set by the keypoints themselves: their bones vs the true bones, and the
+        # bend angle between consecutive bones of a digit vs the true bend
+        inp = solver.joints_from_keypoints(kp)
+        par = list(PARENTS[1:])
+        a, b = inp[:, 1:] - inp[:, par], J_true[:, 1:] - J_true[:, par]
+        floor_bone = torch.rad2deg(torch.atan2(torch.linalg.vector_norm(torch.cross(a, b, dim=-1), dim=-1), (a * b).sum(-1)))
+        floor_bend = (_bends(inp) - _bends(J_true)).abs()
+        out[name] = {
+            "bone_dir_deg_all": summary(bone), "bone_dir_deg_digits": summary(bone[:, DIGIT_BONES]),
+            "bone_dir_deg_palm": summary(bone[:, PALM_BONES]), "flexion_err_deg": summary(flex),
+            "rotation_err_deg_digits": summary(rot[:, DIGIT]),
+            "rotation_err_deg_per_digit": {d: float(rot[:, list(DIGITS[d][-4:-1])].mean()) for d in DIGITS},
+            "flexion_err_deg_per_digit": {d: float(flex[:, 3 * k:3 * k + 3].mean()) for k, d in enumerate(DIGITS)},
+            "wrist_rotation_err_deg": summary(rot[:, 0]),
+            "input_bone_dir_deg_digits": summary(floor_bone[:, DIGIT_BONES]),
+            "input_bend_err_deg": summary(floor_bend),
+        }  # fmt: skip
+    return out
+
+
+def _bends(joints: torch.Tensor) -> torch.Tensor:
+    """``(B, 15)`` degrees: angle between each digit joint's parent bone and its own bone."""
+    j = torch.as_tensor(DIGIT_JOINTS).reshape(-1)
+    par = torch.as_tensor(PARENTS)[j]
+    u, v = joints[:, j] - joints[:, par], joints[:, j + 1] - joints[:, j]
+    return torch.rad2deg(torch.atan2(torch.linalg.vector_norm(torch.cross(u, v, dim=-1), dim=-1), (u * v).sum(-1)))
+
+
+def real_accuracy(real: Path, hand: HandModel) -> dict:
+    from dhmlite.io.realdata import load_real_keypoints
+
+    solver = PoseSolver(hand, dtype=torch.float64)
+    out = {}
+    for path in sorted((real / "keypoints").glob("*.npz")):
+        data = load_real_keypoints(path)
+        kp = torch.as_tensor(data.keypoints)
+        L = mean_bone_lengths(kp, solver)
+        pose = solver(kp, bone_lengths=L)
+        R = pose.rotations
+        eye = torch.eye(3, dtype=R.dtype)
+        ortho = float((R.transpose(-1, -2) @ R - eye).abs().max())
+        det = float((torch.linalg.det(R) - 1).abs().max())
+        bone = bone_direction_errors(pose, hand, pose.joints, L)
+        entry = {"frames": len(kp), "source": data.source, "finite": bool(torch.isfinite(R).all()),
+                 "orthonormality_err": ortho, "det_err": det, "bone_dir_deg_digits": summary(bone[:, DIGIT_BONES]),
+                 "bone_dir_deg_palm": summary(bone[:, PALM_BONES])}  # fmt: skip
+        if data.timestamp_us is not None:  # a sequence: rotation change between consecutive frames
+            step = geodesic_deg(R[:-1], R[1:])  # (T-1, 22)
+            entry["max_step_deg"] = float(step.max())
+            entry["p99_step_deg"] = float(np.percentile(step.numpy(), 99))
+            entry["max_step_joint"] = JOINT_NAMES[int(step.max(0).values.argmax())]
+        out[path.stem] = entry
+    return out
+
+
+def timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
+    solver = PoseSolver(hand)
+    rest = torch.as_tensor(hand.joint_positions[list(KEYPOINT_TO_JOINT)], dtype=torch.float32)
+    gen = torch.Generator().manual_seed(0)
+    out = {}
+    for nt in threads:
+        torch.set_num_threads(nt)
+        for B in (1, 1000):
+            kp = rest + torch.randn(B, 21, 3, generator=gen) * 3
+            for what, fn in (("pose", lambda kp=kp: solver(kp)),
+                             ("rotations", lambda kp=kp: _rotations_only(solver, kp))):  # fmt: skip
+                for _ in range(10):
+                    fn()
+                n = repeats if B == 1 else max(20, repeats // 10)
+                ts = []
+                for _ in range(n):
+                    t0 = time.perf_counter()
+                    fn()
+                    ts.append(time.perf_counter() - t0)
+                out[f"{what}_B{B}_threads{nt}_ms"] = statistics.median(ts) * 1e3
+    return out
+
+
+def _rotations_only(solver: PoseSolver, kp: torch.Tensor) -> torch.Tensor:
+    with torch.inference_mode():
+        return solver.rotations(kp, solver.palm_rotation(kp))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    root = Path(__file__).resolve().parents[1]
+    ap.add_argument("--studio", type=Path, default=None, help="a `dhmlite synth` folder")
+    ap.add_argument("--real", type=Path, default=root.parent / "shared" / "data" / "real")
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--skip-timing", action="store_true")
+    ap.add_argument("--bend-range", type=float, nargs=2, default=(20.0, 35.0), help="degrees, PoseSolver's")
+    args = ap.parse_args(argv)
+    result = {}
+    hand = template_hand(args.studio)
+    if not args.skip_timing:
+        result["timing"] = t = timing(hand, args.repeats, args.threads)
+        print("timing (median ms, float32, CPU; shared machine)")
+        print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'ms':>9s}")
+        for k, v in t.items():
+            what, b, th, _ = k.split("_")
+            print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f}")
+    if args.studio is not None:
+        result["studio"] = s = studio_accuracy(args.studio, tuple(args.bend_range))
+        print(f"\nstudio truth ({s['frames']} frames)           mean   median    p95     max  (degrees)")
+        for name in ("noise-free", "noisy"):
+            for key in ("bone_dir_deg_all", "bone_dir_deg_digits", "bone_dir_deg_palm", "flexion_err_deg",
+                        "rotation_err_deg_digits", "wrist_rotation_err_deg", "input_bone_dir_deg_digits",
+                        "input_bend_err_deg"):  # fmt: skip
+                m = s[name][key]
+                print(f"{name:10s} {key:24s} {m['mean']:7.3f} {m['median']:7.3f} {m['p95']:7.3f} {m['max']:7.3f}")
+            print(f"{name:10s} rotation err per digit  " + "  ".join(
+                f"{d} {v:.2f}" for d, v in s[name]["rotation_err_deg_per_digit"].items()))  # fmt: skip
+    if args.real is not None and (args.real / "keypoints").is_dir():
+        result["real"] = r = real_accuracy(args.real, hand)
+        print("\nreal keypoints                        frames  finite  ortho_err  bone_digits_mean  bone_palm_mean  max_step")
+        for k, e in r.items():
+            step = f"{e['max_step_deg']:.1f} ({e['max_step_joint']})" if "max_step_deg" in e else "-"
+            print(f"{k:36s} {e['frames']:6d}  {e['finite']!s:6s}  {e['orthonormality_err']:.1e}  "
+                  f"{e['bone_dir_deg_digits']['mean']:16.4f}  {e['bone_dir_deg_palm']['mean']:14.2f}  {step}")  # fmt: skip
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
