@@ -7,6 +7,11 @@ equilibrium ``(-L + M H) w_j = M H p_j`` over the surface: ``L`` the cotangent L
 ``M`` the (Voronoi) mass matrix, ``H = c / d^2`` the heat a vertex receives from its nearest
 bone at distance ``d``, ``p_j`` 1 where ``j`` owns that bone. Rows are kept to the
 ``max_influences`` largest weights and renormalised to sum to 1.
+
+Pinocchio uses ``c = 1``; on a hand that makes the 20-30 mm phalanges blend along their
+whole length (no more than 0.8-0.9 of their own joint anywhere). The default ``c = 4``
+keeps the middle of each phalanx at >= 0.95 of its joint, with transitions about 5 mm
+either side of a joint.
 """
 
 from __future__ import annotations
@@ -46,7 +51,7 @@ def keep_largest(weights: np.ndarray, k: int) -> np.ndarray:
 
 
 def compute_weights(verts, faces, joints, parents, max_influences: int = 4,
-                    heat: float = 1.0) -> np.ndarray:
+                    heat: float = 4.0) -> np.ndarray:
     """Bone-heat skinning weights of a closed (or open) triangle mesh.
 
     Args:
@@ -55,7 +60,7 @@ def compute_weights(verts, faces, joints, parents, max_influences: int = 4,
         joints: ``(J, 3)`` joint positions, mm (same frame as ``verts``).
         parents: ``(J,)`` parent indices, -1 for the root.
         max_influences: weights kept per vertex (the largest), >= 1.
-        heat: the constant ``c`` of ``H = c / d^2`` (Pinocchio uses 1).
+        heat: the constant ``c`` of ``H = c / d^2`` (Pinocchio uses 1; see above).
 
     Returns:
         ``(V, J)`` float64 weights >= 0, rows summing to 1, at most ``max_influences``

@@ -99,10 +99,12 @@ class TrueSubject:
         return v, G[:, :, :3, 3]
 
 
-def _bend_fields(rest, bind, weights, cfg: SubjectConfig) -> np.ndarray:
+def _bend_fields(rest, bind, cfg: SubjectConfig) -> np.ndarray:
     """``(V, K, 3)`` offsets at 90 degrees of flexion of each joint in :data:`BENDING`."""
+    from dhmlite.synth.template import joint_radii
+
     K = len(BENDING)
-    par = np.asarray(PARENTS)
+    radius = joint_radii()
     out = np.zeros((len(rest), K, 3))
     for k, j in enumerate(BENDING):  # 17 joints: a loop over fields, each vectorised
         Rj, pj = bind[j, :3, :3], bind[j, :3, 3]
@@ -111,7 +113,10 @@ def _bend_fields(rest, bind, weights, cfg: SubjectConfig) -> np.ndarray:
         r = np.linalg.norm(loc[:, 1:], axis=1) + 1e-9
         palmar = np.clip(loc[:, 1] / r, 0, 1) ** 2
         dorsal = np.clip(-loc[:, 1] / r, 0, 1) ** 2
-        near = weights[:, j] + weights[:, par[j]]  # this joint's neighbourhood of skin
+        # this joint's skin: near its bone axis (not the neighbouring digits, not deep palm)
+        R0 = radius[j]
+        near = (np.exp(-0.5 * (loc[:, 2] / (0.8 * R0)) ** 2)
+                * np.exp(-0.5 * (np.maximum(r - 1.2 * R0, 0.0) / 3.0) ** 2))
         knuckle = cfg.knuckle_mm * np.exp(-0.5 * (s / cfg.knuckle_radius_mm) ** 2) * dorsal
         sb = cfg.bulge_radius_mm
         crease = (cfg.bulge_mm * (np.exp(-0.5 * ((s - sb) / (0.6 * sb)) ** 2)
@@ -177,5 +182,5 @@ def make_subject(template: HandModel, cfg: SubjectConfig, rng: np.random.Generat
         "local_shape_peak_mm": float(np.abs(field_).max()),
     }
     subj = TrueSubject(v, template.faces.copy(), bind, W.copy(), params, cfg)
-    subj.effects = {"bend": _bend_fields(v, bind, W, cfg), "thenar": _thenar_field(v, bind, normals, cfg)}
+    subj.effects = {"bend": _bend_fields(v, bind, cfg), "thenar": _thenar_field(v, bind, normals, cfg)}
     return subj

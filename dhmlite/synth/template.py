@@ -34,6 +34,18 @@ FLATTEN = 0.86  # finger thickness / width
 WRIST_CUT_Y = -6.0  # the template ends at this plane (no forearm)
 
 
+def joint_radii(scale: float = 1.0) -> np.ndarray:
+    """``(22,)`` mm: the template digit's radius at each joint (the wrist's: half the palm
+    thickness; ``b_r_thumb0``: the thumb's at its CMC)."""
+    r = np.full(len(JOINT_NAMES), 14.0)
+    for f, radii in FINGER_RADII.items():
+        r[list(DIGITS[f])] = radii
+    t = DIGITS["thumb"]
+    r[list(t[1:])] = THUMB_RADII
+    r[t[0]] = THUMB_RADII[0]
+    return r * scale
+
+
 def _frames(bind):
     return bind[:, :3, 0], bind[:, :3, 1], bind[:, :3, 2]  # x (to parent side), palmar, lateral
 
@@ -200,4 +212,4 @@ def build_template(cfg: TemplateConfig | None = None, cache: bool = True) -> Han
     return hand
 
 
-_VERSION = 1  # bump when the template geometry changes
+_VERSION = 2  # bump when the template geometry changes
