@@ -373,3 +373,31 @@ def test_input_errors(hand, solver):
         keypoints_to_pose(torch.zeros(1, 21, 3))
     with pytest.raises(InputError, match="bend_range"):
         PoseSolver(hand, bend_range=(20, 10))
+
+
+# --------------------------------------------------------------------------- studio truth
+@pytest.mark.slow
+def test_studio_truth_noise_free(tmp_path_factory):
+    """On `dhmlite synth --quick` truth (noise-free keypoints = the true joints): FK of the
+    recovered rotations with the normalised bones reproduces the true bone directions
+    within 1 degree on average, the flexion angles within 2 degrees on average."""
+    import subprocess
+    import sys
+
+    from dhmlite.io import load_hand_model
+    from dhmlite.model.pose import bone_direction_errors
+
+    folder = tmp_path_factory.mktemp("studio") / "s"
+    subprocess.run([sys.executable, "-m", "dhmlite", "-q", "synth", str(folder), "--quick"], check=True)
+    hand = load_hand_model(folder / "hand_model")
+    truth = np.load(folder / "truth" / "poses.npz")
+    J = torch.as_tensor(truth["joints"])
+    kp = J[:, list(KEYPOINT_TO_JOINT)]
+    solver = PoseSolver(hand, dtype=torch.float64)
+    L = mean_bone_lengths(kp, solver)
+    pose = solver(kp, bone_lengths=L)
+    bone = bone_direction_errors(pose, hand, J, L)
+    digit = [j for d in DIGIT_JOINTS for j in d]
+    flex = torch.rad2deg(flexion_angles(pose.rotations[:, digit]) - flexion_angles(torch.as_tensor(truth["rotations"])[:, digit]))
+    assert bone.mean() < 1.0, f"bone directions off by {bone.mean():.3f} deg on average"
+    assert flex.abs().mean() < 2.0, f"flexion off by {flex.abs().mean():.3f} deg on average"
