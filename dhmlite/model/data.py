@@ -215,35 +215,61 @@ class DepthObjective:
     def __init__(self, hand, faces: torch.Tensor, config, terms=("depth", "penetration", "laplacian"),
                  vertex_error: bool = False):
         from dhmlite.model import losses
+        from dhmlite.model.kinematics import local_bind
 
         self.losses = losses
-        self.faces = faces
-        self.mask = config.depth_mask
-        self.wrist_mask = config.wrist_mask
+        self.faces = torch.as_tensor(faces, dtype=torch.int64)
         self.terms = tuple(terms)
+        self.depth_settings = losses.DepthLossSettings(
+            mask={"union": "either", "intersection": "both"}[config.depth_mask],
+            wrist=config.wrist_mask, reduction="none")
         self.vertex_error = vertex_error
         self.names = self.terms + (("vertex_mm",) if vertex_error else ())
         w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian}
         self.weights = {k: w[k] for k in self.terms}
-        self.parts = losses.prepare(hand, faces) if hasattr(losses, "prepare") else None
+        self.bind = torch.as_tensor(hand.bind)
+        self.bind_local = local_bind(self.bind, hand.parents)
+        self.parents = np.asarray(hand.parents)
+        self.spheres = None
+        if "penetration" in self.terms:
+            self.spheres = losses.penetration_spheres(hand.joint_positions, hand.verts, hand.parents,
+                                                      hand.weights, hand.joint_names)
+        self._on: dict = {}
+
+    def _moved(self, name, like):
+        key = (name, like.device, like.dtype)
+        if key not in self._on:
+            v = getattr(self, name)
+            self._on[key] = v.to(like.device, like.dtype) if torch.is_tensor(v) else v.to(like.device, like.dtype)
+        return self._on[key]
 
     def render(self, verts, batch):
+        """``(B, N, H, W)`` depth of ``verts`` seen from the batch's cameras."""
         from dhmlite.render.diff import render_depth
 
         T = batch.targets
         return render_depth(verts, self.faces.to(verts.device), T["K"], T["R"], T["t"], *T["size"])
 
+    def joints(self, batch) -> torch.Tensor:
+        """``(B, J, 3)`` posed joint positions of the batch's poses (no correctives move
+        joints, so they carry no gradient to the decoder)."""
+        from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
+
+        q = batch.quaternions
+        G = forward_kinematics(quaternion_to_matrix(q), self._moved("bind", q), self.parents, batch.root,
+                               bind_local=self._moved("bind_local", q))
+        return G[..., :3, 3]
+
     def __call__(self, verts: torch.Tensor, batch: Batch) -> dict[str, torch.Tensor]:
         T = batch.targets
         out = {}
         if "depth" in self.terms:
-            pred = self.render(verts, batch)
-            out["depth"] = self.losses.depth_loss_per_item(pred, T["depth"], mask=self.mask,
-                                                           wrist_mask=self.wrist_mask)
+            out["depth"] = self.losses.depth_loss(self.render(verts, batch), T["depth"], self.depth_settings)
         if "penetration" in self.terms:
-            out["penetration"] = self.losses.penetration_loss_per_item(verts, batch, self.parts)
+            out["penetration"] = self.losses.penetration_loss(
+                self.joints(batch).to(verts.dtype), verts, self._moved("spheres", verts), reduction="none")
         if "laplacian" in self.terms:
-            out["laplacian"] = self.losses.laplacian_loss_per_item(verts, self.parts)
+            out["laplacian"] = self.losses.laplacian_loss(verts, self.faces.to(verts.device), reduction="none")
         if self.vertex_error and "truth" in T:
             out["vertex_mm"] = (verts - T["truth"]).norm(dim=-1).mean(-1)
         return out
