@@ -4,7 +4,9 @@
 
 Timing: one frame and 1000 frames batched (float32, CPU), median of ``--repeats`` calls
 per thread count, for the full ``Pose`` (rotations, quaternions, joints) and for
-rotations only.
+rotations only; wall time, and for one thread also the thread's CPU time (what a call
+costs when the shared machine does not preempt it). On a busy machine two intra-op
+threads oversubscribe the cores; prefer ``torch.set_num_threads(1)`` there.
 
 Accuracy (if the folders exist):
 - ``--studio DIR``: a folder written by ``dhmlite synth DIR [--quick]``; the template is
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -158,12 +161,15 @@ def timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
                 for _ in range(10):
                     fn()
                 n = repeats if B == 1 else max(20, repeats // 10)
-                ts = []
+                ts, cs = [], []
                 for _ in range(n):
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     fn()
                     ts.append(time.perf_counter() - t0)
+                    cs.append(time.thread_time() - c0)
                 out[f"{what}_B{B}_threads{nt}_ms"] = statistics.median(ts) * 1e3
+                if nt == 1:  # CPU time of this thread: what the call costs when not preempted
+                    out[f"{what}_B{B}_threads{nt}_cpu_ms"] = statistics.median(cs) * 1e3
     return out
 
 
@@ -187,10 +193,14 @@ def main(argv=None) -> int:
     if not args.skip_timing:
         result["timing"] = t = timing(hand, args.repeats, args.threads)
         print("timing (median ms, float32, CPU; shared machine)")
-        print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'ms':>9s}")
+        print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'wall ms':>9s} {'cpu ms':>9s}")
         for k, v in t.items():
+            if k.endswith("_cpu_ms"):
+                continue
             what, b, th, _ = k.split("_")
-            print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f}")
+            cpu = t.get(k.replace("_ms", "_cpu_ms"))
+            print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f} {'' if cpu is None else f'{cpu:9.3f}'}")
+        print(f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     if args.studio is not None:
         result["studio"] = s = studio_accuracy(args.studio, tuple(args.bend_range))
         print(f"\nstudio truth ({s['frames']} frames)           mean   median    p95     max  (degrees)")
