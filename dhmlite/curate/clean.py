@@ -13,7 +13,8 @@ The steps, in order (each counted in the report):
    (pymeshlab);
 3. spikes and outlier vertices: Open3D's statistical outlier removal on the vertices (a
    vertex whose mean distance to its ``sor_neighbors`` nearest vertices is more than
-   ``sor_std_ratio`` standard deviations above the scan's average); their faces go;
+   ``sor_std_ratio`` standard deviations above the scan's average), sparing vertices on
+   a hole's rim (their neighbours lie on one side only); their faces go;
 4. non-manifold edges (faces removed) and vertices (split) repaired (pymeshlab);
 5. floating fragments: connected components whose bounding-box diagonal is below
    ``fragment_fraction`` of the largest one's (the hand and forearm are one component of
@@ -163,6 +164,18 @@ def boundary_loops(verts, faces):
     return loops, per  # one entry per hole, not per vertex
 
 
+def _boundary_vertices(faces, n_verts) -> np.ndarray:
+    """``(V,)`` bool: vertices on an edge used by one face only."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    key = e[:, 0] * n_verts + e[:, 1]
+    uniq, count = np.unique(key, return_counts=True)
+    out = np.zeros(n_verts, bool)
+    once = uniq[count == 1]
+    out[once // n_verts] = True
+    out[once % n_verts] = True
+    return out
+
+
 def _count_bad_faces(verts, faces):
     """``(duplicates, degenerates)``: faces repeating another's vertex set, and faces with a
     repeated index or (near) zero area."""
@@ -233,6 +246,9 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
         _, keep = pcd.remove_statistical_outlier(nb_neighbors=int(s.sor_neighbors), std_ratio=float(s.sor_std_ratio))
         outlier[:] = True
         outlier[np.asarray(keep, np.int64)] = False
+        # a vertex on a hole's rim has neighbours on one side only, so its mean distance
+        # is larger: the filter would eat the rims away; spikes stand inside the surface
+        outlier[_boundary_vertices(faces, len(verts))] = False
     rep["outlier_verts_removed"] = int(outlier.sum())
     faces = faces[~outlier[faces].any(1)]
     if len(faces) == 0:
@@ -285,16 +301,19 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
         for careful in (True, False):  # holes the careful pass leaves are closed plainly
             ms.meshing_close_holes(maxholesize=max_edges, selected=True, newfaceselected=True,
                                    selfintersection=careful, refinehole=False)  # fmt: skip
-        # refine the new patches to the scan's edge length (pymeshlab's own refinehole
-        # option gives the same density at ten times the cost)
-        ms.meshing_isotropic_explicit_remeshing(iterations=3, selectedonly=True,
-                                                targetlen=pymeshlab.PureValue(edge),
-                                                checksurfdist=False, reprojectflag=False)  # fmt: skip
+        # refine the patches' long edges towards the scan's density (LS3 Loop on the new
+        # faces only; pymeshlab's refinehole option costs ten times more)
+        ms.meshing_surface_subdivision_ls3_loop(iterations=2, selected=True,
+                                                threshold=pymeshlab.PureValue(2.0 * edge))  # fmt: skip
         v2, f2 = _arrays(ms)
         # closing only adds faces (refinement stays inside the patches): the added area
         new_area = float(face_areas(v2, f2).sum() - face_areas(verts, faces).sum())
         loops2, per2 = boundary_loops(v2, f2)
-        rep["holes_filled"] = int(len(loops) - len(loops2))
+        # existing vertices keep their indices (faces and vertices are only appended)
+        still = np.zeros(len(v2), bool)
+        if loops2:
+            still[np.concatenate(loops2)] = True
+        rep["holes_filled"] = int(sum(not still[lp].any() for lp, f in zip(loops, fill, strict=True) if f))
         rep["hole_area_filled_mm2"] = new_area
         verts, faces = v2, f2
         loops, per = loops2, per2

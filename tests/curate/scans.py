@@ -1,7 +1,7 @@
 """Spoiled test scans with known defects, made from trimesh primitives (mm).
 
 The clean surface is a capsule of radius 25 mm and length 150 mm (a forearm-and-hand
-sized blob, about 200 mm long), remeshed to about 1.5 mm edges. The defects are placed
+sized blob, about 200 mm long), remeshed to about 2 mm edges. The defects are placed
 so each count is known: floating fragments (small spheres far off the surface), spikes
 (single vertices pushed out along the normal), duplicate and degenerate faces, and holes
 (faces of small geodesic discs removed).
@@ -28,7 +28,7 @@ class SpoiledScan:
     hole_centres: list = field(default_factory=list)
 
 
-def clean_surface(radius=25.0, height=150.0, voxel=1.5) -> trimesh.Trimesh:
+def clean_surface(radius=25.0, height=150.0, voxel=2.0) -> trimesh.Trimesh:
     """A capsule (cylinder ``height`` plus two caps) from marching cubes of its distance
     field: evenly sampled, as a scanner's surface is, about ``voxel`` mm apart."""
     from skimage.measure import marching_cubes
