@@ -190,9 +190,8 @@ def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis)
     cut = np.searchsorted(np.cumsum(area[order]), hole_target * area.sum())
     keep = np.ones(len(faces), bool)
     keep[order[:cut]] = False
-    hole_fraction = float(area[~keep].sum() / area.sum())
-    f = faces[keep]
-    v, f = compact(verts, f)
+    v, f = largest_component(verts, faces[keep])  # no islands left between the holes
+    hole_fraction = float(1.0 - face_areas(v, f).sum() / area.sum())
     n = vertex_normals(v, f)
     # noise along the normals
     sigma = rng.uniform(*cfg.noise_mm)
@@ -201,18 +200,24 @@ def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis)
     n_spikes = int(rng.integers(cfg.spikes[0], cfg.spikes[1] + 1))
     sv = rng.choice(len(v), n_spikes, replace=False)
     v[sv] += n[sv] * rng.uniform(*cfg.spike_mm, size=(n_spikes, 1))
-    # floating fragments: copies of small surface patches, lifted off the surface
+    # floating fragments: copies of small surface patches, lifted off the surface (a lift
+    # that lands within 3 mm of the surface is drawn again)
+    from scipy.spatial import cKDTree
+
     n_frag = int(rng.integers(cfg.fragments[0], cfg.fragments[1] + 1))
     new_v, new_f = [v], [f]
     base = len(v)
     centroids = v[f].mean(1)
+    tree = cKDTree(v)
     for _ in range(n_frag):  # a handful of patches
-        c = int(rng.integers(len(f)))
-        r = rng.uniform(*cfg.fragment_radius_mm)
-        sel = f[np.linalg.norm(centroids - centroids[c], axis=1) < r]
-        pv, pf = compact(v, sel)
-        lift = n[f[c, 0]] * rng.uniform(5.0, 15.0) + rng.normal(0, 2.0, 3)
-        new_v.append(pv + lift)
+        for _try in range(10):
+            c = int(rng.integers(len(f)))
+            r = rng.uniform(*cfg.fragment_radius_mm)
+            pv, pf = compact(v, f[np.linalg.norm(centroids - centroids[c], axis=1) < r])
+            pv = pv + n[f[c, 0]] * rng.uniform(5.0, 15.0) + rng.normal(0, 2.0, 3)
+            if tree.query(pv)[0].min() > 3.0:
+                break
+        new_v.append(pv)
         new_f.append(pf + base)
         base += len(pv)
     v, f = np.concatenate(new_v), np.concatenate(new_f)
