@@ -110,7 +110,8 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
     names (T,))``, right hand, DeepHandMesh's keypoint order.
 
     ``.npy``: ``(T, 21, 3)``, ``(T, 21, 4)`` (last column: validity) or one ``(21, 3)``
-    frame; ``.npz``: ``keypoints`` (and optionally ``valid``, ``names``); ``.json``: a list
+    frame; ``.npz``: ``keypoints`` (and optionally ``valid``, ``names``), or a WebXR/Leap
+    capture (``joints_mm``, ``joint_names``: :mod:`dhmlite.io.realdata`); ``.json``: a list
     of frames (each 21 triples or ``{"keypoints": ...}``), ``{"frames": [...]}`` or one
     frame; ``.pts``: one DeepHandMesh frame; a folder: its ``.pts`` files in name order.
     Frames are checked one by one later (:func:`frame_error`), so one bad frame does not
@@ -147,6 +148,13 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
             data = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as e:
             raise InputError(f"not a readable .npz file ({e})", path) from None
+        if "keypoints" not in data and "joints_mm" in data and "joint_names" in data:
+            from dhmlite.io.realdata import load_real_keypoints  # WebXR / Leap captures
+
+            cap = load_real_keypoints(path)
+            names = [str(n) for n in cap.names] if cap.names is not None else None
+            kp, valid = cap.keypoints, np.ones(cap.keypoints.shape[:2], dtype=bool)
+            return kp, valid, names or [f"{i:06d}" for i in range(len(kp))]
         if "keypoints" not in data:
             raise InputError(f"expected an array 'keypoints' (T, 21, 3), found {list(data.keys())}", path)
         kp, valid = _frames_from_array(data["keypoints"], path)
@@ -467,8 +475,8 @@ def register(sub, formatter):
             "thumb tip first, wrist last) -> pose solve -> decoder -> vertices, on the fast path\n"
             "(identity corrective baked in, FK per tree level, fused LBS).\n\n"
             + _MODEL_HELP + "\n\n"
-            "From a file (--keypoints FILE): .npy (T, 21, 3), .npz ('keypoints'), .json (a list\n"
-            "of frames), a .pts file or a folder of .pts files. Writes OUT/verts.npz (verts\n"
+            "From a file (--keypoints FILE): .npy (T, 21, 3), .npz ('keypoints', or a WebXR/Leap\n"
+            "capture), .json (a list of frames), a .pts file or a folder of .pts files. Writes OUT/verts.npz (verts\n"
             "(T, V, 3) float32 mm, faces, names; NaN for bad frames), OUT/decode.json and, with\n"
             "--meshes, OUT/meshes/<name>.ply|obj. --out - writes the frames to stdout instead.\n\n"
             "Streaming (--keypoints -): one JSON frame per line on stdin, a list of 21 [x, y, z]\n"

@@ -73,6 +73,11 @@ def test_read_frames_formats(fast_and_frames, tmp_path):
     assert np.abs(got - kp).max() < 1e-6
 
 
+def test_read_frames_real_capture(real_data):
+    kp, valid, names = read_frames(real_data / "keypoints" / "handyjs_poses_right_25.npz")
+    assert kp.shape == (55, 21, 3) and valid.all() and len(set(names)) == 55
+
+
 def test_stream_goes_on_after_bad_lines(fast_and_frames):
     fast, kp, ref = fast_and_frames
     nan = kp[1].tolist()

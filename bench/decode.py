@@ -1,0 +1,209 @@
+"""Decode latency: 21 keypoints -> pose solve -> decoder -> vertices, on the fast path.
+
+    python bench/decode.py                 # random-weight decoder on the studio template
+    python bench/decode.py --run RUN       # a trained run
+    python bench/decode.py --threads 1,2 --repeats 500
+
+For each thread count it times, round-robin in one loop (so that load from other
+processes falls on all of them alike), after a warm-up:
+
+- ``gemv``: a bare float32 matrix-vector product with the pose MLP's last weight
+  (256 x 3V: 256 x 37,536 for the studio's 12,512 vertices), ``torch.mv``; the floor
+  that one batch-1 decode has to read;
+- ``e2e b1``: keypoints (1, 21, 3) -> vertices (1, V, 3), FastDecoder.from_keypoints with a
+  preallocated output; and its two halves, ``pose b1`` (the pose solver) and ``decode b1``
+  (quaternions -> vertices);
+- ``torch b1``: the plain Decoder (quaternions -> vertices), for comparison;
+- ``onnx b1``: the exported decoder in onnxruntime (quaternions -> vertices);
+- the same at batch 64 (per frame), and the bf16 variant of the decode at both sizes.
+
+Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_median``,
+``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads`` (of the headline
+figures: the largest thread count asked for), then the rest (``by_threads``, errors).
+Timings on a shared machine are noisy: compare ratios measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _template():
+    try:
+        from dhmlite.synth.template import build_template
+
+        return build_template(), "studio"
+    except ImportError:
+        from dhmlite.model.runtime import stand_in_hand
+
+        return stand_in_hand(12553), "stand-in"
+
+
+def _decoder(args):
+    from dhmlite.model.decoder import Decoder
+
+    if args.run:
+        from dhmlite.model.runtime_commands import load_model
+
+        return load_model(args.run), str(args.run)
+    hand, name = _template()
+    # random weights: init_scale 0.05 gives pose correctives of a few mm (the real case)
+    return Decoder(hand, init_scale=0.05, seed=0).eval(), f"random weights on the {name} template"
+
+
+def _keypoints(decoder, n: int, seed: int) -> torch.Tensor:
+    from dhmlite.hand import KEYPOINT_TO_JOINT
+    from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
+    from dhmlite.model.runtime import random_quaternions
+
+    gen = torch.Generator().manual_seed(seed)
+    q = random_quaternions(n, decoder.n_joints, 0.5, gen)
+    root = decoder.bind[0, :3, 3] + torch.randn(n, 3, generator=gen) * 20
+    G = forward_kinematics(quaternion_to_matrix(q), decoder.bind, decoder.parents, root)
+    return G[:, list(KEYPOINT_TO_JOINT), :3, 3].float().contiguous()
+
+
+def _time_round_robin(fns: dict, repeats: dict, warmup: int) -> dict:
+    """Median and p99 (ms) of each callable, interleaved."""
+    times = {k: [] for k in fns}
+    for _ in range(warmup):
+        for f in fns.values():
+            f()
+    n = max(repeats.values())
+    for i in range(n):
+        for k, f in fns.items():
+            if i < repeats[k]:
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
+    return {k: (float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3)) for k, v in times.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", default=None, help="a run folder / checkpoint / hand_model (default: random weights)")
+    ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
+    ap.add_argument("--repeats", type=int, default=400, help="timed calls at batch 1 (batch 64: a tenth)")
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--no-onnx", action="store_true", help="skip the onnxruntime timings")
+    args = ap.parse_args(argv)
+
+    from dhmlite.model.runtime import FastDecoder, precision_error, random_quaternions
+
+    decoder, what = _decoder(args)
+    V = decoder.n_verts
+    fast = FastDecoder.from_decoder(decoder)
+    fast16 = FastDecoder.from_decoder(decoder, "bf16")
+    W = decoder.pose_mlp[2].weight.detach().contiguous()  # (3V, 256)
+    h = torch.relu(torch.randn(W.shape[1]))
+    kp1, kp64 = _keypoints(decoder, 1, 1), _keypoints(decoder, 64, 2)
+    q1, q64 = random_quaternions(1, generator=torch.Generator().manual_seed(3)), random_quaternions(64)
+    out1, out64 = torch.empty(1, V, 3), torch.empty(64, V, 3)
+
+    with torch.inference_mode():  # exactness of the fast path on these inputs
+        ref = decoder(q64)
+        fast_err = float((fast(q64) - ref).abs().max())
+        pose = fast.solve(kp64)
+        e2e_err = float((fast.from_keypoints(kp64) - decoder(pose.quaternions, pose.root)).abs().max())
+    bf16 = precision_error(decoder, "bf16", n=64)
+
+    onnx_path = onnx_diff = None
+    if not args.no_onnx:
+        try:
+            import onnxruntime as ort
+
+            from dhmlite.model.export import export_onnx
+
+            onnx_path = Path(tempfile.mkdtemp(prefix="dhm_bench_")) / "decoder.onnx"
+            onnx_diff = export_onnx(decoder, onnx_path)["max_diff_mm"]
+        except ImportError:
+            onnx_path = None
+
+    by_threads = {}
+    rows = []
+    root1 = decoder.bind[0, :3, 3][None].numpy()
+    root64 = decoder.bind[0, :3, 3].expand(64, 3).contiguous().numpy()
+    for th in [int(t) for t in args.threads.split(",")]:
+        torch.set_num_threads(th)
+        sess = None
+        if onnx_path is not None:
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = th
+            so.inter_op_num_threads = 1
+            sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+        r1, r64 = args.repeats, max(10, args.repeats // 10)
+        b1 = {  # batch 1: one group, interleaved
+            "gemv": lambda: torch.mv(W, h),
+            "e2e b1": lambda: fast.from_keypoints(kp1, out=out1),
+            "pose b1": lambda: fast.solve(kp1),
+            "decode b1": lambda: fast(q1, out=out1),
+            "decode bf16 b1": lambda: fast16(q1, out=out1),
+            "torch b1": lambda: decoder(q1),
+        }
+        b64 = {
+            "e2e b64": lambda: fast.from_keypoints(kp64, out=out64),
+            "pose b64": lambda: fast.solve(kp64),
+            "decode b64": lambda: fast(q64, out=out64),
+            "decode bf16 b64": lambda: fast16(q64, out=out64),
+            "e2e bf16 b64": lambda: fast16.from_keypoints(kp64, out=out64),
+            "torch b64": lambda: decoder(q64),
+        }
+        if sess is not None:
+            b1["onnx b1"] = lambda s=sess: s.run(None, {"quaternions": q1.numpy(), "root": root1})
+            b64["onnx b64"] = lambda s=sess: s.run(None, {"quaternions": q64.numpy(), "root": root64})
+        with torch.inference_mode():
+            t = _time_round_robin(b1, {k: (min(r1, 100) if k == "torch b1" else r1) for k in b1}, args.warmup)
+            t64 = _time_round_robin(b64, {k: (min(r64, 10) if k == "torch b64" else r64) for k in b64},
+                                    max(2, args.warmup // 5))  # fmt: skip
+        per = dict(t)
+        per.update({k: (m / 64, p / 64) for k, (m, p) in t64.items()})
+        by_threads[th] = {k: {"median_ms": round(m, 4), "p99_ms": round(p, 4)} for k, (m, p) in per.items()}
+        for k, (m, p) in per.items():
+            rows.append((th, k, m, p))
+
+    print(f"decode latency: {what}; V={V}; pose MLP last layer {W.shape[1]} x {W.shape[0]}; "
+          f"torch {torch.__version__}; {os.cpu_count()} CPUs")
+    print(f"{'threads':>7}  {'what':<16} {'median ms':>10} {'p99 ms':>9}   (b64 rows: per frame)")
+    for th, k, m, p in rows:
+        print(f"{th:>7}  {k:<16} {m:>10.4f} {p:>9.4f}")
+    head = max(by_threads)
+    b = by_threads[head]
+    summary = {
+        "batch1_ms_median": b["e2e b1"]["median_ms"],
+        "batch1_ms_p99": b["e2e b1"]["p99_ms"],
+        "batch64_ms_per_frame": b["e2e b64"]["median_ms"],
+        "gemv_ms": b["gemv"]["median_ms"],
+        "threads": head,
+        "batch1_over_gemv": round(b["e2e b1"]["median_ms"] / b["gemv"]["median_ms"], 3),
+        "decode_batch1_ms": b["decode b1"]["median_ms"],
+        "pose_batch1_ms": b["pose b1"]["median_ms"],
+        "decode_batch64_ms_per_frame": b["decode b64"]["median_ms"],
+        "pose_batch64_ms_per_frame": b["pose b64"]["median_ms"],
+        "bf16_batch64_ms_per_frame": b["e2e bf16 b64"]["median_ms"],
+        "bf16_max_err_mm": round(bf16["max_mm"], 5),
+        "bf16_corrective_max_mm": round(bf16["corrective_max_mm"], 3),
+        "torch_decoder_batch1_ms": b["torch b1"]["median_ms"],
+        "onnx_batch1_ms": b.get("onnx b1", {}).get("median_ms"),
+        "onnx_batch64_ms_per_frame": b.get("onnx b64", {}).get("median_ms"),
+        "onnx_max_diff_mm": onnx_diff,
+        "fast_vs_torch_max_diff_mm": fast_err,
+        "e2e_vs_solver_then_decoder_max_diff_mm": e2e_err,
+        "verts": V,
+        "model": what,
+        "by_threads": by_threads,
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
