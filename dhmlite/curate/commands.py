@@ -108,7 +108,7 @@ def _register_select(csub, formatter):
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--grasp-weight", type=float, default=0.0,
                    help="extra weight of grasping (flexed) poses in the coverage")  # fmt: skip
-    p.add_argument("--candidates", type=int, default=24, help="ransac: candidate subsets")
+    p.add_argument("--candidates", type=int, default=16, help="ransac: candidate subsets")
     p.add_argument("--poses", choices=("keypoints", "truth"), default="keypoints",
                    help="pose source: the keypoints, or truth/poses.npz (studio subjects only)")  # fmt: skip
     p.add_argument("--out", type=Path, help="where to write (default SUBJECT/selection.json)")

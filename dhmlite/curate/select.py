@@ -58,7 +58,7 @@ class SelectSettings:
         n: how many poses to select [24, the paper's count].
         method: ``"ransac"`` or ``"fps"`` ["ransac"].
         seed: random seed [0].
-        candidates: randomised candidate subsets tried by ``ransac`` [24].
+        candidates: randomised candidate subsets tried by ``ransac`` [16].
         swap_rounds: swap passes over each candidate [3].
         swap_sample: library poses tried per swap [192].
         beta: weight of the max distance in the objective, relative to the mean [0.5].
@@ -73,7 +73,7 @@ class SelectSettings:
     n: int = 24
     method: str = "ransac"
     seed: int = 0
-    candidates: int = 24
+    candidates: int = 16
     swap_rounds: int = 3
     swap_sample: int = 192
     beta: float = 0.5
@@ -178,11 +178,13 @@ def geodesic_angles(qa, qb) -> np.ndarray:
     return theta.transpose(1, 2, 0)
 
 
-def pose_distance(qa, qb, weights, chunk: int = 256) -> np.ndarray:
+def pose_distance(qa, qb, weights, chunk: int = 256, single: bool = False) -> np.ndarray:
     """Weighted geodesic pose distance ``(A, J, 4), (B, J, 4), (J,) -> (A, B)``, in the units
     of ``weights`` (mm with :func:`lever_weights`): ``sum_j w_j theta_j``.
 
-    Joints of weight 0 are skipped; rows are processed ``chunk`` at a time.
+    Joints of weight 0 are skipped; rows are processed ``chunk`` at a time. ``single``
+    computes in float32 (twice as fast; angle error below 1e-3 rad, 0.06 mm at a 60 mm
+    lever), as :func:`select_poses` does.
     """
     qa, qb = _as_quaternions(qa, "qa"), _as_quaternions(qb, "qb")
     w = np.asarray(weights, dtype=np.float64)
@@ -191,13 +193,14 @@ def pose_distance(qa, qb, weights, chunk: int = 256) -> np.ndarray:
         raise InputError(f"expected {qa.shape[1]} joints, got {qb.shape[1]}", "qb")
     used = np.flatnonzero(w != 0)
     qa, qb, w = qa[:, used], qb[:, used], w[used]
-    qat = np.ascontiguousarray(qa.transpose(1, 0, 2))  # (J, A, 4)
-    qbt = np.ascontiguousarray(qb.transpose(1, 2, 0))  # (J, 4, B)
+    dt = np.float32 if single else np.float64
+    qat = np.ascontiguousarray(qa.transpose(1, 0, 2), dtype=dt)  # (J, A, 4)
+    qbt = np.ascontiguousarray(qb.transpose(1, 2, 0), dtype=dt)  # (J, 4, B)
     out = np.empty((len(qa), len(qb)))
     for s in range(0, len(qa), chunk):  # chunks of rows bound the (J, chunk, B) buffer
         dots = np.matmul(qat[:, s:s + chunk], qbt)
         theta = 2.0 * np.arccos(np.minimum(np.abs(dots), 1.0))
-        out[s:s + chunk] = np.tensordot(w, theta, axes=(0, 0))
+        out[s:s + chunk] = np.tensordot(w.astype(dt), theta, axes=(0, 0))
     return out
 
 
@@ -328,10 +331,13 @@ def refine_by_swaps(D, subset, rng, rounds, sample, importance, beta, m0, M0) ->
         improved = False
         for k in rng.permutation(len(S)):  # over the n subset slots, each vectorised over N
             rows = D[S]
-            order = np.argsort(rows, axis=0)[:2]  # nearest and second nearest slot per pose
-            d1 = np.take_along_axis(rows, order[:1], 0)[0]
-            d2 = np.take_along_axis(rows, order[1:2], 0)[0] if len(S) > 1 else np.full(N, np.inf)
-            base = np.where(order[0] == k, d2, d1)  # nearest distance once slot k is removed
+            nearest = rows.argmin(0)  # nearest slot per pose, and the two smallest distances
+            if len(S) > 1:
+                part = np.partition(rows, 1, axis=0)
+                d1, d2 = part[0], part[1]
+            else:
+                d1, d2 = rows[0], np.full(N, np.inf)
+            base = np.where(nearest == k, d2, d1)  # nearest distance once slot k is removed
             cand = rng.choice(N, min(sample, N), replace=False)
             cand = cand[~np.isin(cand, S)]
             if len(cand) == 0:
@@ -358,7 +364,7 @@ def select_poses(quaternions, settings: SelectSettings | None = None, bone_lengt
     s = (settings or SelectSettings()).check(len(q))
     J = q.shape[1]
     w = lever_weights(bone_lengths, PARENTS if J == N_JOINTS else None)
-    D = pose_distance(q, q, w)
+    D = pose_distance(q, q, w, single=True)
     np.fill_diagonal(D, 0.0)
     importance = 1.0 + s.grasp_weight * grasp_scores(q) if s.grasp_weight > 0 else np.ones(len(q))
     bins = _rom_bins(rotation_vectors(q), w, s.rom_bins)

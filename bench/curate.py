@@ -1,0 +1,141 @@
+"""Curation benchmarks (not tests): pose selection on a studio-sized library, and scan
+cleaning's speed and quality on a studio subject.
+
+    python bench/curate.py SUBJECT [--frames 12] [--repeats 3] [--library 1070]
+
+SUBJECT: a studio subject folder (`dhmlite synth OUT --quick` makes one). Selection: a
+library of ``--library`` grasp poses from the studio's generator (dhmlite.synth.poses),
+posed by forward kinematics on SUBJECT's template, keypoints with 2 mm noise, poses from
+the keypoints (PoseSolver), then 24 selected (fps and ransac), median wall time of
+``--repeats``. Cleaning: ``--frames`` raw scans of SUBJECT cleaned into a temporary folder
+(one process), each compared with its true surface including the forearm (rebuilt with the
+studio's code, see dhmlite.curate.metrics) before and after cleaning. Prints tables, then
+one JSON line. The machine may be shared: the load average is printed with the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def bench_select(subject: Path, n_library: int, repeats: int, seed: int = 0) -> dict:
+    from dhmlite.curate.select import SelectSettings, select_poses
+    from dhmlite.hand import KEYPOINT_TO_JOINT
+    from dhmlite.io import load_hand_model
+    from dhmlite.model.kinematics import forward_kinematics
+    from dhmlite.model.pose import PoseSolver
+    from dhmlite.synth import poses as P
+
+    hand = load_hand_model(subject / "hand_model")
+    rng = np.random.default_rng(seed)
+    angles, _, _ = P.sample_grasps(rng, n_library)
+    R = P.angles_to_rotations(angles).to(torch.float64)
+    G = forward_kinematics(R, torch.as_tensor(hand.bind), torch.as_tensor(hand.parents))
+    kp = G[:, list(KEYPOINT_TO_JOINT), :3, 3] + torch.as_tensor(rng.normal(0, 2.0, (n_library, 21, 3)))
+    solver = PoseSolver(hand).double()
+    out = {"library": n_library}
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        q = solver(kp).quaternions.numpy()
+        times.append(time.perf_counter() - t)
+    out["pose_s"] = statistics.median(times)
+    for method in ("fps", "ransac"):
+        times, cpu = [], []
+        for _ in range(repeats):
+            t, c = time.perf_counter(), time.process_time()
+            sel = select_poses(q, SelectSettings(n=24, method=method, seed=seed),
+                               bone_lengths=hand.bone_lengths())  # fmt: skip
+            times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+        out[method] = {"seconds": statistics.median(times), "cpu_seconds": statistics.median(cpu), **sel.scores}
+        out["random"] = dict(sel.random_baseline)
+    return out
+
+
+def bench_clean(subject: Path, n_frames: int) -> dict:
+    from dhmlite.curate.clean import CleanSettings, clean_scan
+    from dhmlite.curate.metrics import compare_surfaces, point_to_surface, truth_with_forearm
+    from dhmlite.io import load_mesh
+
+    planted = json.loads((subject / "truth" / "scans.json").read_text())
+    ids = sorted(planted)
+    ids = ids[:: max(1, len(ids) // n_frames)][:n_frames]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for fid in ids:
+            raw = subject / "scans" / "raw" / f"{fid}.ply"
+            rep = clean_scan(raw, Path(tmp) / f"{fid}.ply", CleanSettings())
+            tv, tf = truth_with_forearm(subject, fid)
+            rv, rf = load_mesh(raw)
+            cv, cf = load_mesh(Path(tmp) / f"{fid}.ply")
+            r, c = compare_surfaces(rv, rf, tv, tf), compare_surfaces(cv, cf, tv, tf)
+            area = r["truth_area_mm2"]
+            rows.append({
+                "id": fid, "seconds": rep["seconds"],
+                "chamfer_raw": r["chamfer"], "chamfer_clean": c["chamfer"],
+                "hausdorff_raw": r["hausdorff"], "hausdorff_clean": c["hausdorff"],
+                "s2t_max_raw": float(point_to_surface(rv, tv, tf).max()),
+                "s2t_max_clean": float(point_to_surface(cv, tv, tf).max()),
+                "covered_raw": r["truth_covered"], "covered_clean": c["truth_covered"],
+                "wrongly_removed_mm2": float(((r["_t2s"] <= 1.5) & (c["_t2s"] > 1.5)).mean() * area),
+                "wrongly_removed_frac": float(((r["_t2s"] <= 1.5) & (c["_t2s"] > 1.5)).mean()),
+                "fragments_planted": planted[fid]["fragments"], "fragments_removed": rep["fragments_removed"],
+                "hole_area_planted_mm2": planted[fid]["hole_fraction"] * area,
+                "hole_area_filled_mm2": rep["hole_area_filled_mm2"],
+                "holes_left": rep["holes_left"],
+            })  # fmt: skip
+    keys = [k for k in rows[0] if k != "id"]
+    return {"frames": len(rows), "median": {k: statistics.median(r[k] for r in rows) for k in keys},
+            "max": {k: max(r[k] for r in rows) for k in keys},
+            "sum": {k: sum(r[k] for r in rows) for k in ("fragments_planted", "fragments_removed",
+                                                          "hole_area_planted_mm2", "hole_area_filled_mm2")}}  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("subject", type=Path)
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--library", type=int, default=1070)
+    ap.add_argument("--skip-clean", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    sel = bench_select(args.subject, args.library, args.repeats)
+    print(f"select 24 of {sel['library']} (keypoints -> poses {sel['pose_s']:.3f} s, median of {args.repeats})")
+    print(f"{'':10s}{'wall s':>9s}{'cpu s':>9s}{'mean mm':>10s}{'max mm':>10s}{'rom cov':>9s}")
+    for m in ("fps", "ransac", "random"):
+        s = sel[m]
+        print(f"{m:10s}{s.get('seconds', float('nan')):9.2f}{s.get('cpu_seconds', float('nan')):9.2f}"
+              f"{s['mean']:10.1f}{s['max']:10.1f}{s['rom_coverage']:9.3f}")
+    out = {"select": sel}
+    if not args.skip_clean:
+        cl = bench_clean(args.subject, args.frames)
+        med, mx = cl["median"], cl["max"]
+        print(f"\nclean: {cl['frames']} studio scans vs the true surface with forearm (median / max)")
+        for k in ("chamfer", "hausdorff", "s2t_max", "covered"):
+            print(f"  {k:10s} raw {med[k + '_raw']:8.3f} / {mx[k + '_raw']:8.3f}   "
+                  f"clean {med[k + '_clean']:8.3f} / {mx[k + '_clean']:8.3f}")
+        print(f"  true surface wrongly removed: {med['wrongly_removed_mm2']:.1f} / {mx['wrongly_removed_mm2']:.1f} mm^2 "
+              f"({100 * med['wrongly_removed_frac']:.3f} / {100 * mx['wrongly_removed_frac']:.3f} %)")
+        s = cl["sum"]
+        print(f"  fragments removed {s['fragments_removed']} (planted {s['fragments_planted']}); hole area filled "
+              f"{s['hole_area_filled_mm2']:.0f} mm^2 (planted holes {s['hole_area_planted_mm2']:.0f} mm^2)")
+        print(f"  seconds per scan (one process): median {med['seconds']:.2f}")
+        out["clean"] = cl
+    out["load_average"] = os.getloadavg()
+    print(f"load average {out['load_average']}")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
