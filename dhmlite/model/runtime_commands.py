@@ -405,11 +405,12 @@ def run_export(args) -> int:
         print(f"wrote {out} ({info['bytes'] / 1e6:.1f} MB): quaternions (B, 22, 4), root (B, 3) -> verts (B, V, 3) mm"
               + ("" if info["max_diff_mm"] is None else f"; onnxruntime vs torch max diff {info['max_diff_mm']:.2g} mm"))
         if args.from_keypoints:
-            kp = _example_keypoints(decoder)
+            kp = _example_keypoints(decoder)[: args.keypoints_batch]
             kout = out.with_name(out.stem + "_keypoints.onnx")
             kinfo = ex.export_keypoints_onnx(decoder, kout, kp)
             if kinfo["path"]:
-                print(f"wrote {kout}: keypoints (B, 21, 3) -> verts; max diff {kinfo['max_diff_mm']:.2g} mm")
+                print(f"wrote {kout}: keypoints ({len(kp)}, 21, 3) -> verts ({len(kp)}, V, 3) (batch fixed); "
+                      f"onnxruntime vs torch max diff {kinfo['max_diff_mm']:.2g} mm")
             else:
                 print(f"keypoints -> verts graph not exported: {kinfo['reason']}", file=sys.stderr)
         return 0
@@ -460,7 +461,7 @@ def _example_keypoints(decoder) -> torch.Tensor:
     from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
     from dhmlite.model.runtime import random_quaternions
 
-    q = random_quaternions(3, decoder.n_joints, 0.4, torch.Generator().manual_seed(3))
+    q = random_quaternions(64, decoder.n_joints, 0.4, torch.Generator().manual_seed(3))
     G = forward_kinematics(quaternion_to_matrix(q), decoder.bind, decoder.parents)
     return G[:, list(KEYPOINT_TO_JOINT), :3, 3].float()
 
@@ -510,7 +511,8 @@ def register(sub, formatter):
             "Export a trained hand.\n\n" + _MODEL_HELP + "\n\n"
             "  onnx         quaternions (B, 22, 4) w,x,y,z + root (B, 3) mm -> verts (B, V, 3) mm; checked\n"
             "               against torch with onnxruntime (refused above 1e-3 mm). --from-keypoints\n"
-            "               also tries keypoints (B, 21, 3) -> verts (the pose solve) and says why not.\n"
+            "               also writes OUT_keypoints.onnx: keypoints (N, 21, 3) -> verts, the pose\n"
+            "               solve included (its SVD palm fit replaced by Horn's method), batch N fixed.\n"
             "  torchscript  the same signature, traced (torch.jit.load).\n"
             "  obj, ply     posed meshes, one per frame of --keypoints (the rest pose without), in OUT/.\n"
             "  gltf         .glb (default) or .gltf: the personalised rest mesh (template + identity\n"
@@ -530,5 +532,7 @@ def register(sub, formatter):
     e.add_argument("--fps", type=float, default=30.0, help="gltf animation frame rate")
     e.add_argument("--scale", type=float, default=1e-3, help="gltf: mm -> file units (1e-3: metres)")
     e.add_argument("--from-keypoints", action="store_true", help="onnx: also try the keypoints -> verts graph")
+    e.add_argument("--keypoints-batch", type=int, default=1, choices=range(1, 65), metavar="1..64",
+                   help="onnx --from-keypoints: the (fixed) batch size of that graph")
     e.add_argument("--no-check", action="store_true", help="onnx/torchscript: skip the check against torch")
     e.set_defaults(func=run_export)

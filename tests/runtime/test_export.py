@@ -35,16 +35,39 @@ def test_onnx_matches_torch_in_onnxruntime(small_decoder, tmp_path, gen):
         assert np.abs(got - ref).max() < 1e-3
 
 
-def test_keypoints_onnx_exports_or_says_why(small_decoder, tmp_path, gen):
-    pytest.importorskip("onnxruntime")
+def test_horn_rotation_matches_the_svd_kabsch(gen):
+    from dhmlite.model.kinematics import quaternion_to_matrix
+    from dhmlite.model.pose import kabsch
+
+    B = 200
+    Q = quaternion_to_matrix(torch.randn(B, 4, generator=gen, dtype=torch.float64))
+    src = torch.randn(B, 6, 3, generator=gen, dtype=torch.float64) * torch.tensor([40.0, 30, 8])
+    dst = src @ Q.transpose(-1, -2) + torch.randn(B, 6, 3, generator=gen, dtype=torch.float64) * 2
+    s, t = src - src.mean(1, keepdim=True), dst - dst.mean(1, keepdim=True)
+    H = s.transpose(-1, -2) @ t
+    got = ex.horn_rotation(H)
+    ref = kabsch(src, dst)
+    assert (got - ref).abs().max() < 1e-9
+    assert (ex.horn_rotation(H.float()) - ref).abs().max() < 1e-5
+
+
+def test_keypoints_onnx_matches_the_solver_and_decoder(small_decoder, tmp_path, gen):
+    ort = pytest.importorskip("onnxruntime")
+    from dhmlite.model.pose import PoseSolver
     from tests.runtime.conftest import keypoints_of
 
-    kp = keypoints_of(small_decoder, random_quaternions(3, 22, 0.4, gen)).float()
-    info = ex.export_keypoints_onnx(small_decoder, tmp_path / "kp.onnx", kp)
-    if info["path"] is None:
-        assert info["reason"] and not (tmp_path / "kp.onnx").exists()
-    else:
-        assert info["max_diff_mm"] < 1e-3
+    kp = keypoints_of(small_decoder, random_quaternions(5, 22, 0.6, gen)).float()
+    info = ex.export_keypoints_onnx(small_decoder, tmp_path / "kp.onnx", kp)  # batch 5, fixed
+    assert info["path"], info.get("reason")
+    sess = ort.InferenceSession(str(tmp_path / "kp.onnx"), providers=["CPUExecutionProvider"])
+    q = random_quaternions(5, 22, 0.9, gen)
+    kp5 = keypoints_of(small_decoder, q, torch.randn(5, 3, generator=gen) * 30).float()
+    kp5 = kp5 @ quaternion_to_matrix(torch.randn(4, generator=gen)).T  # any wrist orientation
+    got = sess.run(None, {"keypoints": kp5.numpy()})[0]
+    pose = PoseSolver(small_decoder.hand())(kp5, small_decoder.bone_lengths)
+    with torch.no_grad():
+        ref = small_decoder(pose.quaternions, pose.root).numpy()
+    assert np.abs(got - ref).max() < 1e-3
 
 
 def test_torchscript_round_trip(small_decoder, tmp_path, gen):
