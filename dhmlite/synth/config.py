@@ -70,7 +70,7 @@ class PoseConfig:
 class ScanConfig:
     """Raw scans: truth + forearm, re-meshed by marching cubes, then spoiled."""
 
-    spacing_mm: float = 1.0  #: marching-cubes voxel size
+    spacing_mm: float = 1.25  #: marching-cubes voxel size
     forearm_mm: tuple[float, float] = (80.0, 120.0)  #: forearm length beyond the wrist
     forearm_blend_mm: float = 6.0  #: smooth-union radius at the wrist
     noise_mm: tuple[float, float] = (0.2, 0.5)  #: Gaussian noise sigma along the normal

@@ -96,20 +96,21 @@ def hand_with_forearm(verts, faces, arm: Forearm, spacing: float, blend: float =
     # the hand's box, on the same lattice
     hlo = lo + np.floor((verts.min(0) - 4 * spacing - lo) / spacing).clip(0) * spacing
     hhi = np.minimum(verts.max(0) + 4 * spacing, hi)
-    hv = sample_narrow_band(hand, hlo, hhi, spacing, band_mm=2.6 * spacing)
+    hv = sample_narrow_band(hand, hlo, hhi, spacing, coarse_factor=4 if spacing < 1.5 else 3,
+                            band_mm=2.2 * spacing)
     shape = np.ceil((hi - lo) / spacing).astype(int) + 1
     big = np.float32(1e3)
     values = np.full(tuple(shape), big, np.float32)
     o = np.round((hlo - lo) / spacing).astype(int)
     hs = np.minimum(np.array(hv.values.shape), shape - o)
     values[o[0]:o[0] + hs[0], o[1]:o[1] + hs[1], o[2]:o[2] + hs[2]] = hv.values[:hs[0], :hs[1], :hs[2]]
-    arm_v = sample_narrow_band(arm.sdf, lo, lo + (shape - 1) * spacing, spacing, band_mm=2.6 * spacing)
+    arm_v = sample_narrow_band(arm.sdf, lo, lo + (shape - 1) * spacing, spacing, band_mm=2.2 * spacing)
     ax = [((lo[d] + spacing * np.arange(shape[d]) - arm.wrist[d]) * arm.axis[d]).astype(np.float32)
           for d in range(3)]
     t = ax[0][:, None, None] + ax[1][None, :, None] + ax[2][None, None, :]  # along the forearm
     k = (blend * np.exp(-0.5 * (t / 15.0) ** 2)).astype(np.float32)
     values = sdf.smooth_union(values, arm_v.values, k)
-    band = np.abs(values) < 2.6 * spacing
+    band = np.abs(values) < 2.2 * spacing
     from dhmlite.synth.volume import Volume
 
     v, f = marching_cubes(Volume(values, lo, float(spacing), band))
@@ -155,20 +156,29 @@ def view_directions(n: int, avoid: np.ndarray) -> np.ndarray:
     return d[np.linspace(0, len(d) - 1, n).round().astype(int)]
 
 
-def visibility(verts, faces, normals, dirs, max_angle: float = 75.0) -> np.ndarray:
+def visibility(verts, faces, normals, dirs, max_angle: float = 75.0, max_samples: int = 15000) -> np.ndarray:
     """``(V,)`` sum over views of ``cos(angle)`` for views that see each vertex unoccluded
-    (directional rays from the vertex, Open3D), 0 for vertices no view sees."""
+    (directional rays from the vertex, Open3D), 0 for vertices no view sees. Rays are cast
+    from at most ``max_samples`` evenly spread vertices; the others take their nearest
+    sample's value (the field is smoothed afterwards anyway)."""
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
+    sub = np.arange(len(verts))
+    if len(verts) > max_samples:
+        sub = np.unique(np.linspace(0, len(verts) - 1, max_samples).round().astype(int))
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    V, C = len(verts), len(dirs)
-    o = verts[:, None] + 0.3 * normals[:, None]
+    V, C = len(sub), len(dirs)
+    o = verts[sub, None] + 0.3 * normals[sub, None]
     rays = np.concatenate([np.broadcast_to(o, (V, C, 3)), np.broadcast_to(dirs[None], (V, C, 3))], -1)
     hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-    cos = normals @ dirs.T
+    cos = normals[sub] @ dirs.T
     ok = np.isinf(hit) & (cos > np.cos(np.deg2rad(max_angle)))
-    return (ok * cos).sum(1)
+    vis = (ok * cos).sum(1)
+    if len(sub) == len(verts):
+        return vis
+    return vis[cKDTree(verts[sub]).query(verts)[1]]
 
 
 def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis) -> tuple:

@@ -132,14 +132,14 @@ def make_poses(cfg: StudioConfig, subject: TrueSubject) -> PoseSet:
 
 
 def _scan_job(args):
-    """Worker: one raw scan, written atomically. Returns ``(id, stats)``."""
+    """Worker: one frame's truth mesh and raw scan, written atomically. Returns ``(id, stats)``."""
     from dhmlite.synth.scans import make_scan
 
-    torch.set_num_threads(1)
-    fid, verts, faces, wrist, seed, stage, index, scan_cfg, path = args
+    fid, verts, faces, wrist, seed, stage, index, scan_cfg, truth_path, scan_path = args
+    save_mesh(truth_path, verts.astype(np.float32), faces)
     rng = np.random.default_rng([seed, stage, index])
     v, f, stats = make_scan(verts, faces, wrist, rng, scan_cfg)
-    save_mesh(path, v.astype(np.float32), f)
+    save_mesh(scan_path, v.astype(np.float32), f)
     return fid, stats
 
 
@@ -178,25 +178,22 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
     kp_rng = _rng(cfg, KEYPOINTS)
     noise = kp_rng.normal(0.0, cfg.keypoints.noise_mm, size=(N, 21, 3))
     frames = []
-    bar = tqdm(total=N, desc="truth + keypoints", disable=not progress, unit="frame")
     for i, fid in enumerate(ps.ids):
-        save_mesh(truth / "meshes" / f"{fid}.ply", verts[i].astype(np.float32), template.faces)
         write_pts(out / "keypoints" / f"{fid}.pts", joints[i][list(KEYPOINT_TO_JOINT)] + noise[i])
         frames.append({"id": fid, "sequence": ps.sequence[i], "split": ps.split[i],
                        "keypoints": f"keypoints/{fid}.pts", "scan": f"scans/raw/{fid}.ply",
                        "truth": f"truth/meshes/{fid}.ply"})
-        bar.update()
-    bar.close()
-    # scans (the cost): parallel workers, resumable
+    # truth meshes and scans (the cost): parallel workers, resumable
     stats_path = truth / "scans.json"
     stats = json.loads(stats_path.read_text()) if (resume and stats_path.exists()) else {}
     todo = [i for i, fid in enumerate(ps.ids)
-            if not (fid in stats and (out / "scans" / "raw" / f"{fid}.ply").exists())]
+            if not (fid in stats and (out / "scans" / "raw" / f"{fid}.ply").exists()
+                    and (truth / "meshes" / f"{fid}.ply").exists())]
     jobs = [(ps.ids[i], verts[i], template.faces, wrist[i], cfg.seed, SCANS, i, cfg.scans,
-             out / "scans" / "raw" / f"{ps.ids[i]}.ply") for i in todo]
+             truth / "meshes" / f"{ps.ids[i]}.ply", out / "scans" / "raw" / f"{ps.ids[i]}.ply") for i in todo]
     write_json(state_path, {"digest": digest})
     workers = cfg.workers or os.cpu_count() or 1
-    bar = tqdm(total=N, initial=N - len(todo), desc="scans", disable=not progress, unit="scan")
+    bar = tqdm(total=N, initial=N - len(todo), desc="truth + scans", disable=not progress, unit="frame")
     done = 0
 
     def record(fid, st):
