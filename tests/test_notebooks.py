@@ -16,45 +16,15 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
+
+from tests.curate.subjects import mini_subject
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
-def _mini_subject(folder: Path) -> Path:
-    """A small subject: the studio's template skeleton (as a stick mesh), 200 training
-    frames of studio grasp poses posed by forward kinematics, keypoints with 2 mm noise."""
-    import torch
-
-    from dhmlite.hand import JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
-    from dhmlite.io import save_hand_model, save_keypoints, save_manifest
-    from dhmlite.model.kinematics import forward_kinematics
-    from dhmlite.synth import poses as P
-    from dhmlite.synth.skeleton import template_bind
-
-    bind = template_bind()
-    joints = bind[:, :3, 3]
-    faces = np.array([[j, PARENTS[j], (j + 1) % 22] for j in range(1, 22)])
-    hand = HandModel(joints, faces, list(JOINT_NAMES), np.asarray(PARENTS), bind, np.eye(22))
-    save_hand_model(hand, folder / "hand_model")
-    rng = np.random.default_rng(0)
-    angles, grasp, names = P.sample_grasps(rng, 200)
-    R = P.angles_to_rotations(angles).to(torch.float64)
-    G = forward_kinematics(R, torch.as_tensor(bind), torch.as_tensor(hand.parents)).numpy()
-    frames = []
-    for i in range(len(R)):
-        fid = f"train_{i:04d}"
-        kp = G[i, list(KEYPOINT_TO_JOINT), :3, 3] + rng.normal(0, 2.0, (21, 3))
-        save_keypoints(folder / "keypoints" / f"{fid}.pts", kp)
-        frames.append({"id": fid, "sequence": names[grasp[i]], "split": "train",
-                       "keypoints": f"keypoints/{fid}.pts", "scan": None, "truth": None})  # fmt: skip
-    save_manifest(folder, frames, name="mini")
-    return folder
-
-
-PROVIDERS = {"subject": _mini_subject}
+PROVIDERS = {"subject": lambda folder: mini_subject(folder)}
 
 
 @pytest.fixture(scope="session")

@@ -135,3 +135,20 @@ def test_cli_refuses_a_scan_in_metres(spoiled, tmp_path):
     last = r.stderr.strip().splitlines()[-1]  # progress bars above it
     assert last.startswith("dhmlite: error: ") and last.endswith("scale it by 1000") and "m.ply: looks like it is in metres" in last
     assert not (tmp_path / "o" / "m.ply").exists()
+
+
+def test_clean_subject_writes_beside_raw(tmp_path):
+    from dhmlite.curate.clean import clean_subject
+    from tests.curate.subjects import mini_subject
+
+    s0, s1 = spoil(seed=3), spoil(seed=4, n_fragments=2)
+    root = mini_subject(tmp_path / "subj", n=4, scans={0: (s0.verts, s0.faces), 2: (s1.verts, s1.faces)})
+    raw = sorted((root / "scans" / "raw").iterdir())
+    before = [_sha(p) for p in raw]
+    rep = clean_subject(root, workers=1)
+    assert rep["totals"]["cleaned"] == 2 and rep["totals"]["fragments_removed"] == 5
+    assert sorted(p.name for p in (root / "scans" / "clean").iterdir()) == ["train_0000.ply", "train_0002.ply"]
+    assert [_sha(p) for p in raw] == before
+    report = json.loads((root / "clean_report.json").read_text())
+    assert set(report["scans"]) == {"train_0000", "train_0002"}
+    assert clean_subject(root, workers=1)["totals"]["skipped"] == 2

@@ -161,3 +161,51 @@ def test_read_selection_checks_the_frames(tmp_path):
     p.write_text("{")
     with pytest.raises(InputError, match="not valid JSON"):
         read_selection(p, ["a"])
+
+
+# ------------------------------------------------------------- subject level
+def _run(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "dhmlite", "-q", "curate", "select", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def subject(tmp_path_factory):
+    from tests.curate.subjects import mini_subject
+
+    return mini_subject(tmp_path_factory.mktemp("subj") / "mini", n=150)
+
+
+def test_select_subject_writes_selection_json(subject):
+    r = _run(subject, "--n", 24)
+    assert r.returncode == 0, r.stderr
+    assert "random (mean of 32)" in r.stdout and "rom_coverage" in r.stdout
+    sel = json.loads((subject / "selection.json").read_text())
+    assert sel["n"] == 24 and sel["method"] == "ransac" and sel["seed"] == 0
+    assert len(set(sel["frames"])) == 24 and sel["library"]["size"] == 150
+    assert read_selection(subject / "selection.json", [f"train_{i:04d}" for i in range(150)]) == sel["frames"]
+    rb = sel["random_baseline"]
+    assert rb["draws"] >= 20
+    assert sel["scores"]["mean"] < rb["mean"] - 2 * rb["mean_std"]
+    assert sel["scores"]["max"] < rb["max"]
+
+
+def test_select_subject_bad_input(subject, tmp_path):
+    r = _run(subject, "--n", 151)
+    assert r.returncode == 2 and "only 150 usable training frames" in r.stderr
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(subject, bad)
+    (bad / "selection.json").unlink()
+    kp = bad / "keypoints" / "train_0003.pts"
+    lines = kp.read_text().splitlines()
+    tok = lines[0].split()
+    tok[1] = "nan"  # the first keypoint's x
+    kp.write_text("\n".join([" ".join(tok), *lines[1:]]) + "\n")
+    r = _run(bad, "--n", 4)
+    assert r.returncode == 2 and "train_0003.pts" in r.stderr and "NaN" in r.stderr
+    assert not (bad / "selection.json").exists()
