@@ -156,7 +156,8 @@ def view_directions(n: int, avoid: np.ndarray) -> np.ndarray:
     return d[np.linspace(0, len(d) - 1, n).round().astype(int)]
 
 
-def visibility(verts, faces, normals, dirs, max_angle: float = 75.0, max_samples: int = 15000) -> np.ndarray:
+def visibility(verts, faces, normals, dirs, max_angle: float = 75.0, max_samples: int = 15000,
+               nthreads: int = 0) -> np.ndarray:
     """``(V,)`` sum over views of ``cos(angle)`` for views that see each vertex unoccluded
     (directional rays from the vertex, Open3D), 0 for vertices no view sees. Rays are cast
     from at most ``max_samples`` evenly spread vertices; the others take their nearest
@@ -172,7 +173,7 @@ def visibility(verts, faces, normals, dirs, max_angle: float = 75.0, max_samples
     V, C = len(sub), len(dirs)
     o = verts[sub, None] + 0.3 * normals[sub, None]
     rays = np.concatenate([np.broadcast_to(o, (V, C, 3)), np.broadcast_to(dirs[None], (V, C, 3))], -1)
-    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)), nthreads=nthreads)["t_hit"].numpy()
     cos = normals[sub] @ dirs.T
     ok = np.isinf(hit) & (cos > np.cos(np.deg2rad(max_angle)))
     vis = (ok * cos).sum(1)
@@ -181,7 +182,7 @@ def visibility(verts, faces, normals, dirs, max_angle: float = 75.0, max_samples
     return vis[cKDTree(verts[sub]).query(verts)[1]]
 
 
-def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis) -> tuple:
+def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis, nthreads: int = 0) -> tuple:
     """Spoil a clean scan; returns ``(verts, faces, stats)``. ``stats`` records every draw:
     ``noise_mm``, ``hole_fraction`` (area removed), ``fragments``, ``spikes``,
     ``duplicate_faces``, ``degenerate_faces``."""
@@ -190,7 +191,7 @@ def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis)
     normals = vertex_normals(verts, faces)
     # holes: remove the least visible surface, up to a drawn fraction of the area
     A = adjacency(len(verts), faces)
-    vis = visibility(verts, faces, normals, view_directions(cfg.n_views, forearm_axis))
+    vis = visibility(verts, faces, normals, view_directions(cfg.n_views, forearm_axis), nthreads=nthreads)
     for _ in range(4):
         vis = A @ vis
     area = face_areas(verts, faces)
@@ -259,7 +260,8 @@ def decimate(verts, faces, target_faces: int):
 
 def make_scan(verts, faces, wrist_transform, rng: np.random.Generator, cfg: ScanConfig, nthreads: int = 0):
     """One raw scan of a posed truth mesh ``(verts (V, 3), faces)``; ``wrist_transform
-    (4, 4)`` the posed wrist joint. Returns ``(verts, faces, stats)``."""
+    (4, 4)`` the posed wrist joint; ``nthreads`` for Open3D (0: all cores; 1 in parallel
+    workers). Returns ``(verts, faces, stats)``."""
     length = float(rng.uniform(*cfg.forearm_mm))
     arm = Forearm(wrist_transform[:3, 3].copy(), wrist_transform[:3, 0].copy(),
                   wrist_transform[:3, 1].copy(), length)
@@ -268,7 +270,7 @@ def make_scan(verts, faces, wrist_transform, rng: np.random.Generator, cfg: Scan
     clean_faces = len(f)
     if cfg.decimate_faces > 0 and cfg.decimate_faces < len(f):
         v, f = decimate(v, f, cfg.decimate_faces)
-    v, f, stats = spoil(v, f, rng, cfg, arm.axis)
+    v, f, stats = spoil(v, f, rng, cfg, arm.axis, nthreads)
     stats.update({"forearm_mm": length, "forearm_axis": arm.axis.tolist(), "wrist": arm.wrist.tolist(),
                   "clean_faces": int(clean_faces)})
     return v, f, stats

@@ -135,10 +135,10 @@ def _scan_job(args):
     """Worker: one frame's truth mesh and raw scan, written atomically. Returns ``(id, stats)``."""
     from dhmlite.synth.scans import make_scan
 
-    fid, verts, faces, wrist, seed, stage, index, scan_cfg, truth_path, scan_path = args
+    fid, verts, faces, wrist, seed, stage, index, scan_cfg, truth_path, scan_path, nthreads = args
     save_mesh(truth_path, verts.astype(np.float32), faces)
     rng = np.random.default_rng([seed, stage, index])
-    v, f, stats = make_scan(verts, faces, wrist, rng, scan_cfg)
+    v, f, stats = make_scan(verts, faces, wrist, rng, scan_cfg, nthreads)
     save_mesh(scan_path, v.astype(np.float32), f)
     return fid, stats
 
@@ -189,10 +189,12 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
     todo = [i for i, fid in enumerate(ps.ids)
             if not (fid in stats and (out / "scans" / "raw" / f"{fid}.ply").exists()
                     and (truth / "meshes" / f"{fid}.ply").exists())]
-    jobs = [(ps.ids[i], verts[i], template.faces, wrist[i], cfg.seed, SCANS, i, cfg.scans,
-             truth / "meshes" / f"{ps.ids[i]}.ply", out / "scans" / "raw" / f"{ps.ids[i]}.ply") for i in todo]
-    write_json(state_path, {"digest": digest})
     workers = cfg.workers or os.cpu_count() or 1
+    nthreads = 1 if workers > 1 else 0
+    jobs = [(ps.ids[i], verts[i], template.faces, wrist[i], cfg.seed, SCANS, i, cfg.scans,
+             truth / "meshes" / f"{ps.ids[i]}.ply", out / "scans" / "raw" / f"{ps.ids[i]}.ply", nthreads)
+            for i in todo]
+    write_json(state_path, {"digest": digest})
     bar = tqdm(total=N, initial=N - len(todo), desc="truth + scans", disable=not progress, unit="frame")
     done = 0
 
