@@ -14,7 +14,8 @@ processes falls on all of them alike), after a warm-up:
   preallocated output; and its two halves, ``pose b1`` (the pose solver) and ``decode b1``
   (quaternions -> vertices);
 - ``torch b1``: the plain Decoder (quaternions -> vertices), for comparison;
-- ``onnx b1``: the exported decoder in onnxruntime (quaternions -> vertices);
+- ``onnx b1``: the exported decoder (the fast graph) in onnxruntime (quaternions ->
+  vertices), and ``onnx e2e b1`` the keypoints -> vertices graph (pose solve included);
 - the same at batch 64 (per frame), and the bf16 variant of the decode at both sizes.
 
 Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_median``,
@@ -116,15 +117,19 @@ def main(argv=None) -> int:
         e2e_err = float((fast.from_keypoints(kp64) - decoder(pose.quaternions, pose.root)).abs().max())
     bf16 = precision_error(decoder, "bf16", n=64)
 
-    onnx_path = onnx_diff = None
+    onnx_path = onnx_diff = onnx_kp_path = onnx_kp_diff = None
     if not args.no_onnx:
         try:
             import onnxruntime as ort
 
-            from dhmlite.model.export import export_onnx
+            from dhmlite.model.export import export_keypoints_onnx, export_onnx
 
-            onnx_path = Path(tempfile.mkdtemp(prefix="dhm_bench_")) / "decoder.onnx"
-            onnx_diff = export_onnx(decoder, onnx_path)["max_diff_mm"]
+            tmpdir = Path(tempfile.mkdtemp(prefix="dhm_bench_"))
+            onnx_path = tmpdir / "decoder.onnx"
+            onnx_diff = export_onnx(decoder, onnx_path)["max_diff_mm"]  # the fast graph
+            kinfo = export_keypoints_onnx(decoder, tmpdir / "keypoints.onnx", kp1)
+            onnx_kp_path = Path(kinfo["path"]) if kinfo["path"] else None
+            onnx_kp_diff = kinfo.get("max_diff_mm")
         except ImportError:
             onnx_path = None
 
@@ -140,6 +145,8 @@ def main(argv=None) -> int:
             so.intra_op_num_threads = th
             so.inter_op_num_threads = 1
             sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+            ksess = (ort.InferenceSession(str(onnx_kp_path), so, providers=["CPUExecutionProvider"])
+                     if onnx_kp_path else None)  # fmt: skip
         r1, r64 = args.repeats, max(10, args.repeats // 10)
         b1 = {  # batch 1: one group, interleaved
             "gemv": lambda: torch.mv(W, h),
@@ -160,6 +167,8 @@ def main(argv=None) -> int:
         if sess is not None:
             b1["onnx b1"] = lambda s=sess: s.run(None, {"quaternions": q1.numpy(), "root": root1})
             b64["onnx b64"] = lambda s=sess: s.run(None, {"quaternions": q64.numpy(), "root": root64})
+            if ksess is not None:
+                b1["onnx e2e b1"] = lambda s=ksess: s.run(None, {"keypoints": kp1.numpy()})
         with torch.inference_mode():
             t = _time_round_robin(b1, {k: (min(r1, 100) if k == "torch b1" else r1) for k in b1}, args.warmup)
             t64 = _time_round_robin(b64, {k: (min(r64, 10) if k == "torch b64" else r64) for k in b64},
@@ -195,6 +204,9 @@ def main(argv=None) -> int:
         "onnx_batch1_ms": b.get("onnx b1", {}).get("median_ms"),
         "onnx_batch64_ms_per_frame": b.get("onnx b64", {}).get("median_ms"),
         "onnx_max_diff_mm": onnx_diff,
+        "onnx_keypoints_batch1_ms": b.get("onnx e2e b1", {}).get("median_ms"),
+        "onnx_keypoints_max_diff_mm": onnx_kp_diff,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
         "fast_vs_torch_max_diff_mm": fast_err,
         "e2e_vs_solver_then_decoder_max_diff_mm": e2e_err,
         "verts": V,

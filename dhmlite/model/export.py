@@ -35,18 +35,34 @@ from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.io.atomic import atomic_open, atomic_path
 
+GRAPHS = ("fast", "decoder")
 FORMATS = ("onnx", "torchscript", "obj", "ply", "gltf")
 ONNX_TOLERANCE_MM = 1e-3
 
 
 class _DecoderGraph(nn.Module):
-    """``(quaternions (B, J, 4), root (B, 3)) -> verts (B, V, 3)``: the traceable signature."""
+    """``(quaternions (B, J, 4), root (B, 3)) -> verts (B, V, 3)``: the traceable signature.
 
-    def __init__(self, decoder):
+    ``graph="fast"``: the baked fast path (:meth:`FastDecoder.decode_functional`: identity
+    corrective folded into the rest mesh, FK on skinning transforms, component-major LBS;
+    half the weights, several times faster in onnxruntime); ``"decoder"``: the Decoder's
+    own forward (both MLPs)."""
+
+    def __init__(self, decoder, graph: str = "fast"):
         super().__init__()
-        self.decoder = decoder
+        if graph not in GRAPHS:
+            raise InputError(f"expected one of {GRAPHS}, got {graph!r}", "graph")
+        self.graph = graph
+        if graph == "fast":
+            from dhmlite.model.runtime import FastDecoder
+
+            self.decoder = FastDecoder.from_decoder(decoder)
+        else:
+            self.decoder = decoder
 
     def forward(self, quaternions: torch.Tensor, root: torch.Tensor) -> torch.Tensor:
+        if self.graph == "fast":
+            return self.decoder.decode_functional(quaternions, root)
         return self.decoder(quaternions, root)
 
 
@@ -79,9 +95,11 @@ def check_onnx(path: str | os.PathLike, decoder, batches=(1, 5), threads: int = 
 
 
 def export_onnx(decoder, path: str | os.PathLike, *, opset: int = 17, check: bool = True,
-                tolerance: float = ONNX_TOLERANCE_MM) -> dict:
+                tolerance: float = ONNX_TOLERANCE_MM, graph: str = "fast") -> dict:
     """Write the decoder as ONNX: inputs ``quaternions (B, 22, 4)`` float32 (w, x, y, z),
     ``root (B, 3)`` float32 mm; output ``verts (B, V, 3)`` float32 mm; B dynamic.
+    ``graph``: ``"fast"`` (the baked fast path, default) or ``"decoder"`` (see
+    :class:`_DecoderGraph`); either is checked against the torch Decoder itself.
 
     With ``check`` (and onnxruntime installed) the file is run against torch and refused
     (not written) if the vertices differ by ``tolerance`` mm or more. Returns
@@ -93,7 +111,7 @@ def export_onnx(decoder, path: str | os.PathLike, *, opset: int = 17, check: boo
     with atomic_path(path) as tmp:
         with torch.no_grad(), _quiet_tracing():
             torch.onnx.export(
-                _DecoderGraph(decoder), (q, root), str(tmp), input_names=["quaternions", "root"],
+                _DecoderGraph(decoder, graph), (q, root), str(tmp), input_names=["quaternions", "root"],
                 output_names=["verts"], opset_version=opset, dynamo=False,
                 dynamic_axes={"quaternions": {0: "batch"}, "root": {0: "batch"}, "verts": {0: "batch"}},
             )  # fmt: skip
@@ -156,12 +174,13 @@ def onnx_pose_solver(hand):
 
 
 class _KeypointGraph(nn.Module):
-    def __init__(self, solver, decoder):
+    def __init__(self, solver, decoder, graph: str = "fast"):
         super().__init__()
-        self.solver, self.decoder = solver, decoder
+        self.solver, self.decoder = solver, _DecoderGraph(decoder, graph)
+        self.register_buffer("bone_lengths", decoder.bone_lengths.detach().clone())
 
     def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
-        pose = self.solver(keypoints, self.decoder.bone_lengths)
+        pose = self.solver(keypoints, self.bone_lengths)
         return self.decoder(pose.quaternions, pose.root)
 
 
@@ -192,7 +211,7 @@ def export_keypoints_onnx(decoder, path: str | os.PathLike, keypoints: torch.Ten
             from dhmlite.model.pose import PoseSolver
 
             with torch.no_grad():
-                ref = _KeypointGraph(PoseSolver(decoder.hand()), decoder)(kp).numpy()
+                ref = _KeypointGraph(PoseSolver(decoder.hand()), decoder, "decoder")(kp).numpy()
             diff = float(np.abs(got - ref).max())
             if not diff < tolerance:
                 raise _NotExported(f"onnxruntime differs from torch by {diff:.3g} mm")
@@ -248,7 +267,7 @@ def export_torchscript(decoder, path: str | os.PathLike, check: bool = True) -> 
     path = Path(path)
     q, root = _example_inputs(decoder, 2)
     with torch.no_grad(), _quiet_tracing():
-        traced = torch.jit.trace(_DecoderGraph(decoder), (q, root), check_trace=False)
+        traced = torch.jit.trace(_DecoderGraph(decoder, "decoder"), (q, root), check_trace=False)
     with atomic_path(path) as tmp:
         traced.save(str(tmp))
         diff = None

@@ -266,6 +266,37 @@ class FastDecoder(nn.Module):
         out.copy_(soa.transpose(1, 2))
         return out
 
+    def decode_functional(self, quaternions: torch.Tensor, root: torch.Tensor) -> torch.Tensor:
+        """The same math as :meth:`forward` without workspaces or in-place ops (what
+        tracers and exporters need): ``quaternions (B, J, 4)``, ``root (B, 3)`` mm ->
+        ``(B, V, 3)`` mm. Slower in eager torch (it allocates every intermediate)."""
+        B, J, V = quaternions.shape[0], self.n_joints, self.n_verts
+        q = quaternions.transpose(0, 1).index_select(0, self.perm)
+        q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
+        x = self.rest.expand(B, -1)
+        if self.has_pose:
+            pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(B, 4 * J)
+            h = torch.relu(torch.addmm(self.b1, pv, self.w1t))
+            x = x + torch.mm(h.to(self.w2t.dtype), self.w2t).to(x.dtype)
+        c = torch.bmm((q[..., :, None] * q[..., None, :]).reshape(J, B, 16), self.conj).reshape(J, B, 3, 4)
+        shift = torch.cat([torch.zeros_like(root)[..., None].expand(B, 3, 3),
+                           (root - self.root_bind)[..., None]], -1)  # fmt: skip
+        c = torch.cat([c[:1] + shift[None], c[1:]], 0)
+        bottom = torch.zeros_like(c[:, :, :1, :])
+        bottom[..., 3] = 1
+        C = torch.cat([c, bottom], 2)  # (J, B, 4, 4)
+        skin = C[:1]
+        for lv in self._plan:  # levels are contiguous and in order: skin holds joints [0, start)
+            par = skin[lv.parent:lv.parent + lv.stop - lv.start] if lv.parent is not None \
+                else skin.index_select(0, lv.parent_index)
+            skin = torch.cat([skin, par @ C[lv.start:lv.stop]], 0)
+        a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B, 12, J)
+        blend = (a12 @ self.weights_t).view(B, 3, 4, V)
+        xs = x.view(B, 1, 3, V)
+        soa = blend[:, :, 3] + blend[:, :, 0] * xs[:, :, 0] + blend[:, :, 1] * xs[:, :, 1] \
+            + blend[:, :, 2] * xs[:, :, 2]
+        return soa.transpose(1, 2).contiguous()
+
     # ------------------------------------------------------------------ keypoints
     def pose_solver(self):
         """The :class:`dhmlite.model.pose.PoseSolver` for this decoder's skeleton (built on

@@ -401,7 +401,7 @@ def run_export(args) -> int:
                "ply": "posed_ply", "gltf": "hand.glb"}[fmt]  # fmt: skip
     out = Path(args.out or default)
     if fmt == "onnx":
-        info = ex.export_onnx(decoder, out, check=not args.no_check)
+        info = ex.export_onnx(decoder, out, check=not args.no_check, graph=args.graph)
         print(f"wrote {out} ({info['bytes'] / 1e6:.1f} MB): quaternions (B, 22, 4), root (B, 3) -> verts (B, V, 3) mm"
               + ("" if info["max_diff_mm"] is None else f"; onnxruntime vs torch max diff {info['max_diff_mm']:.2g} mm"))
         if args.from_keypoints:
@@ -532,6 +532,9 @@ def register(sub, formatter):
     e.add_argument("--fps", type=float, default=30.0, help="gltf animation frame rate")
     e.add_argument("--scale", type=float, default=1e-3, help="gltf: mm -> file units (1e-3: metres)")
     e.add_argument("--from-keypoints", action="store_true", help="onnx: also try the keypoints -> verts graph")
+    e.add_argument("--graph", choices=("fast", "decoder"), default="fast",
+                   help="onnx: the baked fast path (identity corrective folded in; smaller, faster) "
+                        "or the Decoder's own forward")
     e.add_argument("--keypoints-batch", type=int, default=1, choices=range(1, 65), metavar="1..64",
                    help="onnx --from-keypoints: the (fixed) batch size of that graph")
     e.add_argument("--no-check", action="store_true", help="onnx/torchscript: skip the check against torch")

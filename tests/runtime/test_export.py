@@ -18,10 +18,11 @@ from dhmlite.model.kinematics import quaternion_to_matrix
 from dhmlite.model.runtime import FastDecoder, random_quaternions
 
 
-def test_onnx_matches_torch_in_onnxruntime(small_decoder, tmp_path, gen):
+@pytest.mark.parametrize("graph", ["fast", "decoder"])
+def test_onnx_matches_torch_in_onnxruntime(small_decoder, tmp_path, gen, graph):
     ort = pytest.importorskip("onnxruntime")
     path = tmp_path / "hand.onnx"
-    info = ex.export_onnx(small_decoder, path)
+    info = ex.export_onnx(small_decoder, path, graph=graph)
     assert info["max_diff_mm"] < 1e-3
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == ["quaternions", "root"]
