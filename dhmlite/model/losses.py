@@ -25,19 +25,43 @@ from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 
 # --------------------------------------------------------------------------- wrist mask
-MORPHOLOGY_ENGINES = ("maxpool", "kornia")
+MORPHOLOGY_ENGINES = ("doubling", "maxpool", "kornia")
 
 
-def binary_opening(mask: torch.Tensor, kernel: int = 13, engine: str = "maxpool") -> torch.Tensor:
+def _window(x: torch.Tensor, k: int, dim: int, erode: bool) -> torch.Tensor:
+    """AND (``erode``) or OR over the centred window of ``k`` (odd) along ``dim`` of a bool
+    tensor, pixels outside the image left out; by doubling: windows of 1, 2, 4, 8, ...
+    combined along ``k``'s binary digits, ``O(log k)`` whole-tensor operations."""
+    r = k // 2
+    op = torch.logical_and if erode else torch.logical_or
+    pad = [0, 0] * (x.dim() - 1 - dim) + [r, r]
+    xp = F.pad(x, pad, value=erode)  # (.., L + 2r, ..): outside pixels never decide
+    n = x.shape[dim]
+    out, width, w, size = None, 0, xp, 1  # w[j] reduces xp[j .. j + size - 1]
+    while True:
+        if k & size:
+            part = w.narrow(dim, width, n)  # windows starting at i + width
+            out = part if out is None else op(out, part)
+            width += size
+        if 2 * size > k:
+            break
+        w = op(w.narrow(dim, 0, w.shape[dim] - size), w.narrow(dim, size, w.shape[dim] - size))
+        size *= 2
+    return out
+
+
+def binary_opening(mask: torch.Tensor, kernel: int = 13, engine: str = "doubling") -> torch.Tensor:
     """Morphological opening of binary maps with a ``kernel x kernel`` square.
 
     Args:
         mask: ``(..., H, W)`` bool.
         kernel: odd side of the square structuring element.
-        engine: ``"maxpool"`` (separable max pooling: erosion ``-max(-x)`` then dilation,
-            each as a ``k x 1`` and a ``1 x k`` pass; exact for a flat square on binary
-            maps) or ``"kornia"`` (``kornia.morphology.opening``, the reference). Both
-            leave pixels outside the image out of the window (kornia's ``geodesic``).
+        engine: ``"doubling"`` (default: separable boolean AND/OR over windows built by
+            doubling, ``O(log k)`` passes), ``"maxpool"`` (separable
+            ``torch.nn.functional.max_pool2d``: erosion as ``-max(-x)``) or ``"kornia"``
+            (``kornia.morphology.opening``, the reference). All are exact for a flat square
+            on binary maps and leave pixels outside the image out of the window (kornia's
+            ``geodesic`` border); tests check they agree.
 
     Returns:
         ``(..., H, W)`` bool, the opened maps.
@@ -47,7 +71,14 @@ def binary_opening(mask: torch.Tensor, kernel: int = 13, engine: str = "maxpool"
     if kernel < 1 or kernel % 2 == 0:
         raise InputError(f"expected an odd kernel size >= 1, got {kernel}", "kernel")
     check_shape(mask, ("...", "H", "W"), "mask")
+    if mask.dtype != torch.bool:
+        raise InputError(f"expected a bool mask, got {mask.dtype}", "mask")
     shape = mask.shape
+    if engine == "doubling":
+        x = mask.reshape(-1, *shape[-2:])
+        for erode in (True, False):
+            x = _window(_window(x, kernel, 1, erode), kernel, 2, erode)
+        return x.reshape(shape)
     x = mask.reshape(-1, 1, *shape[-2:]).float()
     r = kernel // 2
     if engine == "kornia":
@@ -65,7 +96,7 @@ def binary_opening(mask: torch.Tensor, kernel: int = 13, engine: str = "maxpool"
 
 
 def wrist_mask(gt_mask: torch.Tensor, pred_mask: torch.Tensor, kernel: int = 13,
-               engine: str = "maxpool") -> torch.Tensor:
+               engine: str = "doubling") -> torch.Tensor:
     """The ground-truth pixels to leave out of the depth loss (paper, section 4.1).
 
     ``opening(GT - (GT & pred))``: the ground-truth foreground the prediction does not
@@ -97,7 +128,7 @@ class DepthLossSettings:
             ground truth is foreground) or ``"both"`` (DeepHandMesh: only where both are).
         wrist: apply :func:`wrist_mask` to the ground truth (default True).
         kernel: side of the wrist mask's opening (default 13, the paper's).
-        engine: morphology engine of the opening (default ``"maxpool"``, tested identical
+        engine: morphology engine of the opening (default ``"doubling"``, tested identical
             to kornia's and faster, see bench/losses.py).
         beta: smooth-L1 transition, mm (default 1, torch's and DeepHandMesh's).
         reduction: ``"pixels"`` (default, DeepHandMesh's: the mean over all pixels of the
@@ -109,7 +140,7 @@ class DepthLossSettings:
     mask: str = "either"
     wrist: bool = True
     kernel: int = 13
-    engine: str = "maxpool"
+    engine: str = "doubling"
     beta: float = 1.0
     reduction: str = "pixels"
 
@@ -123,7 +154,7 @@ class DepthLossSettings:
 
 
 def masked_ground_truth(pred_depth: torch.Tensor, gt_depth: torch.Tensor, kernel: int = 13,
-                        engine: str = "maxpool") -> torch.Tensor:
+                        engine: str = "doubling") -> torch.Tensor:
     """``gt_depth`` with :func:`wrist_mask` pixels set to 0 (background); same shape."""
     drop = wrist_mask(gt_depth > 0, pred_depth.detach() > 0, kernel, engine)
     return gt_depth.masked_fill(drop, 0)

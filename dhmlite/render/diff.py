@@ -63,7 +63,7 @@ class DepthRender:
         depth: ``(B, N, H, W)`` float, camera-space z in mm, 0 = background; differentiable
             in ``verts``; with antialiasing the pixels along silhouettes are blended.
         mask: ``(B, N, H, W)`` bool, the pixel centre sees the mesh (before antialiasing).
-        face: ``(B, N, H, W)`` int64, the triangle each pixel centre sees, -1 = none.
+        face: ``(B, N, H, W)`` int32, the triangle each pixel centre sees, -1 = none.
         timings: seconds spent in ``visibility``, ``depth``, ``antialias`` (forward).
     """
 
@@ -167,14 +167,15 @@ def plane_table(verts: torch.Tensor, faces: torch.Tensor, ref: torch.Tensor) -> 
 # --------------------------------------------------------------------------- visibility
 def _crop_tiles(K: torch.Tensor, P: torch.Tensor, verts_h: torch.Tensor, edge3: torch.Tensor,
                 H: int, W: int, tile: int) -> torch.Tensor:
-    """``(BN, H, W)`` bool: the pixels a triangle of the mesh could cover, or neighbour.
+    """``(BN, nty, ntx)`` bool: the image tiles a triangle of the mesh could reach.
 
     A tile is kept when it lies within ``ceil((L + 1.5) / tile)`` tiles of a tile holding a
     projected vertex, ``L`` a bound on the projected length of any edge in that view:
     every point of a triangle lies within its longest edge of each of its corners, and
     for points in front of the camera at depth >= ``z_min`` whose normalised image radius
     is <= ``rho``, an edge of length ``l`` projects to at most ``f l (1 + rho) / z_min``
-    pixels. A view with a vertex behind the camera is cast whole.
+    pixels (the extra 1.5 pixels keep the neighbours that antialiasing reads). A view
+    with a vertex behind the camera is cast whole.
     """
     B, N = P.shape[:2]
     BN = B * N
@@ -202,67 +203,83 @@ def _crop_tiles(K: torch.Tensor, P: torch.Tensor, verts_h: torch.Tensor, edge3: 
     for r in torch.unique(grow).tolist():  # a few distinct radii, usually one
         sel = grow == r
         out[sel] = F.max_pool2d(occ[sel], 2 * r + 1, stride=1, padding=r)
-    out = out.bool().view(BN, nty, 1, ntx, 1).expand(BN, nty, tile, ntx, tile)
-    return out.reshape(BN, nty * tile, ntx * tile)[:, :H, :W]
+    return out[:, 0].bool()
 
 
 def visibility(verts: torch.Tensor, faces: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
                t: torch.Tensor, height: int, width: int, tile: int = 8):
     """Which triangle each pixel centre sees (no gradient; Open3D/Embree on the CPU).
 
-    Args: as :func:`render` (``K, R, t`` of shape ``(B, N, ...)``).
+    Args: as :func:`render` (``K, R, t`` of shape ``(B, N, ...)``); ``tile``: crop tile size
+    (0: cast every pixel).
 
     Returns:
         ``pix (P,)`` int64 flat indices into ``(B * N * H * W)`` of the hit pixels,
-        ``face (P,)`` int64 their triangles, ``dirs (P, 3)`` float32 their world ray
-        directions (unit camera z), all on the CPU, and ``(scene, offsets (B, 3))``: the
-        Embree scene, mesh ``b`` moved by ``offsets[b]`` in it.
+        ``face (P,)`` int64 their triangles, ``dirs (P, 3)`` their world ray directions
+        (unit camera z; float64 for float64 input, else float32), all on the CPU, and
+        ``(scene, offsets (B, 3))``: the Embree scene, mesh ``b`` moved by ``offsets[b]``.
     """
     import open3d as o3d
 
     B, N = K.shape[:2]
     H, W = int(height), int(width)
+    wdt = torch.float64 if verts.dtype == torch.float64 else torch.float32
     with torch.no_grad():
         vd = verts.detach().to("cpu", torch.float64)
         Kd, Rd, td = (x.detach().to("cpu", torch.float64) for x in (K, R, t))
         centre = vd.mean(1)  # (B, 3)
         origin = -(Rd.transpose(-1, -2) @ td[..., None])[..., 0]  # (B, N, 3) camera centres
-        M = Rd.transpose(-1, -2) @ torch.linalg.inv(Kd)  # (B, N, 3, 3)
+        M = (Rd.transpose(-1, -2) @ torch.linalg.inv(Kd)).reshape(B * N, 3, 3)
+        T = tile if tile > 0 else max(H, W)
+        nty, ntx = math.ceil(H / T), math.ceil(W / T)
         if tile > 0:
             P = Kd @ torch.cat([Rd, td[..., None]], -1)  # (B, N, 3, 4)
             vh = torch.cat([vd, torch.ones_like(vd[..., :1])], -1)
             e = vd[:, faces[:, [0, 1, 2]]] - vd[:, faces[:, [1, 2, 0]]]
             edge3 = e.norm(dim=-1).amax((1, 2))  # (B,)
-            crop = _crop_tiles(Kd.float(), P.float(), vh.float(), edge3.float(), H, W, tile)
-            pix = torch.nonzero(crop.reshape(-1)).squeeze(1)
+            occ = _crop_tiles(Kd.float(), P.float(), vh.float(), edge3.float(), H, W, T)
+            tiles = torch.nonzero(occ.reshape(-1)).squeeze(1)
         else:
-            pix = torch.arange(B * N * H * W)
-        view = pix // (H * W)
-        rest = pix - view * (H * W)
-        vv = (rest // W).float()
-        uu = (rest - (rest // W) * W).float()
-        wdt = torch.float64 if verts.dtype == torch.float64 else torch.float32
-        Mf = M.reshape(B * N, 3, 3).to(wdt)
-        uu, vv = uu.to(wdt), vv.to(wdt)
-        dirs = Mf[view, :, 0] * uu[:, None] + Mf[view, :, 1] * vv[:, None] + Mf[view, :, 2]
+            tiles = torch.arange(B * N * nty * ntx)
+        # the pixels of the kept tiles, tile by tile
+        view = tiles // (nty * ntx)
+        rest = tiles - view * (nty * ntx)
+        ty, tx = rest // ntx, rest - (rest // ntx) * ntx
+        dv, du = torch.meshgrid(torch.arange(T), torch.arange(T), indexing="ij")
+        u = tx[:, None] * T + du.reshape(1, -1)  # (nt, T*T)
+        v = ty[:, None] * T + dv.reshape(1, -1)
+        inside = (u < W) & (v < H)
+        # M (u, v, 1) = M (u0, v0, 1) + M (du, dv, 0): one small matmul per tile
+        Mv = M[view].to(wdt)  # (nt, 3, 3)
+        local = torch.stack([du.reshape(-1), dv.reshape(-1), torch.zeros(T * T, dtype=torch.long)], 1).to(wdt)
+        base = Mv @ torch.stack([tx * T, ty * T, torch.ones_like(tx)], 1).to(wdt)[..., None]  # (nt, 3, 1)
+        dirs = torch.baddbmm(base.transpose(1, 2), local.expand(len(Mv), -1, -1), Mv.transpose(1, 2))
+        pix = view[:, None] * (H * W) + v * W + u
+        if not bool(inside.all()):
+            pix, dirs, ray_view = pix[inside], dirs[inside], view[:, None].expand_as(u)[inside]
+        else:
+            pix, dirs = pix.reshape(-1), dirs.reshape(-1, 3)
+            ray_view = view[:, None].expand_as(u).reshape(-1)
         # place the meshes apart: no ray of mesh b's cameras meets another mesh first
         reach = (origin - centre[:, None]).norm(dim=-1).amax() + (vd - centre[:, None]).norm(dim=-1).amax()
         g = math.ceil(B ** (1 / 3) - 1e-9)
         b = torch.arange(B)
         offs = 2.5 * float(reach) * torch.stack([b % g, (b // g) % g, b // (g * g)], 1).double()
         offs = offs - centre  # mesh b's centre goes to offs[b]
-        origins = (origin + offs[:, None]).reshape(B * N, 3).float()[view]
-        rays = torch.cat([origins, dirs.float()], 1).contiguous()
+        origins = (origin + offs[:, None]).reshape(B * N, 3).float()
+        rays = torch.empty(len(pix), 6, dtype=torch.float32)
+        rays[:, :3] = origins[ray_view]
+        rays[:, 3:] = dirs
         scene = o3d.t.geometry.RaycastingScene()
         shifted = (vd + offs[:, None]).float().numpy()
         fnp = faces.detach().cpu().numpy().astype(np.uint32)
         for bi in range(B):  # B calls that only hand arrays to Embree; one cast below
             scene.add_triangles(shifted[bi], fnp)
         out = scene.cast_rays(o3d.core.Tensor.from_numpy(rays.numpy()))
-        geom = torch.from_numpy(out["geometry_ids"].numpy().astype(np.int64))
-        prim = torch.from_numpy(out["primitive_ids"].numpy().astype(np.int64))
-        hit = geom == view // N
-        return pix[hit], prim[hit], dirs[hit], (scene, offs)
+        geom = out["geometry_ids"].numpy()
+        hit = torch.from_numpy(np.flatnonzero(geom == (ray_view // N).numpy().astype(np.uint32)))
+        prim = torch.from_numpy(out["primitive_ids"].numpy()[hit.numpy()].astype(np.int64))
+        return pix[hit], prim, dirs[hit], (scene, offs)
 
 
 # --------------------------------------------------------------------------- render
@@ -320,8 +337,8 @@ def render(
     nF = faces.shape[0]
     z = _PlaneDepth.apply(table.reshape(B * nF, 4), bidx * nF + face, origin_flat[view], dirs)
     depth = torch.zeros(B * N * HW, dtype=dt, device=dev).index_put((pix,), z)
-    face_map = torch.full((B * N * HW,), -1, dtype=torch.int64, device=dev)
-    face_map[pix] = face
+    face_map = torch.full((B * N * HW,), -1, dtype=torch.int32, device=dev)
+    face_map[pix] = face.int()
     timings["depth"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -391,7 +408,11 @@ def _antialias_delta(verts, faces, table, origin, ref, K, R, t, depth, face_map,
         p, q, r = uv[:, 0], uv[:, 1], uv[:, 2]
         side_r = torch.sign((q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0]))
         fm = face_map
-        zd = torch.where(fm >= 0, depth.detach(), torch.full_like(depth, float("inf")))
+        dd = depth.detach()
+
+        def zd(i):  # depth at pixels i, background infinitely far
+            return torch.where(fm[i] >= 0, dd[i], torch.full_like(dd[i], float("inf")))
+
         picks = []
         for along, across, limit_a, limit_x, step in ((0, 1, W, H, 1), (1, 0, H, W, W)):
             # lines of constant `across` (rows for horizontal pairs, columns for vertical)
@@ -414,7 +435,7 @@ def _antialias_delta(verts, faces, table, origin, ref, K, R, t, depth, face_map,
             first = view * HW + (line * W + lc if along == 0 else lc * W + line)
             pa = torch.where(a_left, first, first + step)
             pb = torch.where(a_left, first + step, first)
-            keep = inside & (side_l != 0) & (fm[pa] >= 0) & (zd[pa] <= zd[pb])
+            keep = inside & (side_l != 0) & (fm[pa] >= 0) & (zd(pa) <= zd(pb))
             picks.append((it[keep], lam[keep], pa[keep], pb[keep], along, across, line[keep]))
         # visibility of the crossing's 3D point: an occlusion ray from the camera towards it
         rays = []

@@ -1,0 +1,284 @@
+"""The differentiable renderer against Open3D, a float64 NumPy intersector and finite
+differences; inverse rendering of a sphere with and without the silhouette term."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from dhmlite.errors import InputError
+from dhmlite.model.losses import DepthLossSettings, depth_loss, laplacian_loss, uniform_laplacian
+from dhmlite.render import (
+    DiffRenderSettings,
+    camera_rays,
+    frame_cameras,
+    raycast_depth,
+    render,
+    render_depth,
+    sphere_directions,
+)  # fmt: skip
+from dhmlite.render.diff import edge_table
+from tests.render.reference import numpy_raycast
+
+NO_AA = DiffRenderSettings(antialias=False)
+
+
+def _torch_cams(cams, dtype=torch.float32):
+    return tuple(x[None] for x in cams.to_torch(dtype))
+
+
+def _boundary(depth: np.ndarray, jump: float = 3.0) -> np.ndarray:
+    """Pixels beside a silhouette: a 4-neighbour of the other kind (hit / background) or
+    one whose depth differs by more than ``jump`` mm (an occluding contour)."""
+    m = depth > 0
+    b = np.zeros_like(m)
+    for ax in (1, 2):
+        a = [slice(None)] * 3
+        c = [slice(None)] * 3
+        a[ax], c[ax] = slice(1, None), slice(None, -1)
+        a, c = tuple(a), tuple(c)
+        step = (m[a] != m[c]) | (np.abs(depth[a] - depth[c]) > jump)
+        b[a] |= step
+        b[c] |= step
+    return b
+
+
+def _assert_matches_open3d(d, face, gt, verts, faces, cams):
+    """Hit pixels within 1e-3 mm (cameras ~500 mm away) except where the ray grazes the
+    surface (> 85 degrees from its normal): there float32 rays alone move Embree's hit by
+    up to ~1e-2 mm (Open3D is then as far from a float64 intersector as this is, see
+    test_raycast.py and test_float64_forward_is_exact_against_numpy); silhouettes equal
+    but for a few grazing rays."""
+    both = (d > 0) & (gt > 0)
+    n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rays = camera_rays(cams)[..., 3:]
+    rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    cos = np.abs(np.sum(n[np.maximum(face, 0)] * rays, -1))
+    err = np.abs(d - gt)
+    assert err[both & (cos > np.cos(np.radians(85)))].max() < 1e-3
+    assert err[both].max() < 0.05
+    assert ((d > 0) != (gt > 0)).sum() <= 3
+
+
+def test_forward_equals_open3d_on_hit_pixels(blob_mesh):
+    verts, faces = blob_mesh
+    cams = frame_cameras(verts, sphere_directions(6, seed=2), 96, 80, up=np.array([0, 1.0, 0]))
+    gt, gt_face = raycast_depth(verts, faces, cams, return_faces=True)
+    K, R, t = _torch_cams(cams)
+    v = torch.tensor(verts, dtype=torch.float32)[None]
+    out = render(v, torch.tensor(faces), K, R, t, 96, 80, NO_AA)
+    d = out.depth[0].numpy()
+    assert ((d > 0) & (gt > 0)).sum() > 8000
+    _assert_matches_open3d(d, out.face[0].numpy(), gt, verts, faces, cams)
+    assert np.array_equal(out.mask[0].numpy(), d > 0)
+    # antialiasing changes only silhouette pixels, and adds coverage only beside them
+    aa = render(v, torch.tensor(faces), K, R, t, 96, 80).depth[0].numpy()
+    changed = np.abs(aa - d) > 1e-6
+    assert changed.sum() > 200
+    assert not (changed & ~_boundary(gt)).any()
+    assert not (((aa > 0) != (gt > 0)) & ~_boundary(gt)).any()
+
+
+def test_float64_forward_is_exact_against_numpy(blob_mesh):
+    verts, faces = blob_mesh
+    cams = frame_cameras(verts, sphere_directions(2, seed=7), 40, 40, up=np.array([0, 1.0, 0]))
+    ref, _ = numpy_raycast(verts, faces, cams)
+    K, R, t = _torch_cams(cams, torch.float64)
+    d = render_depth(torch.tensor(verts)[None], torch.tensor(faces), K, R, t, 40, 40, antialias=False)
+    both = (d[0].numpy() > 0) & (ref > 0)
+    assert d.dtype == torch.float64
+    assert np.abs(d[0].numpy() - ref)[both].max() < 1e-8
+
+
+def test_batch_items_use_their_own_cameras(blob_mesh):
+    verts, faces = blob_mesh
+    a = frame_cameras(verts, sphere_directions(3, seed=1), 32, 32, up=np.array([0, 1.0, 0]))
+    moved = verts * 0.9 + [30.0, 0, 0]
+    b = frame_cameras(moved, sphere_directions(3, seed=9), 32, 32, up=np.array([0, 0, 1.0]))
+    K = torch.stack([torch.as_tensor(a.K), torch.as_tensor(b.K)]).float()
+    R = torch.stack([torch.as_tensor(a.R), torch.as_tensor(b.R)]).float()
+    t = torch.stack([torch.as_tensor(a.t), torch.as_tensor(b.t)]).float()
+    v = torch.tensor(np.stack([verts, moved]), dtype=torch.float32)
+    out = render(v, torch.tensor(faces), K, R, t, 32, 32, NO_AA)
+    for i, (vv, cams) in enumerate([(verts, a), (moved, b)]):
+        gt = raycast_depth(vv, faces, cams)
+        _assert_matches_open3d(out.depth[i].numpy(), out.face[i].numpy(), gt, vv, faces, cams)
+
+
+def test_crop_gives_the_same_image_as_casting_every_pixel(blob_mesh):
+    verts, faces = blob_mesh
+    cams = frame_cameras(verts, sphere_directions(4, seed=5), 60, 60, up=np.array([0, 1.0, 0]))
+    K, R, t = _torch_cams(cams)
+    v = torch.tensor(verts, dtype=torch.float32)[None]
+    a = render(v, torch.tensor(faces), K, R, t, 60, 60, DiffRenderSettings(tile=8))
+    b = render(v, torch.tensor(faces), K, R, t, 60, 60, DiffRenderSettings(tile=0))
+    assert torch.equal(a.mask, b.mask)  # the crop loses no pixel
+    assert torch.allclose(a.depth, b.depth, atol=1e-3)  # ray directions round differently
+
+
+def test_edge_table_pairs_each_edge_with_its_two_faces():
+    m = trimesh.creation.icosphere(subdivisions=1)
+    edges, ef, opp = edge_table(m.faces)
+    assert len(edges) == len(m.edges_unique) and (ef >= 0).all()
+    for e, (f0, f1), (o0, o1) in zip(edges, ef, opp, strict=True):
+        assert set(e) <= set(m.faces[f0]) and set(e) <= set(m.faces[f1])
+        assert set(m.faces[f0]) == {*e, o0} and set(m.faces[f1]) == {*e, o1}
+
+
+# ------------------------------------------------------------------ gradients
+def _sphere_scene(h=40, w=44, subdivisions=2):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    unit = torch.tensor(m.vertices, dtype=torch.float64)
+    faces = torch.tensor(m.faces)
+    centre = torch.tensor([3.0, -2.0, 1.0], dtype=torch.float64)
+    cams = frame_cameras((unit * 40 + centre).numpy(), np.array([[0.3, 0.2, 1.0]]), h, w,
+                         up=np.array([0, 1.0, 0]))  # fmt: skip
+    return unit, faces, centre, _torch_cams(cams, torch.float64), (h, w)
+
+
+def _fd_check(fn, x, h, n_check=6, seed=0):
+    """Autograd vs central differences on the ``n_check`` largest gradient entries."""
+    x = x.detach().clone().requires_grad_(True)
+    fn(x).backward()
+    g = x.grad.reshape(-1)
+    idx = torch.argsort(g.abs(), descending=True)[:n_check]
+    fd = []
+    for i in idx.tolist():
+        xp, xm = x.detach().clone().reshape(-1), x.detach().clone().reshape(-1)
+        xp[i] += h
+        xm[i] -= h
+        fd.append((fn(xp.view_as(x)) - fn(xm.view_as(x))).item() / (2 * h))
+    return g[idx], torch.tensor(fd, dtype=g.dtype)
+
+
+def test_gradients_of_interior_pixels_match_finite_differences():
+    unit, faces, centre, (K, R, t), (H, W) = _sphere_scene()
+    base = unit * 40 + centre
+    ref = render(base[None], faces, K, R, t, H, W)
+    m = ref.mask[0, 0].numpy()
+    interior = m.copy()
+    for ax in (0, 1):
+        for s in (1, -1):
+            interior &= np.roll(m, s, axis=ax)
+    wts = torch.tensor(np.random.default_rng(0).random((H, W)) * interior)
+
+    def fn(v):
+        return (render(v[None], faces, K, R, t, H, W).depth[0, 0] * wts).sum()
+
+    g, fd = _fd_check(fn, base, 1e-4)
+    assert g.abs().min() > 1e-3
+    assert torch.allclose(g, fd, rtol=1e-4, atol=1e-6), (g, fd)
+
+
+def test_gradients_of_silhouette_pixels_match_finite_differences():
+    unit, faces, centre, (K, R, t), (H, W) = _sphere_scene()
+    base = unit * 40 + centre
+    hard = render(base[None], faces, K, R, t, H, W, NO_AA).depth[0, 0]
+    soft = render(base[None], faces, K, R, t, H, W).depth[0, 0]
+    edge = (soft - hard).abs() > 1e-9
+    assert edge.sum() > 40
+    wts = torch.tensor(np.random.default_rng(1).random((H, W))) * edge
+
+    def fn(v):
+        return (render(v[None], faces, K, R, t, H, W).depth[0, 0] * wts).sum()
+
+    g, fd = _fd_check(fn, base, 1e-5, n_check=8)
+    assert torch.allclose(g, fd, rtol=1e-3, atol=1e-4), (g, fd)
+
+    # and the silhouette moves with a lateral shift: d/dx of the edge pixels' depth
+    def shift(p):
+        return fn(base + p)
+
+    g2, fd2 = _fd_check(shift, torch.zeros(3, dtype=torch.float64), 1e-5, n_check=3)
+    assert g2.abs().max() > 1.0 and torch.allclose(g2, fd2, rtol=1e-3, atol=1e-3), (g2, fd2)
+
+
+# ------------------------------------------------------------------ inverse rendering
+def _inverse_sphere(antialias, mask, iters, size, free_iters=0):
+    """A sphere moved by (8, -6, 5) mm and scaled by 1.2 is fitted to 4 depth maps of the
+    target (radius 40 mm) by its translation and scale, then (``free_iters``) by free
+    vertices with the Laplacian term. Returns (centre error, radius error, surface error) mm."""
+    m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    unit = torch.tensor(m.vertices, dtype=torch.float64)
+    faces = torch.tensor(m.faces)
+    r0, c0 = 40.0, torch.tensor([5.0, -3.0, 2.0], dtype=torch.float64)
+    target = unit * r0 + c0
+    dirs = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1.0]]) / np.sqrt(3)
+    cams = frame_cameras(target.numpy(), dirs, size, size, up=np.array([0, 0, 1.0]))
+    gt = torch.tensor(raycast_depth(target.numpy(), m.faces, cams))[None].double()
+    K, R, t = _torch_cams(cams, torch.float64)
+    st = DepthLossSettings(mask=mask, wrist=False, reduction="masked")
+    shift = torch.tensor([8.0, -6.0, 5.0], dtype=torch.float64, requires_grad=True)
+    logs = torch.tensor([np.log(1.2)], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([shift, logs], lr=0.5)
+    sch = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters)
+    for _ in range(iters):
+        v = (unit * r0 * torch.exp(logs) + c0 + shift)[None]
+        loss = depth_loss(render_depth(v, faces, K, R, t, size, size, antialias=antialias), gt, st)
+        opt.zero_grad()
+        loss.backward()
+        logs.grad *= 0.01  # a step of lr in log-scale is 0.01 lr of the radius: like mm
+        opt.step()
+        sch.step()
+    verts = (unit * r0 * torch.exp(logs) + c0 + shift).detach()
+    if free_iters:
+        lap = uniform_laplacian(faces, len(unit), torch.float64)
+        off = torch.zeros_like(verts, requires_grad=True)
+        opt = torch.optim.Adam([off], lr=0.1)
+        for _ in range(free_iters):
+            v = (verts + off)[None]
+            d = render_depth(v, faces, K, R, t, size, size, antialias=antialias)
+            loss = depth_loss(d, gt, st) + 5.0 * laplacian_loss(off[None], lap)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        verts = (verts + off).detach()
+    rad = (verts - c0).norm(dim=1)
+    return (verts.mean(0) - c0).norm().item(), abs(rad.mean().item() - r0), (rad - r0).abs().mean().item()
+
+
+def test_inverse_rendering_needs_the_silhouette_term_fast():
+    r0 = 40.0
+    with_sil = _inverse_sphere(True, "either", iters=40, size=48)
+    without = _inverse_sphere(False, "either", iters=40, size=48)
+    assert with_sil[0] < 0.01 * r0 and with_sil[1] < 0.01 * r0, with_sil
+    assert without[0] > 10 * with_sil[0] and without[1] > 10 * with_sil[1], (with_sil, without)
+
+
+@pytest.mark.slow
+def test_inverse_rendering_of_a_sphere_full():
+    r0 = 40.0
+    with_sil = _inverse_sphere(True, "either", iters=80, size=64, free_iters=60)
+    without = _inverse_sphere(False, "either", iters=80, size=64, free_iters=60)
+    print(f"silhouette on: centre {with_sil[0]:.3f} mm, radius {with_sil[1]:.3f} mm, surface "
+          f"{with_sil[2]:.3f} mm; off: {without[0]:.3f}, {without[1]:.3f}, {without[2]:.3f} mm")  # fmt: skip
+    assert max(with_sil) < 0.01 * r0, with_sil
+    assert min(without) > 5 * max(with_sil), (with_sil, without)
+
+
+def test_render_checks_its_inputs(blob_mesh):
+    verts, faces = blob_mesh
+    cams = frame_cameras(verts, sphere_directions(2), 16)
+    K, R, t = _torch_cams(cams)
+    v = torch.tensor(verts, dtype=torch.float32)[None]
+    f = torch.tensor(faces)
+    with pytest.raises(InputError, match="verts"):
+        render(v[0], f, K, R, t, 16, 16)
+    with pytest.raises(InputError, match="R"):
+        render(v, f, K, R[:, :1], t, 16, 16)
+    with pytest.raises(InputError, match="faces"):
+        render(v, f + len(verts), K, R, t, 16, 16)
+    with pytest.raises(InputError, match="faces"):
+        render(v, f.float(), K, R, t, 16, 16)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu(blob_mesh):
+    verts, faces = blob_mesh
+    cams = frame_cameras(verts, sphere_directions(2), 32)
+    K, R, t = _torch_cams(cams)
+    v = torch.tensor(verts, dtype=torch.float32)[None]
+    cpu = render_depth(v, torch.tensor(faces), K, R, t, 32, 32)
+    gpu = render_depth(v.cuda(), torch.tensor(faces).cuda(), K.cuda(), R.cuda(), t.cuda(), 32, 32)
+    assert gpu.device.type == "cuda" and torch.allclose(cpu, gpu.cpu(), atol=1e-3)
