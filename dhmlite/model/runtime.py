@@ -115,7 +115,7 @@ class FastDecoder(nn.Module):
     vertex coordinates component-major (x of every vertex, then y, then z). Buffers:
     ``rest (3V,)`` template + identity corrective + pose-MLP output bias, mm;
     ``w1t (4J, H)``, ``b1 (H,)`` the pose MLP's first layer; ``w2t (H, 3V)`` its last
-    layer (float32 or bfloat16); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
+    layer (float32; bfloat16 is stored transposed, ``(3V, H)``); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
     ``weights_t (J, V)``; ``bind (J, 4, 4)`` (original order, for :meth:`hand`).
     """
 
@@ -140,7 +140,9 @@ class FastDecoder(nn.Module):
             self.register_buffer("w1t", w1t.view(J, 4, H)[p].reshape(-1, H).contiguous())
             self.register_buffer("b1", b1.clone())
             w2t = w2t[:, soa].contiguous()
-            self.register_buffer("w2t", w2t.to(torch.bfloat16) if precision == "bf16" else w2t)
+            if precision == "bf16":  # row-major (3V, H): oneDNN's bf16 gemv/gemm want it so
+                w2t = w2t.t().contiguous().to(torch.bfloat16)
+            self.register_buffer("w2t", w2t)
         bind64 = torch.as_tensor(bind, dtype=torch.float64).cpu()
         self.register_buffer("bind", bind64.to(dt))
         self.register_buffer("conj", torch.as_tensor(_conjugation_maps(bind64.numpy()[perm])).to(dt))
@@ -234,8 +236,10 @@ class FastDecoder(nn.Module):
             h = torch.addmm(self.b1, pv, self.w1t).relu_()
             if self.w2t.dtype == dt:
                 torch.addmm(self.rest, h, self.w2t, out=x)
+            elif B == 1:
+                torch.add(self.rest, torch.mv(self.w2t, h[0].to(self.w2t.dtype)), out=x[0])
             else:
-                torch.add(self.rest, torch.mm(h.to(self.w2t.dtype), self.w2t), out=x)
+                torch.add(self.rest, torch.nn.functional.linear(h.to(self.w2t.dtype), self.w2t), out=x)
         else:
             x.copy_(self.rest.expand(B, -1))
         # C_j = bind_j R_j bind_j^-1, linear in q q^T; then A_j = A_parent @ C_j per level
@@ -277,7 +281,8 @@ class FastDecoder(nn.Module):
         if self.has_pose:
             pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(B, 4 * J)
             h = torch.relu(torch.addmm(self.b1, pv, self.w1t))
-            x = x + torch.mm(h.to(self.w2t.dtype), self.w2t).to(x.dtype)
+            w2t = self.w2t if self.w2t.dtype == x.dtype else self.w2t.t()
+            x = x + torch.mm(h.to(w2t.dtype), w2t).to(x.dtype)
         c = torch.bmm((q[..., :, None] * q[..., None, :]).reshape(J, B, 16), self.conj).reshape(J, B, 3, 4)
         shift = torch.cat([torch.zeros_like(root)[..., None].expand(B, 3, 3),
                            (root - self.root_bind)[..., None]], -1)  # fmt: skip

@@ -180,9 +180,14 @@ def test_from_keypoints_matches_pose_solver_then_decoder(small_decoder, gen):
 
 def test_bf16_moves_vertices_less_than_0_05_mm(small_hand):
     # pose correctives up to ~7 mm (DeepHandMesh's are a few mm): bf16 rounding ~0.4% of it
-    err = precision_error(make_decoder(small_hand, scale=0.5), "bf16", n=16)
+    dec = make_decoder(small_hand, scale=0.5)
+    err = precision_error(dec, "bf16", n=16)
     assert err["corrective_max_mm"] > 5.0  # a corrective that matters
     assert err["max_mm"] < 0.05, err
+    fast = FastDecoder.from_decoder(dec, "bf16")
+    q = random_quaternions(1, 22, 0.6, torch.Generator().manual_seed(9))  # batch 1: the gemv path
+    with torch.no_grad():
+        assert 0 < (fast(q) - dec(q)).abs().max() < 0.05
 
 
 def test_bad_inputs(small_hand, small_decoder):
