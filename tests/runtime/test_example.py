@@ -19,10 +19,13 @@ def _example():
 
 
 @pytest.mark.parametrize("capture", ["leap_pinch_right21.npz", "handyjs_poses_right_25.npz"])
-def test_drive_real_keypoints(real_data, tmp_path, capture):
+def test_drive_real_keypoints(real_data, tmp_path, capture, small_hand):
+    from dhmlite.io import save_hand_model
+
+    save_hand_model(small_hand, tmp_path / "hand_model")  # (the default builds the studio template)
     mod = _example()
     assert mod.main(["--capture", capture, "--every", "9", "--max-frames", "4", "--size", "48",
-                     "--out", str(tmp_path)]) == 0  # fmt: skip
+                     "--run", str(tmp_path / "hand_model"), "--out", str(tmp_path)]) == 0  # fmt: skip
     name = capture[:-4]
     summary = json.loads((tmp_path / f"{name}.json").read_text())
     assert summary["frames"] == 4
