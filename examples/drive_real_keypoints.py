@@ -11,7 +11,7 @@ the fast path (FastDecoder.from_keypoints), then writes to OUT (default out/driv
 
 - ``<capture>/frame_0000.ply ...``: the posed meshes (mm, the capture's frame);
 - ``<capture>.gif``: the animation, shaded (Open3D raycast), the view fixed over the
-  sequence and looking at the back of the hand; ``<capture>_strip.png``: 8 frames;
+  sequence, along the mean palm normal; ``<capture>_strip.png``: 8 frames;
 - ``<capture>.json``: frames, decode time per frame, the largest joint flip between frames.
 
 Without the real-data folder it says so and exits 0 (nothing to do).
@@ -55,13 +55,14 @@ def load_decoder(run: str | None):
     return Decoder(hand).eval()
 
 
-def back_of_hand_direction(kp: np.ndarray) -> np.ndarray:
-    """Mean viewing direction onto the back of the hand: ``kp (T, 21, 3)`` -> ``(3,)``."""
+def palm_normal_view(kp: np.ndarray) -> np.ndarray:
+    """A viewing direction along the mean palm normal (wrist, index and pinky MCPs) of
+    ``kp (T, 21, 3)``: ``(3,)`` unit vector; the camera faces the palm or the back."""
     from dhmlite.hand import KEYPOINT_NAMES
 
     w, i, p = (KEYPOINT_NAMES.index(n) for n in ("b_r_wrist", "b_r_index1", "b_r_pinky1"))
-    n = np.cross(kp[:, i] - kp[:, w], kp[:, p] - kp[:, w]).mean(0)  # right hand: dorsal side
-    return -n / np.linalg.norm(n)  # look along -normal, i.e. at the dorsal side
+    n = np.cross(kp[:, i] - kp[:, w], kp[:, p] - kp[:, w]).mean(0)
+    return -n / np.linalg.norm(n)
 
 
 def render_frames(verts: np.ndarray, faces: np.ndarray, direction, size: int = 240) -> list:
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
     faces = fast.faces.numpy()
     for i, v in enumerate(verts):
         save_mesh(out / name / f"frame_{i:04d}.ply", v, faces)
-    imgs = render_frames(verts, faces, back_of_hand_direction(kp), args.size)
+    imgs = render_frames(verts, faces, palm_normal_view(kp), args.size)
 
     import matplotlib
 
@@ -145,7 +146,8 @@ def main(argv=None) -> int:
     fig, axes = plt.subplots(1, len(pick), figsize=(1.6 * len(pick), 1.8))
     for ax, i in zip(np.atleast_1d(axes), pick, strict=True):
         ax.imshow(imgs[i])
-        ax.set_title(str(names[i]) if names is not None else f"frame {i}", fontsize=7)
+        title = str(names[i]).encode("ascii", "ignore").decode().strip(" ,") if names is not None else ""
+        ax.set_title(title or f"frame {i}", fontsize=7)
         ax.axis("off")
     fig.tight_layout()
     with atomic_path(out / f"{name}_strip.png") as tmp:
