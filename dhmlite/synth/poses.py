@@ -167,6 +167,64 @@ def sample_grasps(rng: np.random.Generator, n: int, names=None, jitter_deg: floa
     return np.clip(a, LIMITS[:, 0], LIMITS[:, 1]), g, names
 
 
+#: grasps whose thumb tip meets a finger tip: grasp -> the fingers whose tips it meets
+CONTACTS = {"pinch": ("index",), "ok": ("index",), "precision": ("index",), "tripod": ("index", "middle")}
+THUMB_ANGLES = [_A[n] for n in ("thumb_cmc_flex", "thumb_cmc_abd", "thumb_mcp_flex", "thumb_ip")]
+
+
+def close_contacts(angles: np.ndarray, grasp_names, bind: np.ndarray, gap_mm: float = 13.0,
+                   steps: int = 80, thumb_twist: float = 0.25) -> np.ndarray:
+    """Bend the thumb of contact grasps (:data:`CONTACTS`) until its tip joint is ``gap_mm``
+    from the target finger tip(s) (the pads then touch): a few Adam steps on the thumb's
+    CMC flexion/abduction, MCP and IP flexion, batched, within :data:`LIMITS`.
+
+    ``angles (B, 21)`` deg, ``grasp_names`` (B,) names, ``bind (22, 4, 4)`` the skeleton.
+    Returns the new ``(B, 21)`` angles (other grasps unchanged)."""
+    rows = [i for i, g in enumerate(grasp_names) if g in CONTACTS]
+    if not rows:
+        return angles
+    out = np.array(angles, dtype=np.float64)
+    tips = np.zeros((len(rows), N_JOINTS))
+    for k, i in enumerate(rows):
+        for f in CONTACTS[grasp_names[i]]:
+            tips[k, DIGITS[f][-1]] = 1.0 / len(CONTACTS[grasp_names[i]])
+    tips = torch.as_tensor(tips)
+    base = torch.as_tensor(out[rows])
+    lo = torch.as_tensor(LIMITS[THUMB_ANGLES, 0])
+    hi = torch.as_tensor(LIMITS[THUMB_ANGLES, 1])
+    bind_t = torch.as_tensor(bind, dtype=torch.float64)
+    with torch.no_grad():  # the finger tips do not move with the thumb
+        p = forward_kinematics(angles_to_rotations(base, thumb_twist), bind_t, PARENTS)[:, :, :3, 3]
+        target = torch.einsum("bj,bjc->bc", tips, p)
+    t = DIGITS["thumb"]
+    L = [torch.linalg.inv(bind_t[t[k - 1]]) @ bind_t[t[k]] for k in range(2, 5)]  # thumb2, 3, tip
+
+    def thumb_tip(y):  # the thumb's chain alone (wrist and thumb0 stay at identity)
+        R1 = swing(y[:, 0], y[:, 1]) @ _rot(0, thumb_twist * y[:, 0].clamp_min(0.0))
+        R2 = swing(y[:, 2], base[:, _A["thumb_mcp_abd"]])
+        R3 = _rot(2, -y[:, 3])
+        G = bind_t[t[1], :3, :3] @ R1
+        o = bind_t[t[1], :3, 3].expand(len(y), 3)
+        for Lk, Rk in ((L[0], R2), (L[1], R3), (L[2], None)):
+            o = o + (G @ Lk[:3, 3, None])[..., 0]
+            G = G @ Lk[:3, :3] if Rk is None else G @ Lk[:3, :3] @ Rk
+        return o
+
+    # Adam by hand (lr 1.5 deg): importing torch.optim costs seconds (it pulls in dynamo)
+    x = base[:, THUMB_ANGLES].clone().requires_grad_(True)
+    m, v = torch.zeros_like(x), torch.zeros_like(x)
+    for k in range(1, steps + 1):
+        d = torch.linalg.vector_norm(thumb_tip(torch.minimum(torch.maximum(x, lo), hi)) - target, dim=-1)
+        loss = ((d - gap_mm) ** 2).sum() + 1e-3 * ((x - base[:, THUMB_ANGLES]) ** 2).sum()
+        (g,) = torch.autograd.grad(loss, x)
+        with torch.no_grad():
+            m.mul_(0.9).add_(0.1 * g)
+            v.mul_(0.999).add_(0.001 * g * g)
+            x -= 1.5 * (m / (1 - 0.9**k)) / ((v / (1 - 0.999**k)).sqrt() + 1e-8)
+    out[np.ix_(rows, THUMB_ANGLES)] = torch.minimum(torch.maximum(x, lo), hi).detach().numpy()
+    return out
+
+
 def random_rotations(rng: np.random.Generator, n: int, max_deg: float) -> np.ndarray:
     """``(n, 3, 3)`` rotations about uniformly random axes by angles uniform in [0, max_deg]."""
     axis = rng.normal(size=(n, 3))

@@ -67,6 +67,7 @@ def sample_free_poses(rng, n, subject: TrueSubject, cfg, names=None, max_rounds:
     for _ in range(max_rounds):
         m = int(need * 1.6) + len(names)
         a, g, _ = P.sample_grasps(rng, m, names, cfg.poses.jitter_deg)
+        a = P.close_contacts(a, [names[k] for k in g], subject.bind, thumb_twist=cfg.poses.thumb_twist)
         R = P.angles_to_rotations(a, cfg.poses.thumb_twist)
         ok = (P.penetration_depth(R, subject.bind, caps, pairs) <= cfg.poses.penetration_tol_mm).numpy()
         got_a.append(a[ok])

@@ -34,20 +34,19 @@ def grid_points(origin, shape, spacing: float) -> np.ndarray:
 
 def upsample_linear(coarse: np.ndarray, factor: int, shape) -> np.ndarray:
     """Trilinear upsampling of a grid by an integer ``factor``: fine sample ``i`` lies at
-    coarse coordinate ``i / factor``; the result is cropped to ``shape``. Separable (one
-    pass per axis), the same values as ``scipy.ndimage.map_coordinates(order=1)``."""
+    coarse coordinate ``i / factor``; the result is cropped to ``shape`` (each at most
+    ``(n - 1) * factor + 1``). Separable, one pass per axis with broadcast views (no fancy
+    indexing); the same values as ``scipy.ndimage.map_coordinates(order=1)``."""
     out = coarse
+    r = (np.arange(factor) / factor).astype(coarse.dtype)
     for axis in range(3):
-        n_c = out.shape[axis]
-        x = np.arange(shape[axis]) / factor
-        i0 = np.minimum(np.floor(x).astype(int), n_c - 2)
-        w = (x - i0).astype(out.dtype)
-        a = np.take(out, i0, axis=axis)
-        b = np.take(out, i0 + 1, axis=axis)
-        bshape = [1, 1, 1]
-        bshape[axis] = -1
-        out = a + (b - a) * w.reshape(bshape)
-    return out
+        x = np.moveaxis(out, axis, 0)
+        a, b = x[:-1], x[1:]
+        w = r.reshape((1, factor) + (1,) * (x.ndim - 1))
+        fine = (a[:, None] + (b - a)[:, None] * w).reshape((-1,) + x.shape[1:])
+        fine = np.concatenate([fine, x[-1:]], axis=0)[: shape[axis]]
+        out = np.moveaxis(fine, 0, axis)
+    return np.ascontiguousarray(out)
 
 
 def sample_narrow_band(fn: Callable[[np.ndarray], np.ndarray], lo, hi, spacing: float,
