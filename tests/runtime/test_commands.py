@@ -158,10 +158,10 @@ def test_bad_input_exits_2_with_one_line(model_dir, tmp_path, capsys):
     assert not (tmp_path / "h.glb").exists()
 
 
-def test_help_explains():
-    r = subprocess.run([sys.executable, "-m", "dhmlite", "decode", "--help"], capture_output=True,
-                       text=True, timeout=60)  # fmt: skip
-    assert r.returncode == 0 and "Streaming" in r.stdout and "f32" in r.stdout
-    r = subprocess.run([sys.executable, "-m", "dhmlite", "export", "--help"], capture_output=True,
-                       text=True, timeout=60)  # fmt: skip
-    assert r.returncode == 0 and "inverse bind matrices" in r.stdout
+def test_help_explains(capsys):
+    for cmd, words in (("decode", ("Streaming", "f32", "NaN")), ("export", ("inverse bind matrices", "onnx"))):
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        assert e.value.code == 0
+        out = capsys.readouterr().out
+        assert all(w in out for w in words), (cmd, out)
