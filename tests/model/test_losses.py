@@ -1,0 +1,278 @@
+"""The training losses against constructed cases, closed forms, dense references (as
+DeepHandMesh wrote them) and gradcheck."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from dhmlite.errors import InputError
+from dhmlite.hand import JOINT_NAMES, PARENTS
+from dhmlite.model.losses import (
+    DepthLossSettings,
+    PenetrationSpheres,
+    binary_opening,
+    depth_loss,
+    laplacian_loss,
+    penetration_loss,
+    penetration_spheres,
+    total_loss,
+    uniform_laplacian,
+    wrist_mask,
+)  # fmt: skip
+
+
+# ------------------------------------------------------------------ opening / wrist mask
+def _shapes(n=3, h=64, w=72, seed=0):
+    """Masks with blobs, thin strips, border-touching blobs and noise."""
+    g = np.random.default_rng(seed)
+    m = np.zeros((n, h, w), bool)
+    for i in range(n):
+        for _ in range(6):
+            y, x = g.integers(0, h), g.integers(0, w)
+            hh, ww = g.integers(1, 30, size=2)
+            m[i, max(0, y - hh):y + hh, max(0, x - ww):x + ww] = True
+        m[i] ^= g.random((h, w)) < 0.03
+    return torch.tensor(m)
+
+
+@pytest.mark.parametrize("kernel", [1, 3, 7, 13, 15])
+def test_opening_engines_agree_with_kornia(kernel):
+    m = _shapes(seed=kernel)
+    ref = binary_opening(m, kernel, "kornia")
+    assert torch.equal(binary_opening(m, kernel, "doubling"), ref)
+    assert torch.equal(binary_opening(m, kernel, "maxpool"), ref)
+    assert 0 < ref.sum() < m.sum() or kernel == 1
+
+
+def test_opening_keeps_wide_blobs_and_drops_thin_parts():
+    m = torch.zeros(1, 40, 60, dtype=torch.bool)
+    m[0, 5:25, 5:25] = True  # 20 x 20: survives a 13 x 13 opening whole
+    m[0, 27:37, 10:50] = True  # 10 rows inside the image: too thin, goes
+    m[0, 10:12, 25:55] = True  # a 2-pixel strip attached to the blob: goes
+    m[0, 0:7, 47:60] = True  # 7 rows on the border: stays (outside pixels are left out of
+    # the window, as kornia's geodesic border does: a forearm leaving the image is kept)
+    m[0, 33:40, 52:60] = True  # 7 x 8 in the bottom-right corner: stays likewise
+    out = binary_opening(m, 13)
+    want = torch.zeros_like(m)
+    want[0, 5:25, 5:25] = True
+    want[0, 0:7, 47:60] = True
+    want[0, 33:40, 52:60] = True
+    assert torch.equal(out, want)
+    assert torch.equal(out, binary_opening(m, 13, "kornia"))
+
+
+def test_wrist_mask_removes_the_forearm_only():
+    gt = torch.zeros(2, 1, 64, 64, dtype=torch.bool)
+    gt[..., 10:40, 20:44] = True  # the hand
+    gt[..., 40:64, 24:40] = True  # the forearm, 16 wide, down to the border
+    pred = torch.zeros_like(gt)
+    pred[..., 11:40, 21:43] = True  # the hand, a pixel short all round
+    pred[1, ..., 20:25, 30:33] = False  # a small hole in the prediction
+    drop = wrist_mask(gt, pred)
+    want = torch.zeros_like(gt)
+    want[..., 40:64, 24:40] = True
+    assert torch.equal(drop, want)  # the 1-pixel rim and the hole stay in the loss
+
+
+def test_opening_rejects_bad_arguments():
+    m = torch.zeros(4, 4, dtype=torch.bool)
+    with pytest.raises(InputError, match="kernel"):
+        binary_opening(m, 4)
+    with pytest.raises(InputError, match="engine"):
+        binary_opening(m, 3, "scipy")
+    with pytest.raises(InputError, match="mask"):
+        binary_opening(m.float(), 3)
+
+
+# ------------------------------------------------------------------ L_DM
+def test_depth_loss_masks_closed_form():
+    gt = torch.zeros(1, 1, 4, 4, dtype=torch.float64)
+    pred = torch.zeros_like(gt)
+    gt[..., 0, :] = 500.0  # row 0: ground truth only
+    pred[..., 1, :] = 500.0  # row 1: prediction only
+    gt[..., 2, :] = 400.0
+    pred[..., 2, :] = 400.5  # row 2: both, 0.5 mm apart (quadratic part: 0.125)
+    off = DepthLossSettings(wrist=False, reduction="masked")
+    # either: rows 0 and 1 cost |500| - 0.5 each, row 2 0.125; 12 pixels
+    want = (8 * 499.5 + 4 * 0.125) / 12
+    assert torch.isclose(depth_loss(pred, gt, off), torch.tensor(want, dtype=torch.float64))
+    both = DepthLossSettings(mask="both", wrist=False, reduction="masked")
+    assert torch.isclose(depth_loss(pred, gt, both), torch.tensor(0.125, dtype=torch.float64))
+    pixels = DepthLossSettings(wrist=False)  # DeepHandMesh's: over all 16 pixels
+    assert torch.isclose(depth_loss(pred, gt, pixels), torch.tensor(want * 12 / 16, dtype=torch.float64))
+    per = depth_loss(pred.expand(3, -1, -1, -1), gt.expand(3, -1, -1, -1),
+                     DepthLossSettings(wrist=False, reduction="none"))  # fmt: skip
+    assert per.shape == (3,) and torch.allclose(per, torch.tensor(want * 12 / 16, dtype=torch.float64))
+
+
+def test_depth_loss_ignores_the_masked_forearm_and_gets_gradients():
+    gt = torch.zeros(1, 2, 48, 48)
+    gt[..., 5:30, 10:38] = 450.0
+    gt[..., 30:48, 16:32] = 470.0  # forearm: the prediction has none
+    pred = torch.zeros_like(gt)
+    pred[..., 5:30, 10:38] = 451.0
+    pred.requires_grad_(True)
+    loss = depth_loss(pred, gt, DepthLossSettings(reduction="masked"))
+    assert torch.isclose(loss, torch.tensor(0.5))  # smooth-L1 of 1 mm, the forearm masked out
+    loss.backward()
+    assert (pred.grad[..., 30:, :] == 0).all() and (pred.grad[..., 5:30, 10:38] > 0).all()
+    unmasked = depth_loss(pred, gt, DepthLossSettings(wrist=False, reduction="masked"))
+    assert unmasked > 100
+
+
+def test_depth_loss_checks_shapes():
+    with pytest.raises(InputError, match="gt_depth"):
+        depth_loss(torch.zeros(1, 2, 8, 8), torch.zeros(1, 2, 8, 9))
+    with pytest.raises(InputError, match="mask"):
+        DepthLossSettings(mask="union")
+
+
+# ------------------------------------------------------------------ L_L
+def _dense_dhm_laplacian(faces, nv):
+    """DeepHandMesh's LaplacianLoss matrix, dense, as it builds it."""
+    lap = np.zeros((nv, nv))
+    for a, b in ((0, 1), (1, 0), (1, 2), (2, 1), (2, 0), (0, 2)):
+        lap[faces[:, a], faces[:, b]] = -1
+    r, c = np.diag_indices(nv)
+    lap[r, c] = -lap.sum(1)
+    return lap / (np.diag(lap)[:, None] + 1e-8)
+
+
+def test_sparse_laplacian_equals_deepandmesh_dense():
+    m = trimesh.creation.icosphere(subdivisions=2)
+    L = uniform_laplacian(m.faces, len(m.vertices), torch.float64)
+    assert L.is_sparse
+    assert np.allclose(L.to_dense().numpy(), _dense_dhm_laplacian(m.faces, len(m.vertices)), atol=1e-7)
+    x = torch.randn(3, len(m.vertices), 3, dtype=torch.float64)
+    dense = torch.tensor(_dense_dhm_laplacian(m.faces, len(m.vertices)))
+    want = (dense @ x).pow(2).sum(-1)
+    assert torch.allclose(laplacian_loss(x, L), want.mean())
+    assert torch.allclose(laplacian_loss(x, L, "none"), want.mean(1))
+    assert torch.allclose(laplacian_loss(x, torch.tensor(m.faces)), want.mean())  # built from faces
+
+
+def test_laplacian_loss_gradcheck_and_zero_on_a_plane_interior():
+    m = trimesh.creation.icosphere(subdivisions=1)
+    L = uniform_laplacian(m.faces, len(m.vertices), torch.float64)
+    x = torch.randn(2, len(m.vertices), 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: laplacian_loss(v, L), (x,))
+    # a regular grid: interior vertices of a linear field have L x = 0
+    n = 6
+    yy, xx = np.mgrid[0:n, 0:n]
+    verts = np.stack([xx.ravel(), yy.ravel(), 0.3 * xx.ravel() + 0.1 * yy.ravel()], 1).astype(float)
+    q = (yy[:-1, :-1] * n + xx[:-1, :-1]).ravel()
+    faces = np.concatenate([np.stack([q, q + 1, q + n + 1], 1), np.stack([q, q + n + 1, q + n], 1)])
+    per = laplacian_loss(torch.tensor(verts)[None], uniform_laplacian(faces, len(verts), torch.float64), "none")
+    lx = uniform_laplacian(faces, len(verts), torch.float64).to_dense() @ torch.tensor(verts)
+    interior = ((xx > 0) & (xx < n - 1) & (yy > 0) & (yy < n - 1)).ravel()
+    assert torch.allclose(lx[interior], torch.zeros(1, dtype=torch.float64), atol=1e-12)
+    assert per.shape == (1,)
+
+
+# ------------------------------------------------------------------ L_P
+def _hand_skeleton():
+    """22 joints of a flat hand (mm) and a mesh of points around its bones."""
+    J = np.zeros((22, 3))
+    J[0] = [0, 0, 0]
+    bases = {"thumb": (1, [25, 15, 0], [1, 1, 0]), "index": (6, [25, 80, 0], [0.1, 1, 0]),
+             "middle": (10, [5, 85, 0], [0, 1, 0]), "ring": (14, [-15, 80, 0], [-0.1, 1, 0]),
+             "pinky": (18, [-32, 70, 0], [-0.2, 1, 0])}  # fmt: skip
+    for name, (first, p, d) in bases.items():
+        n = 5 if name == "thumb" else 4
+        d = np.array(d) / np.linalg.norm(d)
+        for k in range(n):
+            J[first + k] = np.array(p) + d * 22 * k
+    # a "mesh": rings of points of radius 8 mm around every bone
+    pts = []
+    for j, p in enumerate(PARENTS):
+        if p < 0:
+            continue
+        for s in np.linspace(0, 1, 6):
+            c = J[p] + s * (J[j] - J[p])
+            for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+                pts.append(c + 8 * np.array([np.cos(a), 0, np.sin(a)]))
+    verts = np.array(pts)
+    # skinning: each point to the nearest joint (segmentation)
+    W = np.zeros((len(verts), 22))
+    W[np.arange(len(verts)), np.linalg.norm(verts[:, None] - J[None], axis=-1).argmin(1)] = 1
+    return J, verts, W
+
+
+def test_penetration_spheres_structure():
+    J, verts, W = _hand_skeleton()
+    sp = penetration_spheres(J, verts, PARENTS, W, JOINT_NAMES)
+    assert len(sp.start) == 21 * 10 and sp.bone_points.shape == (21, 10)
+    assert np.allclose(sp.radius.numpy(), np.min(np.linalg.norm(
+        (J[sp.start] + (J[sp.end] - J[sp.start]) * sp.step.numpy()[:, None])[:, None] - verts[None], axis=-1), 1),
+        atol=1e-5)  # fmt: skip
+    bones = [(p, j) for j, p in enumerate(PARENTS) if p >= 0]
+    for a, b in sp.rigid_pairs.tolist():
+        (s1, e1), (s2, e2) = bones[a], bones[b]
+        assert len({s1, e1} & {s2, e2}) == 0
+    n_apart = sum(1 for i in range(21) for k in range(i + 1, 21) if not {*bones[i]} & {*bones[k]})
+    assert len(sp.rigid_pairs) == n_apart
+    tips = [JOINT_NAMES[bones[b][1]] for b in sp.tip_bones.tolist()]
+    assert tips == ["b_r_index_null", "b_r_middle_null", "b_r_ring_null", "b_r_pinky_null"]
+
+
+def _two_bone_spheres(radius, skin_valid=None):
+    """A skeleton of 4 joints: bones 0->1 and 2->3, two spheres each; bone 1 is a 'tip'."""
+    return PenetrationSpheres(
+        start=torch.tensor([0, 0, 2, 2]), end=torch.tensor([1, 1, 3, 3]),
+        step=torch.tensor([0.0, 0.5]).repeat(2), radius=torch.tensor(radius, dtype=torch.float64),
+        bone_points=torch.tensor([[0, 1], [2, 3]]), rigid_pairs=torch.tensor([[0, 1]]),
+        tip_bones=torch.tensor([1]), skin=torch.tensor([[0, 1]]),
+        skin_valid=torch.tensor([[True, True]]) if skin_valid is None else skin_valid,
+    )  # fmt: skip
+
+
+def test_penetration_loss_closed_form():
+    sp = _two_bone_spheres([5.0, 5.0, 5.0, 5.0])
+    # bone a along x at y = 0, bone b along x at y = d: sphere centres 0, 10 (a) and 0, 10 (b)
+    d = 6.0
+    joints = torch.tensor([[[0, 0, 0], [20, 0, 0], [0, d, 0], [20, d, 0]]], dtype=torch.float64)
+    # rigid: pairs (same x): overlap 10 - 6 = 4; (dx = 10): 10 - sqrt(136) < 0 -> 0
+    rigid = (2 * 4.0 + 2 * max(0.0, 10 - np.sqrt(100 + d * d))) / 4
+    # non-rigid: skin vertices far away -> no collision
+    far = torch.tensor([[[100.0, 100, 100], [120, 100, 100]]], dtype=torch.float64)
+    got = penetration_loss(joints, far, sp, rigid_weight=1, non_rigid_weight=5)
+    assert torch.isclose(got, torch.tensor(rigid, dtype=torch.float64))
+    # a skin vertex 2 mm from the tip bone's second sphere (x = 10): inside its 5 mm radius.
+    # spheres of the tip bone: (0, d), (10, d); d_i to the nearest skin vertex
+    skin = torch.tensor([[[10.0, d + 2, 0], [300, 0, 0]]], dtype=torch.float64)
+    dist = np.array([np.hypot(10, 2), 2.0])
+    nr = abs(np.mean((dist - 5.0)[1:]))  # from the first sphere inside on
+    got = penetration_loss(joints, skin, sp, rigid_weight=0, non_rigid_weight=1)
+    assert torch.isclose(got, torch.tensor(nr, dtype=torch.float64))
+
+
+def test_penetration_loss_is_batched_and_differentiable():
+    J, verts, W = _hand_skeleton()
+    sp = penetration_spheres(J, verts, PARENTS, W, JOINT_NAMES).to(dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    joints = torch.tensor(J)[None] + 6 * torch.randn(4, 22, 3, generator=g, dtype=torch.float64)
+    vv = torch.tensor(verts)[None] + 6 * torch.randn(4, len(verts), 3, generator=g, dtype=torch.float64)
+    # curl the index tip into the palm for sample 0
+    joints[0, 9] = torch.tensor([20.0, 30.0, 0.0])
+    per = penetration_loss(joints, vv, sp, reduction="none")
+    one = torch.stack([penetration_loss(joints[i:i + 1], vv[i:i + 1], sp) for i in range(4)])
+    assert per.shape == (4,) and torch.allclose(per, one) and (per > 0).all()
+    # gradcheck on the small closed-form skeleton, colliding in both parts
+    small = _two_bone_spheres([5.0, 4.0, 5.0, 3.0])
+    j = torch.tensor([[[0, 0, 0], [20, 0, 0], [1, 6, 0.5], [21, 7, 0]]], dtype=torch.float64,
+                     requires_grad=True)  # fmt: skip
+    v = torch.tensor([[[10.0, 8.5, 0.3], [300, 0, 0]]], dtype=torch.float64, requires_grad=True)
+    assert penetration_loss(j, v, small, rigid_weight=0) > 0
+    assert torch.autograd.gradcheck(lambda a, b: penetration_loss(a, b, small), (j, v))
+
+
+def test_total_loss_weights():
+    out = total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0))
+    assert out.total.item() == 1 + 2 + 5 * 3 and out.items()["laplacian"] == 3.0
+
+
+def test_opening_default_engine_identical_at_the_training_size():
+    """The default engine on maps of the training's size (bench/losses.py times 480)."""
+    m = _shapes(n=4, h=256, w=256, seed=3)
+    assert torch.equal(binary_opening(m, 13), binary_opening(m, 13, "kornia"))
