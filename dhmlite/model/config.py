@@ -54,7 +54,9 @@ class TrainConfig:
     # ------------------------------------------------------------- loss
     depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper) or "
                          "'intersection' (DeepHandMesh's)")
-    wrist_mask: bool = _f(True, "mask the forearm out of the ground-truth depth (13x13 opening)")
+    wrist_mask: bool = _f(True, "mask the forearm out of the ground-truth depth (morphological opening)")
+    wrist_kernel: int = _f(13, "side of the wrist mask's opening in view-bank pixels (the paper: 13 at "
+                           "256x256); divided by stride (and kept odd) on subsampled maps")
     w_depth: float = _f(1.0, "weight of L_DM")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
@@ -75,7 +77,7 @@ class TrainConfig:
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
             raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}", where)
         minimum = {"n_random": 1, "repeats": 1, "batch_size": 1, "views": 1, "stride": 1,
-                   "val_frames": 0, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
+                   "val_frames": 0, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
                    "checkpoint_every": 1}  # fmt: skip
         for name, lo in minimum.items():
             if getattr(self, name) < lo:

@@ -203,6 +203,12 @@ class ViewBankSource:
 
 
 # ------------------------------------------------------------------ the objective
+def wrist_kernel(kernel: int, stride: int) -> int:
+    """The wrist mask's opening size on maps subsampled by ``stride``: ``kernel / stride``
+    rounded to the nearest odd integer >= 1 (so the same forearm survives the opening)."""
+    return max(1, 2 * round((kernel / stride - 1) / 2) + 1)
+
+
 class DepthObjective:
     """Per-item loss terms of predicted meshes against a :class:`ViewBankSource` batch.
 
@@ -222,7 +228,7 @@ class DepthObjective:
         self.terms = tuple(terms)
         self.depth_settings = losses.DepthLossSettings(
             mask={"union": "either", "intersection": "both"}[config.depth_mask],
-            wrist=config.wrist_mask, reduction="none")
+            wrist=config.wrist_mask, kernel=wrist_kernel(config.wrist_kernel, config.stride), reduction="none")
         self.vertex_error = vertex_error
         self.names = self.terms + (("vertex_mm",) if vertex_error else ())
         w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian}

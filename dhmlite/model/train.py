@@ -257,14 +257,14 @@ def plot_curve(path: Path, history: list[dict], key: str, baselines: dict[str, f
 # ------------------------------------------------------------------ the loop
 @dataclass
 class FitResult:
-    """What :func:`fit` did: the validation ``history`` (one dict per epoch, epoch 0 =
-    before training), the ``best`` validation value and its epoch, the baselines'
-    validation values, the seconds per epoch, and the run folder."""
+    """What :func:`fit` did: the validation ``history`` (one dict per epoch), the ``best``
+    validation value and its epoch, the baselines' validation terms (``{name: {term:
+    value}}``), the seconds per epoch, and the run folder."""
 
     history: list[dict]
     best: float
     best_epoch: int
-    baselines: dict[str, float] = field(default_factory=dict)
+    baselines: dict[str, dict[str, float]] = field(default_factory=dict)
     epoch_seconds: list[float] = field(default_factory=list)
     folder: Path | None = None
 
@@ -290,7 +290,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
         out: the run folder (None: nothing written, no checkpoints).
         val_source, val_objective: validation data (fixed views) and its terms; the first
             of ``val_objective.names`` (or ``val_key``) picks the best checkpoint.
-        baselines: decoders evaluated once on the validation data (e.g. LBS only).
+        baselines: decoders evaluated once on the validation data (e.g. LBS only; the
+            untrained decoder is within a hair of it, so epoch 0 is not validated).
         resume: a checkpoint to continue from (``out/checkpoints/last.pt`` usually).
         quiet: no progress bar.
         dist: the process group (default: from the environment, see :func:`init_distributed`).
@@ -325,21 +326,17 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
     if out is not None:
         (out / "checkpoints").mkdir(parents=True, exist_ok=True)
 
-    base_vals: dict[str, float] = {}
+    base_vals: dict[str, dict[str, float]] = dict(state.get("baselines", {})) if resume is not None else {}
     if val_source is not None:
         for name, dec in (baselines or {}).items():
-            dec.to(device)
-            base_vals[name] = evaluate(dec, val_source, val_objective, dist, config.batch_size)[val_key]
-        if resume is None:
-            v0 = evaluate(decoder, val_source, val_objective, dist, config.batch_size)
-            history.append({"epoch": 0, **{f"val_{k}": x for k, x in v0.items()}})
+            if name not in base_vals:
+                dec.to(device)
+                base_vals[name] = evaluate(dec, val_source, val_objective, dist, config.batch_size)
+    base_cols = {f"baseline_{n}_{k}": x for n, terms in base_vals.items() for k, x in terms.items()}
 
     steplog = None
     if out is not None and dist.main:
         steplog = StepLog(out / "log.csv", list(objective.names), start_epoch + 1 if resume else 0)
-        if val_source is not None and history:
-            write_val_csv(out / "val.csv", [{**r, **{f"baseline_{k}": v for k, v in base_vals.items()}}
-                                            for r in history])
 
     from tqdm.auto import tqdm
 
@@ -396,14 +393,15 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 metrics = {k: x for k, x in row.items() if k != "epoch"}
                 state = _checkpoint_state(decoder, optimizer, config, epoch + 1, step, best, best_epoch,
                                           history, metrics)
+                state["baselines"] = base_vals
                 if improved:
                     save_checkpoint(out / "checkpoints" / "best.pt", state)
                 if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
                     save_checkpoint(out / "checkpoints" / "last.pt", state)
-                rows = [{**r, **{f"baseline_{k}": x for k, x in base_vals.items()}} for r in history]
-                write_val_csv(out / "val.csv", rows)
+                write_val_csv(out / "val.csv", [{**r, **base_cols} for r in history])
                 if val_source is not None:
-                    plot_curve(out / "val_curve.png", history, f"val_{val_key}", base_vals,
+                    plot_curve(out / "val_curve.png", history, f"val_{val_key}",
+                               {f"{n} (baseline)": t[val_key] for n, t in base_vals.items()},
                                title=f"validation {val_key} (held-out frames, fixed views)")
                 if (out / "run.json").exists():
                     update_run_json(out, progress={"epoch": epoch + 1, "epochs": config.epochs,

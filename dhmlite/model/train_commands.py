@@ -59,7 +59,8 @@ def run_train(args) -> int:
     result = train(args.subject, config, args.out, resume=resume, overwrite=args.overwrite,
                    quiet=getattr(args, "quiet", False))
     if result.folder is not None:
-        base_txt = ", ".join(f"{k} {v:.4g}" for k, v in result.baselines.items())
+        key = next(iter(next(iter(result.baselines.values()), {})), None)
+        base_txt = ", ".join(f"{k} {v[key]:.4g}" for k, v in result.baselines.items())
         print(f"{result.folder}: best validation {result.best:.4g} at epoch {result.best_epoch}"
               + (f" ({base_txt})" if base_txt else "")
               + f"; {sum(result.epoch_seconds):.0f} s for {len(result.epoch_seconds)} epochs")

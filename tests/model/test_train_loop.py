@@ -91,11 +91,16 @@ def test_fit_learns_and_logs(tmp_path):
     dec = Decoder(hand, hidden=32, seed=0)
     with torch.no_grad():
         before = VertexObjective()(dec(src.q, src.root), src.batch(np.arange(12), None, "cpu", torch.float32))["vertex"].mean()
+    from dhmlite.model.decoder import lbs_baseline
+
     res = fit(dec, src, VertexObjective(), CFG, tmp_path / "run", val_source=src, val_objective=VertexObjective(),
-              quiet=True)
+              baselines={"lbs": lbs_baseline(dec)}, quiet=True)
     after = res.history[-1]["val_vertex"]
     assert after < 0.5 * float(before)
-    assert res.history[0]["val_vertex"] == pytest.approx(float(before), rel=1e-4)
+    assert [r["epoch"] for r in res.history] == [1, 2, 3, 4]
+    assert res.baselines["lbs"]["vertex"] == pytest.approx(float(before), rel=1e-2)  # untrained ~ LBS
+    val = list(csv.DictReader(open(tmp_path / "run" / "val.csv")))
+    assert float(val[-1]["val_vertex"]) == pytest.approx(after, rel=1e-4) and "baseline_lbs_vertex" in val[0]
     rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
     assert len(rows) == 4 * 6 and set(rows[0]) >= {"epoch", "step", "loss", "vertex", "lr"}
     assert [int(r["step"]) for r in rows] == list(range(1, 25))

@@ -1,0 +1,166 @@
+"""``train`` end to end on a small subject made here: the toy hand as template, a "true"
+subject whose fingers are thicker (an identity effect LBS cannot make), posed by skinning
+with known rotations; its depth view bank ray-cast with Open3D. Checked: ``train --quick``
+beats LBS alone on the held-out frames (depth loss and vertex error to the truth), the
+run folder, ``load_run``, the curve, ``--resume`` and the bad-input errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dhmlite.cli import main
+from dhmlite.hand import KEYPOINT_TO_JOINT
+from dhmlite.io import save_hand_model, save_keypoints, save_manifest, save_mesh
+from dhmlite.model import load_run, open_run
+from dhmlite.model.kinematics import forward_kinematics, pose_mesh
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_decoder import toy_hand  # noqa: E402
+
+RINGS, SIDES = 4, 8
+
+
+def _outward(hand):
+    """Orient the toy tubes' faces counter-clockwise seen from outside."""
+    v, f = hand.verts, hand.faces.copy()
+    ring_centre = v.reshape(-1, SIDES, 3).mean(1).repeat(SIDES, 0)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    out = (v[f].mean(1) - ring_centre[f[:, 0]])
+    flip = (n * out).sum(1) < 0
+    f[flip] = f[flip][:, ::-1]
+    hand.faces = f
+    return hand, v - ring_centre
+
+
+def flexion_rotations(rng, n, J=22, max_deg=50.0):
+    """``(n, J, 3, 3)``: each joint flexed about its z-axis, the wrist turned a little."""
+    ang = np.deg2rad(rng.uniform(0, max_deg, (n, J)))
+    c, s = np.cos(ang), np.sin(ang)
+    R = np.tile(np.eye(3), (n, J, 1, 1))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
+    wrist = rng.normal(0, 0.15, (n, 3))
+    from scipy.spatial.transform import Rotation
+
+    R[:, 0] = Rotation.from_rotvec(wrist).as_matrix()
+    return R
+
+
+def make_subject(root: Path, n_train=12, n_test=6, views=12, size=48, seed=0) -> Path:
+    from dhmlite.render import ViewBank, hand_cameras, raycast_depth, save_views
+
+    rng = np.random.default_rng(seed)
+    hand, radial = _outward(toy_hand(rings=RINGS, sides=SIDES))
+    save_hand_model(hand, root / "hand_model")
+    true_rest = hand.verts + 0.5 * radial  # thicker fingers: 2 mm on a 4 mm radius
+    n = n_train + n_test
+    R = torch.as_tensor(flexion_rotations(rng, n))
+    root_pos = torch.as_tensor(rng.normal(0, 10, (n, 3)))
+    T = hand.tensors(dtype=torch.float64)
+    verts = pose_mesh(T, R, root_pos, verts=torch.as_tensor(true_rest)).numpy()
+    joints = forward_kinematics(R, T["bind"], T["parents"], root_pos)[..., :3, 3].numpy()
+    frames = []
+    for i in range(n):
+        fid = f"{'train' if i < n_train else 'test'}_{i:04d}"
+        kp = joints[i, list(KEYPOINT_TO_JOINT)]
+        save_keypoints(root / "keypoints" / f"{fid}.pts", kp)
+        save_mesh(root / "truth" / "meshes" / f"{fid}.ply", verts[i], hand.faces)
+        cams, fixed = hand_cameras(kp, views if i < n_train else 0, size, seed=i)
+        depth = raycast_depth(verts[i], hand.faces, cams)
+        save_views(root / "views" / f"{fid}.npz", ViewBank(fid, depth, cams, fixed))
+        frames.append({"id": fid, "sequence": "toy", "split": "train" if i < n_train else "test",
+                       "keypoints": f"keypoints/{fid}.pts", "scan": None,
+                       "truth": f"truth/meshes/{fid}.ply"})  # fmt: skip
+    save_manifest(root, frames, name="toy")
+    (root / "selection.json").write_text(json.dumps({"frames": [f["id"] for f in frames[:8]], "method": "test"}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def subject(tmp_path_factory):
+    return make_subject(tmp_path_factory.mktemp("toy") / "subject")
+
+
+QUICK = ["--quick", "--set", "stride=1", "--set", "views=4", "--set", "repeats=3", "--set", "lr=3e-3",
+         "--set", "hidden=64", "--set", "val_frames=0"]
+
+
+def _train(argv, quiet=True):
+    return main((["-q"] if quiet else []) + ["train", *argv])
+
+
+@pytest.fixture(scope="module")
+def trained(subject, tmp_path_factory):
+    """A quick run on the toy subject: 2 epochs, then --resume to 4 (3 steps an epoch)."""
+    run = tmp_path_factory.mktemp("runs") / "run"
+    assert _train([str(subject), "--out", str(run), *QUICK, "--epochs", "2"]) == 0
+    first = list(csv.DictReader(open(run / "log.csv")))
+    assert _train([str(subject), "--out", str(run), *QUICK, "--epochs", "4", "--resume"]) == 0
+    return run, first
+
+
+def test_quick_beats_lbs_on_held_out_frames(trained):
+    run, _ = trained
+    rows = list(csv.DictReader(open(run / "val.csv")))
+    last = rows[-1]
+    assert float(last["val_depth"]) < 0.8 * float(last["baseline_lbs_depth"])
+    # the vertex error to the truth falls too (the truth's fingers are 2 mm thicker)
+    assert float(last["val_vertex_mm"]) < 0.9 * float(last["baseline_lbs_vertex_mm"])
+
+
+def test_run_folder_and_resume(trained):
+    run, first = trained
+    rows = list(csv.DictReader(open(run / "val.csv")))
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+    steps = list(csv.DictReader(open(run / "log.csv")))
+    assert [int(r["step"]) for r in steps] == list(range(1, 13))  # nothing lost or repeated
+    assert steps[:6] == first  # the resumed run kept the first run's rows as they were
+    assert {"depth", "penetration", "laplacian", "loss"} <= set(steps[0])
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["code"]["dhmlite"] and meta["config"]["views"] == 4 and meta["train_frames"][0] == "train_0000"
+    assert meta["progress"]["epoch"] == 4 and len(meta["progress"]["seconds_per_epoch"]) == 4
+    assert "git_commit" in (run / "config.toml").read_text()
+    assert (run / "val_curve.png").stat().st_size > 5000 and (run / "template" / "hand.obj").exists()
+    r = open_run(run)
+    assert r.epoch == int(min(rows, key=lambda x: float(x["val_depth"]))["epoch"])
+    np.testing.assert_allclose(r.bone_lengths, np.load(run / "bone_lengths.npy"), rtol=1e-6)
+    dec = load_run(run)
+    q = torch.zeros(1, 22, 4)
+    q[..., 0] = 1
+    with torch.no_grad():
+        assert dec(q).shape == (1, dec.n_verts, 3)
+    # an existing run is not overwritten by accident
+    assert _train([str(Path(meta["subject"])), "--out", str(run), *QUICK]) == 2
+
+
+def test_bad_input(tmp_path, subject, trained, capsys):
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(subject, bare, ignore=shutil.ignore_patterns("views", "selection.json"))
+    assert _train([str(bare), "--out", str(tmp_path / "r1"), *QUICK]) == 2
+    assert "no view bank" in capsys.readouterr().err
+    (bare / "views").mkdir()
+    assert _train([str(bare), "--out", str(tmp_path / "r1"), *QUICK]) == 2
+    assert "no selection.json" in capsys.readouterr().err
+    (bare / "selection.json").write_text('{"frames": ["train_0000", "nope"]}')
+    assert _train([str(bare), "--out", str(tmp_path / "r1"), *QUICK]) == 2
+    assert "nope" in capsys.readouterr().err
+    (bare / "selection.json").write_text('{"frames": ["train_0000"]}')
+    assert _train([str(bare), "--out", str(tmp_path / "r1"), *QUICK]) == 2
+    assert "curate render" in capsys.readouterr().err  # views/ empty: names the command
+    # a corrupt last checkpoint: one clear line, and the file is left as it was
+    run = tmp_path / "copy"
+    shutil.copytree(trained[0], run)
+    last = run / "checkpoints" / "last.pt"
+    last.write_bytes(last.read_bytes()[:1000])
+    assert _train([str(subject), "--out", str(run), *QUICK, "--epochs", "6", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "last.pt" in err and "corrupt" in err and "best.pt" in err and len(err.strip().splitlines()) == 1
+    assert len(last.read_bytes()) == 1000
