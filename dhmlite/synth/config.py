@@ -70,6 +70,7 @@ class PoseConfig:
 class ScanConfig:
     """Raw scans: truth + forearm, re-meshed by marching cubes, then spoiled."""
 
+    enabled: bool = True  #: false: no scans (truth, keypoints and manifest only; fast)
     spacing_mm: float = 1.25  #: marching-cubes voxel size
     forearm_mm: tuple[float, float] = (80.0, 120.0)  #: forearm length beyond the wrist
     forearm_blend_mm: float = 6.0  #: smooth-union radius at the wrist

@@ -138,6 +138,8 @@ def _scan_job(args):
 
     fid, verts, faces, wrist, seed, stage, index, scan_cfg, truth_path, scan_path, nthreads = args
     save_mesh(truth_path, verts.astype(np.float32), faces)
+    if not scan_cfg.enabled:
+        return fid, None
     rng = np.random.default_rng([seed, stage, index])
     v, f, stats = make_scan(verts, faces, wrist, rng, scan_cfg, nthreads)
     save_mesh(scan_path, v.astype(np.float32), f)
@@ -182,14 +184,15 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
     for i, fid in enumerate(ps.ids):
         write_pts(out / "keypoints" / f"{fid}.pts", joints[i][list(KEYPOINT_TO_JOINT)] + noise[i])
         frames.append({"id": fid, "sequence": ps.sequence[i], "split": ps.split[i],
-                       "keypoints": f"keypoints/{fid}.pts", "scan": f"scans/raw/{fid}.ply",
+                       "keypoints": f"keypoints/{fid}.pts",
+                       "scan": f"scans/raw/{fid}.ply" if cfg.scans.enabled else None,
                        "truth": f"truth/meshes/{fid}.ply"})
     # truth meshes and scans (the cost): parallel workers, resumable
     stats_path = truth / "scans.json"
     stats = json.loads(stats_path.read_text()) if (resume and stats_path.exists()) else {}
     todo = [i for i, fid in enumerate(ps.ids)
-            if not (fid in stats and (out / "scans" / "raw" / f"{fid}.ply").exists()
-                    and (truth / "meshes" / f"{fid}.ply").exists())]
+            if not (fid in stats and (truth / "meshes" / f"{fid}.ply").exists()
+                    and (not cfg.scans.enabled or (out / "scans" / "raw" / f"{fid}.ply").exists()))]
     workers = cfg.workers or os.cpu_count() or 1
     nthreads = 1 if workers > 1 else 0
     jobs = [(ps.ids[i], verts[i], template.faces, wrist[i], cfg.seed, SCANS, i, cfg.scans,
@@ -217,7 +220,8 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
         for job in jobs:
             record(*_scan_job(job))
     bar.close()
-    write_json(stats_path, {k: stats[k] for k in ps.ids})
+    if cfg.scans.enabled:
+        write_json(stats_path, {k: stats[k] for k in ps.ids})
     save_manifest(out, frames, name=cfg.name, generator="dhmlite synth", seed=cfg.seed,
                   config_digest=digest)
     n_test = sum(s == "test" for s in ps.split)
