@@ -134,7 +134,11 @@ def _merge(obj, values: dict, where: str):
             if lo > hi:
                 raise InputError(f"{key}: the range [{lo}, {hi}] is reversed", where)
             setattr(obj, key, (lo, hi))
-        elif isinstance(cur, bool) or not isinstance(cur, int | float | str):
+        elif isinstance(cur, bool):
+            if not isinstance(val, bool):
+                raise InputError(f"{key} must be true or false, got {val!r}", where)
+            setattr(obj, key, val)
+        elif not isinstance(cur, int | float | str):
             setattr(obj, key, val)
         else:
             try:

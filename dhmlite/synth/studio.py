@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dhmlite.errors import InputError
 from dhmlite.hand import KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.io import save_hand_model, save_manifest, save_mesh, save_npz, write_json, write_pts
 from dhmlite.io.meshes import load_mesh
@@ -151,6 +152,8 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
     from tqdm import tqdm
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", out)
     out.mkdir(parents=True, exist_ok=True)
     digest = cfg.digest()
     state_path = out / STATE

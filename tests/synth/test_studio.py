@@ -223,3 +223,9 @@ def test_cli_help_and_bad_config(tmp_path, capsys):
     assert main(["synth", str(tmp_path / "x"), "--config", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "n_trian" in err and len(err.strip().splitlines()) == 1
+    bad.write_text("[scans]\nenabled = 3\n")
+    assert main(["synth", str(tmp_path / "x"), "--config", str(bad)]) == 2
+    assert "true or false" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["synth", str(tmp_path / "file"), "--quick"]) == 2
+    assert "not a folder" in capsys.readouterr().err
