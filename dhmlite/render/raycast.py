@@ -24,14 +24,19 @@ def pixel_grid(height: int, width: int, dtype=np.float32) -> np.ndarray:
 def camera_rays(cameras: Cameras, dtype=np.float32) -> np.ndarray:
     """``(N, H, W, 6)`` rays ``[origin, direction]`` of every pixel of every view (world, mm).
 
-    The direction of pixel ``[v, u]`` is ``R^T K^-1 (u, v, 1)`` (unit camera z).
+    The direction of pixel ``[v, u]`` is ``R^T K^-1 (u, v, 1)`` (unit camera z). Built as
+    one batched matmul (torch, on all CPU threads), no per-pixel Python.
     """
+    import torch
+
     n, h, w = len(cameras), cameras.height, cameras.width
-    rays = np.empty((n, h * w, 6), dtype=dtype)
-    rays[..., :3] = cameras.centers.astype(dtype)[:, None]
-    np.matmul(pixel_grid(h, w, dtype), cameras.ray_matrices().astype(dtype).transpose(0, 2, 1),
-              out=rays[..., 3:])  # fmt: skip
-    return rays.reshape(n, h, w, 6)
+    tdt = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}[np.dtype(dtype)]
+    rays = torch.empty((n, h * w, 6), dtype=tdt)
+    rays[..., :3] = torch.as_tensor(cameras.centers, dtype=tdt)[:, None]
+    M = torch.as_tensor(cameras.ray_matrices(), dtype=tdt)  # (N, 3, 3)
+    pix = torch.from_numpy(pixel_grid(h, w, dtype))  # (H * W, 3)
+    rays[..., 3:] = torch.matmul(pix, M.transpose(1, 2))
+    return rays.reshape(n, h, w, 6).numpy()
 
 
 def _check_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
