@@ -21,7 +21,10 @@ processes falls on all of them alike), after a warm-up:
 Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_median``,
 ``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads`` (of the headline
 figures: the largest thread count asked for), then the rest (``by_threads``, errors).
-Timings on a shared machine are noisy: compare ratios measured in the same run.
+Timings on a shared machine are noisy: compare ratios measured in the same run. On an
+oversubscribed machine run it as ``OMP_WAIT_POLICY=PASSIVE python bench/decode.py``: with
+torch's default (spinning) OpenMP workers a 2-thread batch-1 decode measured 166 ms against
+7 ms passive at a load of 14 on 2 cores (the spinning worker steals the main thread's core).
 """
 
 from __future__ import annotations
@@ -207,6 +210,7 @@ def main(argv=None) -> int:
         "onnx_keypoints_batch1_ms": b.get("onnx e2e b1", {}).get("median_ms"),
         "onnx_keypoints_max_diff_mm": onnx_kp_diff,
         "load_avg_1min": round(os.getloadavg()[0], 2),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "fast_vs_torch_max_diff_mm": fast_err,
         "e2e_vs_solver_then_decoder_max_diff_mm": e2e_err,
         "verts": V,
