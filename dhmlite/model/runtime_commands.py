@@ -486,6 +486,8 @@ def register(sub, formatter):
             "little-endian float32 (NaN for a bad frame), jsonl writes {\"frame\", \"verts\"} or\n"
             "{\"frame\", \"error\"}. A bad line (NaN, missing keypoints, wrong count, not JSON)\n"
             "prints an error for that frame on stderr and the stream goes on.\n\n"
+            "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
+            "OMP_WAIT_POLICY=PASSIVE: spinning OpenMP workers can make a frame 10-20x slower.\n\n"
             "example:  producer | dhmlite decode RUN --keypoints - --stream-format jsonl"
         ),
         formatter_class=formatter,
