@@ -1,0 +1,258 @@
+"""``evaluate``: the paper's protocol on a toy subject (tubes on the 22-joint skeleton, the
+truth 2 mm thicker, views ray-cast by Open3D; see test_train_subject.py), checked against
+independent references: the depth loss against a NumPy/SciPy computation on hand-built
+maps, the vertex error against truth meshes read by trimesh and meshes decoded the way a
+user decodes (``load_run`` + ``PoseSolver``), the LBS baseline against plain skinning."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dhmlite.cli import main
+from dhmlite.errors import InputError
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_train_subject import make_subject  # noqa: E402
+
+QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2)
+
+
+def smooth_l1(x: np.ndarray, beta: float = 1.0) -> np.ndarray:
+    a = np.abs(x)
+    return np.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
+
+
+def reference_depth_loss(pred: np.ndarray, gt: np.ndarray, kernel: int = 13) -> float:
+    """The paper's L_DM of one map, from scratch: wrist mask = opening of GT \\ pred by a
+    kernel x kernel square (SciPy), loss over pixels where either map is foreground, mean
+    over all pixels."""
+    from scipy import ndimage
+
+    gt_fg, pred_fg = gt > 0, pred > 0
+    drop = ndimage.binary_opening(gt_fg & ~pred_fg, structure=np.ones((kernel, kernel), bool))
+    g = np.where(drop, 0.0, gt)
+    mask = (pred > 0) | (g > 0)
+    return float((smooth_l1(pred - g) * mask).sum() / pred.size)
+
+
+def test_per_map_depth_loss_matches_a_hand_built_case():
+    from dhmlite.model.evaluate import per_map_depth_loss
+
+    H = W = 64
+    yy, xx = np.mgrid[:H, :W]
+    gt = np.zeros((H, W))
+    hand = (xx - 30) ** 2 + (yy - 24) ** 2 < 14**2
+    forearm = (np.abs(xx - 30) < 9) & (yy > 30) & (yy < 58)  # a 17 px wide arm, kept clear of the border
+    gt[hand] = 500 + 0.2 * xx[hand]
+    gt[forearm & ~hand] = 520.0
+    pred = np.zeros((H, W))
+    ph = (xx - 32) ** 2 + (yy - 24) ** 2 < 13**2  # shifted, smaller: silhouette misses both ways
+    pred[ph] = 502 + 0.1 * yy[ph]
+    pred2 = np.where(ph, pred + 0.4, 0)  # within beta of gt somewhere: the quadratic branch
+    P = torch.as_tensor(np.stack([pred, pred2]))[None]
+    G = torch.as_tensor(np.stack([gt, gt]))[None]
+    got = per_map_depth_loss(P, G).numpy()
+    want = [reference_depth_loss(pred, gt), reference_depth_loss(pred2, gt)]
+    np.testing.assert_allclose(got[0], want, rtol=1e-10)
+    # the forearm is masked out: without the mask the loss would be far larger
+    from scipy import ndimage
+
+    assert ndimage.binary_opening(forearm & ~ph, np.ones((13, 13), bool)).sum() > 100
+    no_mask = float((smooth_l1(pred - gt) * ((pred > 0) | (gt > 0))).sum() / pred.size)
+    assert no_mask > 1.5 * want[0]
+
+
+def test_marked_frames_and_error_summary():
+    from dhmlite.model.evaluate import error_summary, marked_frames
+
+    best, worst = marked_frames(np.array([5.0, 1.0, 3.0, 9.0, 2.0, 7.0]), 2)
+    assert list(best) == [1, 4] and list(worst) == [3, 5]
+    e = np.array([[1.0, 2.0], [3.0, 10.0]])
+    s = error_summary(e)
+    assert s == {"mean": 4.0, "median": 2.5, "max": 10.0, "p95": pytest.approx(np.percentile(e, 95))}
+
+
+@pytest.fixture(scope="module")
+def subject(tmp_path_factory):
+    return make_subject(tmp_path_factory.mktemp("evaltoy") / "subject", n_train=10, n_test=6, size=48)
+
+
+@pytest.fixture(scope="module")
+def run(subject, tmp_path_factory):
+    from dhmlite.model.config import load_config, preset
+    from dhmlite.model.train import train
+
+    out = tmp_path_factory.mktemp("evalruns") / "run"
+    train(subject, load_config(preset("quick")).replace(**QUICK), out, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluation(run):
+    from dhmlite.model.evaluate import EvalSettings, evaluate_run
+
+    return evaluate_run(run, settings=EvalSettings(timing_frames=8, warmup=1), quiet=True)
+
+
+def test_metrics_keys_are_all_documented(evaluation):
+    from dhmlite.model.evaluate import METRIC_KEYS
+
+    m = json.loads((evaluation.out / "metrics.json").read_text())
+    assert set(m) == set(METRIC_KEYS)
+    for k in ("test_depth_loss", "test_vertex_error_mm_mean", "test_vertex_error_mm_max",
+              "baseline_lbs_depth_loss", "baseline_lbs_vertex_error_mm_mean", "decode_ms_median"):
+        assert isinstance(m[k], float) and np.isfinite(m[k]) and m[k] > 0, k
+    assert m["n_test_frames"] == 6 and m["views"] == ["top", "bottom", "left", "right"]
+    report = (evaluation.out / "report.md").read_text()
+    for k in METRIC_KEYS:
+        assert f"`{k}`" in report
+    for name in ("eval_per_frame.png", "eval_depth_grid.png", "eval_vertex_error.png"):
+        assert f"]({name})" in report
+        assert (evaluation.out / name).stat().st_size > 10_000
+
+
+def test_vertex_error_against_truth_and_a_user_decode(evaluation, run, subject):
+    """Poses from the keypoints through the run's solver (as `decode` does), meshes from
+    load_run, truth read by trimesh: the same mean/median/max as metrics.json."""
+    import trimesh
+
+    from dhmlite.io import load_subject
+    from dhmlite.model import PoseSolver, load_run
+
+    dec = load_run(run)
+    subj = load_subject(subject)
+    test = subj.split("test")
+    kp = torch.as_tensor(np.stack([f.keypoints for f in test]), dtype=torch.float32)
+    pose = PoseSolver(dec.hand())(kp, dec.bone_lengths)
+    with torch.no_grad():
+        pred = dec(pose.quaternions, pose.root).double().numpy()
+    truth = np.stack([np.asarray(trimesh.load(f.truth, process=False).vertices) for f in test])
+    err = np.sqrt(((pred - truth) ** 2).sum(-1))
+    m = evaluation.metrics
+    assert m["test_vertex_error_mm_mean"] == pytest.approx(err.mean(), rel=1e-4)
+    assert m["test_vertex_error_mm_median"] == pytest.approx(np.median(err), rel=1e-3)
+    assert m["test_vertex_error_mm_max"] == pytest.approx(err.max(), rel=1e-3)
+    # frames.csv agrees, frame by frame, and names the same best/worst frames
+    rows = list(csv.DictReader(open(evaluation.out / "frames.csv")))
+    assert [r["frame"] for r in rows] == [f.id for f in test]
+    np.testing.assert_allclose([float(r["vertex_mm_mean"]) for r in rows], err.mean(1), rtol=1e-3)
+    per_frame = np.array([float(r["depth"]) for r in rows])
+    assert m["best_frames"] == [rows[i]["frame"] for i in np.argsort(per_frame)[:4]]
+    assert m["worst_frames"] == [rows[i]["frame"] for i in np.argsort(per_frame)[::-1][:4]]
+
+
+def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
+    import trimesh
+
+    from dhmlite.io import load_hand_model, load_subject
+    from dhmlite.model import keypoints_to_pose
+    from dhmlite.model.kinematics import pose_mesh
+
+    template = load_hand_model(run / "template")  # the run's re-proportioned template
+    bl = np.load(run / "bone_lengths.npy")
+    test = load_subject(subject).split("test")
+    kp = torch.as_tensor(np.stack([f.keypoints for f in test]), dtype=torch.float64)
+    pose = keypoints_to_pose(kp, bl, hand=template)
+    verts = pose_mesh(template.tensors(dtype=torch.float64), pose.rotations, pose.root).numpy()
+    truth = np.stack([np.asarray(trimesh.load(f.truth, process=False).vertices) for f in test])
+    err = np.linalg.norm(verts - truth, axis=-1)
+    assert evaluation.metrics["baseline_lbs_vertex_error_mm_mean"] == pytest.approx(err.mean(), rel=1e-3)
+    # the truth's fingers are 2 mm thicker than the template's: LBS misses by about that
+    assert 1.0 < err.mean() < 4.0
+
+
+def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):
+    """The mean over frames and views equals the trainer's own validation of the same
+    decoder (same renderer, same loss): the per-view bookkeeping loses nothing."""
+    from dhmlite.io import load_subject
+    from dhmlite.model import load_run
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.data import DepthObjective, ViewBankSource
+    from dhmlite.model.evaluate import test_poses
+    from dhmlite.model.train import evaluate as trainer_evaluate
+
+    dec = load_run(run)
+    subj = load_subject(subject)
+    test = subj.split("test")
+    q, root = test_poses(test, dec.hand(), dec.bone_lengths.double().numpy())
+    src = ViewBankSource(subj, [f.id for f in test], q, root)
+    obj = DepthObjective(dec.hand(), dec.faces, TrainConfig(), terms=("depth",))
+    val = trainer_evaluate(dec, src, obj)["depth"]
+    assert evaluation.metrics["test_depth_loss"] == pytest.approx(val, rel=1e-4)
+
+
+def test_depth_loss_against_open3d_and_numpy(run, subject, tmp_path):
+    """Without antialiasing, every frame's and view's loss equals the from-scratch loss
+    (SciPy opening, NumPy smooth-L1) on Open3D ray casts of meshes decoded as a user would."""
+    from dhmlite.io import load_subject
+    from dhmlite.model import PoseSolver, load_run
+    from dhmlite.model.evaluate import EvalSettings, evaluate_run
+    from dhmlite.render import Cameras, raycast_depth
+    from dhmlite.render.viewbank import load_views
+
+    ev = evaluate_run(run, subject, tmp_path / "ev",
+                      EvalSettings(antialias=False, figures=False, timing_frames=0), quiet=True)
+    dec = load_run(run)
+    test = load_subject(subject).split("test")
+    kp = torch.as_tensor(np.stack([f.keypoints for f in test]), dtype=torch.float32)
+    pose = PoseSolver(dec.hand())(kp, dec.bone_lengths)
+    with torch.no_grad():
+        verts = dec(pose.quaternions, pose.root).double().numpy()
+    ref = []
+    for i, f in enumerate(test):
+        bank = load_views(subject / "views" / f"{f.id}.npz")
+        fx = bank.fixed
+        cams = Cameras(bank.cameras.K[fx], bank.cameras.R[fx], bank.cameras.t[fx], *bank.image_size)
+        pred = raycast_depth(verts[i], dec.faces.numpy(), cams)
+        ref.append([reference_depth_loss(pred[k], bank.depth[fx][k]) for k in range(4)])
+    ref = np.array(ref)
+    np.testing.assert_allclose(ev.losses, ref, rtol=2e-3, atol=1e-3)
+    assert ev.metrics["test_depth_loss"] == pytest.approx(ref.mean(), rel=1e-3)
+    np.testing.assert_allclose(ev.metrics["test_depth_loss_per_view"]["left"], ref[:, 2].mean(), rtol=1e-3)
+
+
+def test_cli_and_bad_input(run, subject, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "ev"
+    assert main(["-q", "evaluate", str(run), "--subject", str(subject), "--out", str(out),
+                 "--timing-frames", "0", "--no-figures"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith(str(out / "report.md")) and "L_DM" in line and "vertex error" in line
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["decode_ms_median"] is None and not (out / "eval_per_frame.png").exists()
+
+    # a folder that is not a run
+    assert main(["-q", "evaluate", str(subject)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and str(subject) in err
+    # a subject without views for its test frames
+    bare = tmp_path / "bare"
+    shutil.copytree(subject, bare, ignore=shutil.ignore_patterns("views"))
+    assert main(["-q", "evaluate", str(run), "--subject", str(bare), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "views" in err and "curate render" in err and len(err.strip().splitlines()) == 1
+    # a subject without test frames
+    from dhmlite.io import load_manifest, save_manifest
+
+    frames = [f for f in load_manifest(bare)["frames"] if f["split"] == "train"]
+    save_manifest(bare, frames, name="no-test")
+    with pytest.raises(InputError, match="no test frames"):
+        from dhmlite.model.evaluate import evaluate_run
+
+        evaluate_run(run, bare, tmp_path / "y")
+    # the run's subject is gone: say so and ask for --subject
+    moved = tmp_path / "run"
+    shutil.copytree(run, moved)
+    meta = json.loads((moved / "run.json").read_text())
+    meta["subject"] = str(tmp_path / "gone")
+    (moved / "run.json").write_text(json.dumps(meta))
+    assert main(["-q", "evaluate", str(moved)]) == 2
+    assert "--subject" in capsys.readouterr().err
