@@ -185,6 +185,75 @@ def compare_decoders(decoders: dict[str, Decoder], source, objective, dist: Dist
     return {name: evaluate(dec, source, objective, dist, batch_size) for name, dec in decoders.items()}
 
 
+def compare_runs(subject: str | os.PathLike, runs: dict, *, stride: int = 1, frames: list[str] | None = None,
+                 depth_mask: str = "union", wrist_mask: bool = True, lbs: bool = True,
+                 batch_size: int = 8) -> dict[str, dict[str, float]]:
+    """The held-out comparison: trained runs (and the LBS-only baseline) on the same frames
+    and views of a subject, by L_DM and, where the subject has true meshes, vertex error.
+
+    Args:
+        subject: the subject folder (its ``views/`` must hold the frames' fixed views).
+        runs: ``{name: run folder, checkpoint path or Decoder}``.
+        stride: pixel subsampling of the depth maps (1 = the view bank's size).
+        frames: frame ids (default: every test frame).
+        depth_mask, wrist_mask: L_DM's settings (the paper's by default).
+        lbs: add ``"lbs"``: the first run's template posed by skinning alone.
+
+    Returns:
+        ``{name: {"depth": mean L_DM over frames and their 4 fixed views, "vertex_mm":
+        mean vertex distance to the truth (mm), "vertex_mm_median", "vertex_mm_max":
+        median and max over frames of the per-frame mean, "n_frames"}}``. Each decoder's
+        poses are solved from the keypoints with its own template, as at inference.
+    """
+    from dhmlite.io import load_subject
+    from dhmlite.model.data import DepthObjective, ViewBankSource, frame_poses, validation_ids
+    from dhmlite.model.pose import PoseSolver
+    from dhmlite.model.run import load_run
+
+    subj = load_subject(subject)
+    ids = list(frames) if frames is not None else validation_ids(subj, 0)
+    if not ids:
+        raise InputError("no frames to compare on (the subject has no test frames)", subj.root)
+    decoders = {n: (r if isinstance(r, Decoder) else load_run(r)) for n, r in runs.items()}
+    if lbs and decoders:
+        decoders["lbs"] = lbs_baseline(next(iter(decoders.values())))
+    cfg = TrainConfig(stride=stride, depth_mask=depth_mask, wrist_mask=wrist_mask)
+    out = {}
+    for name, dec in decoders.items():
+        hand = dec.hand()
+        q, root = frame_poses(subj, ids, PoseSolver(hand, dtype=torch.float64))
+        src = ViewBankSource(subj, ids, q, root, stride=stride, truth=True)
+        obj = DepthObjective(hand, dec.faces, cfg, terms=("depth",), vertex_error=src.truth is not None)
+        per = _per_frame(dec, src, obj, batch_size)
+        res = {"depth": float(per["depth"].mean()), "n_frames": len(ids)}
+        if "vertex_mm" in per:
+            v = per["vertex_mm"]
+            res.update(vertex_mm=float(v.mean()), vertex_mm_median=float(v.median()), vertex_mm_max=float(v.max()))
+        out[name] = res
+    return out
+
+
+@torch.no_grad()
+def _per_frame(decoder, source, objective, batch_size) -> dict[str, torch.Tensor]:
+    decoder.eval()
+    parts: dict[str, list] = {}
+    for i in range(0, source.n_frames, batch_size):
+        batch = source.batch(np.arange(i, min(i + batch_size, source.n_frames)), None,
+                             decoder.template.device, decoder.template.dtype)
+        for k, v in objective(decoder(batch.quaternions, batch.root), batch).items():
+            parts.setdefault(k, []).append(v.double().cpu())
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def comparison_table(results: dict[str, dict[str, float]]) -> str:
+    """:func:`compare_runs`'s result as a Markdown table."""
+    lines = ["| model | L_DM (held out) | vertex error mean mm | median | max |", "|---|---|---|---|---|"]
+    for name, r in results.items():
+        v = [f"{r[k]:.3f}" if k in r else "-" for k in ("vertex_mm", "vertex_mm_median", "vertex_mm_max")]
+        lines.append(f"| {name} | {r['depth']:.3f} | {' | '.join(v)} |")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------ logs
 class StepLog:
     """``log.csv``: one row per step (``epoch, step, items`` and every loss term)."""
@@ -463,6 +532,6 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
 
 
 __all__ = [
-    "Dist", "FitResult", "compare_decoders", "epoch_batches", "evaluate", "fit", "init_distributed",
+    "Dist", "FitResult", "compare_decoders", "compare_runs", "comparison_table", "epoch_batches", "evaluate", "fit", "init_distributed",
     "item_views", "plot_curve", "resolve_device", "shard", "total_loss", "train", "train_step",
 ]  # fmt: skip

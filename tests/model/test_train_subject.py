@@ -164,3 +164,26 @@ def test_bad_input(tmp_path, subject, trained, capsys):
     err = capsys.readouterr().err
     assert "last.pt" in err and "corrupt" in err and "best.pt" in err and len(err.strip().splitlines()) == 1
     assert len(last.read_bytes()) == 1000
+
+
+def test_compare_runs_held_out(subject, trained):
+    from dhmlite.io import load_mesh, load_subject
+    from dhmlite.model.pose import keypoints_to_pose
+    from dhmlite.model.train import compare_runs, comparison_table
+
+    run, _ = trained
+    res = compare_runs(subject, {"ours": run})
+    assert set(res) == {"ours", "lbs"} and res["ours"]["n_frames"] == 6
+    assert res["ours"]["depth"] < res["lbs"]["depth"] and res["ours"]["vertex_mm"] < res["lbs"]["vertex_mm"]
+    # the LBS row by another road: keypoints -> pose -> kinematics.pose_mesh, against the truth files
+    r = open_run(run)
+    s = load_subject(subject)
+    tests = s.split("test")
+    kp = torch.as_tensor(np.stack([f.keypoints for f in tests]))
+    pose = keypoints_to_pose(kp, hand=r.hand)
+    posed = pose_mesh(r.hand.tensors(dtype=torch.float64), pose.rotations, pose.root)
+    truth = torch.as_tensor(np.stack([load_mesh(f.truth)[0] for f in tests]))
+    err = (posed - truth).norm(dim=-1).mean(-1)
+    assert res["lbs"]["vertex_mm"] == pytest.approx(float(err.mean()), rel=1e-3)
+    assert res["lbs"]["vertex_mm_max"] == pytest.approx(float(err.max()), rel=1e-3)
+    assert "| ours |" in comparison_table(res)
