@@ -13,7 +13,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+# OpenMP workers that spin while waiting steal the main thread's core on a busy machine
+# (a 2-thread batch-1 decode: 166 ms spinning, 7 ms passive, at load 14 on 2 cores). It
+# only takes effect before torch is first imported, hence here; the environment wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from dhmlite import __version__
 from dhmlite.errors import DhmliteError
