@@ -210,18 +210,12 @@ def close_contacts(angles: np.ndarray, grasp_names, bind: np.ndarray, gap_mm: fl
             G = G @ Lk[:3, :3] if Rk is None else G @ Lk[:3, :3] @ Rk
         return o
 
-    # Adam by hand (lr 1.5 deg): importing torch.optim costs seconds (it pulls in dynamo)
-    x = base[:, THUMB_ANGLES].clone().requires_grad_(True)
-    m, v = torch.zeros_like(x), torch.zeros_like(x)
-    for k in range(1, steps + 1):
+    def loss(x):
         d = torch.linalg.vector_norm(thumb_tip(torch.minimum(torch.maximum(x, lo), hi)) - target, dim=-1)
-        loss = ((d - gap_mm) ** 2).sum() + 1e-3 * ((x - base[:, THUMB_ANGLES]) ** 2).sum()
-        (g,) = torch.autograd.grad(loss, x)
-        with torch.no_grad():
-            m.mul_(0.9).add_(0.1 * g)
-            v.mul_(0.999).add_(0.001 * g * g)
-            x -= 1.5 * (m / (1 - 0.9**k)) / ((v / (1 - 0.999**k)).sqrt() + 1e-8)
-    out[np.ix_(rows, THUMB_ANGLES)] = torch.minimum(torch.maximum(x, lo), hi).detach().numpy()
+        return ((d - gap_mm) ** 2).sum() + 1e-3 * ((x - base[:, THUMB_ANGLES]) ** 2).sum()
+
+    x = _adam(base[:, THUMB_ANGLES], loss, steps, lr=1.5)
+    out[np.ix_(rows, THUMB_ANGLES)] = torch.minimum(torch.maximum(x, lo), hi).numpy()
     return out
 
 
@@ -273,9 +267,14 @@ def hand_capsules(joints: np.ndarray, finger_radii: dict, thumb_radii, palm_radi
         chain = idx[1:] if name == "thumb" else idx
         radii = thumb_radii if name == "thumb" else finger_radii[name]
         for k in range(len(chain) - 1):
-            a.append(joints[chain[k]])
-            b.append(joints[chain[k + 1]])
-            r.append(0.5 * (radii[k] + radii[k + 1]) * 0.95 * thickness.get(name, 1.0))
+            rk = 0.5 * (radii[k] + radii[k + 1]) * 0.95 * thickness.get(name, 1.0)
+            p, q = joints[chain[k]], joints[chain[k + 1]]
+            if k == len(chain) - 2:  # the skin ends about 1 mm beyond the tip joint
+                u = (q - p) / np.linalg.norm(q - p)
+                q = q - u * max(rk - 1.0, 0.0)
+            a.append(p)
+            b.append(q)
+            r.append(rk)
             jt.append(chain[k])
             dg.append(d)
     for name in FINGERS:  # palm: from near the wrist to each knuckle, rigid with the wrist
@@ -319,11 +318,47 @@ def segment_distance(p1, q1, p2, q2, eps: float = 1e-9) -> torch.Tensor:
     return torch.linalg.vector_norm(c1 - c2, dim=-1)
 
 
-def penetration_depth(rotations: torch.Tensor, bind, caps: Capsules, pairs=None) -> torch.Tensor:
-    """``(B,)`` mm: the deepest interpenetration between capsule pairs (``radius_i +
-    radius_j - distance``; <= 0 when nothing touches) of the hand posed by ``rotations
-    (B, 22, 3, 3)`` on the skeleton ``bind (22, 4, 4)``."""
+def _adam(x: torch.Tensor, loss_fn, steps: int, lr: float) -> torch.Tensor:
+    """Minimise ``loss_fn(x)`` by Adam, written out (importing torch.optim costs seconds:
+    it pulls in dynamo). Returns the optimised copy of ``x``."""
+    x = x.detach().clone().requires_grad_(True)
+    m, v = torch.zeros_like(x), torch.zeros_like(x)
+    for k in range(1, steps + 1):
+        (g,) = torch.autograd.grad(loss_fn(x), x)
+        with torch.no_grad():
+            m.mul_(0.9).add_(0.1 * g)
+            v.mul_(0.999).add_(0.001 * g * g)
+            x -= lr * (m / (1 - 0.9**k)) / ((v / (1 - 0.999**k)).sqrt() + 1e-8)
+    return x.detach()
+
+
+def resolve_penetration(angles: np.ndarray, bind, caps: Capsules, tol: float, pairs=None,
+                        steps: int = 60, thumb_twist: float = 0.25, margin: float = 0.5) -> np.ndarray:
+    """Back poses out of self-penetration: a few Adam steps (batched, all 21 angles, kept
+    in :data:`LIMITS`) on ``sum relu(depth - tol + margin)^2`` over the capsule pairs plus
+    a small pull towards the original angles, so a fist stays a fist with its fingertips
+    resting on the palm. ``angles (B, 21)`` deg -> ``(B, 21)`` deg."""
     pairs = capsule_pairs(caps) if pairs is None else pairs
+    base = torch.as_tensor(np.asarray(angles, dtype=np.float64))
+    lo, hi = torch.as_tensor(LIMITS[:, 0]), torch.as_tensor(LIMITS[:, 1])
+    bad = penetration_depth(angles_to_rotations(base, thumb_twist), bind, caps, pairs) > tol - margin
+    if not bad.any():
+        return np.asarray(angles, dtype=np.float64)
+    b0 = base[bad]
+
+    def loss(x):
+        a = torch.minimum(torch.maximum(x, lo), hi)
+        d = pair_depths(angles_to_rotations(a, thumb_twist), bind, caps, pairs)
+        return (torch.relu(d - tol + margin) ** 2).sum() + 1e-3 * ((x - b0) ** 2).sum()
+
+    x = _adam(b0, loss, steps, lr=1.0)
+    out = base.clone()
+    out[bad] = torch.minimum(torch.maximum(x, lo), hi)
+    return out.numpy()
+
+
+def pair_depths(rotations: torch.Tensor, bind, caps: Capsules, pairs) -> torch.Tensor:
+    """``(B, P)`` mm: interpenetration ``radius_i + radius_j - distance`` of each capsule pair."""
     dt = rotations.dtype
     bind_t = torch.as_tensor(bind, dtype=dt)
     G = forward_kinematics(rotations, bind_t, PARENTS)
@@ -339,4 +374,12 @@ def penetration_depth(rotations: torch.Tensor, bind, caps: Capsules, pairs=None)
     i, j = torch.as_tensor(pairs[:, 0]), torch.as_tensor(pairs[:, 1])
     dist = segment_distance(a[:, i], b[:, i], a[:, j], b[:, j])
     rad = torch.as_tensor(caps.radius, dtype=dt)
-    return (rad[i] + rad[j] - dist).max(-1).values
+    return rad[i] + rad[j] - dist
+
+
+def penetration_depth(rotations: torch.Tensor, bind, caps: Capsules, pairs=None) -> torch.Tensor:
+    """``(B,)`` mm: the deepest interpenetration between capsule pairs (``radius_i +
+    radius_j - distance``; <= 0 when nothing touches) of the hand posed by ``rotations
+    (B, 22, 3, 3)`` on the skeleton ``bind (22, 4, 4)``."""
+    pairs = capsule_pairs(caps) if pairs is None else pairs
+    return pair_depths(rotations, bind, caps, pairs).max(-1).values

@@ -8,6 +8,7 @@ A rerun with the same settings into the same folder keeps the scans already writ
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -48,6 +49,18 @@ class PoseSet:
     sequence: list
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run a block with ``n`` torch intra-op threads (restored after). The studio's tensors
+    are small: on a shared machine, more threads mostly spin (a 30x slowdown was seen)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def _rng(cfg: StudioConfig, stage: int, *more: int) -> np.random.Generator:
     return np.random.default_rng([cfg.seed, stage, *more])
 
@@ -69,6 +82,8 @@ def sample_free_poses(rng, n, subject: TrueSubject, cfg, names=None, max_rounds:
         m = int(need * 1.6) + len(names)
         a, g, _ = P.sample_grasps(rng, m, names, cfg.poses.jitter_deg)
         a = P.close_contacts(a, [names[k] for k in g], subject.bind, thumb_twist=cfg.poses.thumb_twist)
+        a = P.resolve_penetration(a, subject.bind, caps, cfg.poses.penetration_tol_mm, pairs,
+                                  thumb_twist=cfg.poses.thumb_twist)
         R = P.angles_to_rotations(a, cfg.poses.thumb_twist)
         ok = (P.penetration_depth(R, subject.bind, caps, pairs) <= cfg.poses.penetration_tol_mm).numpy()
         got_a.append(a[ok])
@@ -133,6 +148,22 @@ def make_poses(cfg: StudioConfig, subject: TrueSubject) -> PoseSet:
     return PoseSet(ids, angles, R.numpy(), roots[group], split, seq)
 
 
+def pose_truth(subject: TrueSubject, ps: PoseSet):
+    """The truth of every frame: ``(verts (N, V, 3), joints (N, 22, 3), wrist (N, 4, 4))``."""
+    N = len(ps.ids)
+    R = torch.as_tensor(ps.rotations)
+    root = torch.as_tensor(ps.root)
+    verts = np.zeros((N, len(subject.rest), 3))
+    joints = np.zeros((N, 22, 3))
+    wrist = np.zeros((N, 4, 4))
+    bind = torch.as_tensor(subject.bind)
+    for s in range(0, N, 128):  # chunks bound the memory
+        v, j = subject.pose(R[s:s + 128], root[s:s + 128])
+        verts[s:s + 128], joints[s:s + 128] = v.numpy(), j.numpy()
+        wrist[s:s + 128] = forward_kinematics(R[s:s + 128], bind, PARENTS, root[s:s + 128])[:, 0].numpy()
+    return verts, joints, wrist
+
+
 def _scan_job(args):
     """Worker: one frame's truth mesh and raw scan, written atomically. Returns ``(id, stats)``."""
     from dhmlite.synth.scans import make_scan
@@ -160,20 +191,11 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
     old = json.loads(state_path.read_text()) if state_path.exists() else {}
     resume = old.get("digest") == digest
     template = build_template(cfg.template)
-    subject = make_subject(template, cfg.subject, _rng(cfg, SUBJECT))
-    ps = make_poses(cfg, subject)
+    with torch_threads(1):
+        subject = make_subject(template, cfg.subject, _rng(cfg, SUBJECT))
+        ps = make_poses(cfg, subject)
+        verts, joints, wrist = pose_truth(subject, ps)
     N = len(ps.ids)
-    # truth
-    R = torch.as_tensor(ps.rotations)
-    root = torch.as_tensor(ps.root)
-    verts = np.zeros((N, template.n_verts, 3))
-    joints = np.zeros((N, 22, 3))
-    wrist = np.zeros((N, 4, 4))
-    bind = torch.as_tensor(subject.bind)
-    for s in range(0, N, 128):  # chunks bound the memory
-        v, j = subject.pose(R[s:s + 128], root[s:s + 128])
-        verts[s:s + 128], joints[s:s + 128] = v.numpy(), j.numpy()
-        wrist[s:s + 128] = forward_kinematics(R[s:s + 128], bind, PARENTS, root[s:s + 128])[:, 0].numpy()
     save_hand_model(template, out / "hand_model")
     truth = out / "truth"
     save_mesh(truth / "rest.ply", subject.rest, subject.faces)

@@ -84,3 +84,29 @@ def test_random_rotations_are_rotations_within_the_angle():
     assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12)
     ang = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert ang.max() <= 35.0 + 1e-9 and ang.max() > 25
+
+
+def test_resolve_penetration_backs_out_and_keeps_free_poses():
+    bind = template_bind()
+    caps = P.hand_capsules(bind[:, :3, 3], FINGER_RADII, THUMB_RADII)
+    a = np.zeros((2, 21))
+    a[1, P._A["index_mcp_abd"]], a[1, P._A["middle_mcp_abd"]] = 25.0, -25.0  # crossed
+    b = P.resolve_penetration(a, bind, caps, tol=1.5)
+    assert np.array_equal(b[0], a[0])
+    depth = P.penetration_depth(P.angles_to_rotations(b), bind, caps).numpy()
+    assert depth[1] <= 1.5 + 0.3
+    assert (b >= P.LIMITS[:, 0]).all() and (b <= P.LIMITS[:, 1]).all()
+
+
+def test_close_contacts_brings_thumb_to_the_index_tip():
+    from dhmlite.hand import PARENTS
+    from dhmlite.model.kinematics import forward_kinematics
+
+    bind = template_bind()
+    a, g, names = P.sample_grasps(np.random.default_rng(5), 6, ["pinch", "ok", "flat"])
+    b = P.close_contacts(a, [names[k] for k in g], bind, gap_mm=13.0)
+    p = forward_kinematics(P.angles_to_rotations(b), torch.as_tensor(bind), PARENTS)[:, :, :3, 3].numpy()
+    d = np.linalg.norm(p[:, DIGITS["thumb"][-1]] - p[:, DIGITS["index"][-1]], axis=1)
+    contact = np.array([names[k] != "flat" for k in g])
+    assert np.median(np.abs(d[contact] - 13.0)) < 0.5 and np.all(np.abs(d[contact] - 13.0) < 3.0)  # limits may stop it
+    assert np.array_equal(b[~contact], a[~contact])
