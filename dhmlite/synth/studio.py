@@ -31,6 +31,8 @@ from dhmlite.synth.template import FINGER_RADII, THUMB_RADII, build_template
 
 log = logging.getLogger(__name__)
 STATE = ".synth.json"
+#: bumped when the generator's output changes for the same settings (restarts then redo all)
+GENERATOR_VERSION = 2
 
 #: the seeds of each stage: np.random.default_rng([seed, STAGE])
 SUBJECT, TRAIN, TEST, GLOBAL, KEYPOINTS, SCANS = range(1, 7)
@@ -186,7 +188,7 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder", out)
     out.mkdir(parents=True, exist_ok=True)
-    digest = cfg.digest()
+    digest = f"{cfg.digest()}-v{GENERATOR_VERSION}"
     state_path = out / STATE
     old = json.loads(state_path.read_text()) if state_path.exists() else {}
     resume = old.get("digest") == digest
