@@ -173,7 +173,7 @@ def pose_library_figure(subject_folder, path, cols: int = 7) -> None:
         v, f = load_mesh(fr.truth)
         W = bind0 @ z["rotations"][k, 0] @ bind0.T  # the hand's global turn
         v = (v - z["root"][k]) @ W  # undo it: every pose in the template's frame
-        ax.imshow(shade(v, f, (0.35, -0.25, -1.0), (0.0, -1.0, 0.0), size=220))
+        ax.imshow(shade(v, f, (0.6, -0.1, -0.8), (0.0, 1.0, 0.0), size=220))  # back, thumb side
         ax.set_title(name, fontsize=8)
         ax.axis("off")
     for ax in list(axes.flat)[len(names):]:
