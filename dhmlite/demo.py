@@ -47,11 +47,10 @@ class DemoSettings:
         n_select: training poses to select (the paper's 24).
         views: random views per frame in the view bank (training draws ``train``'s
             ``views`` of them per step); the 4 fixed views come on top.
-        size: view bank image side, pixels.
+        size: view bank image side, pixels (256, DeepHandMesh's; ``train --quick`` uses
+            every second pixel).
         train: overrides of ``train --quick``'s settings (:class:`~dhmlite.model.config.TrainConfig`
-            fields). The default renders 128-pixel maps and trains on them at full size,
-            the same pixels as ``--quick``'s 256-pixel maps at stride 2, for a quarter of
-            the ray casting.
+            fields); none by default.
         synth: overrides of the quick studio's settings, by section
             (``{"poses": {"n_train": 40}}``), for tests.
         eval_stride: pixel stride of the evaluation (1: the view bank's full size).
@@ -62,8 +61,8 @@ class DemoSettings:
     seed: int = 0
     n_select: int = 24
     views: int = 12
-    size: int = 128
-    train: dict = field(default_factory=lambda: {"stride": 1})
+    size: int = 256
+    train: dict = field(default_factory=dict)
     synth: dict = field(default_factory=dict)
     eval_stride: int = 1
     timing_frames: int = 64

@@ -98,7 +98,9 @@ def run_experiments_cmd(args) -> int:
         eval_stride=args.eval_stride)  # fmt: skip
     if args.list:
         for arm in plan_arms(args.subject, settings):
-            print(f"({arm.key}) {arm.label}: {arm.overrides or 'no training' if not arm.train else arm.overrides}")
+            what = ("no training" if not arm.train else f"the same run as ({arm.same_as})" if arm.same_as
+                    else ", ".join(f"{k}={v}" for k, v in arm.overrides.items()) or "the base settings")
+            print(f"({arm.key}) {arm.label}: {what}")
         return 0
     result = run_experiments(args.subject, args.out, settings, quiet=getattr(args, "quiet", False))
     print(f"{result['markdown']}: {len(result['rows'])} arms")

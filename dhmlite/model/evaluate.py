@@ -156,27 +156,31 @@ def test_poses(frames, hand, bone_lengths, solver=None) -> tuple[torch.Tensor, t
 
 
 # ------------------------------------------------------------------ depth
-def paper_depth_settings():
+def paper_depth_settings(stride: int = 1):
     """The paper's L_DM settings, whatever a run was trained with: union of silhouettes,
-    wrist mask, per-map mean (``reduction="none"`` gives one value per map)."""
+    wrist mask (13 x 13 on the view bank's pixels, scaled down for a ``stride`` as the
+    trainer scales it), per-map mean (``reduction="none"`` gives one value per map)."""
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.data import wrist_kernel
     from dhmlite.model.losses import DepthLossSettings
 
-    return DepthLossSettings(mask="either", wrist=True, reduction="none")
+    return DepthLossSettings(mask="either", wrist=True, kernel=wrist_kernel(TrainConfig().wrist_kernel, stride),
+                             reduction="none")
 
 
-def per_map_depth_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+def per_map_depth_loss(pred: torch.Tensor, gt: torch.Tensor, stride: int = 1) -> torch.Tensor:
     """L_DM of each map: ``pred, gt (B, N, H, W)`` mm (0 = background) -> ``(B, N)``.
 
     Each value is :func:`dhmlite.model.losses.depth_loss` of one map alone (the training
-    loss, :func:`paper_depth_settings`); the mean over a frame's ``N`` maps is the value
-    the trainer's validation reports for that frame.
+    loss, :func:`paper_depth_settings`; ``stride``: the maps' subsampling of the view bank);
+    the mean over a frame's ``N`` maps is the value the trainer's validation reports.
     """
     from dhmlite.checks import check_shape
     from dhmlite.model.losses import depth_loss
 
     B, N, H, W = check_shape(pred, ("B", "N", "H", "W"), "pred").values()
     check_shape(gt, (B, N, H, W), "gt")
-    flat = depth_loss(pred.reshape(B * N, 1, H, W), gt.reshape(B * N, 1, H, W), paper_depth_settings())
+    flat = depth_loss(pred.reshape(B * N, 1, H, W), gt.reshape(B * N, 1, H, W), paper_depth_settings(stride))
     return flat.view(B, N)
 
 
@@ -188,6 +192,7 @@ class FixedViews:
         depth: ``(N, 4, H, W)`` float32 mm, 0 = background.
         K, R, t: ``(N, 4, 3, 3)``, ``(N, 4, 3, 3)``, ``(N, 4, 3)`` cameras (K scaled to the stride).
         names: the 4 view names.
+        stride: the pixel subsampling of the view bank they were read with.
     """
 
     depth: torch.Tensor
@@ -195,6 +200,7 @@ class FixedViews:
     R: torch.Tensor
     t: torch.Tensor
     names: tuple
+    stride: int = 1
 
     @property
     def size(self) -> tuple[int, int]:
@@ -230,7 +236,7 @@ def load_fixed_views(subject, ids, stride: int = 1) -> FixedViews:
         t.append(bank.cameras.t[fx])
     K, _, _ = subsample_cameras(np.stack(K), size[0], size[1], stride)
     return FixedViews(torch.as_tensor(np.ascontiguousarray(np.stack(depth))), torch.as_tensor(K),
-                      torch.as_tensor(np.stack(R)), torch.as_tensor(np.stack(t)), tuple(FIXED_VIEWS))
+                      torch.as_tensor(np.stack(R)), torch.as_tensor(np.stack(t)), tuple(FIXED_VIEWS), stride)
 
 
 def render_fixed(decoder, quaternions, root, views: FixedViews, index, antialias: bool = True) -> torch.Tensor:
@@ -253,7 +259,7 @@ def fixed_view_losses(decoder, quaternions, root, views: FixedViews, batch_size:
     for s in range(0, len(quaternions), batch_size):
         idx = np.arange(s, min(s + batch_size, len(quaternions)))
         pred = render_fixed(decoder, quaternions, root, views, idx, antialias)
-        out.append(per_map_depth_loss(pred.double(), views.depth[idx].double()).numpy())
+        out.append(per_map_depth_loss(pred.double(), views.depth[idx].double(), views.stride).numpy())
         if progress is not None:
             progress.update(len(idx))
     return np.concatenate(out)
@@ -594,8 +600,9 @@ def plot_depth_grid(path: Path, ev: Evaluation, decoder, base, q, root, views: F
     pred = render_fixed(decoder, q, root, views, rows).double()
     pred_b = render_fixed(base, q, root, views, rows).double()
     gt = views.depth[rows].double()
-    gt_m = masked_ground_truth(pred, gt)  # each prediction has its own wrist mask, as in the loss
-    gt_mb = masked_ground_truth(pred_b, gt)
+    kernel = paper_depth_settings(views.stride).kernel
+    gt_m = masked_ground_truth(pred, gt, kernel)  # each prediction has its own wrist mask, as in the loss
+    gt_mb = masked_ground_truth(pred_b, gt, kernel)
     cmap_d = plt.get_cmap("viridis").with_extremes(bad="white")
     cmap_e = plt.get_cmap("RdBu_r").with_extremes(bad="white")
     cols = ["ground truth", "ours", "ours - GT (mm)", "LBS only", "LBS - GT (mm)"]

@@ -61,6 +61,10 @@ def test_per_map_depth_loss_matches_a_hand_built_case():
     got = per_map_depth_loss(P, G).numpy()
     want = [reference_depth_loss(pred, gt), reference_depth_loss(pred2, gt)]
     np.testing.assert_allclose(got[0], want, rtol=1e-10)
+    # maps subsampled by 2: the trainer's wrist kernel shrinks to 7
+    got2 = per_map_depth_loss(P, G, stride=2).numpy()
+    np.testing.assert_allclose(got2[0], [reference_depth_loss(pred, gt, 7), reference_depth_loss(pred2, gt, 7)],
+                               rtol=1e-10)
     # the forearm is masked out: without the mask the loss would be far larger
     from scipy import ndimage
 
