@@ -45,7 +45,7 @@ def main() -> None:
     from dhmlite.model.kinematics import forward_kinematics
     from dhmlite.synth import build_template, load_config
     from dhmlite.synth.scans import make_scan
-    from dhmlite.synth.studio import SUBJECT, _rng, make_poses
+    from dhmlite.synth.studio import SUBJECT, _rng, make_poses, torch_threads
     from dhmlite.synth.subject import make_subject
 
     cfg = load_config()
@@ -61,12 +61,13 @@ def main() -> None:
             os.environ["DHMLITE_CACHE"] = old
     template, w, c = timed(build_template, cfg.template)
     rows.append(("template (cached)", w, c))
-    subject, w, c = timed(make_subject, template, cfg.subject, _rng(cfg, SUBJECT))
-    rows.append(("hidden subject", w, c))
-    ps, w, c = timed(make_poses, cfg, subject)
-    rows.append((f"poses ({len(ps.ids)})", w, c))
-    R = torch.as_tensor(ps.rotations)
-    _, w, c = timed(subject.pose, R[:128], torch.as_tensor(ps.root[:128]))
+    with torch_threads(1):  # as make_studio does
+        subject, w, c = timed(make_subject, template, cfg.subject, _rng(cfg, SUBJECT))
+        rows.append(("hidden subject", w, c))
+        ps, w, c = timed(make_poses, cfg, subject)
+        rows.append((f"poses ({len(ps.ids)})", w, c))
+        R = torch.as_tensor(ps.rotations)
+        _, w, c = timed(subject.pose, R[:128], torch.as_tensor(ps.root[:128]))
     n = len(ps.ids)
     rows.append((f"truth posing (per {n} frames)", w * n / 128, c * n / 128))
     pick = np.linspace(0, n - 1, args.frames).round().astype(int)
@@ -79,7 +80,7 @@ def main() -> None:
         times, cpus, faces = [], [], []
         for k in range(len(pick)):
             (sv, sf, _), w, c = timed(make_scan, v[k].numpy(), subject.faces, G[k, 0].numpy(),
-                                      np.random.default_rng(k), sc)
+                                      np.random.default_rng(k), sc, 1)  # one thread, as a worker
             times.append(w)
             cpus.append(c)
             faces.append(len(sf))
