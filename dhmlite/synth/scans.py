@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from dhmlite.synth import sdf
 from dhmlite.synth.config import ScanConfig
-from dhmlite.synth.volume import marching_cubes, sample_narrow_band
+from dhmlite.synth.volume import Volume, marching_cubes, sample_narrow_band
 
 
 @dataclass(frozen=True)
@@ -111,8 +111,6 @@ def hand_with_forearm(verts, faces, arm: Forearm, spacing: float, blend: float =
     k = (blend * np.exp(-0.5 * (t / 15.0) ** 2)).astype(np.float32)
     values = sdf.smooth_union(values, arm_v.values, k)
     band = np.abs(values) < 2.2 * spacing
-    from dhmlite.synth.volume import Volume
-
     v, f = marching_cubes(Volume(values, lo, float(spacing), band))
     # cut the far cap open
     c = v[f].mean(1)

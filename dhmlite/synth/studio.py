@@ -95,7 +95,8 @@ def sample_free_poses(rng, n, subject: TrueSubject, cfg, names=None, max_rounds:
             break
     a, g = np.concatenate(got_a), np.concatenate(got_g)
     if len(a) < n:
-        raise RuntimeError(f"only {len(a)} of {n} poses passed the penetration test")
+        raise InputError(f"only {len(a)} of {n} poses passed the penetration test "
+                         "(raise poses.penetration_tol_mm or jitter less)", "studio config")
     # keep the grasps balanced: take them in turn (the k-th pose of every grasp, then k+1 ...)
     rank = np.zeros(len(g), dtype=int)
     for k in np.unique(g):
@@ -120,7 +121,8 @@ def make_poses(cfg: StudioConfig, subject: TrueSubject) -> PoseSet:
             if dist >= pc.min_test_distance_deg:
                 break
         else:
-            raise RuntimeError(f"no test target for {name!r} far enough from the training poses")
+            raise InputError(f"no test target for {name!r} far enough from the training poses "
+                             "(lower poses.min_test_distance_deg)", "studio config")
         targets.append(a[0])
     ids, angles, split, seq, group = [], [], [], [], []
     for i, (a, name) in enumerate(zip(train_a, train_names, strict=True)):

@@ -119,7 +119,7 @@ def palm_sdf(p: np.ndarray, joints: np.ndarray, bind: np.ndarray) -> np.ndarray:
     q = sdf.squash(p, np.array([0.0, 0.0, -3.0]), (0.0, 0.0, 1.0), 0.66)
     wrist = sdf.round_cone(q, (0.0, -25.0, -3.0), (0.0, 22.0, -3.0), 27.0, 28.0) * 0.66
     d = sdf.smooth_union(d, wrist, 10.0)
-    return d + 0.0 * z
+    return d
 
 
 def hand_sdf(p: np.ndarray, joints: np.ndarray | None = None, bind: np.ndarray | None = None,

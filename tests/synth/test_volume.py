@@ -80,3 +80,11 @@ def test_fast_parity_distance_agrees_with_the_winding_number_version(template):
     fast = mesh_distance(v, template.faces)(p)
     ref = mesh_distance(v, template.faces, sign="winding")(p)
     assert np.abs(fast - ref).max() < 1e-4
+
+
+def test_decimate_reaches_the_target(template):
+    from dhmlite.synth.scans import decimate
+
+    v, f = decimate(template.verts, template.faces, 6000)
+    assert abs(len(f) - 6000) <= 60
+    assert np.abs(v.mean(0) - template.verts.mean(0)).max() < 1.0
