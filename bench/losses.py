@@ -59,6 +59,7 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=60)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--kornia-repeats", type=int, default=1, help="kornia's opening is slow")
     args = ap.parse_args()
 
     from dhmlite.model.losses import DepthLossSettings, binary_opening, depth_loss
@@ -84,6 +85,19 @@ def main() -> int:
         rows["backward"].append(t3 - t2)
         rows["total"].append(t3 - t0)
     med = {k: statistics.median(v[1:]) for k, v in rows.items()}  # the first run warms up
+    # the machine's speed now: Embree alone on as many rays (hit and miss) as visibility cast
+    import open3d as o3d
+
+    from dhmlite.render.cameras import Cameras
+    from dhmlite.render.raycast import camera_rays, make_scene
+
+    cams0 = Cameras(K[0].double().numpy(), R[0].double().numpy(), t[0].double().numpy(), H, W)
+    rays0 = o3d.core.Tensor.from_numpy(camera_rays(cams0))
+    scene0 = make_scene(verts[0].numpy(), faces.numpy())
+    scene0.cast_rays(rays0)
+    t0 = time.perf_counter()
+    scene0.cast_rays(rays0)
+    embree_rate = N * H * W / (time.perf_counter() - t0)
     hit = float(out.mask.float().mean())
 
     # wrist mask opening: kornia vs separable max-pool vs boolean doubling, on B*N maps
@@ -92,8 +106,10 @@ def main() -> int:
     m = gm & ~pm
     times = {"kornia": [], "maxpool": [], "doubling": []}
     results = {}
-    for _ in range(args.repeats):
+    for i in range(args.repeats):
         for eng in times:
+            if eng == "kornia" and i >= args.kornia_repeats:
+                continue
             t0 = time.perf_counter()
             results[eng] = binary_opening(m, 13, eng)
             times[eng].append(time.perf_counter() - t0)
@@ -103,7 +119,8 @@ def main() -> int:
 
     print(f"L_DM forward+backward: {B} meshes x {N} views x {H}x{W}, {verts.shape[1]} vertices, "
           f"{torch.get_num_threads()} threads, median of {args.repeats} (shared machine)")  # fmt: skip
-    print(f"  pixels seen: {hit:.1%} of {B * N * H * W:,}")
+    print(f"  pixels seen: {hit:.1%} of {B * N * H * W:,}; Embree alone now: {embree_rate / 1e6:.1f} Mrays/s "
+          f"(all {B * N * H * W / 1e6:.1f}M pixels would take {B * N * H * W / embree_rate:.2f} s)")
     for k in ("visibility", "depth", "antialias", "loss", "backward", "total"):
         print(f"  {k:<11} {med[k]:7.3f} s")
     print(f"wrist-mask opening 13x13 on {len(m)} maps {H}x{W}:")
@@ -114,7 +131,7 @@ def main() -> int:
     print(json.dumps({"bench": "losses", "batch": B, "views": N, "size": H, "verts": int(verts.shape[1]),
                       **{f"{k}_s": round(v, 4) for k, v in med.items()},
                       **{f"opening_{k}_s": round(v, 4) for k, v in om.items()},
-                      "opening_identical": same}))  # fmt: skip
+                      "opening_identical": same, "embree_mrays_per_s": round(embree_rate / 1e6, 2)}))  # fmt: skip
     return 0
 
 
