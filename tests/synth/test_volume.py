@@ -87,4 +87,6 @@ def test_decimate_reaches_the_target(template):
 
     v, f = decimate(template.verts, template.faces, 6000)
     assert abs(len(f) - 6000) <= 60
-    assert np.abs(v.mean(0) - template.verts.mean(0)).max() < 1.0
+    from dhmlite.synth.scans import mesh_distance
+
+    assert np.abs(mesh_distance(template.verts, template.faces)(v)).max() < 1.0  # stays on the surface
