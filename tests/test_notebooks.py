@@ -27,6 +27,15 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 PROVIDERS = {"subject": lambda folder: mini_subject(folder)}
 
 
+def _demo(folder):  # the results notebook: a demo folder on the smallest settings (tests/test_demo.py)
+    from tests.test_demo import tiny_demo
+
+    return tiny_demo(folder)
+
+
+PROVIDERS["demo"] = _demo
+
+
 @pytest.fixture(scope="session")
 def kernel_name(tmp_path_factory) -> str:
     """A kernelspec that runs this very interpreter, found through JUPYTER_PATH."""
