@@ -606,7 +606,7 @@ def plot_depth_grid(path: Path, ev: Evaluation, decoder, base, q, root, views: F
     cmap_d = plt.get_cmap("viridis").with_extremes(bad="white")
     cmap_e = plt.get_cmap("RdBu_r").with_extremes(bad="white")
     cols = ["ground truth", "ours", "ours - GT (mm)", "LBS only", "LBS - GT (mm)"]
-    fig, axes = plt.subplots(len(rows), 5, figsize=(10, 2.05 * len(rows)), dpi=80, squeeze=False)
+    fig, axes = plt.subplots(len(rows), 5, figsize=(10, 2.05 * len(rows)), dpi=66, squeeze=False)
     im_d = im_e = None
     for r, (i, v) in enumerate(zip(rows, view_of, strict=True)):
         g, gm, gmb = gt[r, v].numpy(), gt_m[r, v].numpy(), gt_mb[r, v].numpy()
