@@ -3,8 +3,8 @@
     python bench/pose.py [--studio DIR] [--real DIR] [--repeats 200] [--threads 1 2] [--skip-timing]
 
 Timing: one frame and 1000 frames batched (float32, CPU), median of ``--repeats`` calls
-per thread count, for the full ``Pose`` (rotations, quaternions, joints) and for
-rotations only; wall time, and for one thread also the thread's CPU time (what a call
+per thread count, for the full ``Pose`` (rotations, quaternions, joints; the fused path)
+and for the step-by-step reference it is tested against (SVD palm fit); wall time, and for one thread also the thread's CPU time (what a call
 costs when the shared machine does not preempt it). On a busy machine two intra-op
 threads oversubscribe the cores; prefer ``torch.set_num_threads(1)`` there.
 
@@ -157,7 +157,7 @@ def timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
         for B in (1, 1000):
             kp = rest + torch.randn(B, 21, 3, generator=gen) * 3
             for what, fn in (("pose", lambda kp=kp: solver(kp)),
-                             ("rotations", lambda kp=kp: _rotations_only(solver, kp))):  # fmt: skip
+                             ("reference", lambda kp=kp: _reference(solver, kp))):  # fmt: skip
                 for _ in range(10):
                     fn()
                 n = repeats if B == 1 else max(20, repeats // 10)
@@ -173,9 +173,10 @@ def timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
     return out
 
 
-def _rotations_only(solver: PoseSolver, kp: torch.Tensor) -> torch.Tensor:
+def _reference(solver: PoseSolver, kp: torch.Tensor):
+    """The step-by-step construction the fused solver is tested against (SVD palm fit)."""
     with torch.inference_mode():
-        return solver.rotations(kp, solver.palm_rotation(kp))
+        return solver._solve_reference(kp, None, False)
 
 
 def main(argv=None) -> int:

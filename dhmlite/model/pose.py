@@ -86,7 +86,7 @@ from torch import nn
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
-from dhmlite.model.kinematics import matrix_to_quaternion
+from dhmlite.model.kinematics import _SHEPPERD, matrix_to_quaternion
 
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
@@ -162,6 +162,93 @@ def kabsch(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     d = torch.where(d == 0, torch.ones_like(d), d)
     V = torch.cat([V[..., :2], V[..., 2:] * d[..., None, None]], -1)
     return V @ U.transpose(-1, -2)
+
+
+def _horn_map() -> np.ndarray:
+    """``(9, 16)``: flattened ``H (3, 3)`` (row-major) -> flattened Horn matrix ``N (4, 4)``
+    whose top eigenvector is the quaternion (w, x, y, z) of the rotation maximising
+    ``tr(Q H)`` (Horn 1987; the same ``N`` as :func:`dhmlite.model.export.horn_rotation`)."""
+    M = np.zeros((9, 16))
+    for e in range(9):
+        S = np.zeros(9)
+        S[e] = 1.0
+        xx, xy, xz, yx, yy, yz, zx, zy, zz = S
+        M[e] = np.array([
+            [xx + yy + zz, yz - zy, zx - xz, xy - yx],
+            [yz - zy, xx - yy - zz, xy + yx, zx + xz],
+            [zx - xz, xy + yx, -xx + yy - zz, yz + zy],
+            [xy - yx, zx + xz, yz + zy, -xx - yy + zz],
+        ]).reshape(16)  # fmt: skip
+    return M
+
+
+def _outer_to_rotation() -> np.ndarray:
+    """``(16, 9)``: flattened ``q q^T`` of a unit quaternion (w, x, y, z) -> its flattened
+    rotation matrix (row-major); divide by ``tr(q q^T)`` for a quaternion of any length."""
+    from dhmlite.model.runtime import _quat_outer_to_matrix
+
+    return _quat_outer_to_matrix().numpy()
+
+
+#: ``P = N / |N|_F * HORN_SCALE + HORN_SHIFT I``: Horn's matrix shifted by 0.6 |sigma| and
+#: scaled by 1 / ((sqrt 3 + 0.6) |sigma|) (see :func:`horn_outer`).
+HORN_SCALE = 2.0 / (3.0**0.5 + 0.6)
+HORN_SHIFT = 0.6 / (3.0**0.5 + 0.6)
+
+
+def horn_power(dtype: torch.dtype) -> tuple[int, ...]:
+    """The powers (of two) to which :func:`horn_outer` raises the shifted Horn matrix, one
+    per round, renormalised between rounds: 2^6 x 2^6 in float32, 2^8 x 2^8 in float64."""
+    return (256, 256) if dtype == torch.float64 else (64, 64)
+
+
+def _matrix_power(P: torch.Tensor, power: int) -> torch.Tensor:
+    """``(B, n, n)`` to a power of two, by squaring (what ``torch.linalg.matrix_power`` does,
+    in half its time for tiny matrices; and ONNX has no MatrixPower)."""
+    for _ in range(power.bit_length() - 1):
+        P = torch.bmm(P, P)
+    return P
+
+
+def horn_outer(N: torch.Tensor, powers: tuple[int, ...], shift: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, 4, 4)`` symmetric Horn matrices -> ``(B, 4, 4)`` ``~ c u u^T`` (u the top
+    eigenvector, c > 0): ``P = (N / |sigma| + 0.6 I) / (sqrt 3 + 0.6)`` raised to the
+    product of ``powers`` (powers of two; P renormalised between them).
+
+    Why it works (``sigma`` the singular values of ``H``): ``N``'s eigenvalues are the sums
+    ``+-s1 +- s2 +- s3`` with an even (det H >= 0) or odd (det H < 0) number of minus signs,
+    and ``|N|_F = 2 |sigma|``. The top one ``l1`` (``|sigma| <= l1 <= sqrt 3 |sigma|`` when
+    det H >= 0) stays the largest in size once shifted by ``0.6 |sigma|`` (more than ``s3 <=
+    |sigma| / sqrt 3``, which the case det H < 0 needs); P's top eigenvalue then lies in
+    [0.69, 1]. The others shrink by ``((0.6 |sigma| + l2) / (0.6 |sigma| + l1))^power``,
+    ``l1 - l2 = 2 (s2 + s3)``: about 0.65 for a palm (6 points, two of their three spreads
+    large), so the defaults reach rounding for any fit short of collinear points (ill-posed
+    for the SVD too; 2^12 in float32 still resolves ``s2 / s1 ~ 0.02``). ``shift``: optional
+    ``HORN_SHIFT I (4, 4)`` prebuilt (dtype and device of N).
+    """
+    norm = torch.linalg.vector_norm(N, dim=(-2, -1), keepdim=True)
+    if shift is None:
+        shift = torch.full((4,), HORN_SHIFT, dtype=N.dtype, device=N.device).diag()
+    P = torch.add(shift, N / norm, alpha=HORN_SCALE).reshape(-1, 4, 4)
+    for i, power in enumerate(powers):
+        if i:
+            P = P / torch.linalg.vector_norm(P, dim=(-2, -1), keepdim=True)
+        P = _matrix_power(P, power)
+    return P.view(N.shape)
+
+
+def horn_kabsch(H: torch.Tensor, power: tuple[int, ...] | None = None) -> torch.Tensor:
+    """The rotation ``Q (B, 3, 3)`` maximising ``tr(Q H)`` for ``H (B, 3, 3) = sum_i b_i
+    x_i^T`` (both point sets centred; Q maps the b_i onto the x_i, det Q = +1): what
+    :func:`kabsch` returns, by a fixed number of 4 x 4 matrix products (:func:`horn_outer`,
+    no SVD, exports to ONNX), the rotation read off ``u u^T`` linearly (no sign to choose).
+    ``power`` defaults to :func:`horn_power` of the dtype."""
+    power = horn_power(H.dtype) if power is None else power
+    to_n = torch.as_tensor(_horn_map(), dtype=H.dtype, device=H.device)
+    to_r = torch.as_tensor(_outer_to_rotation(), dtype=H.dtype, device=H.device)
+    P = horn_outer((H.reshape(-1, 9) @ to_n).view(-1, 4, 4), power).reshape(-1, 16)
+    tr = P[:, [0, 5, 10, 15]].sum(-1, keepdim=True)
+    return ((P @ to_r) / tr).view(*H.shape[:-2], 3, 3)
 
 
 def digit_frames(
@@ -397,6 +484,80 @@ class PoseSolver(nn.Module):
         self.calibrated = bool(np.abs(calib.numpy() - np.eye(3)).max() > 1e-6)
         self.wrist_kp = wrist_kp
 
+        # ---- the fused path (:meth:`_solve`): digit joints in level-major order (base of
+        # the 5 digits, then their middle, then their distal joints)
+        lm = dj.T.reshape(-1)  # (15,) joints, level-major
+        bones_lm = bones_j[[3 * d + lv for lv in range(3) for d in range(5)]]
+        placed = np.eye(N_JOINTS)
+        placed[T0] = placed[W_]  # thumb0 starts at the wrist; the palm fit moves it
+        t1w = np.zeros((1, N_JOINTS))
+        t1w[0, T1], t1w[0, W_] = 1.0, -1.0
+        bone_diff = np.zeros((N_JOINTS, N_JOINTS))  # joints -> bones (joint - parent; root: 0)
+        bone_diff[np.arange(1, N_JOINTS), np.arange(1, N_JOINTS)] = 1.0
+        bone_diff[np.arange(1, N_JOINTS), np.asarray(PARENTS[1:])] -= 1.0
+        # 120 vectors linear in the keypoints, some with their components rolled by 1 or 2:
+        # left = [first plane factors (5), bones of levels 0, 1 (10)] and right = [second
+        # factors (5), bones of levels 1, 2 (10)], each rolled by 1 and by 2 (left x right
+        # = l1 r2 - l2 r1 are the directions of the v_d and of the middle/distal three-point
+        # normals); the 15 bones negated (joint - child: the x-axes); thumb CMC - wrist (1);
+        # the joints with thumb0 at the wrist (22); their bones (22)
+        left, right = np.concatenate([a, bones_lm[:10]]), np.concatenate([c, bones_lm[5:]])
+
+        def rolled(rows_j, shift):  # (K, 22) -> (63, 3K): out[:, 3r + i] = (row r . kp)[(i + s) % 3]
+            return np.kron(to_kp(rows_j).T, np.eye(3)[[(i + shift) % 3 for i in range(3)]].T)
+
+        vectors = [rolled(left, 1), rolled(left, 2), rolled(right, 1), rolled(right, 2),
+                   rolled(np.concatenate([-bones_lm, t1w, placed, bone_diff @ placed]), 0)]  # fmt: skip
+        to_n = np.einsum("ak,abm->kbm", kabsch_m, _horn_map().reshape(3, 3, 16)).reshape(3 * N_KEYPOINTS, 16)
+        buf("fused_linear", np.concatenate([*vectors, to_n], 1))  # (63, 3 * 120 + 16)
+        # what the palm rotation Q is needed for, linear in Q and so in Horn's u u^T:
+        # [tr(u u^T) | Q thumb0 offset (3), Q offset (5, 3), Q zb (5, 3), the base joints'
+        # parents' frames (Q bind_rot)^T (5, 3, 3), the wrist's local rotation B0^T Q B0]
+        parent_rot = B_rot[[T0, W_, W_, W_, W_]]
+        offset_np, zb_np, B0 = offset.numpy(), zb.numpy(), B_rot[W_]
+
+        def of_q(Q):
+            return np.concatenate([Q @ (bpos[T0] - bpos[W_]), (offset_np @ Q.T).reshape(-1), (zb_np @ Q.T).reshape(-1),
+                                   np.swapaxes(Q @ parent_rot, -1, -2).reshape(-1), (B0.T @ Q @ B0).reshape(-1)])  # fmt: skip
+
+        of_flat = np.stack([of_q(e.reshape(3, 3)) for e in np.eye(9)])  # (9, 87)
+        trace = np.zeros((16, 1))
+        trace[[0, 5, 10, 15]] = 1.0
+        buf("fused_palm", np.concatenate([trace, _outer_to_rotation() @ of_flat], 1))  # (16, 88)
+        buf("horn_shift", np.eye(4) * HORN_SHIFT)
+        # local rotations from [wrist's (9), Gp_raw^T A_raw of the 15 digit joints (15 x 9)]
+        # (A_raw the frames before calibration, Gp_raw the parents'): R_j = L_j^T C_p^T
+        # (Gp_raw^T A_raw) C_j, C the calibration (C_p = I for a base joint's parent), one
+        # linear map; the joints without a keypoint of their own get I (the bias)
+        C = calib.numpy()  # (5, 3, 3, 3) digit, level
+        fold = np.zeros((9 + 15 * 9, N_JOINTS * 9))
+        fold[np.arange(9), 9 * W_ + np.arange(9)] = 1.0
+        for i, j in enumerate(lm):
+            d, lv = i % 5, i // 5
+            K1 = local[j, :3, :3].T @ (C[d, lv - 1].T if lv else np.eye(3))
+            for e in range(9):
+                E = np.zeros(9)
+                E[e] = 1.0
+                fold[9 + 9 * i + e, 9 * j:9 * j + 9] = (K1 @ E.reshape(3, 3) @ C[d, lv]).reshape(-1)
+        bias = np.zeros((N_JOINTS, 9))
+        bias[[T0, *_TIPS]] = np.eye(3).reshape(-1)
+        buf("fused_local", fold)  # (144, 198)
+        buf("fused_local_bias", bias.reshape(-1))
+        thumb0_place = np.zeros((N_JOINTS, 1))
+        thumb0_place[T0] = 1.0 / max(np.linalg.norm(bpos[T1] - bpos[W_]), 1e-9)
+        buf("thumb0_place", thumb0_place)  # joints += |T1 - W| thumb0_place Q offset
+        buf("thumb0_bones", bone_diff @ thumb0_place)  # the same for the bones
+        anc_full = np.zeros((N_JOINTS, N_JOINTS))
+        anc_full[:, 1:] = _ancestors(PARENTS)[:, 1:]
+        buf("ancestors_full", anc_full)  # (22, 22), the root's column 0
+        shep_w, shep_b = _SHEPPERD
+        buf("shepperd_w", shep_w)
+        buf("shepperd_b", shep_b)
+        self.horn_power = horn_power(dtype)
+        self.fallback_scale = 1.0 / 0.09
+        lo, hi = self.cos_range
+        self.bend_k = 1.0 / max(lo - hi, 1e-9)
+
     # ---------------------------------------------------------------- pieces
     def palm_rotation(self, keypoints: torch.Tensor) -> torch.Tensor:
         """``(B, 3, 3)`` rotation of the palm points from the bind (Kabsch, det +1)."""
@@ -484,6 +645,68 @@ class PoseSolver(nn.Module):
                     pose.mirrored)  # fmt: skip
 
     def _solve(self, keypoints: torch.Tensor, bone_lengths, mirrored: bool) -> Pose:
+        """The fused path: the same construction as :meth:`_solve_reference` (palm fit,
+        :func:`digit_frames`, calibration, local rotations, thumb0, bone normalisation) in
+        about 70 tensor ops for any batch: one product for everything linear in the
+        keypoints, the palm's rotation by :func:`horn_outer` (no SVD) and one product for
+        everything linear in it, the 15 digit frames level by level in batched ops."""
+        B = keypoints.shape[0]
+        lin = torch.mm(keypoints.reshape(B, 3 * N_KEYPOINTS), self.fused_linear)  # (B, 3 * 120 + 16)
+        X, N = lin.split_with_sizes((360, 16), 1)
+        l1, l2, r1, r2, x, t1w, p, pb = X.view(B, 120, 3).split_with_sizes((15, 15, 15, 15, 15, 1, 22, 22), 1)
+        # palm rotation Q (Horn, no SVD); everything needed of Q is linear in u u^T
+        N = N.view(B, 4, 4)
+        Y = torch.mm(horn_outer(N, self.horn_power, self.horn_shift).view(B, 16), self.fused_palm)  # (B, 1 + 87)
+        trace, Y = Y.split_with_sizes((1, 87), 1)
+        q_off0, off, fallback, G_base_T, R_wrist = (Y / trace).split_with_sizes((3, 15, 15, 45, 9), 1)
+        # digit frames (digit_frames, level-major): v_d directions and three-point normals
+        # (left x right), and the x-axes, normalised together
+        Z = torch.cat([torch.addcmul(l1 * r2, l2, r1, value=-1), x], 1)  # (B, 30, 3)
+        Z = Z / torch.linalg.vector_norm(Z, dim=-1, keepdim=True).clamp_min(1e-9)
+        v, n3, x = Z.split_with_sizes((5, 10, 15), 1)
+        nb = torch.cross(x[:, :5], v + off.view(B, 5, 3), dim=-1)  # base: x0 cross v
+        fade = (_dot(nb, nb) * -self.fallback_scale).add(1).clamp_min(0)
+        nb = torch.addcmul(nb, fade.square(), fallback.view(B, 5, 3), value=self.fallback_weight)
+        nb = nb / torch.linalg.vector_norm(nb, dim=-1, keepdim=True).clamp_min(1e-12)
+        k = self.bend_k
+        t = (_dot(x[:, :10], x[:, 5:]) * -k).add(self.cos_range[0] * k).clamp(0, 1)
+        w0, w1 = (t * t * (t * -2).add(3)).view(B, 2, 5, 1).unbind(1)  # smoothstep
+        n3 = n3.view(B, 2, 5, 3)
+        c0, c1 = (_dot(n3, nb[:, None]) * n3).unbind(1)  # signed like nb
+        n_mid = torch.lerp(nb, c0, w0)
+        n = torch.stack([nb, n_mid, torch.lerp(n_mid, c1, w1)], 1).view(B, 15, 3)
+        z = torch.addcmul(n, _dot(n, x), x, value=-1)
+        z = z / torch.linalg.vector_norm(z, dim=-1, keepdim=True).clamp_min(1e-12)
+        A_T = torch.stack([x, torch.cross(z, x, dim=-1), z], -2)  # (B, 15, 3, 3) frames, transposed
+        Gp_T = torch.cat([G_base_T.view(B, 1, 5, 3, 3), A_T.view(B, 3, 5, 3, 3)[:, :2]], 1)  # parents'
+        rel = torch.bmm(Gp_T.view(B * 15, 3, 3), A_T.view(B * 15, 3, 3).transpose(1, 2))
+        R = torch.addmm(self.fused_local_bias, torch.cat([R_wrist, rel.view(B, 135)], 1), self.fused_local)
+        R = R.view(B, N_JOINTS, 3, 3)
+        # joints: thumb0 moved from the wrist by Q offset |T1 - W| / |T1 - W|_bind
+        scale = torch.linalg.vector_norm(t1w, dim=-1, keepdim=True)  # (B, 1, 1)
+        if bone_lengths is None:
+            joints = torch.addcmul(p, scale * self.thumb0_place, q_off0[:, None])
+        else:
+            d = torch.addcmul(pb, scale * self.thumb0_bones, q_off0[:, None])  # (B, 22, 3), root's 0
+            d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-9)
+            lengths = (self.ancestors_full * bone_lengths.unsqueeze(-2)).expand(B, -1, -1)
+            joints = torch.baddbmm(p[:, :1], lengths, d)
+        return Pose(R, self._quaternions(R), joints[:, 0], joints, mirrored)
+
+    def _quaternions(self, R: torch.Tensor) -> torch.Tensor:
+        """:func:`~dhmlite.model.kinematics.matrix_to_quaternion` in fewer ops: ``(B, J, 3,
+        3) -> (B, J, 4)``, w >= 0 (Shepperd: the row of ``4 q q^T`` with the largest
+        diagonal entry, normalised and signed by its w)."""
+        rows = torch.addmm(self.shepperd_b, R.reshape(-1, 9), self.shepperd_w).view(-1, 4, 4)
+        q = rows.gather(1, rows.diagonal(dim1=-2, dim2=-1).argmax(-1).view(-1, 1, 1).expand(-1, 1, 4))
+        norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+        q = q / torch.where(q[..., :1] < 0, -norm, norm)
+        return q.view(R.shape[:-2] + (4,))
+
+    def _solve_reference(self, keypoints: torch.Tensor, bone_lengths, mirrored: bool) -> Pose:
+        """The step-by-step construction (SVD palm fit, :meth:`rotations`,
+        :meth:`joints_from_keypoints`, :meth:`normalize`): the reference :meth:`_solve` is
+        tested against."""
         Q = self.palm_rotation(keypoints)
         R = self.rotations(keypoints, Q)
         joints = self.joints_from_keypoints(keypoints, Q)
