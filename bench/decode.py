@@ -16,11 +16,16 @@ processes falls on all of them alike), after a warm-up:
 - ``torch b1``: the plain Decoder (quaternions -> vertices), for comparison;
 - ``onnx b1``: the exported decoder (the fast graph) in onnxruntime (quaternions ->
   vertices), and ``onnx e2e b1`` the keypoints -> vertices graph (pose solve included);
-- the same at batch 64 (per frame), and the bf16 variant of the decode at both sizes.
+- the same at batch 64 (per frame), and the bf16 and int8 variants (the pose MLP's last
+  layer in bfloat16, or int8 per output channel with uint8 activations) at both sizes.
 
 Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_median``,
-``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads`` (of the headline
-figures: the largest thread count asked for), then the rest (``by_threads``, errors).
+``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads``: the headline is
+the fastest end-to-end configuration (thread count x precision) among the precisions that
+move this model's vertices by less than 0.05 mm against float32 (``batch1_precision``,
+``batch64_precision``; ``gemv_ms`` at the headline's thread count), with the float32
+figures beside it (``batch1_fp32_ms_median``, ...), then the rest (``by_threads``,
+errors).
 Timings on a shared machine are noisy: compare ratios measured in the same run. On an
 oversubscribed machine run it as ``OMP_WAIT_POLICY=PASSIVE python bench/decode.py``: with
 torch's default (spinning) OpenMP workers a 2-thread batch-1 decode measured 166 ms against
@@ -39,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+MAX_ERR_MM = 0.05  # issue 9: reduced precision only where the vertices move less than this
 
 
 def _template():
@@ -77,8 +84,11 @@ def _keypoints(decoder, n: int, seed: int) -> torch.Tensor:
 
 
 def _time_round_robin(fns: dict, repeats: dict, warmup: int) -> dict:
-    """Median and p99 (ms) of each callable, interleaved."""
+    """Median and p99 (ms) of each callable, interleaved: wall time and the calling thread's
+    CPU time (what a call costs when the machine does not preempt it; at one thread the
+    whole cost, at more it leaves out the workers)."""
     times = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(warmup):
         for f in fns.values():
             f()
@@ -86,10 +96,12 @@ def _time_round_robin(fns: dict, repeats: dict, warmup: int) -> dict:
     for i in range(n):
         for k, f in fns.items():
             if i < repeats[k]:
-                t0 = time.perf_counter()
+                c0, t0 = time.thread_time(), time.perf_counter()
                 f()
                 times[k].append(time.perf_counter() - t0)
-    return {k: (float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3)) for k, v in times.items()}
+                cpu[k].append(time.thread_time() - c0)
+    return {k: (float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3), float(np.median(cpu[k]) * 1e3),
+                float(np.percentile(cpu[k], 99) * 1e3)) for k, v in times.items()}  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -107,6 +119,7 @@ def main(argv=None) -> int:
     V = decoder.n_verts
     fast = FastDecoder.from_decoder(decoder)
     fast16 = FastDecoder.from_decoder(decoder, "bf16")
+    fast8 = FastDecoder.from_decoder(decoder, "int8")
     W = decoder.pose_mlp[2].weight.detach().contiguous()  # (3V, 256)
     h = torch.relu(torch.randn(W.shape[1]))
     kp1, kp64 = _keypoints(decoder, 1, 1), _keypoints(decoder, 64, 2)
@@ -119,6 +132,9 @@ def main(argv=None) -> int:
         pose = fast.solve(kp64)
         e2e_err = float((fast.from_keypoints(kp64) - decoder(pose.quaternions, pose.root)).abs().max())
     bf16 = precision_error(decoder, "bf16", n=64)
+    int8 = precision_error(decoder, "int8", n=64)
+    # the precisions whose vertices stay within the issue's 0.05 mm of float32 on this model
+    allowed = ["fp32"] + [p for p, e in (("bf16", bf16), ("int8", int8)) if e["max_mm"] < MAX_ERR_MM]
 
     onnx_path = onnx_diff = onnx_kp_path = onnx_kp_diff = None
     if not args.no_onnx:
@@ -157,6 +173,9 @@ def main(argv=None) -> int:
             "pose b1": lambda: fast.solve(kp1),
             "decode b1": lambda: fast(q1, out=out1),
             "decode bf16 b1": lambda: fast16(q1, out=out1),
+            "e2e bf16 b1": lambda: fast16.from_keypoints(kp1, out=out1),
+            "decode int8 b1": lambda: fast8(q1, out=out1),
+            "e2e int8 b1": lambda: fast8.from_keypoints(kp1, out=out1),
             "torch b1": lambda: decoder(q1),
         }
         b64 = {
@@ -165,6 +184,8 @@ def main(argv=None) -> int:
             "decode b64": lambda: fast(q64, out=out64),
             "decode bf16 b64": lambda: fast16(q64, out=out64),
             "e2e bf16 b64": lambda: fast16.from_keypoints(kp64, out=out64),
+            "decode int8 b64": lambda: fast8(q64, out=out64),
+            "e2e int8 b64": lambda: fast8.from_keypoints(kp64, out=out64),
             "torch b64": lambda: decoder(q64),
         }
         if sess is not None:
@@ -177,25 +198,44 @@ def main(argv=None) -> int:
             t64 = _time_round_robin(b64, {k: (min(r64, 10) if k == "torch b64" else r64) for k in b64},
                                     max(2, args.warmup // 5))  # fmt: skip
         per = dict(t)
-        per.update({k: (m / 64, p / 64) for k, (m, p) in t64.items()})
-        by_threads[th] = {k: {"median_ms": round(m, 4), "p99_ms": round(p, 4)} for k, (m, p) in per.items()}
-        for k, (m, p) in per.items():
-            rows.append((th, k, m, p))
+        per.update({k: tuple(x / 64 for x in v) for k, v in t64.items()})
+        by_threads[th] = {k: {"median_ms": round(m, 4), "p99_ms": round(p, 4), "cpu_median_ms": round(cm, 4),
+                              "cpu_p99_ms": round(cp, 4)} for k, (m, p, cm, cp) in per.items()}  # fmt: skip
+        for k, v in per.items():
+            rows.append((th, k, *v))
 
     print(f"decode latency: {what}; V={V}; pose MLP last layer {W.shape[1]} x {W.shape[0]}; "
           f"torch {torch.__version__}; {os.cpu_count()} CPUs")
-    print(f"{'threads':>7}  {'what':<16} {'median ms':>10} {'p99 ms':>9}   (b64 rows: per frame)")
-    for th, k, m, p in rows:
-        print(f"{th:>7}  {k:<16} {m:>10.4f} {p:>9.4f}")
-    head = max(by_threads)
+    print(f"{'threads':>7}  {'what':<16} {'median ms':>10} {'p99 ms':>9} {'cpu med':>9} {'cpu p99':>9}"
+          "   (b64 rows: per frame; cpu: the calling thread's CPU time)")  # fmt: skip
+    for th, k, m, p, cm, cp in rows:
+        print(f"{th:>7}  {k:<16} {m:>10.4f} {p:>9.4f} {cm:>9.4f} {cp:>9.4f}")
+    # headline: the fastest configuration (threads x allowed precision), fp32 beside it
+    def best(size):
+        keys = [(th, p, f"e2e b{size}" if p == "fp32" else f"e2e {p} b{size}") for th in by_threads for p in allowed]
+        return min(keys, key=lambda k: by_threads[k[0]][k[2]]["median_ms"])
+
+    th1, p1, k1 = best(1)
+    th64, p64, k64 = best(64)
+    head = th1
     b = by_threads[head]
     summary = {
-        "batch1_ms_median": b["e2e b1"]["median_ms"],
-        "batch1_ms_p99": b["e2e b1"]["p99_ms"],
-        "batch64_ms_per_frame": b["e2e b64"]["median_ms"],
+        "batch1_ms_median": b[k1]["median_ms"],
+        "batch1_ms_p99": b[k1]["p99_ms"],
+        "batch64_ms_per_frame": by_threads[th64][k64]["median_ms"],
         "gemv_ms": b["gemv"]["median_ms"],
         "threads": head,
-        "batch1_over_gemv": round(b["e2e b1"]["median_ms"] / b["gemv"]["median_ms"], 3),
+        "batch1_precision": p1,
+        "batch64_precision": p64,
+        "batch64_threads": th64,
+        "batch1_over_gemv": round(b[k1]["median_ms"] / b["gemv"]["median_ms"], 3),
+        "batch1_cpu_ms_median": b[k1]["cpu_median_ms"],
+        "gemv_cpu_ms": b["gemv"]["cpu_median_ms"],
+        "batch1_over_gemv_cpu": round(b[k1]["cpu_median_ms"] / b["gemv"]["cpu_median_ms"], 3),
+        "batch64_cpu_ms_per_frame": by_threads[th64][k64]["cpu_median_ms"],
+        "batch1_fp32_ms_median": b["e2e b1"]["median_ms"],
+        "batch1_fp32_ms_p99": b["e2e b1"]["p99_ms"],
+        "batch64_fp32_ms_per_frame": b["e2e b64"]["median_ms"],
         "decode_batch1_ms": b["decode b1"]["median_ms"],
         "pose_batch1_ms": b["pose b1"]["median_ms"],
         "decode_batch64_ms_per_frame": b["decode b64"]["median_ms"],
@@ -203,6 +243,11 @@ def main(argv=None) -> int:
         "bf16_batch64_ms_per_frame": b["e2e bf16 b64"]["median_ms"],
         "bf16_max_err_mm": round(bf16["max_mm"], 5),
         "bf16_corrective_max_mm": round(bf16["corrective_max_mm"], 3),
+        "int8_batch1_ms": b["e2e int8 b1"]["median_ms"],
+        "int8_batch64_ms_per_frame": b["e2e int8 b64"]["median_ms"],
+        "int8_max_err_mm": round(int8["max_mm"], 5),
+        "int8_mean_err_mm": round(int8["mean_mm"], 5),
+        "precisions_within_0_05_mm": allowed,
         "torch_decoder_batch1_ms": b["torch b1"]["median_ms"],
         "onnx_batch1_ms": b.get("onnx b1", {}).get("median_ms"),
         "onnx_batch64_ms_per_frame": b.get("onnx b64", {}).get("median_ms"),

@@ -16,8 +16,9 @@
 
 Call ``fast(quaternions (B, 22, 4), root=None, out=None) -> (B, V, 3)`` mm, or
 ``fast.from_keypoints(keypoints (B, 21, 3))`` for the whole path (needs the pose solver
-of :mod:`dhmlite.model.pose`). Inference only: no autograd, float32 (or bf16 weights for
-the pose corrective's big layer, ``precision="bf16"``), on the decoder's device.
+of :mod:`dhmlite.model.pose`). Inference only: no autograd, float32 (or bf16 or int8
+weights for the pose corrective's big layer, ``precision="bf16"|"int8"``), on the
+decoder's device.
 Not thread-safe: one FastDecoder per thread (workspaces are shared between calls).
 """
 
@@ -33,7 +34,35 @@ from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "int8")
+
+
+def _quantize_rows(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(N, K)`` float weights -> ``int8 (N, K)`` and ``scales (N,)`` float32: symmetric
+    per-output-channel (per-row) quantisation, ``w ~ q * scale``, ``|q| <= 127``."""
+    scale = (w.abs().amax(1) / 127.0).clamp_min(1e-12).float()
+    q = torch.round(w.float() / scale[:, None]).clamp_(-127, 127).to(torch.int8)
+    return q, scale
+
+
+def _pack_int8(q: torch.Tensor, scale: torch.Tensor):
+    """Prepacked weights for ``torch.ops.quantized.linear_dynamic`` (fbgemm/x86: uint8
+    activations quantised per call, int8 weights per output channel, int32 accumulation)."""
+    import warnings
+
+    engine = torch.backends.quantized.engine
+    want = next((e for e in ("x86", "fbgemm", "onednn") if e in torch.backends.quantized.supported_engines), None)
+    if want is None:
+        raise InputError("this torch build has no x86/fbgemm/onednn quantized engine", "precision")
+    try:
+        torch.backends.quantized.engine = want
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # quantized tensor constructors are deprecated
+            qw = torch._make_per_channel_quantized_tensor(q.cpu(), scale.double().cpu(),
+                                                          torch.zeros(len(scale), dtype=torch.long), 0)
+            return torch.ops.quantized.linear_prepack(qw, None)
+    finally:
+        torch.backends.quantized.engine = engine
 
 
 def _quat_outer_to_matrix() -> torch.Tensor:
@@ -115,7 +144,8 @@ class FastDecoder(nn.Module):
     vertex coordinates component-major (x of every vertex, then y, then z). Buffers:
     ``rest (3V,)`` template + identity corrective + pose-MLP output bias, mm;
     ``w1t (4J, H)``, ``b1 (H,)`` the pose MLP's first layer; ``w2t (H, 3V)`` its last
-    layer (float32; bfloat16 is stored transposed, ``(3V, H)``); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
+    layer (float32; bfloat16 is stored transposed, ``(3V, H)``; int8 too, with
+    ``w2_scale (3V,)``, and prepacked for fbgemm on the CPU); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
     ``weights_t (J, V)``; ``bind (J, 4, 4)`` (original order, for :meth:`hand`).
     """
 
@@ -142,6 +172,12 @@ class FastDecoder(nn.Module):
             w2t = w2t[:, soa].contiguous()
             if precision == "bf16":  # row-major (3V, H): oneDNN's bf16 gemv/gemm want it so
                 w2t = w2t.t().contiguous().to(torch.bfloat16)
+            self._w2_packed = None
+            if precision == "int8":  # (3V, H) int8 + per-row scales; prepacked for fbgemm
+                w2t, w2_scale = _quantize_rows(w2t.t())
+                self.register_buffer("w2_scale", w2_scale)
+                if w2t.device.type == "cpu":
+                    self._w2_packed = _pack_int8(w2t, w2_scale)
             self.register_buffer("w2t", w2t)
         bind64 = torch.as_tensor(bind, dtype=torch.float64).cpu()
         self.register_buffer("bind", bind64.to(dt))
@@ -162,9 +198,12 @@ class FastDecoder(nn.Module):
     def from_decoder(cls, decoder, precision: str = "fp32") -> FastDecoder:
         """Bake a :class:`~dhmlite.model.decoder.Decoder` (LBS skinning only).
 
-        ``precision``: ``"fp32"`` (exact up to float32 rounding) or ``"bf16"`` (the pose
-        corrective's last layer in bfloat16; use :func:`precision_error` to see how far
-        the vertices move; it pays at large batches, with AMX).
+        ``precision``: ``"fp32"`` (exact up to float32 rounding), ``"bf16"`` (the pose
+        corrective's last layer in bfloat16; it pays at large batches, with AMX) or
+        ``"int8"`` (that layer's weights int8 per output channel, its input quantised to
+        uint8 per call, ``torch.ops.quantized.linear_dynamic``: a quarter of the bytes the
+        memory-bound batch-1 product reads). Use :func:`precision_error` to see how far
+        the vertices move.
         """
         if getattr(decoder.spec, "skinning", "lbs") != "lbs":
             raise InputError(f"the fast path does LBS only; this decoder skins with "
@@ -236,6 +275,10 @@ class FastDecoder(nn.Module):
             h = torch.addmm(self.b1, pv, self.w1t).relu_()
             if self.w2t.dtype == dt:
                 torch.addmm(self.rest, h, self.w2t, out=x)
+            elif self._w2_packed is not None:  # int8: dynamic uint8 activations, int32 sums
+                torch.add(self.rest, torch.ops.quantized.linear_dynamic(h, self._w2_packed, False), out=x)
+            elif self.w2t.dtype == torch.int8:  # int8 off the CPU: dequantised product
+                torch.addmm(self.rest, h, (self.w2t.to(dt) * self.w2_scale[:, None]).t(), out=x)
             elif B == 1:
                 torch.add(self.rest, torch.mv(self.w2t, h[0].to(self.w2t.dtype)), out=x[0])
             else:
@@ -281,7 +324,10 @@ class FastDecoder(nn.Module):
         if self.has_pose:
             pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(B, 4 * J)
             h = torch.relu(torch.addmm(self.b1, pv, self.w1t))
-            w2t = self.w2t if self.w2t.dtype == x.dtype else self.w2t.t()
+            if self.w2t.dtype == torch.int8:  # the dequantised weights (what ONNX gets)
+                w2t = (self.w2t.to(x.dtype) * self.w2_scale[:, None]).t()
+            else:
+                w2t = self.w2t if self.w2t.dtype == x.dtype else self.w2t.t()
             x = x + torch.mm(h.to(w2t.dtype), w2t).to(x.dtype)
         c = torch.bmm((q[..., :, None] * q[..., None, :]).reshape(J, B, 16), self.conj).reshape(J, B, 3, 4)
         shift = torch.cat([torch.zeros_like(root)[..., None].expand(B, 3, 3),

@@ -209,3 +209,23 @@ def test_stand_in_hand_is_a_valid_rig():
     assert abs(hand.n_verts - 12553) < 600
     assert ((hand.weights > 0).sum(1) <= 4).all()
     assert ((hand.weights > 0).sum(1) >= 2).mean() > 0.5  # blended, not rigid
+
+
+def test_int8_moves_vertices_less_than_0_05_mm(small_hand):
+    # pose correctives up to ~3.5 mm (DeepHandMesh's are a few mm): int8 per-row weights and
+    # uint8 activations err by ~0.8% of the largest corrective
+    dec = make_decoder(small_hand, scale=0.2)
+    err = precision_error(dec, "int8", n=16)
+    assert err["corrective_max_mm"] > 2.5, err  # a corrective that matters
+    assert err["max_mm"] < 0.05, err
+    fast = FastDecoder.from_decoder(dec, "int8")
+    assert fast.w2t.dtype == torch.int8 and fast.precision == "int8"
+    g = torch.Generator().manual_seed(9)
+    for B in (1, 5):
+        q = random_quaternions(B, 22, 0.6, g)
+        root = torch.randn(B, 3, generator=g) * 10
+        with torch.no_grad():
+            ref = dec(q, root)
+            assert 0 < (fast(q, root) - ref).abs().max() < 0.05
+            # the functional (export) form uses the dequantised weights: same bound
+            assert (fast.decode_functional(q, root) - ref).abs().max() < 0.05
