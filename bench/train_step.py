@@ -40,7 +40,9 @@ def main() -> int:
     opt = torch.optim.Adam(dec.parameters(), lr=cfg.lr)
     times: dict[str, list[float]] = {k: [] for k in ("batch", "decode", "objective", "backward", "adam", "step")}
     rng = np.random.default_rng(0)
+    cpu = []
     for r in range(args.repeats + 1):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         frames = rng.choice(src.n_frames, args.batch_size, replace=True)
         views = [item_views(0, 0, r, s, src.n_views(int(f)), cfg.views) for s, f in enumerate(frames)]
@@ -58,6 +60,7 @@ def main() -> int:
         t5 = time.perf_counter()
         if r == 0:
             continue  # warm-up
+        cpu.append(time.process_time() - c0)
         for k, a, b in (("batch", t0, t1), ("decode", t1, t2), ("objective", t2, t3), ("backward", t3, t4),
                         ("adam", t4, t5), ("step", t0, t5)):
             times[k].append(b - a)
@@ -74,6 +77,8 @@ def main() -> int:
     print(f"{'part':<12}{'median s':>10}")
     for k, v in med.items():
         print(f"{k:<12}{v:>10.3f}")
+    cpu_step = statistics.median(cpu)
+    print(f"{'step CPU s':<12}{cpu_step:>10.3f}   (all threads; / {torch.get_num_threads()} = an idle-machine bound)")
     if val_s:
         print(f"{'validation':<12}{statistics.median(val_s):>10.3f}   ({setup.val_source.n_frames} frames x 4 views)")
     steps = 9 * cfg.epochs
@@ -81,7 +86,7 @@ def main() -> int:
     print(f"paper run estimate: {steps} steps + {cfg.epochs} validations = {est / 60:.1f} min")
     print(json.dumps({"bench": "train_step", "batch_size": args.batch_size, "views": args.views,
                       "image": [H // args.stride, W // args.stride], "verts": dec.n_verts,
-                      "threads": torch.get_num_threads(), "median_s": med,
+                      "threads": torch.get_num_threads(), "median_s": med, "step_cpu_s": cpu_step,
                       "validation_s": statistics.median(val_s) if val_s else None,
                       "paper_run_estimate_min": est / 60}))
     return 0

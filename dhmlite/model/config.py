@@ -43,6 +43,8 @@ class TrainConfig:
     repeats: int = _f(3, "times each training frame appears per epoch (24 x 3 = 72 items)")
     batch_size: int = _f(8, "items per optimisation step (the global batch, over all processes)")
     views: int = _f(60, "random views per item per step, drawn from the frame's view bank")
+    forearm_cone: float = _f(0.0, "leave out training views within this many degrees of looking up the "
+                             "forearm at the wrist (0 = keep all, the paper); see ViewBankSource")
     stride: int = _f(1, "use every stride-th pixel of the view bank's depth maps (1 = full size)")
     val_frames: int = _f(0, "held-out (test) frames to validate on, evenly spaced (0 = all)")
     # ------------------------------------------------------------- model
@@ -82,6 +84,8 @@ class TrainConfig:
         for name, lo in minimum.items():
             if getattr(self, name) < lo:
                 raise InputError(f"{name}: expected an integer >= {lo}, got {getattr(self, name)!r}", where)
+        if not 0 <= self.forearm_cone < 90:
+            raise InputError(f"forearm_cone: expected degrees in [0, 90), got {self.forearm_cone!r}", where)
         for name in ("lr", "init_scale"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)

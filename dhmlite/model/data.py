@@ -121,10 +121,16 @@ class ViewBankSource:
         stride: pixel subsampling of the depth maps.
         truth: load the true meshes (studio subjects) as ``targets["truth"]``.
         cache_mb: how many megabytes of decoded view banks to keep in memory.
+        forearm_cone: degrees; random views whose camera sits within this cone around the
+            forearm direction (from the hand's centre away from the fingers, from the
+            frame's keypoints) are left out of training. From there the scan's forearm
+            covers the wrist's cut end, where the wrist mask cannot remove it (ground
+            truth and prediction overlap), and pulls the wrist's vertices down the arm.
+            0 keeps every view (the paper).
     """
 
     def __init__(self, subject, ids, quaternions, root, stride: int = 1, truth: bool = False,
-                 cache_mb: float = 2048):
+                 cache_mb: float = 2048, forearm_cone: float = 0.0):
         from dhmlite.render.viewbank import load_views
 
         self.subject, self.ids = subject, list(ids)
@@ -135,6 +141,8 @@ class ViewBankSource:
         self.cache: OrderedDict = OrderedDict()
         self.cache_bytes = cache_mb * 2**20
         self._load_views = load_views
+        self.forearm_cone = float(forearm_cone)
+        self._random: dict[int, np.ndarray] = {}
         self.paths = [subject.root / "views" / f"{i}.npz" for i in self.ids]
         missing = [p for p in self.paths if not p.exists()]
         if missing:
@@ -143,7 +151,6 @@ class ViewBankSource:
                 f"run `curate render {subject.root}` for them", subject.root / "views")  # fmt: skip
         first = self._bank(0)
         self.size = first.image_size
-        self._n_random = {0: len(first.random)}
         self.truth = None
         if truth:
             self.truth = self._load_truth()
@@ -172,19 +179,36 @@ class ViewBankSource:
             self.cache.popitem(last=False)
         return bank
 
+    def random_views(self, i: int) -> np.ndarray:
+        """Indices into frame ``i``'s view bank of its training views (random views, less
+        those in the forearm cone)."""
+        i = int(i)
+        if i not in self._random:
+            bank = self._bank(i)
+            views = bank.random
+            if self.forearm_cone > 0 and len(views):
+                from dhmlite.render.cameras import hand_axes
+
+                kp = self.subject.frame(self.ids[i]).keypoints
+                arm = -hand_axes(kp)[0]
+                d = bank.cameras.centers[views] - kp.mean(0)
+                cos = d @ arm / np.linalg.norm(d, axis=1)
+                keep = cos < np.cos(np.deg2rad(self.forearm_cone))
+                views = views[keep] if keep.any() else views
+            self._random[i] = views
+        return self._random[i]
+
     def n_views(self, i: int) -> int:
-        """How many random (training) views frame ``i`` has."""
-        if i not in self._n_random:
-            self._n_random[i] = len(self._bank(i).random)
-        return self._n_random[i]
+        """How many training views frame ``i`` has."""
+        return len(self.random_views(i))
 
     def batch(self, frames, views, device, dtype) -> Batch:
         """``frames (B,)`` indices; ``views``: per item indices into that frame's random
         views (all of the same length), or None for the 4 fixed views."""
         frames = np.asarray(frames, dtype=np.int64)
         banks = [self._bank(i) for i in frames]
-        sel = [b.fixed if views is None else b.random[v] for b, v in zip(banks, views or [None] * len(banks),
-                                                                          strict=True)]
+        sel = [b.fixed if views is None else self.random_views(i)[v]
+               for i, b, v in zip(frames, banks, views or [None] * len(banks), strict=True)]
         if len({len(s) for s in sel}) > 1:
             raise InputError("items of one batch must have as many views each", "views")
         H, W = banks[0].image_size
@@ -323,7 +347,7 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
     q, root = frame_poses(subject, ids, solver)
-    source = ViewBankSource(subject, ids, q, root, stride=config.stride)
+    source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone)
     objective = DepthObjective(template, decoder.faces, config)
     val_ids = validation_ids(subject, config.val_frames)
     val_source = val_objective = None

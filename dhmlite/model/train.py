@@ -336,6 +336,7 @@ class FitResult:
     baselines: dict[str, dict[str, float]] = field(default_factory=dict)
     epoch_seconds: list[float] = field(default_factory=list)
     folder: Path | None = None
+    rank: int = 0
 
 
 def _checkpoint_state(decoder, optimizer, config, epoch, step, best, best_epoch, history, metrics):
@@ -483,7 +484,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
         if steplog is not None:
             steplog.close()
     return FitResult(history=history, best=best, best_epoch=best_epoch, baselines=base_vals,
-                     epoch_seconds=epoch_seconds, folder=out)
+                     epoch_seconds=epoch_seconds, folder=out, rank=dist.rank)
 
 
 # ------------------------------------------------------------------ from a subject
@@ -526,9 +527,12 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
                                  "world_size": dist.world, "views_source": setup.notes})
     dist.barrier()
     baselines = {"lbs": lbs_baseline(decoder)}
-    result = fit(decoder, setup.source, setup.objective, config, out, val_source=setup.val_source,
-                 val_objective=setup.val_objective, baselines=baselines, resume=ckpt, quiet=quiet, dist=dist)
-    return result
+    try:
+        return fit(decoder, setup.source, setup.objective, config, out, val_source=setup.val_source,
+                   val_objective=setup.val_objective, baselines=baselines, resume=ckpt, quiet=quiet, dist=dist)
+    finally:
+        if dist.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
 
 
 __all__ = [

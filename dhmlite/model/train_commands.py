@@ -58,7 +58,7 @@ def run_train(args) -> int:
     resume = args.resume if args.resume is True or args.resume is False else Path(args.resume)
     result = train(args.subject, config, args.out, resume=resume, overwrite=args.overwrite,
                    quiet=getattr(args, "quiet", False))
-    if result.folder is not None:
+    if result.folder is not None and result.rank == 0:
         key = next(iter(next(iter(result.baselines.values()), {})), None)
         base_txt = ", ".join(f"{k} {v[key]:.4g}" for k, v in result.baselines.items())
         print(f"{result.folder}: best validation {result.best:.4g} at epoch {result.best_epoch}"

@@ -187,3 +187,40 @@ def test_compare_runs_held_out(subject, trained):
     assert res["lbs"]["vertex_mm"] == pytest.approx(float(err.mean()), rel=1e-3)
     assert res["lbs"]["vertex_mm_max"] == pytest.approx(float(err.max()), rel=1e-3)
     assert "| ours |" in comparison_table(res)
+
+
+def test_forearm_cone_leaves_out_views_up_the_arm(subject):
+    from dhmlite.io import load_subject
+    from dhmlite.model.data import ViewBankSource
+    from dhmlite.render import load_views
+
+    s = load_subject(subject)
+    q, root = torch.zeros(1, 22, 4), torch.zeros(1, 3)
+    all_views = ViewBankSource(s, ["train_0003"], q, root)
+    cone = ViewBankSource(s, ["train_0003"], q, root, forearm_cone=60.0)
+    bank = load_views(subject / "views" / "train_0003.npz")
+    kp = s.frame("train_0003").keypoints
+    arm = kp[20] - kp[11]  # wrist minus middle-finger base (keypoint rows 20, 11)
+    d = bank.cameras.centers[bank.random] - kp.mean(0)
+    angle = np.degrees(np.arccos(d @ arm / np.linalg.norm(d, axis=1) / np.linalg.norm(arm)))
+    assert all_views.n_views(0) == len(bank.random) == 12
+    assert cone.random_views(0).tolist() == bank.random[angle >= 60.0].tolist()
+    assert 0 < cone.n_views(0) < 12
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_cli(subject, tmp_path):
+    """`torchrun --nproc_per_node=2 -m dhmlite train` end to end (gloo on CPU)."""
+    import os
+    import subprocess
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "dhmlite", "-q", "train",
+                        str(subject), "--out", str(run), *QUICK, "--epochs", "1"],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.count("best validation") == 1  # printed by rank 0 only
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["world_size"] == 2 and (run / "checkpoints" / "last.pt").exists()
