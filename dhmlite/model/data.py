@@ -87,16 +87,18 @@ def subject_bone_lengths(subject, hand) -> np.ndarray:
     return mean_bone_lengths(torch.as_tensor(kp, dtype=torch.float64), hand, valid=valid).numpy()
 
 
-def frame_poses(subject, ids, solver) -> tuple[torch.Tensor, torch.Tensor]:
+def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Poses of frames ``ids`` from their keypoints: ``quaternions (N, 22, 4)``, ``root (N, 3)``
-    (float64), with ``solver`` a :class:`dhmlite.model.pose.PoseSolver` of the decoder's template."""
+    (float64), with ``solver`` a :class:`dhmlite.model.pose.PoseSolver` of the decoder's
+    template and ``bone_lengths (22,)`` its bone lengths (as evaluation and decoding pass them)."""
     frames = [subject.frame(i) for i in ids]
     bad = [f.id for f in frames if not bool(np.all(f.valid))]
     if bad:
         raise InputError(f"frame(s) {bad[:3]} lack valid keypoints (all 21 are needed to pose them)",
                          subject.root)
     kp = torch.as_tensor(np.stack([f.keypoints for f in frames]), dtype=torch.float64)
-    pose = solver(kp)
+    bl = None if bone_lengths is None else torch.as_tensor(np.asarray(bone_lengths), dtype=torch.float64)
+    pose = solver(kp, bl)
     return pose.quaternions, pose.root
 
 
@@ -346,13 +348,13 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
                        hidden=config.hidden, seed=config.seed, init_scale=config.init_scale)
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
-    q, root = frame_poses(subject, ids, solver)
+    q, root = frame_poses(subject, ids, solver, bl)
     source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone)
     objective = DepthObjective(template, decoder.faces, config)
     val_ids = validation_ids(subject, config.val_frames)
     val_source = val_objective = None
     if val_ids:
-        vq, vroot = frame_poses(subject, val_ids, solver)
+        vq, vroot = frame_poses(subject, val_ids, solver, bl)
         val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True)
         val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
                                        vertex_error=val_source.truth is not None)

@@ -221,7 +221,7 @@ def compare_runs(subject: str | os.PathLike, runs: dict, *, stride: int = 1, fra
     out = {}
     for name, dec in decoders.items():
         hand = dec.hand()
-        q, root = frame_poses(subj, ids, PoseSolver(hand, dtype=torch.float64))
+        q, root = frame_poses(subj, ids, PoseSolver(hand, dtype=torch.float64), dec.bone_lengths.double().cpu())
         src = ViewBankSource(subj, ids, q, root, stride=stride, truth=True)
         obj = DepthObjective(hand, dec.faces, cfg, terms=("depth",), vertex_error=src.truth is not None)
         per = _per_frame(dec, src, obj, batch_size)
