@@ -637,8 +637,9 @@ class PoseSolver(nn.Module):
         if bone_lengths is not None:
             bone_lengths = torch.as_tensor(bone_lengths, dtype=keypoints.dtype, device=keypoints.device)
             check_shape(bone_lengths, ("...", N_JOINTS), "bone_lengths")
-        if keypoints.requires_grad and torch.is_grad_enabled():
-            return solver._solve(keypoints, bone_lengths, side == "left")
+        if (keypoints.requires_grad and torch.is_grad_enabled()) or torch.is_inference_mode_enabled():
+            return solver._solve(keypoints, bone_lengths, side == "left")  # (a caller in inference mode
+            # gets inference tensors, as it asked for: no copies out of it)
         with torch.inference_mode():  # no autograd bookkeeping; outputs cloned out of it
             pose = solver._solve(keypoints, bone_lengths, side == "left")
         return Pose(pose.rotations.clone(), pose.quaternions.clone(), pose.root.clone(), pose.joints.clone(),
