@@ -293,8 +293,10 @@ def write_val_csv(path: Path, history: list[dict]) -> None:
 
 
 def plot_curve(path: Path, history: list[dict], key: str, baselines: dict[str, float],
-               title: str = "validation") -> None:
-    """The validation curve (``key`` per epoch) with the baselines as horizontal lines."""
+               title: str = "validation", second: str | None = None,
+               second_baselines: dict[str, float] | None = None) -> None:
+    """The validation curve (``key`` per epoch) with the baselines as horizontal lines;
+    ``second`` (e.g. ``val_vertex_mm``) on a right-hand axis, dashed, with its baselines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -303,20 +305,25 @@ def plot_curve(path: Path, history: list[dict], key: str, baselines: dict[str, f
     from dhmlite.io.atomic import atomic_path
 
     ep = [r["epoch"] for r in history if key in r]
-    val = [r[key] for r in history if key in r]
-    tr = [(r["epoch"], r["train_loss"]) for r in history if "train_loss" in r]
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
-    ax.plot(ep, val, "o-", color="C0", label=f"validation {key}")
-    if tr:
-        ax.plot(*zip(*tr, strict=True), "s--", color="C2", ms=3, alpha=0.7, label="training loss (total)")
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
+    ax.plot(ep, [r[key] for r in history if key in r], "o-", color="C0", label=key)
     for i, (name, v) in enumerate(baselines.items()):
-        ax.axhline(v, color=f"C{i + 3}", ls=":", label=f"{name}: {v:.4g}")
+        ax.axhline(v, color="C0", ls=(0, (1, 1 + i)), lw=1.2, label=f"{name}: {v:.4g}")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("loss")
-    ax.set_yscale("log")
+    ax.set_ylabel(key, color="C0")
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    if second and any(second in r for r in history):
+        ax2 = ax.twinx()
+        ax2.plot([r["epoch"] for r in history if second in r], [r[second] for r in history if second in r],
+                 "s--", color="C3", ms=4, label=second)
+        for i, (name, v) in enumerate((second_baselines or {}).items()):
+            ax2.axhline(v, color="C3", ls=(0, (1, 1 + i)), lw=1.2, label=f"{name}: {v:.4g}")
+        ax2.set_ylabel(second, color="C3")
+        h2, l2 = ax2.get_legend_handles_labels()
+        handles, labels = handles + h2, labels + l2
+    ax.legend(handles, labels, fontsize=7, loc="best")
     ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp)
@@ -470,9 +477,13 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                     save_checkpoint(out / "checkpoints" / "last.pt", state)
                 write_val_csv(out / "val.csv", [{**r, **base_cols} for r in history])
                 if val_source is not None:
+                    second = next((k for k in val_objective.names if k != val_key), None)
                     plot_curve(out / "val_curve.png", history, f"val_{val_key}",
-                               {f"{n} (baseline)": t[val_key] for n, t in base_vals.items()},
-                               title=f"validation {val_key} (held-out frames, fixed views)")
+                               {f"{n} baseline": t[val_key] for n, t in base_vals.items()},
+                               title=f"validation on {val_source.n_frames} held-out frames x 4 fixed views",
+                               second=None if second is None else f"val_{second}",
+                               second_baselines={f"{n} baseline": t[second] for n, t in base_vals.items()
+                                                 if second in t})
                 if (out / "run.json").exists():
                     update_run_json(out, progress={"epoch": epoch + 1, "epochs": config.epochs,
                                                    "step": step, "best": best, "best_epoch": best_epoch,
