@@ -356,7 +356,7 @@ def _checkpoint_state(decoder, optimizer, config, epoch, step, best, best_epoch,
 def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.PathLike | None, *,
         val_source=None, val_objective=None, baselines: dict[str, Decoder] | None = None,
         resume: str | os.PathLike | None = None, quiet: bool = False, dist: Dist | None = None,
-        run_meta: dict | None = None, val_key: str | None = None) -> FitResult:
+        val_key: str | None = None) -> FitResult:
     """Train ``decoder`` in place (see the module docstring).
 
     Args:
