@@ -23,7 +23,8 @@ Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_m
 ``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads``: the headline is
 the fastest end-to-end configuration (thread count x precision) among the precisions that
 move this model's vertices by less than 0.05 mm against float32 (``batch1_precision``,
-``batch64_precision``; ``gemv_ms`` at the headline's thread count), with the float32
+``batch64_precision``; ``gemv_ms`` the fastest bare gemv of the run, ``gemv_threads``;
+CPU times at one thread only count fully), with the float32
 figures beside it (``batch1_fp32_ms_median``, ...), then the rest (``by_threads``,
 errors).
 Timings on a shared machine are noisy: compare ratios measured in the same run. On an
@@ -219,19 +220,22 @@ def main(argv=None) -> int:
     th64, p64, k64 = best(64)
     head = th1
     b = by_threads[head]
+    thg = min(by_threads, key=lambda th: by_threads[th]["gemv"]["median_ms"])  # the fastest gemv
+    g = by_threads[thg]["gemv"]
     summary = {
         "batch1_ms_median": b[k1]["median_ms"],
         "batch1_ms_p99": b[k1]["p99_ms"],
         "batch64_ms_per_frame": by_threads[th64][k64]["median_ms"],
-        "gemv_ms": b["gemv"]["median_ms"],
+        "gemv_ms": g["median_ms"],
         "threads": head,
+        "gemv_threads": thg,
         "batch1_precision": p1,
         "batch64_precision": p64,
         "batch64_threads": th64,
-        "batch1_over_gemv": round(b[k1]["median_ms"] / b["gemv"]["median_ms"], 3),
+        "batch1_over_gemv": round(b[k1]["median_ms"] / g["median_ms"], 3),
         "batch1_cpu_ms_median": b[k1]["cpu_median_ms"],
-        "gemv_cpu_ms": b["gemv"]["cpu_median_ms"],
-        "batch1_over_gemv_cpu": round(b[k1]["cpu_median_ms"] / b["gemv"]["cpu_median_ms"], 3),
+        "gemv_cpu_ms": g["cpu_median_ms"],
+        "batch1_over_gemv_cpu": round(b[k1]["cpu_median_ms"] / g["cpu_median_ms"], 3),
         "batch64_cpu_ms_per_frame": by_threads[th64][k64]["cpu_median_ms"],
         "batch1_fp32_ms_median": b["e2e b1"]["median_ms"],
         "batch1_fp32_ms_p99": b["e2e b1"]["p99_ms"],
