@@ -218,7 +218,8 @@ def summarise(rows: list[dict]) -> tuple[list[dict], list[str], dict]:
                "n_test_frames": e[0]["n_test_frames"]}  # fmt: skip
         agg["depth_vs_a_pct"] = _pct(agg["depth_loss"], a and a["depth_loss"])
         agg["vertex_vs_a_pct"] = _pct(agg["vertex_error_mm_mean"], a and a["vertex_error_mm_mean"])
-        rows = rows + [agg]
+        last = max(i for i, r in enumerate(rows) if r["group"] == "e")
+        rows = rows[:last + 1] + [agg] + rows[last + 1:]  # the mean right after its draws
         by["e"] = agg
     lines, targets = [], {}
     if a is None:

@@ -52,7 +52,7 @@ def test_experiments_table_and_restart(subject, tmp_path):
     settings = ExperimentSettings(quick=True, arms=("a", "b", "c", "e"), draws=2, overrides=TINY)
     res = run_experiments(subject, out, settings, quiet=True)
     rows = {r["arm"]: r for r in res["rows"]}
-    assert list(rows) == ["a", "b", "c", "e1", "e2", "e"]
+    assert [r["arm"] for r in res["rows"]] == ["a", "b", "c", "e1", "e2", "e"]
     a_metrics = json.loads((out / "arms" / "a" / "eval" / "metrics.json").read_text())
     assert rows["a"]["depth_loss"] == a_metrics["test_depth_loss"]
     assert rows["b"]["depth_loss"] == a_metrics["baseline_lbs_depth_loss"]
