@@ -196,11 +196,16 @@ def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis,
     hole_target = rng.uniform(*cfg.holes)
     score = vis[faces].mean(1) + 1e-6 * rng.random(len(faces))
     order = np.argsort(score)
-    cut = np.searchsorted(np.cumsum(area[order]), hole_target * area.sum())
-    keep = np.ones(len(faces), bool)
-    keep[order[:cut]] = False
-    v, f = largest_component(verts, faces[keep])  # no islands left between the holes
-    hole_fraction = float(1.0 - face_areas(v, f).sum() / area.sum())
+    csum = np.cumsum(area[order])
+    cut_at = hole_target
+    for _ in range(3):  # islands cut off by the holes go too: aim so the total hits the target
+        keep = np.ones(len(faces), bool)
+        keep[order[:np.searchsorted(csum, cut_at * area.sum())]] = False
+        v, f = largest_component(verts, faces[keep])  # no islands left between the holes
+        hole_fraction = float(1.0 - face_areas(v, f).sum() / area.sum())
+        if abs(hole_fraction - hole_target) < 0.002:
+            break
+        cut_at = max(cut_at - (hole_fraction - hole_target), 0.0)
     n = vertex_normals(v, f)
     # noise along the normals
     sigma = rng.uniform(*cfg.noise_mm)

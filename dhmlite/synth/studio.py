@@ -32,7 +32,7 @@ from dhmlite.synth.template import FINGER_RADII, THUMB_RADII, build_template
 log = logging.getLogger(__name__)
 STATE = ".synth.json"
 #: bumped when the generator's output changes for the same settings (restarts then redo all)
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 
 #: the seeds of each stage: np.random.default_rng([seed, STAGE])
 SUBJECT, TRAIN, TEST, GLOBAL, KEYPOINTS, SCANS = range(1, 7)

@@ -107,7 +107,7 @@ def test_scans_carry_forearm_fragments_and_bad_faces(quick_studio, quick_cfg):
         n_dup = len(srt) - len(np.unique(srt, axis=0))
         n_deg = int((srt[:, 0] == srt[:, 1]).sum() + (srt[:, 1] == srt[:, 2]).sum())
         assert n_dup >= st["duplicate_faces"] and n_deg >= st["degenerate_faces"] > 0
-        assert sc.holes[0] <= st["hole_fraction"] <= sc.holes[1] + 0.005
+        assert sc.holes[0] - 0.003 <= st["hole_fraction"] <= sc.holes[1] + 0.003
 
 
 def test_scan_noise_and_holes_at_1mm(subject, template):
