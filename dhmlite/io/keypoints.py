@@ -27,6 +27,7 @@ import numpy as np
 from dhmlite.errors import InputError
 from dhmlite.hand import N_KEYPOINTS
 from dhmlite.io.atomic import atomic_open, atomic_path
+from dhmlite.io.files import load_npy, load_npz, read_json
 from dhmlite.io.units import UNIT_SCALE, to_mm
 
 
@@ -125,26 +126,16 @@ def load_keypoints(path: str | os.PathLike, hand: str = "right", units: str | No
     if suffix == ".pts":
         kp, valid, _ = read_pts(path, hand)
     elif suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise InputError(f"not a readable .npy file ({e})", path) from None
-        kp, valid = _check_array(arr, path)
+        kp, valid = _check_array(load_npy(path), path)
     elif suffix == ".npz":
-        try:
-            data = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise InputError(f"not a readable .npz file ({e})", path) from None
+        data = load_npz(path)
         if "keypoints" not in data:
             raise InputError(f"expected an array 'keypoints', found {list(data.keys())}", path)
         kp, valid = _check_array(data["keypoints"], path)
         if "valid" in data:
             valid = np.asarray(data["valid"], bool).reshape(-1)
     elif suffix == ".json":
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise InputError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+        obj = read_json(path)
         if isinstance(obj, dict):
             if "keypoints" not in obj:
                 raise InputError("expected a 'keypoints' entry", path)

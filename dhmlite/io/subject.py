@@ -26,7 +26,6 @@ Paths are relative to the subject folder; ``scan`` and ``truth`` may be null. ``
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ import numpy as np
 from dhmlite.errors import InputError
 from dhmlite.hand import N_JOINTS, HandModel
 from dhmlite.io.atomic import write_json
+from dhmlite.io.files import read_json
 from dhmlite.io.hand_model import load_hand_model
 from dhmlite.io.keypoints import load_keypoints
 from dhmlite.io.meshes import MESH_SUFFIXES
@@ -89,12 +89,7 @@ def _rel(root: Path, p) -> Path | None:
 
 def load_manifest(folder: str | os.PathLike) -> dict:
     path = Path(folder) / MANIFEST
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("no manifest.json (is this a subject folder? `dhmlite synth OUT` makes one)", path) from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+    obj = read_json(path, missing="no manifest.json (is this a subject folder? `dhmlite synth OUT` makes one)")
     if not isinstance(obj, dict) or not isinstance(obj.get("frames"), list):
         raise InputError("expected an object with a 'frames' list", path)
     for i, fr in enumerate(obj["frames"]):

@@ -21,7 +21,6 @@ broken one. A checkpoint that does not load raises :class:`~dhmlite.errors.Check
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import time
@@ -34,6 +33,7 @@ import torch
 from dhmlite.errors import CheckpointError, InputError
 from dhmlite.hand import HandModel
 from dhmlite.io.atomic import atomic_path, write_json
+from dhmlite.io.files import read_json
 from dhmlite.model.decoder import Decoder
 
 RUN_FORMAT = "dhmlite-run"
@@ -138,12 +138,9 @@ class Run:
 
 def read_run_json(folder: str | os.PathLike) -> dict:
     path = Path(folder) / RUN_JSON
-    try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("not a run folder (no run.json; `train SUBJECT --out RUN` makes one)", folder) from None
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+    if not path.exists():
+        raise InputError("not a run folder (no run.json; `train SUBJECT --out RUN` makes one)", folder)
+    meta = read_json(path, error=CheckpointError)
     if not isinstance(meta, dict) or meta.get("format") != RUN_FORMAT:
         raise CheckpointError(f"not a dhmlite run (format {meta.get('format')!r})", path)
     return meta

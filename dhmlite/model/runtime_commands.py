@@ -118,6 +118,7 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
     spoil a file. Units: mm, or converted from m/cm with a warning (guessed from the size).
     """
     from dhmlite.io import load_keypoints
+    from dhmlite.io.files import load_npy, load_npz, read_json
     from dhmlite.io.units import guess_units, to_mm
 
     path = Path(path)
@@ -138,16 +139,9 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
         k, v = load_keypoints(path)
         return k[None], v[None], [path.stem]
     if suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise InputError(f"not a readable .npy file ({e})", path) from None
-        kp, valid = _frames_from_array(arr, path)
+        kp, valid = _frames_from_array(load_npy(path), path)
     elif suffix == ".npz":
-        try:
-            data = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise InputError(f"not a readable .npz file ({e})", path) from None
+        data = load_npz(path)
         if "keypoints" not in data and "joints_mm" in data and "joint_names" in data:
             from dhmlite.io.realdata import load_real_keypoints  # WebXR / Leap captures
 
@@ -166,10 +160,7 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
         if "names" in data:
             names = [str(n) for n in data["names"]]
     elif suffix == ".json":
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise InputError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+        obj = read_json(path)
         if isinstance(obj, dict) and "frames" in obj:
             obj = obj["frames"]
         single = isinstance(obj, dict) or (isinstance(obj, list) and len(obj) == N_KEYPOINTS
