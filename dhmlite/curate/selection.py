@@ -11,7 +11,6 @@ Format (docs/contracts.md)::
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 
 from dhmlite.curate.select import SelectSettings, select_poses
 from dhmlite.errors import InputError
+from dhmlite.io.files import read_json
 
 SELECTION = "selection.json"
 
@@ -110,12 +110,7 @@ def read_selection(path: str | os.PathLike, frame_ids) -> list[str]:
     parse, holds no frame list, repeats a frame or names frames the subject lacks.
     """
     path = Path(path)
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("selection file not found (run `curate select SUBJECT`)", path) from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+    obj = read_json(path, missing="selection file not found (run `curate select SUBJECT`)")
     frames = obj.get("frames") if isinstance(obj, dict) else None
     if not isinstance(frames, list) or not frames or not all(isinstance(f, str) for f in frames):
         raise InputError("expected a non-empty 'frames' list of frame ids", path)
