@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import os
 import time
-import tomllib
 import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -39,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
+from dhmlite.io.files import read_toml
 
 REPORT = "clean_report.json"
 
@@ -75,12 +75,7 @@ class CleanSettings:
         if path is None:
             return cls()
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError("config file not found", path) from None
-        except tomllib.TOMLDecodeError as e:
-            raise InputError(f"not valid TOML ({e})", path) from None
+        data = read_toml(path)
         data = data.get("clean", data)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)

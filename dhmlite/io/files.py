@@ -1,9 +1,10 @@
-"""Reading JSON and NumPy files with errors that name the file (:class:`InputError`)."""
+"""Reading JSON, NumPy, text and TOML files with errors that name the file (:class:`InputError`)."""
 
 from __future__ import annotations
 
 import json
 import os
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -44,3 +45,27 @@ def load_npz(path: str | os.PathLike):
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError) as e:
         raise InputError(f"not a readable .npz file ({e})", path) from None
+
+
+def read_text(path: str | os.PathLike, missing: str = "file not found") -> str:
+    """The UTF-8 text of ``path``; ``InputError(missing)`` when it does not exist."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(missing, path) from None
+    except (IsADirectoryError, UnicodeDecodeError):
+        raise InputError("not a text file", path) from None
+
+
+def parse_toml(text: str, path: str | os.PathLike) -> dict:
+    """``tomllib.loads(text)``; a syntax error raises :class:`InputError` naming ``path``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"not valid TOML ({e})", path) from None
+
+
+def read_toml(path: str | os.PathLike) -> dict:
+    """The table of the settings file ``path`` (TOML)."""
+    return parse_toml(read_text(path, "config file not found"), path)

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from dhmlite.errors import InputError
+from dhmlite.io.files import parse_toml, read_text
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -148,18 +148,10 @@ def apply_values(config: TrainConfig, values: dict, where: str) -> TrainConfig:
 def read_config_file(path: str | os.PathLike) -> dict:
     """The key/value table of a TOML (``.toml``) or YAML (``.yaml``/``.yml``) file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("config file not found", path) from None
-    except (IsADirectoryError, UnicodeDecodeError):
-        raise InputError("not a text file", path) from None
+    text = read_text(path, "config file not found")
     suffix = path.suffix.lower()
     if suffix == ".toml":
-        try:
-            obj = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise InputError(f"not valid TOML ({e})", path) from None
+        obj = parse_toml(text, path)
     elif suffix in (".yaml", ".yml"):
         import yaml
 

@@ -12,11 +12,11 @@ import dataclasses
 import hashlib
 import json
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from dhmlite.errors import InputError
+from dhmlite.io.files import read_toml
 
 HERE = Path(__file__).resolve().parent
 
@@ -150,26 +150,16 @@ def _merge(obj, values: dict, where: str):
             setattr(obj, key, new)
 
 
-def _read_toml(path: Path) -> dict:
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise InputError("config file not found", path) from None
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(f"not valid TOML ({e})", path) from None
-
-
 def load_config(path: str | os.PathLike | None = None, quick: bool = False,
                 seed: int | None = None) -> StudioConfig:
     """The studio's settings: ``studio.toml``, then ``quick.toml`` if ``quick``, then the
     file at ``path``, then ``seed``."""
     cfg = StudioConfig()
-    _merge(cfg, _read_toml(HERE / "studio.toml"), str(HERE / "studio.toml"))
+    _merge(cfg, read_toml(HERE / "studio.toml"), str(HERE / "studio.toml"))
     if quick:
-        _merge(cfg, _read_toml(HERE / "quick.toml"), str(HERE / "quick.toml"))
+        _merge(cfg, read_toml(HERE / "quick.toml"), str(HERE / "quick.toml"))
     if path is not None:
-        _merge(cfg, _read_toml(Path(path)), str(path))
+        _merge(cfg, read_toml(Path(path)), str(path))
     if seed is not None:
         cfg.seed = int(seed)
     validate_config(cfg)
