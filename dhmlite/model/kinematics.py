@@ -20,14 +20,19 @@ import torch
 from dhmlite.hand import tree_levels
 
 
+def _parents_cpu(parents) -> torch.Tensor:
+    """``parents`` (sequence, array or tensor) as a CPU int64 tensor."""
+    return torch.as_tensor(np.asarray(parents.detach().cpu() if torch.is_tensor(parents) else parents),
+                           dtype=torch.long)
+
+
 def _levels(parents) -> list[torch.Tensor]:
-    p = parents.detach().cpu().numpy() if torch.is_tensor(parents) else np.asarray(parents)
-    return [torch.as_tensor(lv, dtype=torch.long) for lv in tree_levels(p)]
+    return [torch.as_tensor(lv, dtype=torch.long) for lv in tree_levels(_parents_cpu(parents).numpy())]
 
 
 def local_bind(bind: torch.Tensor, parents) -> torch.Tensor:
     """``(J, 4, 4)`` bind transform of each joint relative to its parent (root: its bind)."""
-    p = torch.as_tensor(np.asarray(parents if not torch.is_tensor(parents) else parents.cpu()))
+    p = _parents_cpu(parents)
     child = p >= 0
     out = bind.clone()
     out[child] = torch.linalg.inv(bind[p[child]]) @ bind[child]
@@ -68,7 +73,7 @@ def forward_kinematics(
         bind_local = local_bind(bind, parents)
     if levels is None:
         levels = _levels(parents)
-    p = torch.as_tensor(np.asarray(parents if not torch.is_tensor(parents) else parents.cpu()))
+    p = _parents_cpu(parents)
     # posed local transforms: bind_local @ [R 0; 0 1] (rotation block times, translation kept)
     L_rot = bind_local[None, :, :3, :3] @ rotations  # (B, J, 3, 3)
     L_t = bind_local[None, :, :3, 3].expand(B, J, 3)
