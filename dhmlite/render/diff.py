@@ -165,20 +165,42 @@ def plane_table(verts: torch.Tensor, faces: torch.Tensor, ref: torch.Tensor) -> 
 
 
 # --------------------------------------------------------------------------- visibility
-def _crop_tiles(K: torch.Tensor, P: torch.Tensor, verts_h: torch.Tensor, edge3: torch.Tensor,
+#: rays cast per Embree call: small enough that every temporary of a chunk stays below
+#: glibc's mmap threshold and is recycled from the heap instead of being faulted in anew.
+CAST_CHUNK = 1 << 18
+#: vertex classes of the crop (see :func:`_crop_tiles`)
+_REACH_CLASSES = 3
+
+
+def vertex_reach(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``(B, V)`` the length of each vertex's longest incident edge (0 for a lone vertex)."""
+    B, V = verts.shape[:2]
+    a, b = faces[:, [0, 1, 2]].reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+    length = (verts[:, a] - verts[:, b]).norm(dim=-1)  # (B, 3F)
+    reach = torch.zeros(B, V, dtype=verts.dtype, device=verts.device)
+    for end in (a, b):
+        reach.scatter_reduce_(1, end.expand(B, -1), length, "amax")
+    return reach
+
+
+def _crop_tiles(K: torch.Tensor, P: torch.Tensor, verts_h: torch.Tensor, reach: torch.Tensor,
                 H: int, W: int, tile: int) -> torch.Tensor:
     """``(BN, nty, ntx)`` bool: the image tiles a triangle of the mesh could reach.
 
-    A tile is kept when it lies within ``ceil((L + 1.5) / tile)`` tiles of a tile holding a
-    projected vertex, ``L`` a bound on the projected length of any edge in that view:
-    every point of a triangle lies within its longest edge of each of its corners, and
-    for points in front of the camera at depth >= ``z_min`` whose normalised image radius
-    is <= ``rho``, an edge of length ``l`` projects to at most ``f l (1 + rho) / z_min``
-    pixels (the extra 1.5 pixels keep the neighbours that antialiasing reads). A view
-    with a vertex behind the camera is cast whole.
+    Every point of a triangle lies within the triangle's longest edge of each of its
+    corners, so a pixel centre the mesh covers lies within ``L_v`` of some vertex ``v``,
+    ``L_v`` a bound on the projected length of ``v``'s incident edges. For points in front
+    of the camera at depth >= ``z_min`` whose normalised image radius is <= ``rho``, an
+    edge of length ``l`` projects to at most ``f l (1 + rho) / z_min`` pixels. A tile is
+    kept when it lies within ``ceil((L_v + 1) / tile)`` tiles of the tile holding vertex
+    ``v`` (the extra pixel covers the rounding of the vertex to its pixel). Vertices are
+    sorted into a few classes by their longest incident edge (halving from the mesh's
+    longest), each class grown by its own bound, so that a few long edges (the wrist
+    cut) do not widen the crop everywhere. A view with a vertex behind the camera is
+    cast whole.
     """
     B, N = P.shape[:2]
-    BN = B * N
+    BN, C = B * N, _REACH_CLASSES
     nty, ntx = math.ceil(H / tile), math.ceil(W / tile)
     img = verts_h[:, None] @ P.transpose(-1, -2)  # (B, N, V, 3)
     z = img[..., 2]
@@ -189,21 +211,27 @@ def _crop_tiles(K: torch.Tensor, P: torch.Tensor, verts_h: torch.Tensor, edge3: 
     f = torch.maximum(fx, fy) + K[..., 0, 1].abs()
     rho = torch.sqrt(((u - K[..., 0, 2, None]) / fx[..., None]) ** 2
                      + ((v - K[..., 1, 2, None]) / fy[..., None]) ** 2).amax(-1)  # fmt: skip
-    bound = f * edge3[:, None] * (1 + rho) / zmin.clamp_min(1e-6)
+    px_per_mm = f * (1 + rho) / zmin.clamp_min(1e-6)  # (B, N)
+    # class c holds the vertices whose reach is in (top / 2^(c+1), top / 2^c]; the last
+    # class everything below
+    top = reach.amax(1, keepdim=True).clamp_min(1e-12)  # (B, 1)
+    cls = torch.floor(torch.log2(top / reach.clamp_min(1e-30))).clamp(0, C - 1).long()  # (B, V)
+    limit = top * 0.5 ** torch.arange(C, device=P.device, dtype=top.dtype)  # (B, C)
     most = max(nty, ntx)
-    grow = torch.ceil((bound + 1.5) / tile).clamp_max(most).long()  # (B, N) tiles
-    grow = torch.where(zmin > 0, grow, torch.full_like(grow, most)).reshape(-1)
+    grow = torch.ceil((px_per_mm[..., None] * limit[:, None] + 1.0) / tile).clamp_max(most).long()
+    grow = torch.where((zmin > 0)[..., None], grow, torch.full_like(grow, most)).reshape(BN, C)
     tx = torch.floor((u + 0.5) / tile).clamp(0, ntx - 1).long()
     ty = torch.floor((v + 0.5) / tile).clamp(0, nty - 1).long()
-    occ = torch.zeros(BN * nty * ntx, dtype=torch.bool, device=P.device)
+    occ = torch.zeros(BN * C * nty * ntx, dtype=torch.bool, device=P.device)
     view = torch.arange(BN, device=P.device).view(B, N, 1)
-    occ[(view * (nty * ntx) + ty * ntx + tx).reshape(-1)] = True
-    occ = occ.view(BN, 1, nty, ntx).float()
-    out = torch.zeros_like(occ)
-    for r in torch.unique(grow).tolist():  # a few distinct radii, usually one
-        sel = grow == r
-        out[sel] = F.max_pool2d(occ[sel], 2 * r + 1, stride=1, padding=r)
-    return out[:, 0].bool()
+    occ[(((view * C + cls[:, None]) * nty + ty) * ntx + tx).reshape(-1)] = True
+    occ = occ.view(BN, C, nty, ntx).float()
+    out = torch.zeros(BN, nty, ntx, dtype=torch.bool, device=P.device)
+    for c in range(C):
+        for r in torch.unique(grow[:, c]).tolist():  # a few distinct radii per class
+            sel = grow[:, c] == r
+            out[sel] |= F.max_pool2d(occ[sel, c : c + 1], 2 * r + 1, stride=1, padding=r)[:, 0] > 0
+    return out
 
 
 def visibility(verts: torch.Tensor, faces: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
@@ -218,6 +246,10 @@ def visibility(verts: torch.Tensor, faces: torch.Tensor, K: torch.Tensor, R: tor
         ``face (P,)`` int64 their triangles, ``dirs (P, 3)`` their world ray directions
         (unit camera z; float64 for float64 input, else float32), all on the CPU, and
         ``(scene, offsets (B, 3))``: the Embree scene, mesh ``b`` moved by ``offsets[b]``.
+
+    The kept tiles are cast in chunks of about :data:`CAST_CHUNK` rays, each made, cast
+    and filtered to its hits before the next, so that no temporary is larger than a
+    chunk.
     """
     import open3d as o3d
 
@@ -226,40 +258,20 @@ def visibility(verts: torch.Tensor, faces: torch.Tensor, K: torch.Tensor, R: tor
     wdt = torch.float64 if verts.dtype == torch.float64 else torch.float32
     with torch.no_grad():
         vd = verts.detach().to("cpu", torch.float64)
+        fd = faces.detach().cpu().long()
         Kd, Rd, td = (x.detach().to("cpu", torch.float64) for x in (K, R, t))
         centre = vd.mean(1)  # (B, 3)
         origin = -(Rd.transpose(-1, -2) @ td[..., None])[..., 0]  # (B, N, 3) camera centres
-        M = (Rd.transpose(-1, -2) @ torch.linalg.inv(Kd)).reshape(B * N, 3, 3)
+        M = (Rd.transpose(-1, -2) @ torch.linalg.inv(Kd)).reshape(B * N, 3, 3).to(wdt)
         T = tile if tile > 0 else max(H, W)
         nty, ntx = math.ceil(H / T), math.ceil(W / T)
         if tile > 0:
             P = Kd @ torch.cat([Rd, td[..., None]], -1)  # (B, N, 3, 4)
             vh = torch.cat([vd, torch.ones_like(vd[..., :1])], -1)
-            e = vd[:, faces[:, [0, 1, 2]]] - vd[:, faces[:, [1, 2, 0]]]
-            edge3 = e.norm(dim=-1).amax((1, 2))  # (B,)
-            occ = _crop_tiles(Kd.float(), P.float(), vh.float(), edge3.float(), H, W, T)
+            occ = _crop_tiles(Kd.float(), P.float(), vh.float(), vertex_reach(vd, fd).float(), H, W, T)
             tiles = torch.nonzero(occ.reshape(-1)).squeeze(1)
         else:
             tiles = torch.arange(B * N * nty * ntx)
-        # the pixels of the kept tiles, tile by tile
-        view = tiles // (nty * ntx)
-        rest = tiles - view * (nty * ntx)
-        ty, tx = rest // ntx, rest - (rest // ntx) * ntx
-        dv, du = torch.meshgrid(torch.arange(T), torch.arange(T), indexing="ij")
-        u = tx[:, None] * T + du.reshape(1, -1)  # (nt, T*T)
-        v = ty[:, None] * T + dv.reshape(1, -1)
-        inside = (u < W) & (v < H)
-        # M (u, v, 1) = M (u0, v0, 1) + M (du, dv, 0): one small matmul per tile
-        Mv = M[view].to(wdt)  # (nt, 3, 3)
-        local = torch.stack([du.reshape(-1), dv.reshape(-1), torch.zeros(T * T, dtype=torch.long)], 1).to(wdt)
-        base = Mv @ torch.stack([tx * T, ty * T, torch.ones_like(tx)], 1).to(wdt)[..., None]  # (nt, 3, 1)
-        dirs = torch.baddbmm(base.transpose(1, 2), local.expand(len(Mv), -1, -1), Mv.transpose(1, 2))
-        pix = view[:, None] * (H * W) + v * W + u
-        if not bool(inside.all()):
-            pix, dirs, ray_view = pix[inside], dirs[inside], view[:, None].expand_as(u)[inside]
-        else:
-            pix, dirs = pix.reshape(-1), dirs.reshape(-1, 3)
-            ray_view = view[:, None].expand_as(u).reshape(-1)
         # place the meshes apart: no ray of mesh b's cameras meets another mesh first
         reach = (origin - centre[:, None]).norm(dim=-1).amax() + (vd - centre[:, None]).norm(dim=-1).amax()
         g = math.ceil(B ** (1 / 3) - 1e-9)
@@ -267,19 +279,42 @@ def visibility(verts: torch.Tensor, faces: torch.Tensor, K: torch.Tensor, R: tor
         offs = 2.5 * float(reach) * torch.stack([b % g, (b // g) % g, b // (g * g)], 1).double()
         offs = offs - centre  # mesh b's centre goes to offs[b]
         origins = (origin + offs[:, None]).reshape(B * N, 3).float()
-        rays = torch.empty(len(pix), 6, dtype=torch.float32)
-        rays[:, :3] = origins[ray_view]
-        rays[:, 3:] = dirs
         scene = o3d.t.geometry.RaycastingScene()
         shifted = (vd + offs[:, None]).float().numpy()
-        fnp = faces.detach().cpu().numpy().astype(np.uint32)
-        for bi in range(B):  # B calls that only hand arrays to Embree; one cast below
+        fnp = fd.numpy().astype(np.uint32)
+        for bi in range(B):  # B calls that only hand arrays to Embree
             scene.add_triangles(shifted[bi], fnp)
-        out = scene.cast_rays(o3d.core.Tensor.from_numpy(rays.numpy()))
-        geom = out["geometry_ids"].numpy()
-        hit = torch.from_numpy(np.flatnonzero(geom == (ray_view // N).numpy().astype(np.uint32)))
-        prim = torch.from_numpy(out["primitive_ids"].numpy()[hit.numpy()].astype(np.int64))
-        return pix[hit], prim, dirs[hit], (scene, offs)
+
+        dv, du = torch.meshgrid(torch.arange(T), torch.arange(T), indexing="ij")
+        du, dv = du.reshape(1, -1), dv.reshape(1, -1)
+        local = torch.stack([du[0], dv[0], torch.zeros(T * T, dtype=torch.long)], 1).to(wdt)  # (T*T, 3)
+        per = max(1, CAST_CHUNK // (T * T))
+        pieces = []
+        for c0 in range(0, len(tiles), per):
+            tl = tiles[c0 : c0 + per]
+            view = tl // (nty * ntx)
+            rest = tl - view * (nty * ntx)
+            ty, tx = rest // ntx, rest % ntx
+            u, v = tx[:, None] * T + du, ty[:, None] * T + dv  # (n, T*T)
+            # M (u, v, 1) = M (u0, v0, 1) + M (du, dv, 0): one small matmul per tile
+            Mv = M[view]  # (n, 3, 3)
+            base = Mv @ torch.stack([tx * T, ty * T, torch.ones_like(tx)], 1).to(wdt)[..., None]
+            dirs = torch.baddbmm(base.transpose(1, 2), local.expand(len(Mv), -1, -1), Mv.transpose(1, 2))
+            rays = torch.cat([origins[view][:, None].expand(-1, T * T, -1), dirs.float()], 2)
+            out = scene.cast_rays(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6).numpy()))
+            geom = torch.from_numpy(out["geometry_ids"].numpy().view(np.int32)).view(len(tl), T * T)
+            ok = geom == (view // N).int()[:, None]  # a miss reads -1, another mesh its id
+            if H % T or W % T:
+                ok &= (u < W) & (v < H)
+            hit = torch.nonzero(ok.reshape(-1)).squeeze(1)
+            prim = torch.from_numpy(out["primitive_ids"].numpy().view(np.int32))[hit].long()
+            pix = (view[:, None] * (H * W) + v * W + u).reshape(-1)[hit]
+            pieces.append((pix, prim, dirs.reshape(-1, 3)[hit]))
+        if not pieces:
+            return (torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long),
+                    torch.zeros(0, 3, dtype=wdt), (scene, offs))  # fmt: skip
+        pix, prim, dirs = (torch.cat(x) for x in zip(*pieces, strict=True))
+        return pix, prim, dirs, (scene, offs)
 
 
 # --------------------------------------------------------------------------- render

@@ -17,7 +17,7 @@ from dhmlite.render import (
     render_depth,
     sphere_directions,
 )  # fmt: skip
-from dhmlite.render.diff import edge_table
+from dhmlite.render.diff import edge_table, vertex_reach
 from tests.render.reference import numpy_raycast
 
 NO_AA = DiffRenderSettings(antialias=False)
@@ -115,6 +115,38 @@ def test_crop_gives_the_same_image_as_casting_every_pixel(blob_mesh):
     b = render(v, torch.tensor(faces), K, R, t, 60, 60, DiffRenderSettings(tile=0))
     assert torch.equal(a.mask, b.mask)  # the crop loses no pixel
     assert torch.allclose(a.depth, b.depth, atol=1e-3)  # ray directions round differently
+
+
+def test_crop_keeps_the_pixels_of_long_edges_among_short_ones():
+    # a fine sphere (short edges) beside a coarse one (long edges) and a long sliver: the
+    # crop grows each vertex class by its own bound, and must still lose no pixel
+    fine = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    coarse = trimesh.creation.icosphere(subdivisions=0, radius=25.0)
+    coarse.apply_translation([55.0, 0, 0])
+    sliver = trimesh.Trimesh([[-40.0, 50, 0], [80, 60, 0], [-40, 80, 20]], [[0, 1, 2]], process=False)
+    m = trimesh.util.concatenate([fine, coarse, sliver])
+    verts, faces = np.asarray(m.vertices), np.asarray(m.faces)
+    cams = frame_cameras(verts, sphere_directions(6, seed=2), 144, 160, up=np.array([0, 1.0, 0]))
+    K, R, t = _torch_cams(cams, torch.float64)
+    v = torch.tensor(verts, dtype=torch.float64)[None]
+    f = torch.tensor(faces)
+    full = render(v, f, K, R, t, 144, 160, DiffRenderSettings(tile=0, antialias=False))
+    for tile in (4, 8):
+        crop = render(v, f, K, R, t, 144, 160, DiffRenderSettings(tile=tile, antialias=False))
+        assert torch.equal(crop.mask, full.mask), tile
+        assert torch.allclose(crop.depth, full.depth, atol=1e-6)  # float64: exact planes
+
+
+def test_vertex_reach_is_the_longest_incident_edge():
+    m = trimesh.creation.icosphere(subdivisions=1)
+    m.vertices[0] *= 3.0  # one vertex pulled out: its edges are the longest
+    v = torch.tensor(m.vertices)[None]
+    got = vertex_reach(v, torch.tensor(m.faces))[0].numpy()
+    want = np.zeros(len(m.vertices))
+    for a, b in m.edges_unique:  # the slow obvious way
+        d = np.linalg.norm(m.vertices[a] - m.vertices[b])
+        want[a], want[b] = max(want[a], d), max(want[b], d)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
 
 
 def test_edge_table_pairs_each_edge_with_its_two_faces():
