@@ -3,6 +3,7 @@ mask's morphological opening (kornia vs two exact equivalents: separable max-poo
 boolean window doubling).
 
     python bench/losses.py [--subject DIR] [--batch 8] [--views 60] [--size 256] [--repeats 3]
+                           [--allocator keep|glibc]
 
 The meshes are the studio's true posed meshes (template topology, ~12.5k vertices; made
 with `dhmlite synth DIR --quick` when DIR has none), the ground truth their raw scans'
@@ -60,7 +61,14 @@ def main() -> int:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--kornia-repeats", type=int, default=1, help="kornia's opening is slow")
+    ap.add_argument("--allocator", choices=("keep", "glibc"), default="keep",
+                    help="keep: freed memory stays in the process, as `train` runs (dhmlite.memory); "
+                    "glibc: its default, large blocks mmapped and returned on every free")
     args = ap.parse_args()
+    if args.allocator == "keep":
+        from dhmlite.memory import keep_freed_memory
+
+        keep_freed_memory()
 
     from dhmlite.model.losses import DepthLossSettings, binary_opening, depth_loss
     from dhmlite.render import DiffRenderSettings, render
@@ -118,7 +126,7 @@ def main() -> int:
     om = {k: statistics.median(v) for k, v in times.items()}
 
     print(f"L_DM forward+backward: {B} meshes x {N} views x {H}x{W}, {verts.shape[1]} vertices, "
-          f"{torch.get_num_threads()} threads, median of {args.repeats} (shared machine)")  # fmt: skip
+          f"{torch.get_num_threads()} threads, allocator {args.allocator}, median of {args.repeats}")  # fmt: skip
     print(f"  pixels seen: {hit:.1%} of {B * N * H * W:,}; Embree alone now: {embree_rate / 1e6:.1f} Mrays/s "
           f"(all {B * N * H * W / 1e6:.1f}M pixels would take {B * N * H * W / embree_rate:.2f} s)")
     for k in ("visibility", "depth", "antialias", "loss", "backward", "total"):
@@ -128,7 +136,7 @@ def main() -> int:
         print(f"  {k:<11} {v:7.3f} s")
     print(f"  identical masks (all three): {same}; doubling is {om['kornia'] / om['doubling']:.1f}x "
           f"faster than kornia, {om['maxpool'] / om['doubling']:.1f}x than max-pool")
-    print(json.dumps({"bench": "losses", "batch": B, "views": N, "size": H, "verts": int(verts.shape[1]),
+    print(json.dumps({"bench": "losses", "allocator": args.allocator, "batch": B, "views": N, "size": H, "verts": int(verts.shape[1]),
                       **{f"{k}_s": round(v, 4) for k, v in med.items()},
                       **{f"opening_{k}_s": round(v, 4) for k, v in om.items()},
                       "opening_identical": same, "embree_mrays_per_s": round(embree_rate / 1e6, 2)}))  # fmt: skip

@@ -1,6 +1,7 @@
 """Benchmark one training step of the paper's configuration on a curated subject.
 
     python bench/train_step.py SUBJECT [--views 60] [--batch-size 8] [--stride 1] [--repeats 5]
+                               [--allocator keep|glibc]
 
 Times, per step (median of ``--repeats`` after one warm-up): loading the batch, decoding
 (the decoder's forward), the objective (rendering + L_DM + L_P + L_L), the backward pass
@@ -31,7 +32,13 @@ def main() -> int:
     ap.add_argument("--stride", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--allocator", choices=("keep", "glibc"), default="keep",
+                    help="keep: freed memory stays in the process, as `train` runs (dhmlite.memory)")
     args = ap.parse_args()
+    if args.allocator == "keep":
+        from dhmlite.memory import keep_freed_memory
+
+        keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = TrainConfig(views=args.views, batch_size=args.batch_size, stride=args.stride)
@@ -73,7 +80,7 @@ def main() -> int:
     med = {k: statistics.median(v) for k, v in times.items()}
     H, W = src.size
     print(f"train step: {args.batch_size} meshes x {args.views} views x {-(-H // args.stride)}x"
-          f"{-(-W // args.stride)}, {dec.n_verts} vertices, torch threads {torch.get_num_threads()}")
+          f"{-(-W // args.stride)}, {dec.n_verts} vertices, torch threads {torch.get_num_threads()}, allocator {args.allocator}")
     print(f"{'part':<12}{'median s':>10}")
     for k, v in med.items():
         print(f"{k:<12}{v:>10.3f}")

@@ -35,6 +35,8 @@ COMMAND_MODULES = (
 )
 
 EXIT_INPUT = 2
+#: commands that make large temporaries step after step (see dhmlite.memory)
+HEAVY_COMMANDS = ("train", "evaluate", "experiments", "demo")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -74,6 +76,10 @@ def main(argv: list[str] | None = None, prog: str = "dhmlite") -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_INPUT if args.command is None and argv else 0
+    if args.command in HEAVY_COMMANDS:
+        from dhmlite.memory import keep_freed_memory
+
+        keep_freed_memory()
     try:
         return int(args.func(args) or 0)
     except (DhmliteError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
