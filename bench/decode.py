@@ -16,8 +16,10 @@ processes falls on all of them alike), after a warm-up:
 - ``torch b1``: the plain Decoder (quaternions -> vertices), for comparison;
 - ``onnx b1``: the exported decoder (the fast graph) in onnxruntime (quaternions ->
   vertices), and ``onnx e2e b1`` the keypoints -> vertices graph (pose solve included);
-- the same at batch 64 (per frame), and the bf16 and int8 variants (the pose MLP's last
-  layer in bfloat16, or int8 per output channel with uint8 activations) at both sizes.
+- the same at batch 64 (per frame), and the bf16, int8 and int8w variants (the pose MLP's
+  last layer in bfloat16; int8 per output channel with uint8 activations, fbgemm; the
+  same int8 weights with bfloat16 activations, ``torch._weight_int8pack_mm``) at both
+  sizes.
 
 Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_median``,
 ``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads``: the headline is
@@ -114,13 +116,19 @@ def main(argv=None) -> int:
     ap.add_argument("--no-onnx", action="store_true", help="skip the onnxruntime timings")
     args = ap.parse_args(argv)
 
-    from dhmlite.model.runtime import FastDecoder, precision_error, random_quaternions
+    from dhmlite.model.runtime import (
+        FastDecoder,
+        int8_weight_kernel,
+        precision_error,
+        random_quaternions,
+    )
 
     decoder, what = _decoder(args)
     V = decoder.n_verts
     fast = FastDecoder.from_decoder(decoder)
     fast16 = FastDecoder.from_decoder(decoder, "bf16")
     fast8 = FastDecoder.from_decoder(decoder, "int8")
+    fast8w = FastDecoder.from_decoder(decoder, "int8w") if int8_weight_kernel() else None
     W = decoder.pose_mlp[2].weight.detach().contiguous()  # (3V, 256)
     h = torch.relu(torch.randn(W.shape[1]))
     kp1, kp64 = _keypoints(decoder, 1, 1), _keypoints(decoder, 64, 2)
@@ -134,8 +142,10 @@ def main(argv=None) -> int:
         e2e_err = float((fast.from_keypoints(kp64) - decoder(pose.quaternions, pose.root)).abs().max())
     bf16 = precision_error(decoder, "bf16", n=64)
     int8 = precision_error(decoder, "int8", n=64)
+    int8w = precision_error(decoder, "int8w", n=64) if fast8w is not None else None
     # the precisions whose vertices stay within the 0.05 mm of float32 on this model
-    allowed = ["fp32"] + [p for p, e in (("bf16", bf16), ("int8", int8)) if e["max_mm"] < MAX_ERR_MM]
+    allowed = ["fp32"] + [p for p, e in (("bf16", bf16), ("int8", int8), ("int8w", int8w))
+                          if e is not None and e["max_mm"] < MAX_ERR_MM]  # fmt: skip
 
     onnx_path = onnx_diff = onnx_kp_path = onnx_kp_diff = None
     if not args.no_onnx:
@@ -179,6 +189,9 @@ def main(argv=None) -> int:
             "e2e int8 b1": lambda: fast8.from_keypoints(kp1, out=out1),
             "torch b1": lambda: decoder(q1),
         }
+        if fast8w is not None:
+            b1["decode int8w b1"] = lambda: fast8w(q1, out=out1)
+            b1["e2e int8w b1"] = lambda: fast8w.from_keypoints(kp1, out=out1)
         b64 = {
             "e2e b64": lambda: fast.from_keypoints(kp64, out=out64),
             "pose b64": lambda: fast.solve(kp64),
@@ -189,6 +202,9 @@ def main(argv=None) -> int:
             "e2e int8 b64": lambda: fast8.from_keypoints(kp64, out=out64),
             "torch b64": lambda: decoder(q64),
         }
+        if fast8w is not None:
+            b64["decode int8w b64"] = lambda: fast8w(q64, out=out64)
+            b64["e2e int8w b64"] = lambda: fast8w.from_keypoints(kp64, out=out64)
         if sess is not None:
             b1["onnx b1"] = lambda s=sess: s.run(None, {"quaternions": q1.numpy(), "root": root1})
             b64["onnx b64"] = lambda s=sess: s.run(None, {"quaternions": q64.numpy(), "root": root64})
@@ -251,6 +267,10 @@ def main(argv=None) -> int:
         "int8_batch64_ms_per_frame": b["e2e int8 b64"]["median_ms"],
         "int8_max_err_mm": round(int8["max_mm"], 5),
         "int8_mean_err_mm": round(int8["mean_mm"], 5),
+        "int8w_batch1_ms": b.get("e2e int8w b1", {}).get("median_ms"),
+        "int8w_batch64_ms_per_frame": b.get("e2e int8w b64", {}).get("median_ms"),
+        "int8w_max_err_mm": None if int8w is None else round(int8w["max_mm"], 5),
+        "int8w_mean_err_mm": None if int8w is None else round(int8w["mean_mm"], 5),
         "precisions_within_0_05_mm": allowed,
         "torch_decoder_batch1_ms": b["torch b1"]["median_ms"],
         "onnx_batch1_ms": b.get("onnx b1", {}).get("median_ms"),

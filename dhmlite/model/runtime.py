@@ -17,8 +17,8 @@
 Call ``fast(quaternions (B, 22, 4), root=None, out=None) -> (B, V, 3)`` mm, or
 ``fast.from_keypoints(keypoints (B, 21, 3))`` for the whole path (needs the pose solver
 of :mod:`dhmlite.model.pose`). Inference only: no autograd, float32 (or bf16 or int8
-weights for the pose corrective's big layer, ``precision="bf16"|"int8"``), on the
-decoder's device.
+weights for the pose corrective's big layer, ``precision="bf16"|"int8"|"int8w"``), on
+the decoder's device.
 Not thread-safe: one FastDecoder per thread (workspaces are shared between calls).
 """
 
@@ -34,14 +34,27 @@ from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 
-PRECISIONS = ("fp32", "bf16", "int8")
+PRECISIONS = ("fp32", "bf16", "int8", "int8w")
+
+
+def int8_weight_kernel() -> bool:
+    """Whether this torch has ``torch._weight_int8pack_mm`` on the CPU (int8 weights,
+    bfloat16 activations: the weight-only kernel that LLM decoding on CPUs uses)."""
+    if not hasattr(torch, "_weight_int8pack_mm"):
+        return False
+    try:
+        x = torch.ones(1, 32, dtype=torch.bfloat16)
+        y = torch._weight_int8pack_mm(x, torch.ones(8, 32, dtype=torch.int8), torch.ones(8, dtype=torch.bfloat16))
+        return bool(torch.all(y == 32))
+    except RuntimeError:
+        return False
 
 
 def _quantize_rows(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(N, K)`` float weights -> ``int8 (N, K)`` and ``scales (N,)`` float32: symmetric
     per-output-channel (per-row) quantisation, ``w ~ q * scale``, ``|q| <= 127``."""
     scale = (w.abs().amax(1) / 127.0).clamp_min(1e-12).float()
-    q = torch.round(w.float() / scale[:, None]).clamp_(-127, 127).to(torch.int8)
+    q = torch.round(w.float() / scale[:, None]).clamp_(-127, 127).to(torch.int8).contiguous()
     return q, scale
 
 
@@ -173,11 +186,16 @@ class FastDecoder(nn.Module):
             if precision == "bf16":  # row-major (3V, H): oneDNN's bf16 gemv/gemm want it so
                 w2t = w2t.t().contiguous().to(torch.bfloat16)
             self._w2_packed = None
-            if precision == "int8":  # (3V, H) int8 + per-row scales; prepacked for fbgemm
+            if precision in ("int8", "int8w"):  # (3V, H) int8 + per-row scales
                 w2t, w2_scale = _quantize_rows(w2t.t())
                 self.register_buffer("w2_scale", w2_scale)
-                if w2t.device.type == "cpu":
+                if precision == "int8" and w2t.device.type == "cpu":  # prepacked for fbgemm
                     self._w2_packed = _pack_int8(w2t, w2_scale)
+                if precision == "int8w":
+                    if not int8_weight_kernel():
+                        raise InputError("this torch has no CPU torch._weight_int8pack_mm "
+                                         "(torch >= 2.3); use precision 'int8'", "precision")  # fmt: skip
+                    self.register_buffer("w2_scale_bf16", w2_scale.to(torch.bfloat16))
             self.register_buffer("w2t", w2t)
         bind64 = torch.as_tensor(bind, dtype=torch.float64).cpu()
         self.register_buffer("bind", bind64.to(dt))
@@ -202,8 +220,10 @@ class FastDecoder(nn.Module):
         corrective's last layer in bfloat16; it pays at large batches, with AMX) or
         ``"int8"`` (that layer's weights int8 per output channel, its input quantised to
         uint8 per call, ``torch.ops.quantized.linear_dynamic``: a quarter of the bytes the
-        memory-bound batch-1 product reads). Use :func:`precision_error` to see how far
-        the vertices move.
+        memory-bound batch-1 product reads) or ``"int8w"`` (the same int8 weights, the
+        input and output in bfloat16, ``torch._weight_int8pack_mm``: the fastest batch-1
+        path on AVX-512 CPUs). Use :func:`precision_error` to see how far the vertices
+        move.
         """
         if getattr(decoder.spec, "skinning", "lbs") != "lbs":
             raise InputError(f"the fast path does LBS only; this decoder skins with "
@@ -275,6 +295,9 @@ class FastDecoder(nn.Module):
             h = torch.addmm(self.b1, pv, self.w1t).relu_()
             if self.w2t.dtype == dt:
                 torch.addmm(self.rest, h, self.w2t, out=x)
+            elif self.precision == "int8w" and dev.type == "cpu":  # int8 weights, bf16 activations
+                y = torch._weight_int8pack_mm(h.to(torch.bfloat16), self.w2t, self.w2_scale_bf16)
+                torch.add(self.rest, y, out=x)
             elif self._w2_packed is not None:  # int8: dynamic uint8 activations, int32 sums
                 torch.add(self.rest, torch.ops.quantized.linear_dynamic(h, self._w2_packed, False), out=x)
             elif self.w2t.dtype == torch.int8:  # int8 off the CPU: dequantised product

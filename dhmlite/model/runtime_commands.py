@@ -17,6 +17,7 @@ import torch
 
 from dhmlite.errors import InputError
 from dhmlite.hand import KEYPOINT_NAMES, N_KEYPOINTS
+from dhmlite.model.runtime import PRECISIONS
 
 log = logging.getLogger(__name__)
 
@@ -492,9 +493,10 @@ def register(sub, formatter):
     p.add_argument("--meshes", choices=("ply", "obj"), default=None, help="also write one mesh per frame")
     p.add_argument("--side", choices=("right", "left"), default="right",
                    help="left: mirror the keypoints into right-hand space and the meshes back")
-    p.add_argument("--precision", choices=("fp32", "bf16", "int8"), default="fp32",
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
-                        "uint8 activations (fastest at batch 1; ~0.8%% of the largest corrective; see bench/decode.py)")
+                        "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
+                        "(fastest at batch 1 on AVX-512); see bench/decode.py for speed and error")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.set_defaults(func=run_decode)
 

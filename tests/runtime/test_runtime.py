@@ -14,6 +14,7 @@ from dhmlite.model.runtime import (
     FastDecoder,
     _level_plan,
     _quat_outer_to_matrix,
+    int8_weight_kernel,
     precision_error,
     random_quaternions,
     stand_in_hand,
@@ -229,3 +230,27 @@ def test_int8_moves_vertices_less_than_0_05_mm(small_hand):
             assert 0 < (fast(q, root) - ref).abs().max() < 0.05
             # the functional (export) form uses the dequantised weights: same bound
             assert (fast.decode_functional(q, root) - ref).abs().max() < 0.05
+
+
+@pytest.mark.skipif(not int8_weight_kernel(), reason="no CPU torch._weight_int8pack_mm in this torch")
+def test_int8w_moves_vertices_less_than_0_05_mm(small_hand):
+    # int8 per-row weights with bfloat16 activations and output: ~0.4% of the corrective
+    # from bf16 plus ~0.4% from int8
+    dec = make_decoder(small_hand, scale=0.2)
+    err = precision_error(dec, "int8w", n=16)
+    assert err["corrective_max_mm"] > 2.5, err
+    assert err["max_mm"] < 0.05, err
+    fast = FastDecoder.from_decoder(dec, "int8w")
+    assert fast.w2t.dtype == torch.int8
+    g = torch.Generator().manual_seed(3)
+    for B in (1, 7):
+        q = random_quaternions(B, 22, 0.6, g)
+        with torch.no_grad():
+            ref = dec(q)
+            assert 0 < (fast(q) - ref).abs().max() < 0.05
+            # the kernel against the obvious dequantised product
+            h = torch.rand(B, fast.w2t.shape[1], generator=g)  # ReLU outputs are >= 0
+            w = fast.w2t.float() * fast.w2_scale[:, None]
+            want = h @ w.t()
+            got = torch._weight_int8pack_mm(h.to(torch.bfloat16), fast.w2t, fast.w2_scale_bf16).float()
+            assert (got - want).abs().max() < 0.01 * want.abs().max()
