@@ -145,6 +145,7 @@ class ViewBankSource:
         self._load_views = load_views
         self.forearm_cone = float(forearm_cone)
         self._random: dict[int, np.ndarray] = {}
+        self._fixed: dict[int, tuple] = {}  # frame -> (K, R, t, depth) of its fixed views
         self.paths = [subject.root / "views" / f"{i}.npz" for i in self.ids]
         missing = [p for p in self.paths if not p.exists()]
         if missing:
@@ -204,21 +205,32 @@ class ViewBankSource:
         """How many training views frame ``i`` has."""
         return len(self.random_views(i))
 
+    def fixed_views(self, i: int) -> tuple:
+        """``(K, R, t, depth)`` of frame ``i``'s fixed views, kept for good (4 maps a
+        frame: a validation pass never reloads a bank, however many frames it holds)."""
+        i = int(i)
+        if i not in self._fixed:
+            b = self._bank(i)
+            s = b.fixed
+            self._fixed[i] = (b.cameras.K[s], b.cameras.R[s], b.cameras.t[s], np.ascontiguousarray(b.depth[s]))
+        return self._fixed[i]
+
     def batch(self, frames, views, device, dtype) -> Batch:
         """``frames (B,)`` indices; ``views``: per item indices into that frame's random
         views (all of the same length), or None for the 4 fixed views."""
         frames = np.asarray(frames, dtype=np.int64)
-        banks = [self._bank(i) for i in frames]
-        sel = [b.fixed if views is None else self.random_views(i)[v]
-               for i, b, v in zip(frames, banks, views or [None] * len(banks), strict=True)]
-        if len({len(s) for s in sel}) > 1:
+        if views is None:
+            parts = [self.fixed_views(i) for i in frames]
+        else:
+            parts = []
+            for i, v in zip(frames, views, strict=True):
+                b, s = self._bank(i), self.random_views(i)[v]
+                parts.append((b.cameras.K[s], b.cameras.R[s], b.cameras.t[s], b.depth[s]))
+        if len({len(p[0]) for p in parts}) > 1:
             raise InputError("items of one batch must have as many views each", "views")
-        H, W = banks[0].image_size
-        K = np.stack([b.cameras.K[s] for b, s in zip(banks, sel, strict=True)])
+        H, W = self.size
+        K, R, t, depth = (np.stack(x) for x in zip(*parts, strict=True))
         K, H, W = subsample_cameras(K, H, W, self.stride)
-        R = np.stack([b.cameras.R[s] for b, s in zip(banks, sel, strict=True)])
-        t = np.stack([b.cameras.t[s] for b, s in zip(banks, sel, strict=True)])
-        depth = np.stack([b.depth[s] for b, s in zip(banks, sel, strict=True)])
         f = torch.as_tensor(frames)
         targets = {"depth": torch.as_tensor(depth).to(device, dtype),
                    "K": torch.as_tensor(K).to(device, dtype), "R": torch.as_tensor(R).to(device, dtype),
