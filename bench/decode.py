@@ -5,7 +5,8 @@
     python bench/decode.py --threads 1,2 --repeats 500
 
 For each thread count it times, round-robin in one loop (so that load from other
-processes falls on all of them alike), after a warm-up:
+processes falls on all of them alike, and no path finds its weights in cache because it
+just ran), after a warm-up:
 
 - ``gemv``: a bare float32 matrix-vector product with the pose MLP's last weight
   (256 x 3V: 256 x 37,536 for the studio's 12,512 vertices), ``torch.mv``; the floor
@@ -21,12 +22,16 @@ processes falls on all of them alike), after a warm-up:
   same int8 weights with bfloat16 activations, ``torch._weight_int8pack_mm``) at both
   sizes.
 
+Then, "hot": the gemv and each batch-1 end-to-end path alone, call after call, so its
+weights stay in cache (an application that decodes every frame and does little else).
+
 Prints a table (median and p99 in ms) and ends with one JSON line: ``batch1_ms_median``,
 ``batch1_ms_p99``, ``batch64_ms_per_frame``, ``gemv_ms``, ``threads``: the headline is
 the fastest end-to-end configuration (thread count x precision) among the precisions that
 move this model's vertices by less than 0.05 mm against float32 (``batch1_precision``,
 ``batch64_precision``; ``gemv_ms`` the fastest bare gemv of the run, ``gemv_threads``;
-CPU times at one thread only count fully), with the float32
+CPU times at one thread only count fully; ``batch1_hot_*`` and ``gemv_hot_ms`` the
+same from the hot loops), with the float32
 figures beside it (``batch1_fp32_ms_median``, ...), then the rest (``by_threads``,
 errors).
 Timings on a shared machine are noisy: compare ratios measured in the same run. On an
@@ -214,6 +219,12 @@ def main(argv=None) -> int:
             t = _time_round_robin(b1, {k: (min(r1, 100) if k == "torch b1" else r1) for k in b1}, args.warmup)
             t64 = _time_round_robin(b64, {k: (min(r64, 10) if k == "torch b64" else r64) for k in b64},
                                     max(2, args.warmup // 5))  # fmt: skip
+            # hot: each batch-1 path alone, call after call (its weights stay in cache, as
+            # in an application that decodes every frame and does little else between)
+            hot = {"gemv hot": b1["gemv"], "e2e b1 hot": b1["e2e b1"]}
+            hot.update({f"e2e {p} b1 hot": b1[f"e2e {p} b1"] for p in allowed if p != "fp32"})
+            for k, f in hot.items():
+                t.update(_time_round_robin({k: f}, {k: r1}, args.warmup))
         per = dict(t)
         per.update({k: tuple(x / 64 for x in v) for k, v in t64.items()})
         by_threads[th] = {k: {"median_ms": round(m, 4), "p99_ms": round(p, 4), "cpu_median_ms": round(cm, 4),
@@ -232,7 +243,12 @@ def main(argv=None) -> int:
         keys = [(th, p, f"e2e b{size}" if p == "fp32" else f"e2e {p} b{size}") for th in by_threads for p in allowed]
         return min(keys, key=lambda k: by_threads[k[0]][k[2]]["median_ms"])
 
+    def best_hot():
+        keys = [(th, p, "e2e b1 hot" if p == "fp32" else f"e2e {p} b1 hot") for th in by_threads for p in allowed]
+        return min(keys, key=lambda k: by_threads[k[0]][k[2]]["median_ms"])
+
     th1, p1, k1 = best(1)
+    thh, ph, kh = best_hot()
     th64, p64, k64 = best(64)
     head = th1
     b = by_threads[head]
@@ -246,6 +262,11 @@ def main(argv=None) -> int:
         "threads": head,
         "gemv_threads": thg,
         "batch1_precision": p1,
+        "batch1_hot_ms_median": by_threads[thh][kh]["median_ms"],
+        "batch1_hot_ms_p99": by_threads[thh][kh]["p99_ms"],
+        "batch1_hot_precision": ph,
+        "batch1_hot_threads": thh,
+        "gemv_hot_ms": min(by_threads[th]["gemv hot"]["median_ms"] for th in by_threads),
         "batch64_precision": p64,
         "batch64_threads": th64,
         "batch1_over_gemv": round(b[k1]["median_ms"] / g["median_ms"], 3),

@@ -35,9 +35,6 @@ from dhmlite.errors import InputError
 from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 
 PRECISIONS = ("fp32", "bf16", "int8", "int8w")
-#: LBS runs over vertex chunks whose blended transforms fit in about this many bytes, so
-#: that at large batches they are applied while still in cache (one pass at batch 1)
-LBS_CHUNK_BYTES = 1 << 21
 
 
 def int8_weight_kernel() -> bool:
@@ -263,16 +260,11 @@ class FastDecoder(nn.Module):
                 "conj": conj,  # C_j as 4 x 4 (last row constant)
                 "skin": torch.empty(J, B, 4, 4, dtype=dt, device=device),  # A_j
                 "x": torch.empty(B, 3 * V, dtype=dt, device=device),  # component-major
-                "blend": torch.empty(B * 12 * self._chunk(B), dtype=dt, device=device),
+                "blend": torch.empty(B * 12, V, dtype=dt, device=device),
                 "soa": torch.empty(B, 3, V, dtype=dt, device=device),
             }
             self._ws[key] = ws
         return ws
-
-    def _chunk(self, B: int) -> int:
-        """Vertices per LBS chunk at batch ``B`` (see :data:`LBS_CHUNK_BYTES`)."""
-        per_vertex = B * 12 * self.rest.element_size()
-        return int(min(self.n_verts, max(256, LBS_CHUNK_BYTES // per_vertex)))
 
     # ------------------------------------------------------------------ decoding
     @torch.inference_mode()
@@ -330,22 +322,16 @@ class FastDecoder(nn.Module):
             else:
                 par = skin.index_select(0, lv.parent_index)
             torch.matmul(par, conj[lv.start:lv.stop], out=skin[lv.start:lv.stop])
-        # LBS, component-major: blended transforms (B, 12, n) of a chunk of n vertices,
-        # applied with 4 multiply-adds while they are in cache
-        a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B * 12, J)  # one 2D product, not B
-        xs = x.view(B, 3, V)
+        # LBS, component-major: blended transforms (B, 12, V) as one 2D product, applied
+        # with 4 multiply-adds
+        a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B * 12, J)
+        blend = torch.mm(a12, self.weights_t, out=ws["blend"]).view(B, 3, 4, V)
+        xs = x.view(B, 1, 3, V)
         soa = ws["soa"]
-        step = self._chunk(B)
-        for s in range(0, V, step):
-            n = min(step, V - s)
-            blend = ws["blend"][: B * 12 * n].view(B * 12, n)
-            torch.mm(a12, self.weights_t[:, s : s + n], out=blend)
-            blend = blend.view(B, 3, 4, n)
-            part, xp = soa[:, :, s : s + n], xs[:, None, :, s : s + n]
-            part.copy_(blend[:, :, 3])
-            part.addcmul_(blend[:, :, 0], xp[:, :, 0])
-            part.addcmul_(blend[:, :, 1], xp[:, :, 1])
-            part.addcmul_(blend[:, :, 2], xp[:, :, 2])
+        soa.copy_(blend[:, :, 3])
+        soa.addcmul_(blend[:, :, 0], xs[:, :, 0])
+        soa.addcmul_(blend[:, :, 1], xs[:, :, 1])
+        soa.addcmul_(blend[:, :, 2], xs[:, :, 2])
         if out is None:
             out = torch.empty(B, V, 3, dtype=dt, device=dev)
         out.copy_(soa.transpose(1, 2))

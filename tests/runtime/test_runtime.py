@@ -255,14 +255,3 @@ def test_int8w_moves_vertices_less_than_0_05_mm(small_hand):
             got = torch._weight_int8pack_mm(h.to(torch.bfloat16), fast.w2t, fast.w2_scale_bf16).float()
             assert (got - want).abs().max() < 0.01 * want.abs().max()
 
-
-def test_lbs_in_vertex_chunks_equals_one_pass(small_decoder, monkeypatch):
-    # at large batches LBS runs over vertex chunks; uneven chunks must give the same mesh
-    q = random_quaternions(5, 22, 0.6, torch.Generator().manual_seed(4))
-    root = torch.randn(5, 3, generator=torch.Generator().manual_seed(5)) * 10
-    with torch.no_grad():
-        ref = small_decoder(q, root)
-    monkeypatch.setattr(FastDecoder, "_chunk", lambda self, B: 11)
-    fast = FastDecoder.from_decoder(small_decoder)
-    assert fast.n_verts % 11 != 0 and fast.n_verts > 22
-    assert (fast(q, root) - ref).abs().max() < 1e-3
