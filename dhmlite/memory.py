@@ -3,7 +3,7 @@
 A training step makes and drops hundreds of MB of temporaries (ray buffers, dense depth
 maps, their gradients). glibc serves every block over its mmap threshold (at most 32 MB)
 with a fresh ``mmap`` and returns it on ``free``, so the next step pays a page fault per
-4 KiB again: on the 2-core test machine that was 0.7 s of the 5.5 s L_DM step
+4 KiB again: on the 2-core test machine that was 0.8 s of the 5.0 s L_DM step
 (``bench/losses.py --allocator glibc`` against the default). :func:`keep_freed_memory`
 tells glibc to serve large blocks from its heap and never trim it, so freed memory is
 reused. The process's peak memory is then held until it exits (about 1.6x the peak of
