@@ -221,9 +221,10 @@ class FastDecoder(nn.Module):
         ``"int8"`` (that layer's weights int8 per output channel, its input quantised to
         uint8 per call, ``torch.ops.quantized.linear_dynamic``: a quarter of the bytes the
         memory-bound batch-1 product reads) or ``"int8w"`` (the same int8 weights, the
-        input and output in bfloat16, ``torch._weight_int8pack_mm``: the fastest batch-1
-        path on AVX-512 CPUs). Use :func:`precision_error` to see how far the vertices
-        move.
+        input and output in bfloat16, ``torch._weight_int8pack_mm``, the weight-only
+        kernel of LLM decoding on CPUs; on the 2-core test machine it was no faster than
+        ``"int8"`` end to end, see bench/decode.py). Use :func:`precision_error` to see
+        how far the vertices move.
         """
         if getattr(decoder.spec, "skinning", "lbs") != "lbs":
             raise InputError(f"the fast path does LBS only; this decoder skins with "

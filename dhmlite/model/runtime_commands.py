@@ -496,7 +496,7 @@ def register(sub, formatter):
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
                         "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
-                        "(fastest at batch 1 on AVX-512); see bench/decode.py for speed and error")
+                        "(torch._weight_int8pack_mm); see bench/decode.py for speed and error")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.set_defaults(func=run_decode)
 
