@@ -175,10 +175,10 @@ _REACH_CLASSES = 3
 def vertex_reach(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """``(B, V)`` the length of each vertex's longest incident edge (0 for a lone vertex)."""
     B, V = verts.shape[:2]
-    a, b = faces[:, [0, 1, 2]].reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
-    length = (verts[:, a] - verts[:, b]).norm(dim=-1)  # (B, 3F)
+    edges = _edges(faces.to(verts.device))[0]  # (E, 2) unique edges, cached per topology
+    length = (verts[:, edges[:, 0]] - verts[:, edges[:, 1]]).norm(dim=-1)  # (B, E)
     reach = torch.zeros(B, V, dtype=verts.dtype, device=verts.device)
-    for end in (a, b):
+    for end in edges.unbind(1):
         reach.scatter_reduce_(1, end.expand(B, -1), length, "amax")
     return reach
 
