@@ -113,6 +113,11 @@ def subsample_cameras(K: np.ndarray, H: int, W: int, stride: int):
     return K, -(-H // stride), -(-W // stride)
 
 
+def _pick(bank, sel) -> tuple:
+    """``(K, R, t, depth)`` of the views ``sel`` of a view bank."""
+    return bank.cameras.K[sel], bank.cameras.R[sel], bank.cameras.t[sel], bank.depth[sel]
+
+
 class ViewBankSource:
     """Frames of a subject with poses and depth views (see the module docstring).
 
@@ -211,8 +216,8 @@ class ViewBankSource:
         i = int(i)
         if i not in self._fixed:
             b = self._bank(i)
-            s = b.fixed
-            self._fixed[i] = (b.cameras.K[s], b.cameras.R[s], b.cameras.t[s], np.ascontiguousarray(b.depth[s]))
+            K, R, t, depth = _pick(b, b.fixed)
+            self._fixed[i] = (K, R, t, np.ascontiguousarray(depth))
         return self._fixed[i]
 
     def batch(self, frames, views, device, dtype) -> Batch:
@@ -222,10 +227,7 @@ class ViewBankSource:
         if views is None:
             parts = [self.fixed_views(i) for i in frames]
         else:
-            parts = []
-            for i, v in zip(frames, views, strict=True):
-                b, s = self._bank(i), self.random_views(i)[v]
-                parts.append((b.cameras.K[s], b.cameras.R[s], b.cameras.t[s], b.depth[s]))
+            parts = [_pick(self._bank(i), self.random_views(i)[v]) for i, v in zip(frames, views, strict=True)]
         if len({len(p[0]) for p in parts}) > 1:
             raise InputError("items of one batch must have as many views each", "views")
         H, W = self.size

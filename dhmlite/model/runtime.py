@@ -24,6 +24,7 @@ Not thread-safe: one FastDecoder per thread (workspaces are shared between calls
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,7 @@ from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 PRECISIONS = ("fp32", "bf16", "int8", "int8w")
 
 
+@functools.cache
 def int8_weight_kernel() -> bool:
     """Whether this torch has ``torch._weight_int8pack_mm`` on the CPU (int8 weights,
     bfloat16 activations: the weight-only kernel that LLM decoding on CPUs uses)."""
