@@ -62,6 +62,14 @@ The algorithm, per frame (all of it batched; no loop over joints or samples):
 4. **Local rotations** (DESIGN.md convention, posed_local_j = bind_local_j @ R_j):
    ``R_j = bind_local_rot_j^T  G_parent^T  G_j``; tips (``*_null``) take their parent's
    orientation (R = I), as does ``b_r_thumb0``.
+5. **Root.** By default (``root="palm"``) the wrist goes where the rigid palm of the
+   template, turned by ``Q``, fits its six keypoints best: their centroid minus ``Q``
+   times the bind's wrist-to-centroid offset (Kabsch's translation; the template should
+   have the subject's bone lengths, as a run's has). The wrist keypoint alone carries
+   all of its noise into every vertex: on the studio (2 mm keypoint noise per axis) the
+   fit puts the wrist 2.3 mm from the truth on average instead of 3.3 mm, and the true
+   hand posed by the solved poses 2.7 mm from its true vertices instead of 3.6 mm.
+   ``root="wrist"`` keeps the keypoint (the joints shift with the root either way).
 
 Forward kinematics (:func:`dhmlite.model.kinematics.forward_kinematics`) of the returned
 rotations on ``hand.with_bone_lengths(bone_lengths)`` with ``root`` reproduces the
@@ -95,6 +103,8 @@ __all__ = [
 ]  # fmt: skip
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
+#: Where :class:`PoseSolver` puts the wrist: the rigid palm's least-squares fit, or the wrist keypoint.
+ROOT_MODES = ("palm", "wrist")
 W_, T0, T1, T2 = _J["b_r_wrist"], _J["b_r_thumb0"], _J["b_r_thumb1"], _J["b_r_thumb2"]
 I1, M1, R1, P1 = _J["b_r_index1"], _J["b_r_middle1"], _J["b_r_ring1"], _J["b_r_pinky1"]
 
@@ -304,7 +314,8 @@ class Pose:
         rotations: ``(B, 22, 3, 3)`` local joint rotations (DESIGN.md: posed_local_j =
             bind_local_j @ R_j), relative to the solver's template.
         quaternions: ``(B, 22, 4)`` the same as unit quaternions (w, x, y, z), w >= 0.
-        root: ``(B, 3)`` mm, the wrist's world position (the wrist keypoint).
+        root: ``(B, 3)`` mm, the wrist's world position (the palm fit's, or the wrist
+            keypoint with ``PoseSolver(root="wrist")``).
         joints: ``(B, 22, 3)`` mm, joint positions (``b_r_thumb0`` placed), re-placed along
             the observed bone directions with the given bone lengths (unchanged where
             ``bone_lengths`` was None).
@@ -394,6 +405,9 @@ class PoseSolver(nn.Module):
         fallback_weight: weight of the palm-rigid bind flexion axis that fades into a base
             joint's plane normal where its bone nears the second vector.
         dtype: of the buffers (float32 default; float64 for references and gradchecks).
+        root: where the wrist goes (step 5 of the module text): ``"palm"`` (default), the
+            least-squares fit of the rigid palm to its six keypoints; ``"wrist"``, the wrist
+            keypoint itself.
 
     Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right") -> Pose``.
     ``solver.to(device)`` moves it; inputs of another dtype/device are served by a
@@ -401,8 +415,11 @@ class PoseSolver(nn.Module):
     """
 
     def __init__(self, hand, bend_range: tuple[float, float] = (20.0, 35.0),
-                 fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32):  # fmt: skip
+                 fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32, root: str = "palm"):  # fmt: skip
         super().__init__()
+        if root not in ROOT_MODES:
+            raise InputError(f"expected one of {ROOT_MODES}, got {root!r}", "root")
+        self.root_mode = root
         if list(hand.joint_names) != list(JOINT_NAMES):
             raise InputError("expected DeepHandMesh's 22 joints in JOINT_NAMES order", "hand")
         if not (0 <= bend_range[0] < bend_range[1] <= 180):
@@ -441,6 +458,9 @@ class PoseSolver(nn.Module):
         centre[np.arange(len(palm_kp)), palm_kp] = 1
         centre -= centre.mean(0, keepdims=True)
         kabsch_m = (bind_palm - bind_palm.mean(0)).T @ centre  # (3, 21): H = kabsch_m @ kp
+        palm_mean = np.zeros((1, N_JOINTS))
+        palm_mean[0, list(PALM_JOINTS)] = 1.0 / len(PALM_JOINTS)
+        palm_offset = bind_palm.mean(0) - bpos[W_]  # bind: wrist -> palm centroid
 
         # rest frames by the same construction, then the calibration onto the bind frames
         f64 = torch.float64
@@ -463,6 +483,8 @@ class PoseSolver(nn.Module):
 
         buf("linear", linear)
         buf("kabsch_m", kabsch_m)
+        buf("palm_mean", to_kp(palm_mean))  # (1, 21): the palm keypoints' centroid
+        buf("palm_offset", palm_offset[:, None])  # (3, 1)
         buf("offset_fallback", np.stack([offset.numpy(), zb.numpy()], -1))  # (5, 3, 2)
         buf("calibration", calib.numpy())
         buf("bind_rot_root", B_rot[[W_, T0]])  # (2, 3, 3) wrist, thumb0
@@ -507,23 +529,25 @@ class PoseSolver(nn.Module):
             return np.kron(to_kp(rows_j).T, np.eye(3)[[(i + shift) % 3 for i in range(3)]].T)
 
         vectors = [rolled(left, 1), rolled(left, 2), rolled(right, 1), rolled(right, 2),
-                   rolled(np.concatenate([-bones_lm, t1w, placed, bone_diff @ placed]), 0)]  # fmt: skip
+                   rolled(np.concatenate([-bones_lm, t1w, placed, bone_diff @ placed, palm_mean]), 0)]  # fmt: skip
         to_n = np.einsum("ak,abm->kbm", kabsch_m, _horn_map().reshape(3, 3, 16)).reshape(3 * N_KEYPOINTS, 16)
-        buf("fused_linear", np.concatenate([*vectors, to_n], 1))  # (63, 3 * 120 + 16)
+        buf("fused_linear", np.concatenate([*vectors, to_n], 1))  # (63, 3 * 121 + 16)
         # what the palm rotation Q is needed for, linear in Q and so in Horn's u u^T:
         # [tr(u u^T) | Q thumb0 offset (3), Q offset (5, 3), Q zb (5, 3), the base joints'
-        # parents' frames (Q bind_rot)^T (5, 3, 3), the wrist's local rotation B0^T Q B0]
+        # parents' frames (Q bind_rot)^T (5, 3, 3), the wrist's local rotation B0^T Q B0,
+        # Q palm offset (3)]
         parent_rot = B_rot[[T0, W_, W_, W_, W_]]
         offset_np, zb_np, B0 = offset.numpy(), zb.numpy(), B_rot[W_]
 
         def of_q(Q):
             return np.concatenate([Q @ (bpos[T0] - bpos[W_]), (offset_np @ Q.T).reshape(-1), (zb_np @ Q.T).reshape(-1),
-                                   np.swapaxes(Q @ parent_rot, -1, -2).reshape(-1), (B0.T @ Q @ B0).reshape(-1)])  # fmt: skip
+                                   np.swapaxes(Q @ parent_rot, -1, -2).reshape(-1), (B0.T @ Q @ B0).reshape(-1),
+                                   Q @ palm_offset])  # fmt: skip
 
-        of_flat = np.stack([of_q(e.reshape(3, 3)) for e in np.eye(9)])  # (9, 87)
+        of_flat = np.stack([of_q(e.reshape(3, 3)) for e in np.eye(9)])  # (9, 90)
         trace = np.zeros((16, 1))
         trace[[0, 5, 10, 15]] = 1.0
-        buf("fused_palm", np.concatenate([trace, _outer_to_rotation() @ of_flat], 1))  # (16, 88)
+        buf("fused_palm", np.concatenate([trace, _outer_to_rotation() @ of_flat], 1))  # (16, 91)
         buf("horn_shift", np.eye(4) * HORN_SHIFT)
         # local rotations from [wrist's (9), Gp_raw^T A_raw of the 15 digit joints (15 x 9)]
         # (A_raw the frames before calibration, Gp_raw the parents'): R_j = L_j^T C_p^T
@@ -566,6 +590,12 @@ class PoseSolver(nn.Module):
         det = (torch.cross(H[:, 0], H[:, 1], dim=-1) * H[:, 2]).sum(-1)  # sign = det(U) det(V)
         d = torch.where(det < 0, -1.0, 1.0).to(H.dtype)
         return (Vh.transpose(-1, -2) * (self.sign_last + (1 - self.sign_last) * d[:, None, None])) @ U.transpose(-1, -2)
+
+    def palm_root(self, keypoints: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+        """``(B, 3)`` the wrist of the rigid bind palm turned by ``Q`` and moved onto its six
+        keypoints in the least-squares sense: their centroid minus ``Q`` times the bind's
+        wrist-to-centroid offset (Kabsch's translation)."""
+        return (self.palm_mean @ keypoints)[:, 0] - (Q @ self.palm_offset)[..., 0]
 
     def joints_from_keypoints(self, keypoints: torch.Tensor, Q: torch.Tensor | None = None) -> torch.Tensor:
         """``(B, 21, 3)`` keypoints -> ``(B, 22, 3)`` joints in JOINT_NAMES order, with
@@ -653,13 +683,13 @@ class PoseSolver(nn.Module):
         everything linear in it, the 15 digit frames level by level in batched ops."""
         B = keypoints.shape[0]
         lin = torch.mm(keypoints.reshape(B, 3 * N_KEYPOINTS), self.fused_linear)  # (B, 3 * 120 + 16)
-        X, N = lin.split_with_sizes((360, 16), 1)
-        l1, l2, r1, r2, x, t1w, p, pb = X.view(B, 120, 3).split_with_sizes((15, 15, 15, 15, 15, 1, 22, 22), 1)
+        X, N = lin.split_with_sizes((363, 16), 1)
+        l1, l2, r1, r2, x, t1w, p, pb, centroid = X.view(B, 121, 3).split_with_sizes((15, 15, 15, 15, 15, 1, 22, 22, 1), 1)
         # palm rotation Q (Horn, no SVD); everything needed of Q is linear in u u^T
         N = N.view(B, 4, 4)
-        Y = torch.mm(horn_outer(N, self.horn_power, self.horn_shift).view(B, 16), self.fused_palm)  # (B, 1 + 87)
-        trace, Y = Y.split_with_sizes((1, 87), 1)
-        q_off0, off, fallback, G_base_T, R_wrist = (Y / trace).split_with_sizes((3, 15, 15, 45, 9), 1)
+        Y = torch.mm(horn_outer(N, self.horn_power, self.horn_shift).view(B, 16), self.fused_palm)  # (B, 1 + 90)
+        trace, Y = Y.split_with_sizes((1, 90), 1)
+        q_off0, off, fallback, G_base_T, R_wrist, q_palm = (Y / trace).split_with_sizes((3, 15, 15, 45, 9, 3), 1)
         # digit frames (digit_frames, level-major): v_d directions and three-point normals
         # (left x right), and the x-axes, normalised together
         Z = torch.cat([torch.addcmul(l1 * r2, l2, r1, value=-1), x], 1)  # (B, 30, 3)
@@ -692,6 +722,8 @@ class PoseSolver(nn.Module):
             d = d / torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-9)
             lengths = (self.ancestors_full * bone_lengths.unsqueeze(-2)).expand(B, -1, -1)
             joints = torch.baddbmm(p[:, :1], lengths, d)
+        if self.root_mode == "palm":  # the wrist where the rigid palm fits its keypoints best
+            joints = joints + (centroid - q_palm[:, None] - p[:, :1])
         return Pose(R, self._quaternions(R), joints[:, 0], joints, mirrored)
 
     def _quaternions(self, R: torch.Tensor) -> torch.Tensor:
@@ -713,6 +745,8 @@ class PoseSolver(nn.Module):
         joints = self.joints_from_keypoints(keypoints, Q)
         if bone_lengths is not None:
             joints = self.normalize(joints, bone_lengths)
+        if self.root_mode == "palm":
+            joints = joints + self.palm_root(keypoints, Q)[:, None] - joints[:, :1]
         return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, mirrored)
 
 

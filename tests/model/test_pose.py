@@ -262,6 +262,47 @@ def test_rigid_motion_moves_the_result_rigidly(hand, solver):
     assert torch.allclose(b.joints, a.joints @ M.T + t, atol=1e-9)
 
 
+def test_palm_root_is_the_wrist_on_exact_keypoints(hand, solver):
+    """Closed form: keypoints of a posed, moved skeleton put the palm fit's wrist exactly
+    on the true wrist, as the wrist keypoint does."""
+    R = anatomical_rotations(8, seed=21)
+    root = np.random.default_rng(21).uniform(-300, 300, size=(8, 3))
+    kp, joints = pose_keypoints(hand, R, root)
+    wrist = PoseSolver(hand, dtype=torch.float64, root="wrist")
+    for s in (solver, wrist):
+        for path in (s, lambda k: s._solve_reference(k, None, False)):
+            assert torch.allclose(path(kp).root, joints[:, 0], atol=1e-9)
+
+
+def test_palm_root_against_an_independent_kabsch(hand, solver):
+    """On noisy keypoints the root is the translation of the least-squares rigid fit of
+    the bind palm onto its six keypoints (scipy's Kabsch, then the mean residual), and on
+    average nearer the true wrist than the wrist keypoint."""
+    from dhmlite.model.pose import PALM_JOINTS
+
+    rng = np.random.default_rng(5)
+    R = anatomical_rotations(200, seed=5)
+    kp, joints = pose_keypoints(hand, R, rng.uniform(-100, 100, size=(200, 3)))
+    noisy = kp + torch.as_tensor(rng.normal(0, 2.0, size=kp.shape))
+    got = solver(noisy)
+    palm_kp = [KEYPOINT_TO_JOINT.index(j) for j in PALM_JOINTS]
+    b = hand.bind[list(PALM_JOINTS), :3, 3]
+    ref = np.zeros((200, 3))
+    for i in range(200):
+        x = noisy[i, palm_kp].numpy()
+        rot, _ = Rotation.align_vectors(x - x.mean(0), b - b.mean(0))
+        ref[i] = (x - rot.apply(b - hand.bind[0, :3, 3])).mean(0)
+    assert np.allclose(got.root.numpy(), ref, atol=1e-8)
+    assert torch.allclose(got.joints[:, 0], got.root)
+    w = PoseSolver(hand, dtype=torch.float64, root="wrist")(noisy)
+    assert torch.allclose(w.root, noisy[:, KEYPOINT_TO_JOINT.index(0)])
+    assert torch.allclose(w.rotations, got.rotations)  # the root mode moves, never turns
+    assert torch.allclose(got.joints - got.root[:, None], w.joints - w.root[:, None], atol=1e-9)
+    err_palm = torch.linalg.vector_norm(got.root - joints[:, 0], dim=-1).mean()
+    err_wrist = torch.linalg.vector_norm(w.root - joints[:, 0], dim=-1).mean()
+    assert err_palm < 0.8 * err_wrist, (err_palm, err_wrist)
+
+
 def test_scale_changes_nothing_but_the_normalisation(hand, solver):
     R = anatomical_rotations(8, seed=9)
     kp, _ = pose_keypoints(hand, R)
@@ -373,6 +414,8 @@ def test_input_errors(hand, solver):
         keypoints_to_pose(torch.zeros(1, 21, 3))
     with pytest.raises(InputError, match="bend_range"):
         PoseSolver(hand, bend_range=(20, 10))
+    with pytest.raises(InputError, match="root"):
+        PoseSolver(hand, root="centroid")
 
 
 # --------------------------------------------------------------------------- studio truth
