@@ -68,6 +68,11 @@ METRIC_KEYS: dict[str, str] = {
     "baseline_lbs_vertex_error_mm_median": "median vertex error of the LBS baseline, mm",
     "baseline_lbs_vertex_error_mm_max": "largest vertex error of the LBS baseline, mm",
     "baseline_lbs_vertex_error_mm_p95": "95th percentile vertex error of the LBS baseline, mm",
+    "test_vertex_error_true_pose_mm_mean": "mean vertex error of the model decoded at the true poses "
+                                           "(truth/poses.npz, the studio's) instead of the keypoint-solved "
+                                           "ones: the shape error, without the keypoints' noise (null "
+                                           "without true poses)",
+    "baseline_lbs_vertex_error_true_pose_mm_mean": "the same for the LBS baseline",
     "depth_loss_reduction_pct": "100 (1 - test_depth_loss / baseline_lbs_depth_loss)",
     "vertex_error_reduction_pct": "100 (1 - test_vertex_error_mm_mean / baseline_lbs_vertex_error_mm_mean)",
     "decode_ms_median": "median wall time of one decode (batch 1, poses -> mesh, no autograd, this "
@@ -283,6 +288,24 @@ def load_truth_meshes(frames, n_verts: int) -> np.ndarray | None:
     return np.stack(meshes)
 
 
+def load_true_poses(subject, ids) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The true poses of frames ``ids`` (``truth/poses.npz`` of a studio subject:
+    ``quaternions (N, 22, 4)``, ``root (N, 3)`` float64), or None where they are not all
+    there. They refer to the template's bind orientations, as the solved poses do."""
+    from dhmlite.model.kinematics import matrix_to_quaternion
+
+    path = Path(subject.root) / "truth" / "poses.npz"
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        where = {k: i for i, k in enumerate(z["ids"].tolist())}
+        if not all(i in where for i in ids):
+            return None
+        sel = [where[i] for i in ids]
+        R, root = z["rotations"][sel], z["root"][sel]
+    return matrix_to_quaternion(torch.as_tensor(R, dtype=torch.float64)), torch.as_tensor(root, dtype=torch.float64)
+
+
 def decode_all(decoder, quaternions, root, batch_size: int = 8) -> np.ndarray:
     """``(N, V, 3)`` float64 mm, the decoder's meshes for all poses (no autograd)."""
     dev, dt = decoder.template.device, decoder.template.dtype
@@ -445,7 +468,8 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     q, root = test_poses(frames, r.hand, r.bone_lengths)
     N = len(ids)
     truth = load_truth_meshes(frames, decoder.n_verts)
-    steps = 2 * N + (2 if truth is not None else 0)
+    true_poses = None if truth is None else load_true_poses(subj, ids)
+    steps = 2 * N + (2 if truth is not None else 0) + (2 if true_poses is not None else 0)
     bar = tqdm(total=steps, disable=quiet, unit="frame", desc="evaluate", dynamic_ncols=True)
     try:
         bar.set_description("evaluate: model depth")
@@ -459,6 +483,12 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             bar.update(1)
             err_b = vertex_errors(decode_all(base, q, root, settings.batch_size), truth).astype(np.float32)
             bar.update(1)
+        true_err = {}
+        if true_poses is not None:
+            bar.set_description("evaluate: vertex error at the true poses")
+            for name, dec in (("test", decoder), ("baseline_lbs", base)):
+                true_err[name] = float(vertex_errors(decode_all(dec, *true_poses, settings.batch_size), truth).mean())
+                bar.update(1)
         bar.set_description("evaluate: timing")
         times = times_b = solve = None
         if settings.timing_frames:
@@ -484,6 +514,8 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
         s = error_summary(e) if e is not None else dict.fromkeys(("mean", "median", "max", "p95"))
         for k, v in s.items():
             m[f"{prefix}_vertex_error_mm_{k}"] = v
+    for name in ("test", "baseline_lbs"):
+        m[f"{name}_vertex_error_true_pose_mm_mean"] = true_err.get(name)
     m["vertex_error_reduction_pct"] = (
         None if err is None else 100.0 * (1.0 - m["test_vertex_error_mm_mean"] / max(m["baseline_lbs_vertex_error_mm_mean"], 1e-12)))
     m["decode_ms_median"] = None if times is None else float(np.median(times))
@@ -779,6 +811,10 @@ def write_report(path: Path, ev: Evaluation) -> None:
             ch = (f"{_fmt(-m['vertex_error_reduction_pct'], 1)}%" if k == "mean" else "")
             lines.append(f"| vertex error {k}, mm | {_fmt(m[f'test_vertex_error_mm_{k}'], 2)} | "
                          f"{_fmt(m[f'baseline_lbs_vertex_error_mm_{k}'], 2)} | {ch} |")
+    if m.get("test_vertex_error_true_pose_mm_mean") is not None:
+        a, b = m["test_vertex_error_true_pose_mm_mean"], m["baseline_lbs_vertex_error_true_pose_mm_mean"]
+        lines.append(f"| vertex error mean at the true poses, mm | {_fmt(a, 2)} | {_fmt(b, 2)} | "
+                     f"{_fmt(100 * (a / max(b, 1e-12) - 1), 1)}% |")
     if m["decode_ms_median"] is not None:
         lines.append(f"| decode time per frame (median), ms | {_fmt(m['decode_ms_median'], 2)} | "
                      f"{_fmt(m['baseline_lbs_decode_ms_median'], 2)} | |")

@@ -170,6 +170,13 @@ def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
     assert evaluation.metrics["baseline_lbs_vertex_error_mm_mean"] == pytest.approx(err.mean(), rel=1e-3)
     # the truth's fingers are 2 mm thicker than the template's: LBS misses by about that
     assert 1.0 < err.mean() < 4.0
+    # at the true poses (truth/poses.npz) instead of the keypoint-solved ones
+    z = np.load(subject / "truth" / "poses.npz")
+    sel = [z["ids"].tolist().index(f.id) for f in test]
+    at_true = pose_mesh(template.tensors(dtype=torch.float64), torch.as_tensor(z["rotations"][sel]),
+                        torch.as_tensor(z["root"][sel])).numpy()
+    err_true = np.linalg.norm(at_true - truth, axis=-1)
+    assert evaluation.metrics["baseline_lbs_vertex_error_true_pose_mm_mean"] == pytest.approx(err_true.mean(), rel=1e-3)
 
 
 def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):

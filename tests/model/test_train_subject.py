@@ -78,6 +78,8 @@ def make_subject(root: Path, n_train=12, n_test=6, views=12, size=48, seed=0) ->
                        "keypoints": f"keypoints/{fid}.pts", "scan": None,
                        "truth": f"truth/meshes/{fid}.ply"})  # fmt: skip
     save_manifest(root, frames, name="toy")
+    np.savez(root / "truth" / "poses.npz", ids=np.array([f["id"] for f in frames]), rotations=R.numpy(),
+             root=root_pos.numpy())
     (root / "selection.json").write_text(json.dumps({"frames": [f["id"] for f in frames[:8]], "method": "test"}))
     return root
 
