@@ -24,6 +24,7 @@ CHOICES = {
     "depth_mask": ("union", "intersection"),
     "correctives": ("both", "identity", "none"),
     "skinning": ("lbs", "dqs"),
+    "refine_pose": ("none", "root", "full"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
 
@@ -62,6 +63,17 @@ class TrainConfig:
     w_depth: float = _f(1.0, "weight of L_DM")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
+    w_pose_offset: float = _f(0.0, "weight of a prior on the pose corrective (beyond the paper): its mean "
+                              "squared offset, mm^2. With 24 poses the pose MLP can learn each training "
+                              "frame's residual by heart (pose error, scan noise) instead of what poses "
+                              "do to the skin; the prior keeps it to what the depth maps of many frames "
+                              "agree on. 0 = off, the paper")
+    # ------------------------------------------------------------- pose refinement
+    refine_pose: str = _f("none", "learn a per-frame correction of each training pose with the decoder "
+                          "(dhmlite/model/refine.py): 'none' (the paper), 'root' (wrist position), or "
+                          "'full' (and every joint's rotation); test frames are never refined")
+    refine_lr_root: float = _f(0.05, "Adam learning rate of the root corrections, mm per step")
+    refine_lr_rotation: float = _f(2e-3, "Adam learning rate of the joint-rotation corrections, radians per step")
     # ------------------------------------------------------------- optimisation
     epochs: int = _f(25, "epochs")
     lr: float = _f(1e-3, "Adam learning rate")
@@ -86,10 +98,10 @@ class TrainConfig:
                 raise InputError(f"{name}: expected an integer >= {lo}, got {getattr(self, name)!r}", where)
         if not 0 <= self.forearm_cone < 90:
             raise InputError(f"forearm_cone: expected degrees in [0, 90), got {self.forearm_cone!r}", where)
-        for name in ("lr", "init_scale"):
+        for name in ("lr", "init_scale", "refine_lr_root", "refine_lr_rotation"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
-        for name in ("w_depth", "w_penetration", "w_laplacian"):
+        for name in ("w_depth", "w_penetration", "w_laplacian", "w_pose_offset"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}", where)
         return self

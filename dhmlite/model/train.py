@@ -20,6 +20,7 @@ The pieces, each a small function:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import logging
 import math
 import os
@@ -33,6 +34,7 @@ import torch
 from dhmlite.errors import CheckpointError, InputError
 from dhmlite.model.config import TrainConfig
 from dhmlite.model.decoder import Decoder, lbs_baseline
+from dhmlite.model.refine import PoseRefinement, RefinedDecoder
 from dhmlite.model.run import (
     create_run_folder,
     load_checkpoint,
@@ -139,16 +141,26 @@ def total_loss(terms: dict, weights: dict) -> torch.Tensor:
     return out
 
 
-def train_step(model, optimizer, batch, objective, global_batch: int, world: int = 1) -> dict:
+def train_step(model, optimizer, batch, objective, global_batch: int, world: int = 1,
+               weights: dict | None = None) -> dict:
     """One optimisation step on this process's slice of a global batch.
+
+    ``model``: a :class:`~dhmlite.model.refine.RefinedDecoder` (or DDP around one); the
+    objective sees the batch with the poses the vertices were posed with (refined, where
+    a refinement is on), and its terms plus the model's ``offset`` term (if on) are summed
+    with ``weights`` (default ``objective.weights``).
 
     The loss is ``sum(items) * world / global_batch``; DDP averages gradients over the
     ``world`` processes, so the update is that of the mean over the whole global batch.
     Returns per-item terms and totals (detached) for logging.
     """
-    verts = model(batch.quaternions, batch.root)
+    verts, q, root, offset = model(batch.frames, batch.quaternions, batch.root)
+    if q is not batch.quaternions or root is not batch.root:
+        batch = dataclasses.replace(batch, quaternions=q, root=root)
     terms = objective(verts, batch)
-    total = total_loss(terms, objective.weights)
+    if offset is not None:
+        terms["offset"] = offset
+    total = total_loss(terms, objective.weights if weights is None else weights)
     loss = total.sum() * (world / global_batch)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -346,11 +358,23 @@ class FitResult:
     rank: int = 0
 
 
-def _checkpoint_state(decoder, optimizer, config, epoch, step, best, best_epoch, history, metrics):
+def _checkpoint_state(decoder, refine, optimizer, config, epoch, step, best, best_epoch, history, metrics):
     return {"decoder": decoder.describe(), "model": decoder.state_dict(),
+            "refine": None if refine is None else refine.state_dict(),
             "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step, "best": best,
             "best_epoch": best_epoch, "history": history, "config": config.to_dict(),
             "metrics": metrics}  # fmt: skip
+
+
+def make_optimizer(decoder: Decoder, refine, config: TrainConfig) -> torch.optim.Optimizer:
+    """Adam: the decoder at ``config.lr``; a pose refinement's root and rotation
+    corrections at their own rates (mm and radians per step)."""
+    groups = [{"params": list(decoder.parameters()), "lr": config.lr}]
+    if refine is not None:
+        groups.append({"params": [refine.root], "lr": config.refine_lr_root})
+        if refine.rotation is not None:
+            groups.append({"params": [refine.rotation], "lr": config.refine_lr_rotation})
+    return torch.optim.Adam(groups)
 
 
 def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.PathLike | None, *,
@@ -382,11 +406,13 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
     torch.manual_seed(config.seed)
     out = None if out is None else Path(out)
     decoder.to(device).train()
-    model = decoder
+    refine = None if config.refine_pose == "none" else PoseRefinement(source.n_frames, config.refine_pose).to(device)
+    model = RefinedDecoder(decoder, refine, offsets=config.w_pose_offset > 0)
+    weights = {**objective.weights, **({"offset": config.w_pose_offset} if config.w_pose_offset > 0 else {})}
     if dist.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
-            decoder, device_ids=[device.index] if device.type == "cuda" else None)
-    optimizer = torch.optim.Adam(decoder.parameters(), lr=config.lr)
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = make_optimizer(decoder, refine, config)
     val_key = val_key or (val_objective.names[0] if val_objective is not None else None)
 
     start_epoch, step, best, best_epoch, history = 0, 0, math.inf, -1, []
@@ -394,6 +420,10 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
         state = load_checkpoint(resume)
         try:
             decoder.load_state_dict(state["model"])
+            if (refine is None) != (state.get("refine") is None):
+                raise ValueError("refine_pose differs from the checkpoint's")
+            if refine is not None:
+                refine.load_state_dict(state["refine"])
             optimizer.load_state_dict(state["optimizer"])
         except (RuntimeError, ValueError, KeyError) as e:
             raise CheckpointError(f"does not fit this model ({str(e).splitlines()[0][:160]})", resume) from None
@@ -413,7 +443,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
 
     steplog = None
     if out is not None and dist.main:
-        steplog = StepLog(out / "log.csv", list(objective.names), start_epoch + 1 if resume else 0)
+        steplog = StepLog(out / "log.csv", list(objective.names) + (["offset"] if "offset" in weights else []),
+                          start_epoch + 1 if resume else 0)
 
     from tqdm.auto import tqdm
 
@@ -436,7 +467,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 views = [item_views(config.seed, epoch, b, sl.start + s, source.n_views(int(f)), config.views)
                          for s, f in enumerate(mine)]
                 batch = source.batch(mine, views, device, decoder.template.dtype)
-                out_terms = train_step(model, optimizer, batch, objective, len(items), dist.world)
+                out_terms = train_step(model, optimizer, batch, objective, len(items), dist.world, weights)
                 names = list(out_terms)
                 sums = dist.all_sum(torch.stack([out_terms[k].double().sum() for k in names]))
                 means = {k: float(v) / len(items) for k, v in zip(names, sums.tolist(), strict=True)}
@@ -450,7 +481,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 bar.set_postfix({k: f"{v:.4g}" for k, v in means.items()}, refresh=False)
                 bar.update(1)
             row = {"epoch": epoch + 1, "train_loss": running.get("loss", 0.0) / max(n_items, 1)}
-            for k in objective.names:
+            for k in list(objective.names) + (["offset"] if "offset" in weights else []):
                 row[f"train_{k}"] = running.get(k, 0.0) / max(n_items, 1)
             if val_source is not None:
                 v = evaluate(decoder, val_source, val_objective, dist, config.batch_size)
@@ -458,6 +489,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 improved = v[val_key] < best
             else:
                 improved = row["train_loss"] < best
+            if refine is not None:
+                row.update({f"refine_{k}": x for k, x in refine.summary().items()})
             row["seconds"] = time.perf_counter() - t0
             epoch_seconds.append(row["seconds"])
             history.append(row)
@@ -468,7 +501,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 bar.write(f"epoch {epoch + 1}: {msg}" + (" (best)" if improved else ""))
             if out is not None and dist.main:
                 metrics = {k: x for k, x in row.items() if k != "epoch"}
-                state = _checkpoint_state(decoder, optimizer, config, epoch + 1, step, best, best_epoch,
+                state = _checkpoint_state(decoder, refine, optimizer, config, epoch + 1, step, best, best_epoch,
                                           history, metrics)
                 state["baselines"] = base_vals
                 if improved:
@@ -547,6 +580,6 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
 
 
 __all__ = [
-    "Dist", "FitResult", "compare_decoders", "compare_runs", "comparison_table", "epoch_batches", "evaluate", "fit", "init_distributed",
+    "Dist", "FitResult", "compare_decoders", "compare_runs", "comparison_table", "epoch_batches", "evaluate", "fit", "init_distributed", "make_optimizer",
     "item_views", "plot_curve", "resolve_device", "shard", "total_loss", "train", "train_step",
 ]  # fmt: skip

@@ -1,0 +1,116 @@
+"""Per-frame pose refinement during training (beyond the paper).
+
+The training poses are solved from noisy keypoints (:class:`dhmlite.model.pose.PoseSolver`):
+on the studio, 2 mm of keypoint noise puts the wrist 3.3 mm off on average and turns the
+digits by a few degrees. Trained on such poses, the correctives learn to undo each
+frame's pose error instead of the hand's shape, and the vertex error to the truth grows
+with every epoch. So each training frame gets a small learnable correction of its pose,
+fitted to its depth maps together with the decoder:
+
+- ``root``: ``(N, 3)`` mm, added to the frame's wrist position;
+- ``rotation``: ``(N, 22, 3)``, a rotation per joint (Gibbs vector ``g``: the unit
+  quaternion ``(1, g / 2)`` normalised, about ``|g|`` radians for small ``g``), applied in
+  the joint's local frame: ``R_j' = R_j exp(g_j)``, i.e. ``q_j' = q_j (1, g_j / 2)``.
+
+Both are **centred over the frames** before use (the mean correction is subtracted), so
+a refinement cannot take over what every frame shares: a constant offset of the root or a
+constant turn of a joint is the hand's shape or a bias of the pose solve, which the
+decoder must learn, because it is there at test time too. Only the frame-to-frame noise
+is taken out. Test frames are never refined: a user's decode has keypoints only.
+
+The corrections start at zero (the solved poses) and get their own Adam learning rates
+(``TrainConfig.refine_lr_root``, ``refine_lr_rotation``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dhmlite.errors import InputError
+from dhmlite.model.kinematics import quaternion_multiply
+
+MODES = ("none", "root", "full")
+
+
+def gibbs_quaternion(g: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` Gibbs vectors -> ``(..., 4)`` unit quaternions (w, x, y, z), w > 0:
+    ``(1, g / 2) / |(1, g / 2)|``, a rotation by ``2 atan(|g| / 2)`` about ``g`` (smooth
+    at 0, where its derivative is that of the exponential map)."""
+    q = torch.cat([torch.ones_like(g[..., :1]), 0.5 * g], -1)
+    return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+
+
+class PoseRefinement(nn.Module):
+    """Learnable pose corrections of ``n_frames`` training frames (the module docstring).
+
+    Args:
+        n_frames: frames of the training source (indexed as its ``Batch.frames``).
+        mode: ``"root"`` (wrist position only) or ``"full"`` (and every joint's rotation).
+        n_joints: joints per pose.
+    """
+
+    def __init__(self, n_frames: int, mode: str = "full", n_joints: int = 22):
+        super().__init__()
+        if mode not in MODES[1:]:
+            raise InputError(f"expected one of {MODES[1:]}, got {mode!r}", "refine_pose")
+        self.mode = mode
+        self.root = nn.Parameter(torch.zeros(n_frames, 3, dtype=torch.float64))
+        self.rotation = nn.Parameter(torch.zeros(n_frames, n_joints, 3, dtype=torch.float64)) if mode == "full" else None
+
+    def offsets(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The centred corrections: ``root (N, 3)`` mm and ``rotation (N, J, 3)`` (or None)."""
+        root = self.root - self.root.mean(0, keepdim=True)
+        rot = None if self.rotation is None else self.rotation - self.rotation.mean(0, keepdim=True)
+        return root, rot
+
+    def forward(self, frames: torch.Tensor, quaternions: torch.Tensor, root: torch.Tensor):
+        """Refined ``(quaternions (B, J, 4), root (B, 3))`` of source frames ``frames (B,)``."""
+        d_root, d_rot = self.offsets()
+        frames = frames.to(self.root.device)
+        root = root + d_root[frames].to(root.dtype)
+        if d_rot is not None:
+            q = quaternion_multiply(quaternions, gibbs_quaternion(d_rot[frames].to(quaternions.dtype)))
+            quaternions = torch.where(q[..., :1] < 0, -q, q)  # canonical, as the solver gives them
+        return quaternions, root
+
+    def summary(self) -> dict:
+        """Sizes of the centred corrections: mean and max root shift (mm), mean and max
+        joint turn (degrees), for the run's log."""
+        with torch.no_grad():
+            d_root, d_rot = self.offsets()
+            r = torch.linalg.vector_norm(d_root, dim=-1)
+            out = {"root_mm_mean": float(r.mean()), "root_mm_max": float(r.max())}
+            if d_rot is not None:
+                ang = torch.rad2deg(2 * torch.atan(0.5 * torch.linalg.vector_norm(d_rot, dim=-1)))
+                out.update({"rotation_deg_mean": float(ang.mean()), "rotation_deg_max": float(ang.max())})
+        return out
+
+
+class RefinedDecoder(nn.Module):
+    """What the trainer optimises: a decoder behind an optional :class:`PoseRefinement`
+    (one module, so DDP averages the gradients of both).
+
+    ``forward(frames, quaternions, root) -> (verts, quaternions, root, offsets)``: the
+    posed vertices, the (refined) poses they were posed with, and with ``offsets=True``
+    each item's mean squared pose-corrective offset ``(B,)`` mm^2 (else None).
+    """
+
+    def __init__(self, decoder: nn.Module, refine: PoseRefinement | None = None, offsets: bool = False):
+        super().__init__()
+        self.decoder = decoder
+        self.refine = refine
+        self.offsets = offsets
+
+    def forward(self, frames: torch.Tensor, quaternions: torch.Tensor, root: torch.Tensor):
+        if self.refine is not None:
+            quaternions, root = self.refine(frames, quaternions, root)
+        verts = self.decoder(quaternions, root)
+        off = None
+        if self.offsets:
+            d = self.decoder.pose_corrective(quaternions.to(self.decoder.template.dtype))
+            off = verts.new_zeros(verts.shape[0]) if d is None else d.square().sum(-1).mean(-1)
+        return verts, quaternions, root, off
+
+
+__all__ = ["MODES", "PoseRefinement", "RefinedDecoder", "gibbs_quaternion"]
