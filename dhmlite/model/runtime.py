@@ -36,6 +36,11 @@ from dhmlite.errors import InputError
 from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 
 PRECISIONS = ("fp32", "bf16", "int8", "int8w")
+#: Frames skinned together: their blended transforms (8 x 12 x V floats, 4.8 MB for the
+#: studio's 12.5k vertices) stay in cache between the product and the multiply-adds.
+#: Measured on 2 cores at batch 64: 0.080 ms per frame against 0.099 for the whole batch
+#: at once (bench/decode.py).
+LBS_CHUNK = 8
 
 
 @functools.cache
@@ -263,8 +268,8 @@ class FastDecoder(nn.Module):
                 "conj": conj,  # C_j as 4 x 4 (last row constant)
                 "skin": torch.empty(J, B, 4, 4, dtype=dt, device=device),  # A_j
                 "x": torch.empty(B, 3 * V, dtype=dt, device=device),  # component-major
-                "blend": torch.empty(B * 12, V, dtype=dt, device=device),
-                "soa": torch.empty(B, 3, V, dtype=dt, device=device),
+                "blend": torch.empty(min(B, LBS_CHUNK) * 12, V, dtype=dt, device=device),
+                "soa": torch.empty(min(B, LBS_CHUNK), 3, V, dtype=dt, device=device),
             }
             self._ws[key] = ws
         return ws
@@ -325,19 +330,22 @@ class FastDecoder(nn.Module):
             else:
                 par = skin.index_select(0, lv.parent_index)
             torch.matmul(par, conj[lv.start:lv.stop], out=skin[lv.start:lv.stop])
-        # LBS, component-major: blended transforms (B, 12, V) as one 2D product, applied
-        # with 4 multiply-adds
+        # LBS, component-major, LBS_CHUNK frames at a time (so the blended transforms stay
+        # in cache): blended transforms (C, 12, V) as one 2D product, applied with 4
+        # multiply-adds
         a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B * 12, J)
-        blend = torch.mm(a12, self.weights_t, out=ws["blend"]).view(B, 3, 4, V)
-        xs = x.view(B, 1, 3, V)
-        soa = ws["soa"]
-        soa.copy_(blend[:, :, 3])
-        soa.addcmul_(blend[:, :, 0], xs[:, :, 0])
-        soa.addcmul_(blend[:, :, 1], xs[:, :, 1])
-        soa.addcmul_(blend[:, :, 2], xs[:, :, 2])
         if out is None:
             out = torch.empty(B, V, 3, dtype=dt, device=dev)
-        out.copy_(soa.transpose(1, 2))
+        for s in range(0, B, LBS_CHUNK):
+            C = min(LBS_CHUNK, B - s)
+            blend = torch.mm(a12[12 * s:12 * (s + C)], self.weights_t, out=ws["blend"][:12 * C]).view(C, 3, 4, V)
+            xs = x[s:s + C].view(C, 1, 3, V)
+            soa = ws["soa"][:C]
+            soa.copy_(blend[:, :, 3])
+            soa.addcmul_(blend[:, :, 0], xs[:, :, 0])
+            soa.addcmul_(blend[:, :, 1], xs[:, :, 1])
+            soa.addcmul_(blend[:, :, 2], xs[:, :, 2])
+            out[s:s + C].copy_(soa.transpose(1, 2))
         return out
 
     def decode_functional(self, quaternions: torch.Tensor, root: torch.Tensor) -> torch.Tensor:

@@ -82,10 +82,10 @@ def reference_decode(decoder, q, root=None) -> np.ndarray:
 def test_fast_matches_decoder_and_reference(small_hand, gen, correctives):
     dec = make_decoder(small_hand, correctives)
     fast = FastDecoder.from_decoder(dec)
-    q = random_quaternions(5, 22, 1.2, gen)
+    q = random_quaternions(19, 22, 1.2, gen)  # 19: three LBS chunks of up to 8 frames, the last partial
     q[1] *= 3.0  # not normalised
     q[2, 4] *= -1  # w < 0: the same rotation, the pose vector canonicalises it
-    root = torch.randn(5, 3, generator=gen) * 30
+    root = torch.randn(19, 3, generator=gen) * 30
     with torch.no_grad():
         ref = dec(q, root).numpy()
     got = fast(q, root).numpy()
