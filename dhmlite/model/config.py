@@ -213,7 +213,8 @@ def add_config_arguments(parser) -> None:
     """Add ``--config``, ``--set`` and one ``--<field>`` flag per field to ``parser``."""
     g = parser.add_argument_group("settings (defaults: the paper's configuration)")
     g.add_argument("--config", type=Path, action="append", metavar="FILE",
-                   help="TOML or YAML file of settings (may be repeated; later files win)")
+                   help="TOML or YAML file of settings, or a bundled preset by name: paper, quick, "
+                        "refined (may be repeated; later files win)")
     g.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
                    help="override one setting, e.g. --set lr=1e-4 (may be repeated)")
     for f in fields(TrainConfig):
@@ -226,10 +227,19 @@ def add_config_arguments(parser) -> None:
                        help=f"{f.metadata['help']} (default {f.default!r})")
 
 
+def _preset_or_file(path) -> Path:
+    """``--config NAME``: a file, or else a bundled preset of that name (``paper``,
+    ``quick``, ``refined``)."""
+    p = Path(path)
+    if not p.exists() and p.suffix == "" and (CONFIG_DIR / f"{p.name}.toml").exists() and len(p.parts) == 1:
+        return CONFIG_DIR / f"{p.name}.toml"
+    return p
+
+
 def config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
     """The configuration an argparse namespace from :func:`add_config_arguments` asks for:
     ``base`` (or the defaults) < ``--config`` files < ``--set`` < per-field flags."""
-    config = load_config(*(getattr(args, "config", None) or []), base=base)
+    config = load_config(*(_preset_or_file(p) for p in getattr(args, "config", None) or []), base=base)
     values = parse_overrides(getattr(args, "overrides", None))
     for name in FIELDS:
         text = getattr(args, f"cfg_{name}", None)

@@ -71,6 +71,9 @@ def register(sub, formatter):
     q.add_argument("--arms", default=None, help="comma-separated arms to run (default: all; e.g. a,b,c,e1)")
     q.add_argument("--draws", type=int, default=3, help="(e): random draws")
     q.add_argument("--d-budget", type=float, default=1.0, help="(d): items seen, as a multiple of (a)'s")
+    q.add_argument("--config", action="append", metavar="FILE",
+                   help="training settings of every arm from a TOML/YAML file or a bundled preset "
+                        "(e.g. --config refined); --set wins")
     q.add_argument("--set", action="append", metavar="KEY=VALUE", dest="overrides",
                    help="override a training setting of every arm (e.g. --set epochs=2)")
     q.add_argument("--eval-stride", type=int, default=1, help="evaluate at every N-th pixel of the view bank")
@@ -89,12 +92,21 @@ def run_evaluate(args) -> int:
 
 
 def run_experiments_cmd(args) -> int:
-    from dhmlite.model.config import parse_overrides
+    from dhmlite.model.config import _preset_or_file, apply_values, parse_overrides, read_config_file
+    from dhmlite.model.config import TrainConfig
     from dhmlite.model.experiments import ExperimentSettings, plan_arms, run_experiments
+
+    overrides = {}
+    for path in args.config or []:
+        p = _preset_or_file(path)
+        values = read_config_file(p)
+        apply_values(TrainConfig(), values, str(p))  # an unknown key or a wrong type fails here, naming the file
+        overrides.update(values)
+    overrides.update(parse_overrides(args.overrides))
 
     settings = ExperimentSettings(
         quick=args.quick, arms=tuple(a.strip() for a in args.arms.split(",") if a.strip()) if args.arms else None,
-        draws=args.draws, d_budget=args.d_budget, overrides=parse_overrides(args.overrides),
+        draws=args.draws, d_budget=args.d_budget, overrides=overrides,
         eval_stride=args.eval_stride)  # fmt: skip
     if args.list:
         for arm in plan_arms(args.subject, settings):

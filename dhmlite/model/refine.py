@@ -89,11 +89,13 @@ class PoseRefinement(nn.Module):
 
 class RefinedDecoder(nn.Module):
     """What the trainer optimises: a decoder behind an optional :class:`PoseRefinement`
-    (one module, so DDP averages the gradients of both).
+    (one module, so DDP averages the gradients of both), with an optional prior on the
+    pose corrective.
 
-    ``forward(frames, quaternions, root) -> (verts, quaternions, root, offsets)``: the
-    posed vertices, the (refined) poses they were posed with, and with ``offsets=True``
-    each item's mean squared pose-corrective offset ``(B,)`` mm^2 (else None).
+    ``forward(frames, quaternions, root) -> (verts, quaternions, root, priors)``: the
+    posed vertices, the (refined) poses they were posed with, and ``priors``, a dict of
+    per-item ``(B,)`` terms: with ``offsets=True``, ``offset``, the mean squared pose
+    corrective (mm^2); else empty.
     """
 
     def __init__(self, decoder: nn.Module, refine: PoseRefinement | None = None, offsets: bool = False):
@@ -106,11 +108,12 @@ class RefinedDecoder(nn.Module):
         if self.refine is not None:
             quaternions, root = self.refine(frames, quaternions, root)
         verts = self.decoder(quaternions, root)
-        off = None
+        priors = {}
+        B = verts.shape[0]
         if self.offsets:
             d = self.decoder.pose_corrective(quaternions.to(self.decoder.template.dtype))
-            off = verts.new_zeros(verts.shape[0]) if d is None else d.square().sum(-1).mean(-1)
-        return verts, quaternions, root, off
+            priors["offset"] = verts.new_zeros(B) if d is None else d.square().sum(-1).mean(-1)
+        return verts, quaternions, root, priors
 
 
 __all__ = ["MODES", "PoseRefinement", "RefinedDecoder", "gibbs_quaternion"]

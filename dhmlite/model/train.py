@@ -147,19 +147,17 @@ def train_step(model, optimizer, batch, objective, global_batch: int, world: int
 
     ``model``: a :class:`~dhmlite.model.refine.RefinedDecoder` (or DDP around one); the
     objective sees the batch with the poses the vertices were posed with (refined, where
-    a refinement is on), and its terms plus the model's ``offset`` term (if on) are summed
+    a refinement is on), and its terms plus the model's prior terms (if on) are summed
     with ``weights`` (default ``objective.weights``).
 
     The loss is ``sum(items) * world / global_batch``; DDP averages gradients over the
     ``world`` processes, so the update is that of the mean over the whole global batch.
     Returns per-item terms and totals (detached) for logging.
     """
-    verts, q, root, offset = model(batch.frames, batch.quaternions, batch.root)
+    verts, q, root, priors = model(batch.frames, batch.quaternions, batch.root)
     if q is not batch.quaternions or root is not batch.root:
         batch = dataclasses.replace(batch, quaternions=q, root=root)
-    terms = objective(verts, batch)
-    if offset is not None:
-        terms["offset"] = offset
+    terms = {**objective(verts, batch), **priors}
     total = total_loss(terms, objective.weights if weights is None else weights)
     loss = total.sum() * (world / global_batch)
     optimizer.zero_grad(set_to_none=True)
@@ -408,7 +406,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
     decoder.to(device).train()
     refine = None if config.refine_pose == "none" else PoseRefinement(source.n_frames, config.refine_pose).to(device)
     model = RefinedDecoder(decoder, refine, offsets=config.w_pose_offset > 0)
-    weights = {**objective.weights, **({"offset": config.w_pose_offset} if config.w_pose_offset > 0 else {})}
+    priors = {"offset": config.w_pose_offset} if config.w_pose_offset > 0 else {}
+    weights = {**objective.weights, **priors}
     if dist.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
@@ -443,7 +442,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
 
     steplog = None
     if out is not None and dist.main:
-        steplog = StepLog(out / "log.csv", list(objective.names) + (["offset"] if "offset" in weights else []),
+        steplog = StepLog(out / "log.csv", list(objective.names) + list(priors),
                           start_epoch + 1 if resume else 0)
 
     from tqdm.auto import tqdm
@@ -481,7 +480,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 bar.set_postfix({k: f"{v:.4g}" for k, v in means.items()}, refresh=False)
                 bar.update(1)
             row = {"epoch": epoch + 1, "train_loss": running.get("loss", 0.0) / max(n_items, 1)}
-            for k in list(objective.names) + (["offset"] if "offset" in weights else []):
+            for k in list(objective.names) + list(priors):
                 row[f"train_{k}"] = running.get(k, 0.0) / max(n_items, 1)
             if val_source is not None:
                 v = evaluate(decoder, val_source, val_objective, dist, config.batch_size)

@@ -93,13 +93,14 @@ def test_refined_decoder_is_the_decoder_without_refinement():
     hand = toy_hand()
     dec = Decoder(hand, hidden=32, seed=0).double()
     q, root = random_quats(3, seed=2), torch.randn(3, 3, dtype=torch.float64)
-    verts, q2, root2, off = RefinedDecoder(dec)(torch.arange(3), q, root)
-    assert torch.equal(verts, dec(q, root)) and q2 is q and root2 is root and off is None
+    verts, q2, root2, priors = RefinedDecoder(dec)(torch.arange(3), q, root)
+    assert torch.equal(verts, dec(q, root)) and q2 is q and root2 is root and priors == {}
     # the pose-offset prior: mean squared pose corrective, by a loop
     with torch.no_grad():
         for p in dec.parameters():
             p.add_(0.01 * torch.randn_like(p))
-    _, _, _, off = RefinedDecoder(dec, offsets=True)(torch.arange(3), q, root)
+    _, _, _, priors = RefinedDecoder(dec, offsets=True)(torch.arange(3), q, root)
+    off = priors["offset"]
     for b in range(3):
         d = (dec.rest(q[b:b + 1])[0] - dec.rest()).detach()  # rest with minus without the pose corrective
         ref = sum(float(d[v] @ d[v]) for v in range(len(d))) / len(d)

@@ -44,6 +44,14 @@ def test_toml_and_yaml_files_and_precedence(tmp_path):
     assert parse(["--set", "lr=2"]).lr == 2.0  # an int where a float belongs is fine
 
 
+def test_bundled_presets_by_name():
+    c = parse(["--config", "refined", "--set", "epochs=3"])
+    assert (c.refine_pose, c.w_pose_offset, c.lr, c.epochs) == ("full", 1.0, 1e-4, 3)
+    assert (c.repeats, c.views, c.frames) == (3, 60, "selection")  # the rest stays the paper's
+    with pytest.raises(InputError, match="nosuch"):
+        parse(["--config", "nosuch"])
+
+
 def test_every_field_has_a_flag():
     p = argparse.ArgumentParser()
     add_config_arguments(p)
