@@ -227,7 +227,7 @@ def add_config_arguments(parser) -> None:
                        help=f"{f.metadata['help']} (default {f.default!r})")
 
 
-def _preset_or_file(path) -> Path:
+def config_path(path) -> Path:
     """``--config NAME``: a file, or else a bundled preset of that name (``paper``,
     ``quick``, ``refined``)."""
     p = Path(path)
@@ -239,7 +239,7 @@ def _preset_or_file(path) -> Path:
 def config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
     """The configuration an argparse namespace from :func:`add_config_arguments` asks for:
     ``base`` (or the defaults) < ``--config`` files < ``--set`` < per-field flags."""
-    config = load_config(*(_preset_or_file(p) for p in getattr(args, "config", None) or []), base=base)
+    config = load_config(*(config_path(p) for p in getattr(args, "config", None) or []), base=base)
     values = parse_overrides(getattr(args, "overrides", None))
     for name in FIELDS:
         text = getattr(args, f"cfg_{name}", None)

@@ -92,13 +92,12 @@ def run_evaluate(args) -> int:
 
 
 def run_experiments_cmd(args) -> int:
-    from dhmlite.model.config import _preset_or_file, apply_values, parse_overrides, read_config_file
-    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.config import TrainConfig, apply_values, config_path, parse_overrides, read_config_file
     from dhmlite.model.experiments import ExperimentSettings, plan_arms, run_experiments
 
     overrides = {}
     for path in args.config or []:
-        p = _preset_or_file(path)
+        p = config_path(path)
         values = read_config_file(p)
         apply_values(TrainConfig(), values, str(p))  # an unknown key or a wrong type fails here, naming the file
         overrides.update(values)

@@ -682,7 +682,7 @@ class PoseSolver(nn.Module):
         keypoints, the palm's rotation by :func:`horn_outer` (no SVD) and one product for
         everything linear in it, the 15 digit frames level by level in batched ops."""
         B = keypoints.shape[0]
-        lin = torch.mm(keypoints.reshape(B, 3 * N_KEYPOINTS), self.fused_linear)  # (B, 3 * 120 + 16)
+        lin = torch.mm(keypoints.reshape(B, 3 * N_KEYPOINTS), self.fused_linear)  # (B, 3 * 121 + 16)
         X, N = lin.split_with_sizes((363, 16), 1)
         l1, l2, r1, r2, x, t1w, p, pb, centroid = X.view(B, 121, 3).split_with_sizes((15, 15, 15, 15, 15, 1, 22, 22, 1), 1)
         # palm rotation Q (Horn, no SVD); everything needed of Q is linear in u u^T

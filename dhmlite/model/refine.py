@@ -28,9 +28,10 @@ import torch
 from torch import nn
 
 from dhmlite.errors import InputError
+from dhmlite.model.config import CHOICES
 from dhmlite.model.kinematics import quaternion_multiply
 
-MODES = ("none", "root", "full")
+MODES = CHOICES["refine_pose"]  # ("none", "root", "full"), TrainConfig.refine_pose
 
 
 def gibbs_quaternion(g: torch.Tensor) -> torch.Tensor:

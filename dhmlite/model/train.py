@@ -408,6 +408,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
     model = RefinedDecoder(decoder, refine, offsets=config.w_pose_offset > 0)
     priors = {"offset": config.w_pose_offset} if config.w_pose_offset > 0 else {}
     weights = {**objective.weights, **priors}
+    train_names = list(objective.names) + list(priors)  # the logged per-step terms
     if dist.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
@@ -442,8 +443,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
 
     steplog = None
     if out is not None and dist.main:
-        steplog = StepLog(out / "log.csv", list(objective.names) + list(priors),
-                          start_epoch + 1 if resume else 0)
+        steplog = StepLog(out / "log.csv", train_names, start_epoch + 1 if resume else 0)
 
     from tqdm.auto import tqdm
 
@@ -480,7 +480,7 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 bar.set_postfix({k: f"{v:.4g}" for k, v in means.items()}, refresh=False)
                 bar.update(1)
             row = {"epoch": epoch + 1, "train_loss": running.get("loss", 0.0) / max(n_items, 1)}
-            for k in list(objective.names) + list(priors):
+            for k in train_names:
                 row[f"train_{k}"] = running.get(k, 0.0) / max(n_items, 1)
             if val_source is not None:
                 v = evaluate(decoder, val_source, val_objective, dist, config.batch_size)

@@ -1,6 +1,6 @@
 """Pose refinement (dhmlite/model/refine.py): the Gibbs-vector rotation against scipy, the
 centring (a correction every frame shares changes nothing), and, on the toy problem of
-test_train_loop, that a fit whose training roots are noisy recovers them and ends nearer
+test_train_loop, that a fit whose training roots are noisy (and refined) ends nearer
 the truth on clean poses than the same fit without refinement."""
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ class NoisyRoots(ToySource):
         self.root = self.true_root + (noise - noise.mean(0))
 
 
-def test_refinement_recovers_noisy_roots_and_learns_the_shape_better():
+def test_refinement_of_noisy_roots_learns_the_shape_better():
     hand = toy_hand()
     src = NoisyRoots(hand)
     clean = ToySource(hand)  # same poses and truth, true roots
