@@ -12,8 +12,9 @@ just ran), after a warm-up:
   (256 x 3V: 256 x 37,536 for the studio's 12,512 vertices), ``torch.mv``; the floor
   that one batch-1 decode has to read;
 - ``e2e b1``: keypoints (1, 21, 3) -> vertices (1, V, 3), FastDecoder.from_keypoints with a
-  preallocated output; and its two halves, ``pose b1`` (the pose solver) and ``decode b1``
-  (quaternions -> vertices);
+  preallocated output; and its two halves, ``pose b1`` (the pose solver, eager; ``pose
+  graph b1`` the traced graph that ``from_keypoints`` runs) and ``decode b1`` (quaternions ->
+  vertices);
 - ``torch b1``: the plain Decoder (quaternions -> vertices), for comparison;
 - ``onnx b1``: the exported decoder (the fast graph) in onnxruntime (quaternions ->
   vertices), and ``onnx e2e b1`` the keypoints -> vertices graph (pose solve included);
@@ -179,6 +180,9 @@ def main(argv=None) -> int:
             so = ort.SessionOptions()
             so.intra_op_num_threads = th
             so.inter_op_num_threads = 1
+            # onnxruntime's workers spin between runs by default; in the interleaved loop they
+            # took a core from torch's 2-thread calls (p99 of 25 to 48 ms at batch 1)
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
             sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
             ksess = (ort.InferenceSession(str(onnx_kp_path), so, providers=["CPUExecutionProvider"])
                      if onnx_kp_path else None)  # fmt: skip
@@ -187,6 +191,7 @@ def main(argv=None) -> int:
             "gemv": lambda: torch.mv(W, h),
             "e2e b1": lambda: fast.from_keypoints(kp1, out=out1),
             "pose b1": lambda: fast.solve(kp1),
+            "pose graph b1": lambda: fast.solve_graph(1)(kp1),
             "decode b1": lambda: fast(q1, out=out1),
             "decode bf16 b1": lambda: fast16(q1, out=out1),
             "e2e bf16 b1": lambda: fast16.from_keypoints(kp1, out=out1),
@@ -200,6 +205,7 @@ def main(argv=None) -> int:
         b64 = {
             "e2e b64": lambda: fast.from_keypoints(kp64, out=out64),
             "pose b64": lambda: fast.solve(kp64),
+            "pose graph b64": lambda: fast.solve_graph(64)(kp64),
             "decode b64": lambda: fast(q64, out=out64),
             "decode bf16 b64": lambda: fast16(q64, out=out64),
             "e2e bf16 b64": lambda: fast16.from_keypoints(kp64, out=out64),
@@ -279,6 +285,7 @@ def main(argv=None) -> int:
         "batch64_fp32_ms_per_frame": b["e2e b64"]["median_ms"],
         "decode_batch1_ms": b["decode b1"]["median_ms"],
         "pose_batch1_ms": b["pose b1"]["median_ms"],
+        "pose_graph_batch1_ms": b["pose graph b1"]["median_ms"],
         "decode_batch64_ms_per_frame": b["decode b64"]["median_ms"],
         "pose_batch64_ms_per_frame": b["pose b64"]["median_ms"],
         "bf16_batch64_ms_per_frame": b["e2e bf16 b64"]["median_ms"],

@@ -92,7 +92,13 @@ def run_evaluate(args) -> int:
 
 
 def run_experiments_cmd(args) -> int:
-    from dhmlite.model.config import TrainConfig, apply_values, config_path, parse_overrides, read_config_file
+    from dhmlite.model.config import (
+        TrainConfig,
+        apply_values,
+        config_path,
+        parse_overrides,
+        read_config_file,
+    )
     from dhmlite.model.experiments import ExperimentSettings, plan_arms, run_experiments
 
     overrides = {}

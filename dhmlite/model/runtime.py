@@ -11,7 +11,7 @@
 - a quaternion's rotation matrix is linear in its outer product ``q q^T``, so the 22
   rotations come from one ``(16, 9)`` product instead of a dozen elementwise ops;
 - LBS blends the 22 skinning transforms per vertex with one ``(V, J) x (J, 12)`` product
-  and applies them with four fused multiply-adds; all large intermediates live in
+  and applies them with three fused multiply-adds (the translation is the first one's addend); all large intermediates live in
   workspaces allocated once per batch size (no allocator round trips per call).
 
 Call ``fast(quaternions (B, 22, 4), root=None, out=None) -> (B, V, 3)`` mm, or
@@ -36,11 +36,19 @@ from dhmlite.errors import InputError
 from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 
 PRECISIONS = ("fp32", "bf16", "int8", "int8w")
+#: Run :meth:`FastDecoder.from_keypoints`'s pose solve as a TorchScript graph
+#: (:meth:`FastDecoder.solve_graph`); False: the eager solve.
+TRACE_SOLVE = True
 #: Frames skinned together: their blended transforms (8 x 12 x V floats, 4.8 MB for the
 #: studio's 12.5k vertices) stay in cache between the product and the multiply-adds.
 #: Measured on 2 cores at batch 64: 0.080 ms per frame against 0.099 for the whole batch
 #: at once (bench/decode.py).
 LBS_CHUNK = 8
+#: From this batch size on, the int8 pose corrective runs on oneDNN's kernel (AMX where the
+#: CPU has it) instead of fbgemm's. Measured on the 2-core test machine (Sapphire Rapids),
+#: ms per frame for the 256 x 37,536 layer: fbgemm 0.047 / 0.035 / 0.026 at batch 8 / 16 /
+#: 64, oneDNN 0.057 / 0.031 / 0.012; at batch 1, 0.265 against 0.285.
+INT8_ONEDNN_BATCH = 16
 
 
 @functools.cache
@@ -65,15 +73,17 @@ def _quantize_rows(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return q, scale
 
 
-def _pack_int8(q: torch.Tensor, scale: torch.Tensor):
-    """Prepacked weights for ``torch.ops.quantized.linear_dynamic`` (fbgemm/x86: uint8
-    activations quantised per call, int8 weights per output channel, int32 accumulation)."""
+def _pack_int8(q: torch.Tensor, scale: torch.Tensor, engines=("x86", "fbgemm", "onednn")):
+    """Prepacked weights for ``torch.ops.quantized.linear_dynamic`` (uint8 activations
+    quantised per call, int8 weights per output channel, int32 accumulation), for the first
+    of ``engines`` that this torch supports (``x86``/``fbgemm``: fbgemm's AVX2/AVX-512
+    kernels; ``onednn``: oneDNN's, with AMX where the CPU has it). None if none is."""
     import warnings
 
     engine = torch.backends.quantized.engine
-    want = next((e for e in ("x86", "fbgemm", "onednn") if e in torch.backends.quantized.supported_engines), None)
+    want = next((e for e in engines if e in torch.backends.quantized.supported_engines), None)
     if want is None:
-        raise InputError("this torch build has no x86/fbgemm/onednn quantized engine", "precision")
+        return None
     try:
         torch.backends.quantized.engine = want
         with warnings.catch_warnings():
@@ -165,7 +175,7 @@ class FastDecoder(nn.Module):
     ``rest (3V,)`` template + identity corrective + pose-MLP output bias, mm;
     ``w1t (4J, H)``, ``b1 (H,)`` the pose MLP's first layer; ``w2t (H, 3V)`` its last
     layer (float32; bfloat16 is stored transposed, ``(3V, H)``; int8 too, with
-    ``w2_scale (3V,)``, and prepacked for fbgemm on the CPU); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
+    ``w2_scale (3V,)``, and prepacked for fbgemm and oneDNN on the CPU); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
     ``weights_t (J, V)``; ``bind (J, 4, 4)`` (original order, for :meth:`hand`).
     """
 
@@ -192,12 +202,17 @@ class FastDecoder(nn.Module):
             w2t = w2t[:, soa].contiguous()
             if precision == "bf16":  # row-major (3V, H): oneDNN's bf16 gemv/gemm want it so
                 w2t = w2t.t().contiguous().to(torch.bfloat16)
-            self._w2_packed = None
+            self._w2_packed = self._w2_packed_large = None
             if precision in ("int8", "int8w"):  # (3V, H) int8 + per-row scales
                 w2t, w2_scale = _quantize_rows(w2t.t())
                 self.register_buffer("w2_scale", w2_scale)
                 if precision == "int8" and w2t.device.type == "cpu":  # prepacked for fbgemm
                     self._w2_packed = _pack_int8(w2t, w2_scale)
+                    if self._w2_packed is None:
+                        raise InputError("this torch build has no x86/fbgemm/onednn quantized engine",
+                                         "precision")
+                    if "onednn" in torch.backends.quantized.supported_engines:  # and for oneDNN
+                        self._w2_packed_large = _pack_int8(w2t, w2_scale, ("onednn",))
                 if precision == "int8w":
                     if not int8_weight_kernel():
                         raise InputError("this torch has no CPU torch._weight_int8pack_mm "
@@ -216,6 +231,8 @@ class FastDecoder(nn.Module):
             list(JOINT_NAMES) if J == len(JOINT_NAMES) else [f"joint{j}" for j in range(J)])
         self._ws: dict = {}
         self._solver = None
+        self._graphs: dict = {}
+        self._trace_failed = False
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -227,7 +244,8 @@ class FastDecoder(nn.Module):
         corrective's last layer in bfloat16; it pays at large batches, with AMX) or
         ``"int8"`` (that layer's weights int8 per output channel, its input quantised to
         uint8 per call, ``torch.ops.quantized.linear_dynamic``: a quarter of the bytes the
-        memory-bound batch-1 product reads) or ``"int8w"`` (the same int8 weights, the
+        memory-bound batch-1 product reads; fbgemm's kernel below
+        :data:`INT8_ONEDNN_BATCH` frames, oneDNN's from there on) or ``"int8w"`` (the same int8 weights, the
         input and output in bfloat16, ``torch._weight_int8pack_mm``, the weight-only
         kernel of LLM decoding on CPUs; on the 2-core test machine it was no faster than
         ``"int8"`` end to end, see bench/decode.py). Use :func:`precision_error` to see
@@ -307,7 +325,10 @@ class FastDecoder(nn.Module):
                 y = torch._weight_int8pack_mm(h.to(torch.bfloat16), self.w2t, self.w2_scale_bf16)
                 torch.add(self.rest, y, out=x)
             elif self._w2_packed is not None:  # int8: dynamic uint8 activations, int32 sums
-                torch.add(self.rest, torch.ops.quantized.linear_dynamic(h, self._w2_packed, False), out=x)
+                packed = self._w2_packed
+                if B >= INT8_ONEDNN_BATCH and self._w2_packed_large is not None:
+                    packed = self._w2_packed_large
+                torch.add(self.rest, torch.ops.quantized.linear_dynamic(h, packed, False), out=x)
             elif self.w2t.dtype == torch.int8:  # int8 off the CPU: dequantised product
                 torch.addmm(self.rest, h, (self.w2t.to(dt) * self.w2_scale[:, None]).t(), out=x)
             elif B == 1:
@@ -331,7 +352,7 @@ class FastDecoder(nn.Module):
                 par = skin.index_select(0, lv.parent_index)
             torch.matmul(par, conj[lv.start:lv.stop], out=skin[lv.start:lv.stop])
         # LBS, component-major, LBS_CHUNK frames at a time (so the blended transforms stay
-        # in cache): blended transforms (C, 12, V) as one 2D product, applied with 4
+        # in cache): blended transforms (C, 12, V) as one 2D product, applied with 3
         # multiply-adds
         a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B * 12, J)
         if out is None:
@@ -340,9 +361,7 @@ class FastDecoder(nn.Module):
             C = min(LBS_CHUNK, B - s)
             blend = torch.mm(a12[12 * s:12 * (s + C)], self.weights_t, out=ws["blend"][:12 * C]).view(C, 3, 4, V)
             xs = x[s:s + C].view(C, 1, 3, V)
-            soa = ws["soa"][:C]
-            soa.copy_(blend[:, :, 3])
-            soa.addcmul_(blend[:, :, 0], xs[:, :, 0])
+            soa = torch.addcmul(blend[:, :, 3], blend[:, :, 0], xs[:, :, 0], out=ws["soa"][:C])
             soa.addcmul_(blend[:, :, 1], xs[:, :, 1])
             soa.addcmul_(blend[:, :, 2], xs[:, :, 2])
             out[s:s + C].copy_(soa.transpose(1, 2))
@@ -407,13 +426,61 @@ class FastDecoder(nn.Module):
                        side: str = "right") -> torch.Tensor:
         """The whole path: ``keypoints (B, 21, 3)`` mm (DeepHandMesh's keypoint order,
         :data:`dhmlite.hand.KEYPOINT_NAMES`) -> ``(B, V, 3)`` posed vertices, mm. A left
-        hand (``side="left"``) is mirrored into right-hand space, decoded, mirrored back."""
+        hand (``side="left"``) is mirrored into right-hand space, decoded, mirrored back.
+
+        The pose solve runs as a traced graph (:meth:`solve_graph`) where it can: the same
+        ops as :meth:`solve`, without Python between them."""
         with torch.inference_mode():
-            pose = self.solve(keypoints, side)
-            verts = self._decode(pose.quaternions, pose.root, out)
-            if pose.mirrored:
+            check_shape(keypoints, ("B", 21, 3), "keypoints")
+            if side not in ("right", "left"):
+                raise InputError(f"expected 'right' or 'left', got {side!r}", "side")
+            kp = torch.as_tensor(keypoints).to(device=self.rest.device, dtype=self.rest.dtype)
+            graph = self.solve_graph(kp.shape[0])
+            if graph is None or not bool(torch.isfinite(kp).all()):  # (the solver names the bad frame)
+                pose = self.solve(kp, side)
+                quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
+            else:
+                from dhmlite.model.pose import mirror_points
+
+                mirrored = side == "left"
+                quaternions, root = graph(mirror_points(kp) if mirrored else kp)
+            verts = self._decode(quaternions, root, out)
+            if mirrored:
                 verts[..., 0].neg_()
             return verts
+
+    def solve_graph(self, batch: int):
+        """The fused pose solve (keypoints ``(batch, 21, 3)`` -> quaternions, root), bone
+        lengths normalised to this decoder's, traced and frozen by TorchScript for this
+        batch size on first use (kept for a few sizes). At batch 1 on 2 cores it takes
+        0.13 ms against 0.23 ms eager: the solve is some 70 small ops, and eager torch
+        pays Python and dispatch for each. None where tracing is off (:data:`TRACE_SOLVE`)
+        or failed (a warning says why; the eager solve is used)."""
+        if not TRACE_SOLVE or self._trace_failed:
+            return None
+        key = (batch, self.rest.dtype, self.rest.device)
+        graph = self._graphs.get(key)
+        if graph is None:
+            import warnings
+
+            example = torch.zeros(batch, 21, 3, dtype=self.rest.dtype, device=self.rest.device)
+            example[:, :, 0] = torch.arange(21, dtype=example.dtype)  # any finite input: the
+            example[:, :, 1] = torch.arange(21, dtype=example.dtype) % 5  # graph has no branches
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # TorchScript's deprecation notices
+                    traced = torch.jit.trace(_SolveGraph(self.pose_solver(), self.bone_lengths), (example,),
+                                             check_trace=False)
+                    graph = torch.jit.freeze(traced.eval())
+            except Exception as e:  # noqa: BLE001 - any tracer failure: fall back to eager
+                warnings.warn(f"the pose solve could not be traced ({type(e).__name__}: {e}); "
+                              "decoding with the eager solve", RuntimeWarning, stacklevel=3)
+                self._trace_failed = True
+                return None
+            if len(self._graphs) >= 4:
+                self._graphs.pop(next(iter(self._graphs)))
+            self._graphs[key] = graph
+        return graph
 
     def hand(self) -> HandModel:
         """The baked rest mesh (template + identity corrective + output bias) as a
@@ -429,6 +496,20 @@ class FastDecoder(nn.Module):
 
     def extra_repr(self) -> str:
         return f"verts={self.n_verts}, joints={self.n_joints}, precision={self.precision!r}"
+
+
+class _SolveGraph(nn.Module):
+    """The fused pose solve as a module of tensors in, tensors out (what the tracer takes):
+    ``keypoints (B, 21, 3)`` -> ``(quaternions (B, J, 4), root (B, 3))``."""
+
+    def __init__(self, solver, bone_lengths):
+        super().__init__()
+        self.solver = solver
+        self.register_buffer("bone_lengths", bone_lengths)
+
+    def forward(self, keypoints):
+        pose = self.solver._solve(keypoints, self.bone_lengths, False)
+        return pose.quaternions, pose.root
 
 
 @torch.no_grad()

@@ -270,7 +270,7 @@ def test_palm_root_is_the_wrist_on_exact_keypoints(hand, solver):
     kp, joints = pose_keypoints(hand, R, root)
     wrist = PoseSolver(hand, dtype=torch.float64, root="wrist")
     for s in (solver, wrist):
-        for path in (s, lambda k: s._solve_reference(k, None, False)):
+        for path in (s, lambda k, s=s: s._solve_reference(k, None, False)):
             assert torch.allclose(path(kp).root, joints[:, 0], atol=1e-9)
 
 

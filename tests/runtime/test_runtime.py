@@ -11,6 +11,7 @@ import torch
 from dhmlite.errors import InputError
 from dhmlite.hand import HandModel
 from dhmlite.model.runtime import (
+    INT8_ONEDNN_BATCH,
     FastDecoder,
     _level_plan,
     _quat_outer_to_matrix,
@@ -179,6 +180,33 @@ def test_from_keypoints_matches_pose_solver_then_decoder(small_decoder, gen):
     assert (left * mirror - got).abs().max() < 1e-3
 
 
+def test_traced_pose_solve_is_the_eager_solve(small_decoder, gen, monkeypatch):
+    import dhmlite.model.runtime as runtime
+
+    fast = FastDecoder.from_decoder(small_decoder)
+    q = random_quaternions(6, 22, 0.5, gen)
+    kp = keypoints_of(small_decoder, q, torch.randn(6, 3, generator=gen) * 10).float()
+    kp = kp + torch.randn(kp.shape, generator=gen)  # noisy keypoints: not a fixed point of the solve
+    for B, side in ((1, "right"), (6, "right"), (6, "left")):
+        graph = fast.solve_graph(B)
+        assert graph is not None
+        q_t, root_t = graph(kp[:B])
+        eager = fast.pose_solver()(kp[:B], fast.bone_lengths)
+        assert (q_t - eager.quaternions).abs().max() < 1e-6 and (root_t - eager.root).abs().max() < 1e-5
+        got = fast.from_keypoints(kp[:B], side=side).clone()
+        monkeypatch.setattr(runtime, "TRACE_SOLVE", False)
+        assert fast.solve_graph(B) is None
+        ref = fast.from_keypoints(kp[:B], side=side)
+        monkeypatch.setattr(runtime, "TRACE_SOLVE", True)
+        assert (got - ref).abs().max() < 1e-4
+    assert len(fast._graphs) == 2  # one graph per batch size, reused
+    # a NaN frame still gets the solver's error, naming the keypoints
+    bad = kp[:2].clone()
+    bad[1, 4, 0] = float("nan")
+    with pytest.raises(InputError, match="keypoints"):
+        fast.from_keypoints(bad)
+
+
 def test_bf16_moves_vertices_less_than_0_05_mm(small_hand):
     # pose correctives up to ~7 mm (DeepHandMesh's are a few mm): bf16 rounding ~0.4% of it
     dec = make_decoder(small_hand, scale=0.5)
@@ -222,14 +250,22 @@ def test_int8_moves_vertices_less_than_0_05_mm(small_hand):
     fast = FastDecoder.from_decoder(dec, "int8")
     assert fast.w2t.dtype == torch.int8 and fast.precision == "int8"
     g = torch.Generator().manual_seed(9)
-    for B in (1, 5):
+    for B in (1, 5, INT8_ONEDNN_BATCH + 3):  # fbgemm's kernel, then oneDNN's
         q = random_quaternions(B, 22, 0.6, g)
         root = torch.randn(B, 3, generator=g) * 10
         with torch.no_grad():
             ref = dec(q, root)
-            assert 0 < (fast(q, root) - ref).abs().max() < 0.05
+            got = fast(q, root).clone()
+            assert 0 < (got - ref).abs().max() < 0.05
             # the functional (export) form uses the dequantised weights: same bound
             assert (fast.decode_functional(q, root) - ref).abs().max() < 0.05
+    if "onednn" in torch.backends.quantized.supported_engines:
+        assert fast._w2_packed_large is not None
+        # the two kernels compute the same product (activations quantised per batch, int32
+        # sums): the batch on fbgemm's is the batch on oneDNN's, up to float rounding
+        fast._w2_packed_large = None
+        with torch.no_grad():
+            assert (fast(q, root) - got).abs().max() < 1e-4
 
 
 @pytest.mark.skipif(not int8_weight_kernel(), reason="no CPU torch._weight_int8pack_mm in this torch")
