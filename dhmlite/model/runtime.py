@@ -11,8 +11,13 @@
 - a quaternion's rotation matrix is linear in its outer product ``q q^T``, so the 22
   rotations come from one ``(16, 9)`` product instead of a dozen elementwise ops;
 - LBS blends the 22 skinning transforms per vertex with one ``(V, J) x (J, 12)`` product
-  and applies them with three fused multiply-adds (the translation is the first one's addend); all large intermediates live in
-  workspaces allocated once per batch size (no allocator round trips per call).
+  and applies them with three fused multiply-adds (the translation is the first one's
+  addend); all large intermediates live in workspaces allocated once per batch size (no
+  allocator round trips per call);
+- int8 weights are prepacked for fbgemm (small batches) and for oneDNN (from
+  :data:`INT8_ONEDNN_BATCH` frames on: AMX where the CPU has it);
+- :meth:`FastDecoder.from_keypoints` runs the pose solve (some 70 small ops) as a
+  TorchScript graph traced once per batch size, so Python does not run between the ops.
 
 Call ``fast(quaternions (B, 22, 4), root=None, out=None) -> (B, V, 3)`` mm, or
 ``fast.from_keypoints(keypoints (B, 21, 3))`` for the whole path (needs the pose solver
