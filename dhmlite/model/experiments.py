@@ -12,7 +12,13 @@ b    LBS only: the template posed by skinning alone (no training; (a)'s baseline
 c    ours with DeepHandMesh's intersection-only depth mask
 d    all training frames (the "DeepHandMesh on all poses" analogue); ``repeats = 1`` and
      as many epochs as give (a)'s number of items seen times ``d_budget`` (a CPU cannot
-     afford 25 epochs of 1,070 poses x 3)
+     afford 25 epochs of 1,070 poses x 3); without pose refinement even where the base
+     has it. Adam's first step on a correction that has had no gradient is about 3x its
+     learning rate, and momentum carries it some 10x further after its frame has left
+     the batch. A frame seen once per epoch gets no later gradient to pull it back. On the
+     studio, ``--config refined``'s (d) diverged: its training L_DM went from 17 to 50
+     within the first epoch, with root corrections of 14.6 mm on average (29 mm at most;
+     (a): 1.4 mm) and joint turns of 9.8 degrees
 e1.. ``draws`` random draws of as many poses as (a) selects (``frames = "random"``,
      ``seed`` = 1, 2, ...: the draw and the initialisation change together)
 f_*  views per pose x learning rate: (6, 20, 60) x (1e-4, 1e-3) on the full
@@ -125,13 +131,17 @@ def plan_arms(subject: str | os.PathLike, settings: ExperimentSettings = Experim
     n_all = len(subj.split("train"))
     items_a = base.epochs * n_sel * base.repeats
     d_epochs = max(1, math.ceil(settings.d_budget * items_a / max(n_all, 1)))
+    d_over = {"frames": "all", "repeats": 1, "epochs": d_epochs}
+    d_note = ""
+    if base.refine_pose != "none":  # see the module docstring
+        d_over["refine_pose"] = "none"
+        d_note = "; no pose refinement: each frame is seen only " + str(d_epochs) + " times"
     arms = [
         Arm("a", "a", f"ours: {n_sel} selected poses, union depth mask + wrist mask"),
         Arm("b", "b", "LBS only (template posed by skinning, no correctives, no training)", train=False),
         Arm("c", "c", "ours with DeepHandMesh's intersection-only depth mask", {"depth_mask": "intersection"}),
         Arm("d", "d", f"all {n_all} training frames ({d_epochs} epochs x 1 repeat: "
-                      f"{d_epochs * n_all} items vs (a)'s {items_a})",
-            {"frames": "all", "repeats": 1, "epochs": d_epochs}),
+                      f"{d_epochs * n_all} items vs (a)'s {items_a}{d_note})", d_over),
     ]  # fmt: skip
     for k in range(1, settings.draws + 1):
         arms.append(Arm(f"e{k}", "e", f"{n_sel} random poses, draw {k} (seed {base.seed + k})",

@@ -45,6 +45,9 @@ from dhmlite.model.run import (
 
 log = logging.getLogger(__name__)
 
+#: With pose refinement, train warns below this many visits per frame (epochs x repeats).
+REFINE_MIN_VISITS = 10
+
 
 # ------------------------------------------------------------------ sampling plan
 def epoch_batches(n_frames: int, repeats: int, batch_size: int, seed: int, epoch: int,
@@ -405,6 +408,12 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
     out = None if out is None else Path(out)
     decoder.to(device).train()
     refine = None if config.refine_pose == "none" else PoseRefinement(source.n_frames, config.refine_pose).to(device)
+    if refine is not None and config.epochs * config.repeats < REFINE_MIN_VISITS and dist.rank == 0:
+        log.warning("refine_pose=%r with each frame seen %d times (epochs x repeats): Adam's "
+                    "momentum moves a frame's correction long after the frame has left the batch, "
+                    "and nothing pulls it back. Refinement suits a small selection seen often (the "
+                    "paper's 24 poses x 3 repeats x 25 epochs); consider refine_pose='none'",
+                    config.refine_pose, config.epochs * config.repeats)  # fmt: skip
     model = RefinedDecoder(decoder, refine, offsets=config.w_pose_offset > 0)
     priors = {"offset": config.w_pose_offset} if config.w_pose_offset > 0 else {}
     weights = {**objective.weights, **priors}

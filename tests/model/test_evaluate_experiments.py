@@ -43,6 +43,11 @@ def test_plan_arms(subject):
     assert [a.key for a in some][:2] == ["a", "c"] and len(some) == 8  # (a) always comes along
     with pytest.raises(InputError, match="unknown arm"):
         plan_arms(subject, ExperimentSettings(arms=("z",)))
+    # with pose refinement in the base, (d) (each frame seen a few times) goes without it
+    refined = plan_arms(subject, ExperimentSettings(overrides={"refine_pose": "full"}))
+    d = next(a for a in refined if a.key == "d")
+    assert d.overrides["refine_pose"] == "none" and "no pose refinement" in d.label
+    assert all("refine_pose" not in a.overrides for a in refined if a.key != "d")
 
 
 def test_experiments_table_and_restart(subject, tmp_path):
