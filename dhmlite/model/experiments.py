@@ -305,8 +305,8 @@ def write_tables(out: Path, rows: list[dict], lines: list[str], targets: dict, i
            f"{PAPER['ours'] / PAPER['deephandmesh_own_encoder']:.3f} (its own encoder)."]
     by = {r["arm"]: r for r in rows}
     if "a" in by and "d" in by:
-        md.append(f"Here (a) / (d) = {by['a']['depth_loss'] / by['d']['depth_loss']:.3f}; "
-                  + (f"(a) / (c) = {by['a']['depth_loss'] / by['c']['depth_loss']:.3f}." if "c" in by else ""))
+        here = [f"(a) / ({k}) = {by['a']['depth_loss'] / by[k]['depth_loss']:.3f}" for k in ("d", "c") if k in by]
+        md.append("Here " + "; ".join(here) + ".")
     md += ["", "## Targets (issue 8, for the full configuration)", ""] + [f"- {x}" for x in lines]
     md += ["", f"Wall time: {info['seconds']:.0f} s for the arms run this time ({', '.join(info['ran']) or 'none'}); "
            f"skipped as finished: {', '.join(info['skipped']) or 'none'}.", ""]
@@ -353,7 +353,9 @@ def run_experiments(subject: str | os.PathLike, out: str | os.PathLike | None = 
         else:
             rows.append(_row(arm, metrics[arm.same_as or arm.key]))
     rows, lines, targets = summarise(rows)
-    info = {"subject": str(subject.resolve()), "base": "train --quick" if settings.quick else "the paper's",
+    changed = ", ".join(f"{k}={v!r}" for k, v in settings.overrides.items())
+    base_name = "train --quick" if settings.quick else "the paper's"
+    info = {"subject": str(subject.resolve()), "base": f"{base_name} with {changed}" if changed else base_name,
             "settings": asdict(settings), "n_test_frames": metrics["a"]["n_test_frames"],
             "seconds": time.perf_counter() - t0, "ran": ran, "skipped": skipped}  # fmt: skip
     paths = write_tables(out, rows, lines, targets, info)
