@@ -135,7 +135,7 @@ def plan_arms(subject: str | os.PathLike, settings: ExperimentSettings = Experim
     d_note = ""
     if base.refine_pose != "none":  # see the module docstring
         d_over["refine_pose"] = "none"
-        d_note = "; no pose refinement: each frame is seen only " + str(d_epochs) + " times"
+        d_note = f"; no pose refinement: each frame is seen only {d_epochs} times"
     arms = [
         Arm("a", "a", f"ours: {n_sel} selected poses, union depth mask + wrist mask"),
         Arm("b", "b", "LBS only (template posed by skinning, no correctives, no training)", train=False),

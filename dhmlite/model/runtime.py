@@ -216,8 +216,7 @@ class FastDecoder(nn.Module):
                     if self._w2_packed is None:
                         raise InputError("this torch build has no x86/fbgemm/onednn quantized engine",
                                          "precision")
-                    if "onednn" in torch.backends.quantized.supported_engines:  # and for oneDNN
-                        self._w2_packed_large = _pack_int8(w2t, w2_scale, ("onednn",))
+                    self._w2_packed_large = _pack_int8(w2t, w2_scale, ("onednn",))  # None without oneDNN
                 if precision == "int8w":
                     if not int8_weight_kernel():
                         raise InputError("this torch has no CPU torch._weight_int8pack_mm "
@@ -423,9 +422,12 @@ class FastDecoder(nn.Module):
     def solve(self, keypoints: torch.Tensor, side: str = "right"):
         """``keypoints (B, 21, 3)`` mm -> :class:`~dhmlite.model.pose.Pose` (quaternions,
         root) for this decoder: bone lengths normalised to the decoder's."""
+        return self.pose_solver()(self._keypoints(keypoints), self.bone_lengths, side=side)
+
+    def _keypoints(self, keypoints) -> torch.Tensor:
+        """``(B, 21, 3)`` keypoints checked and on this decoder's device and dtype."""
         check_shape(keypoints, ("B", 21, 3), "keypoints")
-        kp = torch.as_tensor(keypoints).to(device=self.rest.device, dtype=self.rest.dtype)
-        return self.pose_solver()(kp, self.bone_lengths, side=side)
+        return torch.as_tensor(keypoints).to(device=self.rest.device, dtype=self.rest.dtype)
 
     def from_keypoints(self, keypoints: torch.Tensor, out: torch.Tensor | None = None,
                        side: str = "right") -> torch.Tensor:
@@ -436,13 +438,12 @@ class FastDecoder(nn.Module):
         The pose solve runs as a traced graph (:meth:`solve_graph`) where it can: the same
         ops as :meth:`solve`, without Python between them."""
         with torch.inference_mode():
-            check_shape(keypoints, ("B", 21, 3), "keypoints")
-            if side not in ("right", "left"):
-                raise InputError(f"expected 'right' or 'left', got {side!r}", "side")
-            kp = torch.as_tensor(keypoints).to(device=self.rest.device, dtype=self.rest.dtype)
-            graph = self.solve_graph(kp.shape[0])
-            if graph is None or not bool(torch.isfinite(kp).all()):  # (the solver names the bad frame)
-                pose = self.solve(kp, side)
+            kp = self._keypoints(keypoints)
+            graph = None
+            if side in ("right", "left") and bool(torch.isfinite(kp).all()):
+                graph = self.solve_graph(kp.shape[0])
+            if graph is None:  # the eager solver; it names a bad side or a frame with NaN
+                pose = self.pose_solver()(kp, self.bone_lengths, side=side)
                 quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
             else:
                 from dhmlite.model.pose import mirror_points
