@@ -68,12 +68,21 @@ class TrainConfig:
                               "frame's residual by heart (pose error, scan noise) instead of what poses "
                               "do to the skin; the prior keeps it to what the depth maps of many frames "
                               "agree on. 0 = off, the paper")
+    w_tangential: float = _f(0.0, "weight of a prior on the correctives' tangential part (beyond the paper): the "
+                             "mean squared component of identity + pose corrective along the template's rest "
+                             "surface (perpendicular to its vertex normals), mm^2. No depth map sees a vertex "
+                             "slide along the skin, so without it nothing keeps the vertices in their places "
+                             "on it. 0 = off, the paper")
     # ------------------------------------------------------------- pose refinement
     refine_pose: str = _f("none", "learn a per-frame correction of each training pose with the decoder "
                           "(dhmlite/model/refine.py): 'none' (the paper), 'root' (wrist position), or "
                           "'full' (and every joint's rotation); test frames are never refined")
     refine_lr_root: float = _f(0.05, "Adam learning rate of the root corrections, mm per step")
     refine_lr_rotation: float = _f(2e-3, "Adam learning rate of the joint-rotation corrections, radians per step")
+    refine_warmup: int = _f(0, "epochs at the start in which only the pose refinement learns, the decoder held "
+                            "at its start (the template posed by skinning): the training poses are fitted to "
+                            "their depth maps before the correctives learn from them. Counted in epochs; "
+                            "0 = off")
     # ------------------------------------------------------------- optimisation
     epochs: int = _f(25, "epochs")
     lr: float = _f(1e-3, "Adam learning rate")
@@ -91,7 +100,7 @@ class TrainConfig:
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
             raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}", where)
         minimum = {"n_random": 1, "repeats": 1, "batch_size": 1, "views": 1, "stride": 1,
-                   "val_frames": 0, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
+                   "val_frames": 0, "refine_warmup": 0, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
                    "checkpoint_every": 1}  # fmt: skip
         for name, lo in minimum.items():
             if getattr(self, name) < lo:
@@ -101,7 +110,13 @@ class TrainConfig:
         for name in ("lr", "init_scale", "refine_lr_root", "refine_lr_rotation"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
-        for name in ("w_depth", "w_penetration", "w_laplacian", "w_pose_offset"):
+        if self.refine_warmup and self.refine_pose == "none":
+            raise InputError(f"refine_warmup: {self.refine_warmup} warm-up epochs need a pose refinement "
+                             "(refine_pose = 'root' or 'full')", where)
+        if self.refine_warmup > self.epochs:
+            raise InputError(f"refine_warmup: expected at most as many warm-up epochs as epochs ({self.epochs}), "
+                             f"got {self.refine_warmup}", where)
+        for name in ("w_depth", "w_penetration", "w_laplacian", "w_pose_offset", "w_tangential"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}", where)
         return self

@@ -134,7 +134,7 @@ def plan_arms(subject: str | os.PathLike, settings: ExperimentSettings = Experim
     d_over = {"frames": "all", "repeats": 1, "epochs": d_epochs}
     d_note = ""
     if base.refine_pose != "none":  # see the module docstring
-        d_over["refine_pose"] = "none"
+        d_over.update(refine_pose="none", refine_warmup=0)
         d_note = f"; no pose refinement: each frame is seen only {d_epochs} times"
     arms = [
         Arm("a", "a", f"ours: {n_sel} selected poses, union depth mask + wrist mask"),

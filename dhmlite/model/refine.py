@@ -24,6 +24,7 @@ The corrections start at zero (the solved poses) and get their own Adam learning
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -88,22 +89,42 @@ class PoseRefinement(nn.Module):
         return out
 
 
+def rest_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``(V, 3)`` unit vertex normals of a mesh (trimesh's: face normals averaged,
+    weighted by angle), in ``verts``' dtype and device."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(verts.detach().cpu().double().numpy(), faces.cpu().numpy(), process=False)
+    return torch.as_tensor(np.array(mesh.vertex_normals), dtype=verts.dtype, device=verts.device)
+
+
+def tangential_part(offsets: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """The part of ``offsets (..., V, 3)`` perpendicular to unit ``normals (V, 3)``."""
+    return offsets - (offsets * normals).sum(-1, keepdim=True) * normals
+
+
 class RefinedDecoder(nn.Module):
     """What the trainer optimises: a decoder behind an optional :class:`PoseRefinement`
-    (one module, so DDP averages the gradients of both), with an optional prior on the
-    pose corrective.
+    (one module, so DDP averages the gradients of both), with optional priors on the
+    correctives.
 
     ``forward(frames, quaternions, root) -> (verts, quaternions, root, priors)``: the
     posed vertices, the (refined) poses they were posed with, and ``priors``, a dict of
     per-item ``(B,)`` terms: with ``offsets=True``, ``offset``, the mean squared pose
-    corrective (mm^2); else empty.
+    corrective (mm^2); with ``tangential=True``, ``tangential``, the mean squared part of
+    the two correctives together that lies along the template's rest surface
+    (:func:`tangential_part`, mm^2).
     """
 
-    def __init__(self, decoder: nn.Module, refine: PoseRefinement | None = None, offsets: bool = False):
+    def __init__(self, decoder: nn.Module, refine: PoseRefinement | None = None, offsets: bool = False,
+                 tangential: bool = False):
         super().__init__()
         self.decoder = decoder
         self.refine = refine
         self.offsets = offsets
+        self.tangential = tangential
+        if tangential:
+            self.register_buffer("normals", rest_normals(decoder.template, decoder.faces), persistent=False)
 
     def forward(self, frames: torch.Tensor, quaternions: torch.Tensor, root: torch.Tensor):
         if self.refine is not None:
@@ -111,10 +132,20 @@ class RefinedDecoder(nn.Module):
         verts = self.decoder(quaternions, root)
         priors = {}
         B = verts.shape[0]
+        if self.offsets or self.tangential:
+            q = quaternions.to(self.decoder.template.dtype)
+            d_pose = self.decoder.pose_corrective(q)
         if self.offsets:
-            d = self.decoder.pose_corrective(quaternions.to(self.decoder.template.dtype))
-            priors["offset"] = verts.new_zeros(B) if d is None else d.square().sum(-1).mean(-1)
+            priors["offset"] = verts.new_zeros(B) if d_pose is None else d_pose.square().sum(-1).mean(-1)
+        if self.tangential:
+            d_id = self.decoder.identity_corrective()
+            d = [x for x in (d_id, d_pose) if x is not None]
+            if not d:
+                priors["tangential"] = verts.new_zeros(B)
+            else:
+                t = tangential_part(sum(d) if len(d) > 1 else d[0], self.normals)
+                priors["tangential"] = t.square().sum(-1).mean(-1).expand(B)
         return verts, quaternions, root, priors
 
 
-__all__ = ["MODES", "PoseRefinement", "RefinedDecoder", "gibbs_quaternion"]
+__all__ = ["MODES", "PoseRefinement", "RefinedDecoder", "gibbs_quaternion", "rest_normals", "tangential_part"]

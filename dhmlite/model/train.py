@@ -145,7 +145,7 @@ def total_loss(terms: dict, weights: dict) -> torch.Tensor:
 
 
 def train_step(model, optimizer, batch, objective, global_batch: int, world: int = 1,
-               weights: dict | None = None) -> dict:
+               weights: dict | None = None, frozen=None) -> dict:
     """One optimisation step on this process's slice of a global batch.
 
     ``model``: a :class:`~dhmlite.model.refine.RefinedDecoder` (or DDP around one); the
@@ -155,6 +155,9 @@ def train_step(model, optimizer, batch, objective, global_batch: int, world: int
 
     The loss is ``sum(items) * world / global_batch``; DDP averages gradients over the
     ``world`` processes, so the update is that of the mean over the whole global batch.
+    ``frozen``: parameters this step leaves as they are (their gradients are dropped, so
+    Adam neither moves them nor counts the step in their moments), e.g. the decoder's in
+    a pose-refinement warm-up.
     Returns per-item terms and totals (detached) for logging.
     """
     verts, q, root, priors = model(batch.frames, batch.quaternions, batch.root)
@@ -165,6 +168,8 @@ def train_step(model, optimizer, batch, objective, global_batch: int, world: int
     loss = total.sum() * (world / global_batch)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    for p in frozen or ():
+        p.grad = None
     optimizer.step()
     return {"loss": total.detach(), **{k: v.detach() for k, v in terms.items()}}
 
@@ -414,8 +419,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                     "and nothing pulls it back. Refinement suits a small selection seen often (the "
                     "paper's 24 poses x 3 repeats x 25 epochs); consider refine_pose='none'",
                     config.refine_pose, config.epochs * config.repeats)  # fmt: skip
-    model = RefinedDecoder(decoder, refine, offsets=config.w_pose_offset > 0)
-    priors = {"offset": config.w_pose_offset} if config.w_pose_offset > 0 else {}
+    model = RefinedDecoder(decoder, refine, offsets=config.w_pose_offset > 0, tangential=config.w_tangential > 0)
+    priors = {k: w for k, w in (("offset", config.w_pose_offset), ("tangential", config.w_tangential)) if w > 0}
     weights = {**objective.weights, **priors}
     train_names = list(objective.names) + list(priors)  # the logged per-step terms
     if dist.world > 1:
@@ -467,7 +472,9 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
             t0 = time.perf_counter()
             running: dict[str, float] = {}
             n_items = 0
-            bar.set_description(f"epoch {epoch + 1}/{config.epochs}")
+            warmup = epoch < config.refine_warmup  # only the poses learn (TrainConfig.refine_warmup)
+            frozen = list(decoder.parameters()) if warmup else None
+            bar.set_description(f"epoch {epoch + 1}/{config.epochs}" + (" (pose warm-up)" if warmup else ""))
             for b, items in enumerate(plan):
                 ts = time.perf_counter()
                 sl = shard(items, dist.rank, dist.world)
@@ -475,7 +482,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
                 views = [item_views(config.seed, epoch, b, sl.start + s, source.n_views(int(f)), config.views)
                          for s, f in enumerate(mine)]
                 batch = source.batch(mine, views, device, decoder.template.dtype)
-                out_terms = train_step(model, optimizer, batch, objective, len(items), dist.world, weights)
+                out_terms = train_step(model, optimizer, batch, objective, len(items), dist.world, weights,
+                                       frozen)
                 names = list(out_terms)
                 sums = dist.all_sum(torch.stack([out_terms[k].double().sum() for k in names]))
                 means = {k: float(v) / len(items) for k, v in zip(names, sums.tolist(), strict=True)}

@@ -26,7 +26,7 @@ def subject(tmp_path_factory):
 
 
 def test_plan_arms(subject):
-    from dhmlite.model.experiments import ExperimentSettings, plan_arms
+    from dhmlite.model.experiments import ExperimentSettings, base_config, plan_arms
 
     full = plan_arms(subject, ExperimentSettings())
     keys = [a.key for a in full]
@@ -48,6 +48,10 @@ def test_plan_arms(subject):
     d = next(a for a in refined if a.key == "d")
     assert d.overrides["refine_pose"] == "none" and "no pose refinement" in d.label
     assert all("refine_pose" not in a.overrides for a in refined if a.key != "d")
+    # and without its warm-up, which needs a refinement: (d)'s settings are valid
+    warm = ExperimentSettings(overrides={"refine_pose": "full", "refine_warmup": 2})
+    d = next(a for a in plan_arms(subject, warm) if a.key == "d")
+    assert base_config(warm).replace(**d.overrides).refine_warmup == 0
 
 
 def test_experiments_table_and_restart(subject, tmp_path):

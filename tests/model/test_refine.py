@@ -16,7 +16,13 @@ from scipy.spatial.transform import Rotation
 from dhmlite.errors import InputError
 from dhmlite.model.decoder import Decoder
 from dhmlite.model.kinematics import quaternion_to_matrix
-from dhmlite.model.refine import PoseRefinement, RefinedDecoder, gibbs_quaternion
+from dhmlite.model.refine import (
+    PoseRefinement,
+    RefinedDecoder,
+    gibbs_quaternion,
+    rest_normals,
+    tangential_part,
+)
 from dhmlite.model.train import fit
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -106,3 +112,73 @@ def test_refined_decoder_is_the_decoder_without_refinement():
         ref = sum(float(d[v] @ d[v]) for v in range(len(d))) / len(d)
         assert off[b].item() == pytest.approx(ref, rel=1e-9)
     assert off.min() > 0
+
+
+def test_rest_normals_of_a_sphere_are_radial():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    v = torch.as_tensor(sphere.vertices)
+    n = rest_normals(v, torch.as_tensor(sphere.faces))
+    assert torch.allclose(n, v / v.norm(dim=-1, keepdim=True), atol=6e-3)  # closed form: the radius
+
+
+def test_tangential_part_removes_the_normal_component_only():
+    rng = np.random.default_rng(3)
+    n = torch.as_tensor(rng.normal(size=(40, 3)))
+    n = n / n.norm(dim=-1, keepdim=True)
+    a = torch.as_tensor(rng.normal(size=(40, 1)))
+    assert torch.allclose(tangential_part(a * n, n), torch.zeros_like(n), atol=1e-12)  # along the normal: none
+    side = torch.cross(n, torch.as_tensor(rng.normal(size=(40, 3))), dim=-1)  # perpendicular: all of it
+    assert torch.allclose(tangential_part(side + a * n, n), side, atol=1e-12)
+
+
+def test_tangential_prior_is_the_mean_squared_slide_of_both_correctives():
+    hand = toy_hand()
+    dec = Decoder(hand, hidden=32, seed=0).double()
+    with torch.no_grad():
+        for p in dec.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    q, root = random_quats(3, seed=4), torch.randn(3, 3, dtype=torch.float64)
+    model = RefinedDecoder(dec, tangential=True)
+    _, _, _, priors = model(torch.arange(3), q, root)
+    import trimesh
+
+    normals = trimesh.Trimesh(hand.verts, hand.faces, process=False).vertex_normals
+    for b in range(3):  # by a loop: offset of the corrected rest mesh, less its normal part
+        d = (dec.rest(q[b:b + 1])[0] - dec.template).detach().numpy()
+        t = [d[v] - (d[v] @ normals[v]) * normals[v] for v in range(len(d))]
+        ref = sum(float(x @ x) for x in t) / len(t)
+        assert priors["tangential"][b].item() == pytest.approx(ref, rel=1e-6)  # template via float32
+    # gradient: the prior pulls the correctives' tangential part only (finite difference)
+    loss = lambda: RefinedDecoder(dec, tangential=True)(torch.arange(3), q, root)[3]["tangential"].sum()  # noqa: E731
+    bias = dec.identity_mlp[2].bias
+    dec.zero_grad()
+    loss().backward()
+    k, eps = 7, 1e-6
+    with torch.no_grad():
+        bias[k] += eps
+        up = float(loss())
+        bias[k] -= 2 * eps
+        down = float(loss())
+        bias[k] += eps
+    assert bias.grad[k].item() == pytest.approx((up - down) / (2 * eps), rel=1e-5)
+
+
+def test_pose_warmup_holds_the_decoder_and_fits_the_poses():
+    hand = toy_hand()
+    src = NoisyRoots(hand)
+    dec = Decoder(hand, hidden=32, seed=0, correctives="identity")
+    start = [p.detach().clone() for p in dec.parameters()]
+    cfg = CFG.replace(epochs=3, correctives="identity", refine_pose="root", refine_lr_root=0.3, refine_warmup=2)
+    res = fit(dec, src, VertexObjective(), cfg.replace(epochs=2), None, quiet=True)
+    assert all(torch.equal(a, b) for a, b in zip(start, dec.parameters(), strict=True))  # held
+    assert res.history[-1]["refine_root_mm_mean"] > 0.5  # the poses moved
+    # with one epoch more (past the warm-up) the decoder learns
+    dec2 = Decoder(hand, hidden=32, seed=0, correctives="identity")
+    fit(dec2, src, VertexObjective(), cfg, None, quiet=True)
+    assert not all(torch.equal(a, b) for a, b in zip(start, dec2.parameters(), strict=True))
+    with pytest.raises(InputError, match="refine_warmup"):
+        CFG.replace(refine_warmup=1)  # no refinement to warm up
+    with pytest.raises(InputError, match="refine_warmup"):
+        CFG.replace(refine_pose="root", refine_warmup=CFG.epochs + 1)
