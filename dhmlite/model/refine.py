@@ -50,20 +50,34 @@ class PoseRefinement(nn.Module):
         n_frames: frames of the training source (indexed as its ``Batch.frames``).
         mode: ``"root"`` (wrist position only) or ``"full"`` (and every joint's rotation).
         n_joints: joints per pose.
+        joints: optional ``(n_joints,)`` bool, the joints whose rotation may be refined
+            (default: all). Leave out the joints that move no skin (the fingertips'
+            ``*_null`` end joints, weight 0 everywhere): turning them changes no vertex,
+            only the pose vector the pose corrective reads, so a refinement of them is a
+            free per-frame code with which the pose corrective learns the training frames
+            by heart (measured on the studio: turned 10 to 20 degrees within 14 epochs,
+            while the held-out vertex error rose). :func:`skinned_joints` gives the mask.
     """
 
-    def __init__(self, n_frames: int, mode: str = "full", n_joints: int = 22):
+    def __init__(self, n_frames: int, mode: str = "full", n_joints: int = 22, joints=None):
         super().__init__()
         if mode not in MODES[1:]:
             raise InputError(f"expected one of {MODES[1:]}, got {mode!r}", "refine_pose")
         self.mode = mode
         self.root = nn.Parameter(torch.zeros(n_frames, 3, dtype=torch.float64))
         self.rotation = nn.Parameter(torch.zeros(n_frames, n_joints, 3, dtype=torch.float64)) if mode == "full" else None
+        mask = torch.ones(n_joints, dtype=torch.bool) if joints is None else torch.as_tensor(joints, dtype=torch.bool)
+        if mask.shape != (n_joints,):
+            raise InputError(f"expected {n_joints} flags, got shape {tuple(mask.shape)}", "joints")
+        self.register_buffer("joints", mask, persistent=False)  # derived from the weights
 
     def offsets(self) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The centred corrections: ``root (N, 3)`` mm and ``rotation (N, J, 3)`` (or None)."""
+        """The centred corrections: ``root (N, 3)`` mm and ``rotation (N, J, 3)`` (or None;
+        zero at the joints left out)."""
         root = self.root - self.root.mean(0, keepdim=True)
-        rot = None if self.rotation is None else self.rotation - self.rotation.mean(0, keepdim=True)
+        rot = None
+        if self.rotation is not None:
+            rot = (self.rotation - self.rotation.mean(0, keepdim=True)) * self.joints[:, None].to(self.rotation.dtype)
         return root, rot
 
     def forward(self, frames: torch.Tensor, quaternions: torch.Tensor, root: torch.Tensor):
@@ -84,7 +98,7 @@ class PoseRefinement(nn.Module):
             r = torch.linalg.vector_norm(d_root, dim=-1)
             out = {"root_mm_mean": float(r.mean()), "root_mm_max": float(r.max())}
             if d_rot is not None:
-                ang = torch.rad2deg(2 * torch.atan(0.5 * torch.linalg.vector_norm(d_rot, dim=-1)))
+                ang = torch.rad2deg(2 * torch.atan(0.5 * torch.linalg.vector_norm(d_rot[:, self.joints], dim=-1)))
                 out.update({"rotation_deg_mean": float(ang.mean()), "rotation_deg_max": float(ang.max())})
         return out
 
@@ -101,6 +115,11 @@ def rest_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 def tangential_part(offsets: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
     """The part of ``offsets (..., V, 3)`` perpendicular to unit ``normals (V, 3)``."""
     return offsets - (offsets * normals).sum(-1, keepdim=True) * normals
+
+
+def skinned_joints(weights: torch.Tensor) -> torch.Tensor:
+    """``(J,)`` bool: the joints that carry some skinning weight (``weights (V, J)``)."""
+    return weights.abs().sum(0) > 0
 
 
 class RefinedDecoder(nn.Module):
@@ -148,4 +167,4 @@ class RefinedDecoder(nn.Module):
         return verts, quaternions, root, priors
 
 
-__all__ = ["MODES", "PoseRefinement", "RefinedDecoder", "gibbs_quaternion", "rest_normals", "tangential_part"]
+__all__ = ["MODES", "PoseRefinement", "RefinedDecoder", "gibbs_quaternion", "rest_normals", "skinned_joints", "tangential_part"]

@@ -34,7 +34,7 @@ import torch
 from dhmlite.errors import CheckpointError, InputError
 from dhmlite.model.config import TrainConfig
 from dhmlite.model.decoder import Decoder, lbs_baseline
-from dhmlite.model.refine import PoseRefinement, RefinedDecoder
+from dhmlite.model.refine import PoseRefinement, RefinedDecoder, skinned_joints
 from dhmlite.model.run import (
     create_run_folder,
     load_checkpoint,
@@ -412,7 +412,10 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
     torch.manual_seed(config.seed)
     out = None if out is None else Path(out)
     decoder.to(device).train()
-    refine = None if config.refine_pose == "none" else PoseRefinement(source.n_frames, config.refine_pose).to(device)
+    refine = None
+    if config.refine_pose != "none":
+        refine = PoseRefinement(source.n_frames, config.refine_pose, decoder.n_joints,
+                                joints=skinned_joints(decoder.weights)).to(device)
     if refine is not None and config.epochs * config.repeats < REFINE_MIN_VISITS and dist.rank == 0:
         log.warning("refine_pose=%r with each frame seen %d times (epochs x repeats): Adam's "
                     "momentum moves a frame's correction long after the frame has left the batch, "

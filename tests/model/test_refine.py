@@ -21,6 +21,7 @@ from dhmlite.model.refine import (
     RefinedDecoder,
     gibbs_quaternion,
     rest_normals,
+    skinned_joints,
     tangential_part,
 )
 from dhmlite.model.train import fit
@@ -182,3 +183,23 @@ def test_pose_warmup_holds_the_decoder_and_fits_the_poses():
         CFG.replace(refine_warmup=1)  # no refinement to warm up
     with pytest.raises(InputError, match="refine_warmup"):
         CFG.replace(refine_pose="root", refine_warmup=CFG.epochs + 1)
+
+
+def test_joints_without_skin_are_not_refined():
+    hand = toy_hand()
+    w = torch.as_tensor(hand.weights)
+    mask = skinned_joints(w)
+    by_loop = [any(float(w[v, j]) != 0 for v in range(w.shape[0])) for j in range(w.shape[1])]
+    assert mask.tolist() == by_loop
+    flags = torch.ones(22, dtype=torch.bool)
+    flags[[5, 9]] = False  # say these two moved no skin
+    r = PoseRefinement(4, "full", joints=flags)
+    with torch.no_grad():
+        r.rotation.normal_(0, 0.1)
+    q = random_quats(4, seed=5)
+    q2, _ = r(torch.arange(4), q, torch.zeros(4, 3, dtype=torch.float64))
+    assert torch.allclose(q2[:, [5, 9]], q[:, [5, 9]], atol=1e-12)  # left as solved
+    assert not torch.allclose(q2[:, 6], q[:, 6])  # the others turned
+    assert "joints" not in r.state_dict()  # derived from the weights, not saved
+    with pytest.raises(InputError, match="flags"):
+        PoseRefinement(4, "full", joints=torch.ones(3, dtype=torch.bool))
