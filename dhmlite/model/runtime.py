@@ -78,6 +78,23 @@ def _quantize_rows(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return q, scale
 
 
+@functools.cache
+def int8_reduce_range() -> bool:
+    """Whether dynamic int8 must quantise its activations to 7 bits (``reduce_range``).
+
+    Without VNNI, fbgemm multiplies uint8 by int8 with ``vpmaddubsw``, whose int16 pair
+    sums saturate: on a Skylake-class Xeon (AVX-512, no VNNI) full-range activations moved
+    vertices by up to 0.14 mm. 7-bit activations cannot saturate it. CPUs that list
+    ``avx512_vnni``, ``avx_vnni`` or ``amx_int8`` (Linux's /proc/cpuinfo) keep 8 bits;
+    where the flags cannot be read, 7 bits (safe everywhere)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return True
+    return not {"avx512_vnni", "avx_vnni", "amx_int8"} & set(flags)
+
+
 def _pack_int8(q: torch.Tensor, scale: torch.Tensor, engines=("x86", "fbgemm", "onednn")):
     """Prepacked weights for ``torch.ops.quantized.linear_dynamic`` (uint8 activations
     quantised per call, int8 weights per output channel, int32 accumulation), for the first
@@ -332,7 +349,7 @@ class FastDecoder(nn.Module):
                 packed = self._w2_packed
                 if B >= INT8_ONEDNN_BATCH and self._w2_packed_large is not None:
                     packed = self._w2_packed_large
-                torch.add(self.rest, torch.ops.quantized.linear_dynamic(h, packed, False), out=x)
+                torch.add(self.rest, torch.ops.quantized.linear_dynamic(h, packed, int8_reduce_range()), out=x)
             elif self.w2t.dtype == torch.int8:  # int8 off the CPU: dequantised product
                 torch.addmm(self.rest, h, (self.w2t.to(dt) * self.w2_scale[:, None]).t(), out=x)
             elif B == 1:

@@ -272,8 +272,10 @@ def _inverse_sphere(antialias, mask, iters, size, free_iters=0):
 
 def test_inverse_rendering_needs_the_silhouette_term_fast():
     r0 = 40.0
-    with_sil = _inverse_sphere(True, "either", iters=40, size=48)
-    without = _inverse_sphere(False, "either", iters=40, size=48)
+    # 60 steps: at 40 the fit had not yet settled on every CPU (0.52 mm off centre on a
+    # Cascade Lake, under 0.4 mm on a Sapphire Rapids; 0.06 mm at 60 on the former)
+    with_sil = _inverse_sphere(True, "either", iters=60, size=48)
+    without = _inverse_sphere(False, "either", iters=60, size=48)
     assert with_sil[0] < 0.01 * r0 and with_sil[1] < 0.01 * r0, with_sil
     assert without[0] > 10 * with_sil[0] and without[1] > 10 * with_sil[1], (with_sil, without)
 
