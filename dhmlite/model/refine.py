@@ -19,7 +19,14 @@ decoder must learn, because it is there at test time too. Only the frame-to-fram
 is taken out. Test frames are never refined: a user's decode has keypoints only.
 
 The corrections start at zero (the solved poses) and get their own Adam learning rates
-(``TrainConfig.refine_lr_root``, ``refine_lr_rotation``).
+(``TrainConfig.refine_lr_root``, ``refine_lr_rotation``). ``TrainConfig.refine_warmup``
+fits them alone for the first epochs, the decoder held at the template, so that the
+correctives start learning from poses already fitted to the depth maps. Joints that move
+no skin are never turned (:func:`skinned_joints`).
+
+:func:`tangential_part` and :class:`RefinedDecoder`'s ``tangential`` prior
+(``TrainConfig.w_tangential``) keep the correctives from sliding vertices along the skin:
+a depth map sees where the surface is, not which vertex sits where on it.
 """
 
 from __future__ import annotations
@@ -54,9 +61,10 @@ class PoseRefinement(nn.Module):
             (default: all). Leave out the joints that move no skin (the fingertips'
             ``*_null`` end joints, weight 0 everywhere): turning them changes no vertex,
             only the pose vector the pose corrective reads, so a refinement of them is a
-            free per-frame code with which the pose corrective learns the training frames
-            by heart (measured on the studio: turned 10 to 20 degrees within 14 epochs,
-            while the held-out vertex error rose). :func:`skinned_joints` gives the mask.
+            free per-frame code for the pose corrective to learn the training frames by
+            (on the studio they turned 10 to 20 degrees in 14 epochs; leaving them out
+            changed the held-out vertex error by under 0.001 mm, but a turn that moves no
+            vertex has no place in a pose fit). :func:`skinned_joints` gives the mask.
     """
 
     def __init__(self, n_frames: int, mode: str = "full", n_joints: int = 22, joints=None):
