@@ -115,7 +115,7 @@ class TrainConfig:
                              "(refine_pose = 'root' or 'full')", where)
         if self.refine_warmup > self.epochs:
             raise InputError(f"refine_warmup: expected at most as many warm-up epochs as epochs ({self.epochs}), "
-                             f"got {self.refine_warmup}", where)
+                             f"got {self.refine_warmup} (lower refine_warmup or raise epochs)", where)
         for name in ("w_depth", "w_penetration", "w_laplacian", "w_pose_offset", "w_tangential"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}", where)
