@@ -37,6 +37,7 @@ from torch import nn
 
 from dhmlite.errors import InputError
 from dhmlite.model.config import CHOICES
+from dhmlite.model.decoder import corrected_rest
 from dhmlite.model.kinematics import quaternion_multiply
 
 MODES = CHOICES["refine_pose"]  # ("none", "root", "full"), TrainConfig.refine_pose
@@ -164,14 +165,10 @@ class RefinedDecoder(nn.Module):
             d_pose = self.decoder.pose_corrective(q)
         if self.offsets:
             priors["offset"] = verts.new_zeros(B) if d_pose is None else d_pose.square().sum(-1).mean(-1)
-        if self.tangential:
-            d_id = self.decoder.identity_corrective()
-            d = [x for x in (d_id, d_pose) if x is not None]
-            if not d:
-                priors["tangential"] = verts.new_zeros(B)
-            else:
-                t = tangential_part(sum(d) if len(d) > 1 else d[0], self.normals)
-                priors["tangential"] = t.square().sum(-1).mean(-1).expand(B)
+        if self.tangential:  # both correctives: the corrected rest mesh less the template
+            template = self.decoder.template
+            d = corrected_rest(template, self.decoder.identity_corrective(), d_pose) - template
+            priors["tangential"] = tangential_part(d, self.normals).square().sum(-1).mean(-1).expand(B)
         return verts, quaternions, root, priors
 
 
