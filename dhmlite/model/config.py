@@ -24,6 +24,7 @@ CHOICES = {
     "depth_mask": ("union", "intersection"),
     "correctives": ("both", "identity", "none"),
     "skinning": ("lbs", "dqs"),
+    "pose_input": ("absolute", "relative"),
     "refine_pose": ("none", "root", "full"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
@@ -54,6 +55,11 @@ class TrainConfig:
     code_dim: int = _f(32, "length of the identity code alpha")
     hidden: int = _f(256, "hidden width of the corrective MLPs")
     init_scale: float = _f(1e-3, "std of the corrective MLPs' last-layer initial weights")
+    pose_input: str = _f("absolute", "what the pose MLP reads: 'absolute' (the 88 canonical quaternions, the "
+                         "paper) or 'relative' (beyond the paper, as SMPL's pose blend shapes: less the rest "
+                         "pose's, the wrist's rotation left out, and the corrective zero at the rest pose)")
+    pose_scale: float = _f(1.0, "factor on the pose MLP's input (1 = the paper): joint rotations move the "
+                           "quaternions by tenths, so at 1 the pose-dependent part of its hidden units is small")
     # ------------------------------------------------------------- loss
     depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper) or "
                          "'intersection' (DeepHandMesh's)")
@@ -107,7 +113,7 @@ class TrainConfig:
                 raise InputError(f"{name}: expected an integer >= {lo}, got {getattr(self, name)!r}", where)
         if not 0 <= self.forearm_cone < 90:
             raise InputError(f"forearm_cone: expected degrees in [0, 90), got {self.forearm_cone!r}", where)
-        for name in ("lr", "init_scale", "refine_lr_root", "refine_lr_rotation"):
+        for name in ("lr", "init_scale", "pose_scale", "refine_lr_root", "refine_lr_rotation"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
         if self.refine_warmup and self.refine_pose == "none":

@@ -359,7 +359,8 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
     bl = subject_bone_lengths(subject, subject.hand)
     template = subject.hand.with_bone_lengths(bl)
     spec = DecoderSpec(correctives=config.correctives, skinning=config.skinning, code_dim=config.code_dim,
-                       hidden=config.hidden, seed=config.seed, init_scale=config.init_scale)
+                       hidden=config.hidden, seed=config.seed, init_scale=config.init_scale,
+                       pose_input=config.pose_input, pose_scale=config.pose_scale)
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
     q, root = frame_poses(subject, ids, solver, bl)

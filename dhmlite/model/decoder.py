@@ -38,6 +38,7 @@ from dhmlite.model.kinematics import (
 )
 
 CORRECTIVES = ("both", "identity", "none")
+POSE_INPUTS = ("absolute", "relative")
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,16 @@ class DecoderSpec:
         seed: seed of alpha's standard-normal draw and of the MLPs' initialisation.
         init_scale: standard deviation of the last layers' initial weights (their biases
             start at 0), so the correctives start within about a millimetre of zero.
+        pose_input: what the pose MLP reads. ``"absolute"`` (the paper): the 88-vector of
+            canonical quaternions. ``"relative"`` (beyond the paper, as SMPL's pose blend
+            shapes): the same vector less the rest pose's, with the wrist's rotation (the
+            hand's orientation in the world, which deforms no skin) left out, and the
+            corrective measured from its value at the rest pose, so it is zero there.
+            Without this the MLP's hidden units vary little about a large constant, and
+            the last layer learns a second identity offset, not what poses do.
+        pose_scale: factor on the pose MLP's input (1 = the paper). Joint rotations move
+            the quaternions by tenths; a larger factor lets the pose-dependent part of the
+            hidden units reach millimetres within a short training.
     """
 
     correctives: str = "both"
@@ -62,12 +73,18 @@ class DecoderSpec:
     hidden: int = 256
     seed: int = 0
     init_scale: float = 1e-3
+    pose_input: str = "absolute"
+    pose_scale: float = 1.0
 
     def __post_init__(self):
         if self.correctives not in CORRECTIVES:
             raise InputError(f"expected one of {CORRECTIVES}, got {self.correctives!r}", "correctives")
         if self.skinning not in SKINNING:
             raise InputError(f"expected one of {tuple(SKINNING)}, got {self.skinning!r}", "skinning")
+        if self.pose_input not in POSE_INPUTS:
+            raise InputError(f"expected one of {POSE_INPUTS}, got {self.pose_input!r}", "pose_input")
+        if not float(self.pose_scale) > 0:
+            raise InputError(f"expected a number > 0, got {self.pose_scale!r}", "pose_scale")
         for name in ("code_dim", "hidden"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"expected an integer >= 1, got {getattr(self, name)!r}", name)
@@ -207,11 +224,42 @@ class Decoder(nn.Module):
             self._id_cache = (key, self.identity_mlp(self.alpha).view(self.n_verts, 3))
         return self._id_cache[1]
 
+    def pose_layers(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The pose corrective as one MLP on the plain pose vector :func:`pose_vector`:
+        ``(W1 (H, 4J), b1 (H,), W2 (3V, H), b2 (3V,))`` with D_pose = W2 relu(W1 x + b1) + b2.
+
+        For ``pose_input="absolute"`` and ``pose_scale=1`` these are the MLP's own weights;
+        otherwise the input's offset, mask and scale are folded into the first layer and
+        the value at rest into ``b2`` (differentiably), so the fast path and the exports
+        need no special case. None if the pose corrective is switched off.
+        """
+        if self.pose_mlp is None:
+            return None
+        first, last = self.pose_mlp[0], self.pose_mlp[2]
+        w1, b1, w2, b2 = first.weight, first.bias, last.weight, last.bias
+        if self.spec.pose_scale != 1.0:
+            w1 = w1 * self.spec.pose_scale
+        if self.spec.pose_input == "relative":
+            mask = torch.ones(self.n_joints, 4, dtype=w1.dtype, device=w1.device)
+            mask[0] = 0  # the wrist's rotation: the hand's orientation, no deformation
+            rest = torch.zeros_like(mask)
+            rest[:, 0] = 1  # identity quaternions (w, x, y, z) = (1, 0, 0, 0)
+            w1 = w1 * mask.flatten()
+            b1 = b1 - w1 @ rest.flatten()
+            b2 = -(w2 @ torch.relu(first.bias))  # less the value at rest, W2 relu(b1) + b2
+        return w1, b1, w2, b2
+
     def pose_corrective(self, quaternions: torch.Tensor) -> torch.Tensor | None:
         """``(B, V, 3)`` mm, the pose corrective D_pose(q) (None if switched off)."""
         if self.pose_mlp is None:
             return None
-        return self.pose_mlp(pose_vector(quaternions)).view(quaternions.shape[0], self.n_verts, 3)
+        x = pose_vector(quaternions)
+        if self.spec.pose_input == "absolute" and self.spec.pose_scale == 1.0:
+            out = self.pose_mlp(x)
+        else:
+            w1, b1, w2, b2 = self.pose_layers()
+            out = nn.functional.linear(torch.relu(nn.functional.linear(x, w1, b1)), w2, b2)
+        return out.view(quaternions.shape[0], self.n_verts, 3)
 
     def rest(self, quaternions: torch.Tensor | None = None) -> torch.Tensor:
         """The corrected rest-pose mesh, before skinning: ``(V, 3)`` without quaternions or
@@ -244,7 +292,8 @@ class Decoder(nn.Module):
     def extra_repr(self) -> str:
         s = self.spec
         return (f"verts={self.n_verts}, joints={self.n_joints}, correctives={s.correctives!r}, "
-                f"skinning={s.skinning!r}, code_dim={s.code_dim}, hidden={s.hidden}")
+                f"skinning={s.skinning!r}, code_dim={s.code_dim}, hidden={s.hidden}, "
+                f"pose_input={s.pose_input!r}, pose_scale={s.pose_scale}")
 
     # -------------------------------------------------------------- (de)serialisation
     def describe(self) -> dict:

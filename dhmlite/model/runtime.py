@@ -281,12 +281,13 @@ class FastDecoder(nn.Module):
         if idc is not None:
             rest = rest + idc.detach()
         w1t = b1 = w2t = None
-        if decoder.pose_mlp is not None:
-            first, last = decoder.pose_mlp[0], decoder.pose_mlp[2]
-            w1t = first.weight.detach().t().contiguous()
-            b1 = first.bias.detach().clone()
-            w2t = last.weight.detach().t().contiguous()
-            rest = rest + last.bias.detach().view(-1, 3)
+        layers = decoder.pose_layers()
+        if layers is not None:
+            w1, b1, w2, b2 = (t.detach() for t in layers)
+            w1t = w1.t().contiguous()
+            b1 = b1.clone()
+            w2t = w2.t().contiguous()
+            rest = rest + b2.view(-1, 3)
         fast = cls(rest.to(dt), w1t, b1, w2t, decoder.bind.detach().double(), decoder.weights.detach(),
                    decoder.parents.cpu().numpy(), decoder.faces, decoder.bone_lengths.detach(), precision,
                    decoder.joint_names)

@@ -165,6 +165,60 @@ def test_the_pose_vector_is_canonical(hand):
     np.testing.assert_allclose(dec(q).detach(), dec(3.0 * flipped).detach(), atol=1e-9)
 
 
+def _np_mlp(seq, x):
+    a = seq[0].weight.detach().numpy() @ x + seq[0].bias.detach().numpy()
+    return seq[2].weight.detach().numpy() @ np.maximum(a, 0) + seq[2].bias.detach().numpy()
+
+
+@pytest.mark.parametrize("scale", [1.0, 10.0])
+def test_relative_pose_input_against_its_definition(hand, scale):
+    """The definition in NumPy: features = scale (q - identity), the wrist's 4 entries zeroed;
+    D_pose = MLP(features) - MLP(0)."""
+    dec = Decoder(hand, pose_input="relative", pose_scale=scale, init_scale=0.1, dtype=torch.float64)
+    q = random_quats(3, seed=11)
+    q[1] *= -2.0  # any norm and sign: the same rotations
+    got = dec.pose_corrective(q).detach().numpy()
+    rest = np.tile([1.0, 0.0, 0.0, 0.0], 22)
+    for b in range(3):
+        qn = q[b].numpy() / np.linalg.norm(q[b].numpy(), axis=1, keepdims=True)
+        qn = np.where(qn[:, :1] < 0, -qn, qn).reshape(-1)
+        x = scale * (qn - rest)
+        x[:4] = 0.0
+        want = _np_mlp(dec.pose_mlp, x) - _np_mlp(dec.pose_mlp, np.zeros(88))
+        np.testing.assert_allclose(got[b].reshape(-1), want, atol=1e-9)
+    assert np.abs(got).max() > 0.05  # not trivially zero
+    # zero at the rest pose, and when only the wrist turns (the hand's orientation)
+    q0 = torch.zeros(2, 22, 4, dtype=torch.float64)
+    q0[..., 0] = 1
+    q0[1, 0] = q[0, 0]
+    assert dec.pose_corrective(q0).abs().max() < 1e-12
+    # the whole decoder at rest is LBS of template + identity corrective
+    want = slow_lbs(hand, q0[1].numpy(), rest=hand.verts + dec.identity_corrective().detach().numpy())
+    np.testing.assert_allclose(dec(q0)[1].detach().numpy(), want, atol=1e-9)
+
+
+def test_pose_scale_multiplies_the_absolute_input(hand):
+    dec = Decoder(hand, pose_scale=3.0, init_scale=0.1, dtype=torch.float64)
+    q = random_quats(2, seed=12)
+    got = dec.pose_corrective(q).detach().numpy()
+    for b in range(2):
+        qn = q[b].numpy() / np.linalg.norm(q[b].numpy(), axis=1, keepdims=True)
+        want = _np_mlp(dec.pose_mlp, 3.0 * qn.reshape(-1))
+        np.testing.assert_allclose(got[b].reshape(-1), want, atol=1e-9)
+
+
+def test_relative_pose_corrective_gradients(hand):
+    dec = Decoder(toy_hand(rings=2, sides=3), hidden=4, init_scale=0.1, pose_input="relative",
+                  pose_scale=5.0, dtype=torch.float64)
+    q = random_quats(1, seed=13).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: dec(x), (q,), eps=1e-6, atol=1e-5)
+    dec(q.detach()).sum().backward()
+    first, last = dec.pose_mlp[0], dec.pose_mlp[2]
+    assert first.weight.grad.abs().sum() > 0 and last.weight.grad.abs().sum() > 0
+    assert first.weight.grad[:, :4].abs().max() == 0  # the wrist's rotation is not read
+    assert last.bias.grad is None  # it cancels against the value at rest, so it is not used
+
+
 def test_identity_code_is_a_fixed_seeded_normal_draw(hand):
     a, b, c = Decoder(hand, seed=7), Decoder(hand, seed=7), Decoder(hand, seed=8)
     assert a.alpha.shape == (32,)
@@ -224,6 +278,14 @@ def test_state_round_trip(hand):
     q = random_quats(2, seed=7)
     torch.testing.assert_close(back(q), dec(q))
     np.testing.assert_allclose(back.bone_lengths.numpy(), hand.bone_lengths(), rtol=1e-6)
+    rel = Decoder(hand, init_scale=0.1, pose_input="relative", pose_scale=10.0)
+    back = Decoder.from_state(rel.describe(), rel.state_dict())
+    assert back.spec == rel.spec
+    torch.testing.assert_close(back(q), rel(q))
+    # a checkpoint from before the pose_input field decodes as the paper's decoder
+    old = dec.describe()
+    old["spec"] = {k: v for k, v in old["spec"].items() if k not in ("pose_input", "pose_scale")}
+    assert Decoder.from_state(old, dec.state_dict()).spec.pose_input == "absolute"
 
 
 def test_bad_input_names_the_argument(hand):
@@ -236,3 +298,7 @@ def test_bad_input_names_the_argument(hand):
         DecoderSpec(skinning="quux")
     with pytest.raises(InputError, match="correctives"):
         DecoderSpec(correctives="pose")
+    with pytest.raises(InputError, match="pose_input"):
+        DecoderSpec(pose_input="quaternion")
+    with pytest.raises(InputError, match="pose_scale"):
+        DecoderSpec(pose_scale=0.0)

@@ -68,6 +68,8 @@ def test_every_field_has_a_flag():
     ("epochs = 2.5\n", "epochs: expected int"),
     ("wrist_mask = 1\n", "wrist_mask: expected bool"),
     ('skinning = "slerp"\n', "skinning: expected one of"),
+    ('pose_input = "quaternion"\n', "pose_input: expected one of"),
+    ("pose_scale = 0.0\n", "pose_scale: expected a number > 0"),
     ("epochs = 0\n", "epochs: expected an integer >= 1"),
     ("lr = -1.0\n", "lr: expected a number > 0"),
     ("lr = \n", "not valid TOML"),

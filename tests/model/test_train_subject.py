@@ -210,6 +210,15 @@ def test_forearm_cone_leaves_out_views_up_the_arm(subject):
     assert 0 < cone.n_views(0) < 12
 
 
+def test_the_decoder_is_built_as_configured(subject):
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.data import prepare
+
+    cfg = TrainConfig(pose_input="relative", pose_scale=10.0, skinning="dqs", hidden=16, val_frames=1)
+    spec = prepare(subject, cfg, quiet=True).decoder.spec
+    assert (spec.pose_input, spec.pose_scale, spec.skinning, spec.hidden) == ("relative", 10.0, "dqs", 16)
+
+
 @pytest.mark.slow
 def test_torchrun_two_processes_cli(subject, tmp_path):
     """`torchrun --nproc_per_node=2 -m dhmlite train` end to end (gloo on CPU)."""

@@ -36,6 +36,24 @@ def test_onnx_matches_torch_in_onnxruntime(small_decoder, tmp_path, gen, graph):
         assert np.abs(got - ref).max() < 1e-3
 
 
+@pytest.mark.parametrize("graph", ["fast", "decoder"])
+def test_onnx_of_a_relative_pose_input_decoder(small_hand, tmp_path, gen, graph):
+    ort = pytest.importorskip("onnxruntime")
+    from dhmlite.model.decoder import Decoder
+
+    dec = Decoder(small_hand, init_scale=0.05, pose_input="relative", pose_scale=10.0).eval()
+    path = tmp_path / "hand.onnx"
+    assert ex.export_onnx(dec, path, graph=graph)["max_diff_mm"] < 1e-3
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    q = random_quaternions(3, 22, 1.0, gen)
+    root = torch.randn(3, 3, generator=gen) * 20
+    got = sess.run(None, {"quaternions": q.numpy(), "root": root.numpy()})[0]
+    with torch.no_grad():
+        ref = dec(q, root).numpy()
+        assert dec.pose_corrective(q).abs().max() > 0.5  # the corrective is really there
+    assert np.abs(got - ref).max() < 1e-3
+
+
 def test_horn_rotation_matches_the_svd_kabsch(gen):
     from dhmlite.model.kinematics import quaternion_to_matrix
     from dhmlite.model.pose import kabsch

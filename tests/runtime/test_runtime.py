@@ -10,6 +10,7 @@ import torch
 
 from dhmlite.errors import InputError
 from dhmlite.hand import HandModel
+from dhmlite.model.decoder import Decoder
 from dhmlite.model.runtime import (
     INT8_ONEDNN_BATCH,
     FastDecoder,
@@ -53,8 +54,12 @@ def reference_decode(decoder, q, root=None) -> np.ndarray:
             rest += mlp(decoder.identity_mlp, decoder.alpha.double().numpy()).reshape(V, 3)
         if decoder.pose_mlp is not None:
             qn = qb / np.linalg.norm(qb, axis=1, keepdims=True)
-            qn = np.where(qn[:, :1] < 0, -qn, qn)
-            rest += mlp(decoder.pose_mlp, qn.reshape(-1)).reshape(V, 3)
+            x = np.where(qn[:, :1] < 0, -qn, qn).reshape(-1)
+            if decoder.spec.pose_input == "relative":  # less the rest pose, the wrist left out
+                x = x - np.tile([1.0, 0.0, 0.0, 0.0], J)
+                x[:4] = 0.0
+                rest -= mlp(decoder.pose_mlp, np.zeros_like(x)).reshape(V, 3)
+            rest += mlp(decoder.pose_mlp, decoder.spec.pose_scale * x).reshape(V, 3)
         G = [None] * J
 
         def glob(j, qb=qb, G=G, b=b):
@@ -79,9 +84,12 @@ def reference_decode(decoder, q, root=None) -> np.ndarray:
     return np.stack(out)
 
 
-@pytest.mark.parametrize("correctives", ["both", "identity", "none"])
+@pytest.mark.parametrize("correctives", ["both", "identity", "none", "relative"])
 def test_fast_matches_decoder_and_reference(small_hand, gen, correctives):
-    dec = make_decoder(small_hand, correctives)
+    if correctives == "relative":  # both correctives, the pose MLP on relative, scaled input
+        dec = Decoder(small_hand, init_scale=0.05, pose_input="relative", pose_scale=10.0).eval()
+    else:
+        dec = make_decoder(small_hand, correctives)
     fast = FastDecoder.from_decoder(dec)
     q = random_quaternions(19, 22, 1.2, gen)  # 19: three LBS chunks of up to 8 frames, the last partial
     q[1] *= 3.0  # not normalised
