@@ -73,6 +73,13 @@ METRIC_KEYS: dict[str, str] = {
                                            "ones: the shape error, without the keypoints' noise (null "
                                            "without true poses)",
     "baseline_lbs_vertex_error_true_pose_mm_mean": "the same for the LBS baseline",
+    "test_vertex_error_pose_region_mm_mean": "the same mean at the true poses, over only the vertices "
+                                             "(of each frame) that the truth's pose effects move more "
+                                             "than 1 mm: where the pose corrective has work to do "
+                                             "(dhmlite.synth.gap.pose_effects; null without the "
+                                             "studio's truth/rest.ply)",
+    "baseline_lbs_vertex_error_pose_region_mm_mean": "the same for the LBS baseline",
+    "pose_region_fraction": "the fraction of vertices of all test frames in that region",
     "depth_loss_reduction_pct": "100 (1 - test_depth_loss / baseline_lbs_depth_loss)",
     "vertex_error_reduction_pct": "100 (1 - test_vertex_error_mm_mean / baseline_lbs_vertex_error_mm_mean)",
     "decode_ms_median": "median wall time of one decode (batch 1, poses -> mesh, no autograd, this "
@@ -483,11 +490,18 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             bar.update(1)
             err_b = vertex_errors(decode_all(base, q, root, settings.batch_size), truth).astype(np.float32)
             bar.update(1)
-        true_err = {}
+        true_err, region_err, region = {}, {}, None
         if true_poses is not None:
+            from dhmlite.synth.gap import POSE_REGION_MM, pose_effects
+
+            effects = pose_effects(subj.root, ids, truth)
+            region = None if effects is None else effects > POSE_REGION_MM
             bar.set_description("evaluate: vertex error at the true poses")
             for name, dec in (("test", decoder), ("baseline_lbs", base)):
-                true_err[name] = float(vertex_errors(decode_all(dec, *true_poses, settings.batch_size), truth).mean())
+                e = vertex_errors(decode_all(dec, *true_poses, settings.batch_size), truth)
+                true_err[name] = float(e.mean())
+                if region is not None and region.any():
+                    region_err[name] = float(e[region].mean())
                 bar.update(1)
         bar.set_description("evaluate: timing")
         times = times_b = solve = None
@@ -516,6 +530,8 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             m[f"{prefix}_vertex_error_mm_{k}"] = v
     for name in ("test", "baseline_lbs"):
         m[f"{name}_vertex_error_true_pose_mm_mean"] = true_err.get(name)
+        m[f"{name}_vertex_error_pose_region_mm_mean"] = region_err.get(name)
+    m["pose_region_fraction"] = None if region is None else float(region.mean())
     m["vertex_error_reduction_pct"] = (
         None if err is None else 100.0 * (1.0 - m["test_vertex_error_mm_mean"] / max(m["baseline_lbs_vertex_error_mm_mean"], 1e-12)))
     m["decode_ms_median"] = None if times is None else float(np.median(times))
@@ -815,6 +831,10 @@ def write_report(path: Path, ev: Evaluation) -> None:
         a, b = m["test_vertex_error_true_pose_mm_mean"], m["baseline_lbs_vertex_error_true_pose_mm_mean"]
         lines.append(f"| vertex error mean at the true poses, mm | {_fmt(a, 2)} | {_fmt(b, 2)} | "
                      f"{_fmt(100 * (a / max(b, 1e-12) - 1), 1)}% |")
+    if m.get("test_vertex_error_pose_region_mm_mean") is not None:
+        a, b = m["test_vertex_error_pose_region_mm_mean"], m["baseline_lbs_vertex_error_pose_region_mm_mean"]
+        lines.append(f"| the same where the pose effects exceed 1 mm ({_fmt(100 * m['pose_region_fraction'], 1)}% "
+                     f"of vertices), mm | {_fmt(a, 2)} | {_fmt(b, 2)} | {_fmt(100 * (a / max(b, 1e-12) - 1), 1)}% |")
     if m["decode_ms_median"] is not None:
         lines.append(f"| decode time per frame (median), ms | {_fmt(m['decode_ms_median'], 2)} | "
                      f"{_fmt(m['baseline_lbs_decode_ms_median'], 2)} | |")

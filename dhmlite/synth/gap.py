@@ -30,6 +30,43 @@ def _summary(err: np.ndarray) -> dict:
             "p95_mm": float(np.percentile(err, 95))}
 
 
+#: where the truth's pose effects count as present (``pose_effects`` above this), mm
+POSE_REGION_MM = 1.0
+
+
+def _posed(folder: Path, ids):
+    """The template re-proportioned to the true bone lengths, the true poses of ``ids``
+    and the true rest mesh: ``(hand_bl tensors, R, root, rest_true)``, float64."""
+    template = load_hand_model(folder / "hand_model")
+    lengths = np.load(folder / "truth" / "bone_lengths.npy")
+    rest_true, _ = load_mesh(folder / "truth" / "rest.ply")
+    with np.load(folder / "truth" / "poses.npz") as z:
+        index = {str(fid): k for k, fid in enumerate(z["ids"])}
+        sel = np.array([index[str(i)] for i in ids])
+        R, root = torch.as_tensor(z["rotations"][sel]), torch.as_tensor(z["root"][sel])
+    hand_bl = template.with_bone_lengths(lengths)
+    return hand_bl, hand_bl.tensors(dtype=torch.float64), R, root, rest_true
+
+
+def pose_effects(subject_folder: str | os.PathLike, ids, truth: np.ndarray | None = None) -> np.ndarray | None:
+    """``(N, V)`` mm: at each vertex of frames ``ids``, how far the true mesh is from LBS of
+    the true rest shape at the true pose, i.e. what the truth's pose effects (DQS's volume,
+    knuckles, creases, thenar bulge) move it: the pose corrective's work.
+
+    ``truth``: the frames' true meshes ``(N, V, 3)`` if already loaded. Returns None when
+    the folder has no studio truth (``truth/rest.ply``, ``bone_lengths.npy``, ``poses.npz``).
+    """
+    folder = Path(subject_folder)
+    if not all((folder / "truth" / n).exists() for n in ("rest.ply", "bone_lengths.npy", "poses.npz")):
+        return None
+    _, t, R, root, rest_true = _posed(folder, ids)
+    if truth is None:
+        subject = load_subject(folder)
+        truth = np.stack([load_mesh(subject.frame(i).truth)[0] for i in ids])
+    lbs_r = pose_mesh(t, R, root, verts=torch.as_tensor(rest_true)).numpy()
+    return np.linalg.norm(lbs_r - truth, axis=-1)
+
+
 def lbs_gap(subject_folder: str | os.PathLike, split: str = "test") -> dict:
     """Measure the LBS gap on the frames of ``split`` of a studio folder.
 
@@ -38,18 +75,8 @@ def lbs_gap(subject_folder: str | os.PathLike, split: str = "test") -> dict:
     """
     folder = Path(subject_folder)
     subject = load_subject(folder)
-    template = load_hand_model(folder / "hand_model")
-    z = np.load(folder / "truth" / "poses.npz")
-    ids = [str(i) for i in z["ids"]]
-    lengths = np.load(folder / "truth" / "bone_lengths.npy")
-    rest_true, _ = load_mesh(folder / "truth" / "rest.ply")
     frames = [f for f in subject.frames if f.split == split]
-    index = {fid: k for k, fid in enumerate(ids)}
-    sel = np.array([index[f.id] for f in frames])
-    hand_bl = template.with_bone_lengths(lengths)
-    t = hand_bl.tensors(dtype=torch.float64)
-    R = torch.as_tensor(z["rotations"][sel])
-    root = torch.as_tensor(z["root"][sel])
+    hand_bl, t, R, root, rest_true = _posed(folder, [f.id for f in frames])
     lbs_t = pose_mesh(t, R, root).numpy()
     lbs_r = pose_mesh(t, R, root, verts=torch.as_tensor(rest_true)).numpy()
     truth = np.stack([load_mesh(f.truth)[0] for f in frames])

@@ -11,6 +11,7 @@ from dhmlite.cli import main
 from dhmlite.hand import DIGITS, KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.io import load_hand_model, load_keypoints, load_mesh, load_subject, read_pts
 from dhmlite.synth import lbs_gap, load_config, make_studio
+from dhmlite.synth.gap import pose_effects
 from dhmlite.synth import poses as P
 
 
@@ -181,14 +182,25 @@ def test_lbs_gap_against_a_slow_reference(quick_studio):
             G[j][:3, 3] = z["root"][k]
         else:
             G[j] = G[PARENTS[j]] @ np.linalg.inv(hand.bind[PARENTS[j]]) @ hand.bind[j] @ Rj
-    vh = np.c_[hand.verts, np.ones(len(hand.verts))]
-    posed = np.zeros_like(hand.verts)
-    for j in range(22):
-        posed += hand.weights[:, j:j + 1] * (vh @ (G[j] @ np.linalg.inv(hand.bind[j])).T)[:, :3]
+    def slow_lbs(verts):
+        vh = np.c_[verts, np.ones(len(verts))]
+        posed = np.zeros_like(verts)
+        for j in range(22):
+            posed += hand.weights[:, j:j + 1] * (vh @ (G[j] @ np.linalg.inv(hand.bind[j])).T)[:, :3]
+        return posed
+
     truth, _ = load_mesh(f.truth)
-    err = np.linalg.norm(posed - truth, axis=1)
+    err = np.linalg.norm(slow_lbs(hand.verts) - truth, axis=1)
     assert err.max() <= gap["total"]["max_mm"] + 1e-6
     assert err.mean() > 0.2
+    # the pose effects: the true rest shape skinned the same slow way, against the truth
+    rest_true, _ = load_mesh(quick_studio / "truth" / "rest.ply")
+    want = np.linalg.norm(slow_lbs(rest_true) - truth, axis=1)
+    got = pose_effects(quick_studio, [f.id for f in s.split("test")])
+    assert got.shape == (len(s.split("test")), len(truth))
+    np.testing.assert_allclose(got[len(s.split("test")) // 2], want, atol=1e-6)
+    assert want.max() > 1.0 and want.max() <= gap["pose"]["max_mm"] + 1e-6
+    assert pose_effects(quick_studio.parent / "nowhere", [f.id]) is None
 
 
 def _digest(folder):
