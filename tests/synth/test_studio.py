@@ -11,8 +11,8 @@ from dhmlite.cli import main
 from dhmlite.hand import DIGITS, KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.io import load_hand_model, load_keypoints, load_mesh, load_subject, read_pts
 from dhmlite.synth import lbs_gap, load_config, make_studio
-from dhmlite.synth.gap import pose_effects
 from dhmlite.synth import poses as P
+from dhmlite.synth.gap import pose_effects
 
 
 def test_folder_layout_and_manifest(quick_studio, quick_cfg, template):
