@@ -47,7 +47,7 @@ def test_toml_and_yaml_files_and_precedence(tmp_path):
 def test_bundled_presets_by_name():
     c = parse(["--config", "refined", "--set", "epochs=6"])
     assert (c.refine_pose, c.w_pose_offset, c.w_tangential, c.lr, c.epochs) == ("full", 1.0, 10.0, 1e-4, 6)
-    assert (c.refine_warmup, c.views) == (4, 20)
+    assert (c.refine_warmup, c.views, c.pose_input, c.pose_scale) == (4, 20, "relative", 10.0)
     assert (c.repeats, c.batch_size, c.frames) == (3, 8, "selection")  # the rest stays the paper's
     with pytest.raises(InputError, match="refine_warmup"):  # fewer epochs than its warm-up
         parse(["--config", "refined", "--set", "epochs=3"])
