@@ -194,7 +194,8 @@ class FastDecoder(nn.Module):
 
     Build it with :meth:`from_decoder`. Joints are kept in tree-level order (``perm``),
     vertex coordinates component-major (x of every vertex, then y, then z). Buffers:
-    ``rest (3V,)`` template + identity corrective + pose-MLP output bias, mm;
+    ``rest (3V,)`` template + identity corrective + pose-MLP output bias (with
+    ``pose_input="relative"``, less the MLP's value at rest), mm;
     ``w1t (4J, H)``, ``b1 (H,)`` the pose MLP's first layer; ``w2t (H, 3V)`` its last
     layer (float32; bfloat16 is stored transposed, ``(3V, H)``; int8 too, with
     ``w2_scale (3V,)``, and prepacked for fbgemm and oneDNN on the CPU); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
@@ -507,13 +508,16 @@ class FastDecoder(nn.Module):
         return graph
 
     def hand(self) -> HandModel:
-        """The baked rest mesh (template + identity corrective + output bias) as a
+        """The mesh this decoder gives at the rest pose (template + identity corrective +
+        the pose corrective at rest, which is zero for ``pose_input="relative"``) as a
         HandModel in the original joint order (NumPy, float64), for exporters."""
         perm = self.perm.cpu().numpy()
         inv = np.empty_like(perm)
         inv[perm] = np.arange(len(perm))
+        q = torch.zeros(1, self.n_joints, 4, dtype=self.rest.dtype, device=self.rest.device)
+        q[..., 0] = 1.0  # identity rotations, the wrist at its bind position: no skinning motion
         return HandModel(
-            verts=self.rest.view(3, -1).t().double().cpu().numpy(), faces=self.faces.cpu().numpy(),
+            verts=self(q)[0].double().cpu().numpy(), faces=self.faces.cpu().numpy(),
             joint_names=list(self.joint_names), parents=self._parents, bind=self.bind.double().cpu().numpy(),
             weights=self.weights_t.t().double().cpu().numpy()[:, inv],
         )  # fmt: skip

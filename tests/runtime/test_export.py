@@ -188,8 +188,12 @@ def _gltf_lbs(path, frame: int | None = None):
     return posed, g, np.stack([w(j) for j in skin.joints])
 
 
-@pytest.mark.parametrize("suffix", [".glb", ".gltf"])
-def test_gltf_skin_posed_by_an_independent_reader_matches_the_decoder_lbs(small_decoder, tmp_path, gen, suffix):
+@pytest.mark.parametrize("suffix, pose_input", [(".glb", "absolute"), (".gltf", "absolute"), (".glb", "relative")])
+def test_gltf_skin_posed_by_an_independent_reader_matches_the_decoder_lbs(small_hand, tmp_path, gen, suffix,
+                                                                          pose_input):
+    from dhmlite.model.decoder import Decoder
+
+    small_decoder = Decoder(small_hand, init_scale=0.05, pose_input=pose_input, pose_scale=10.0).eval()
     fast = FastDecoder.from_decoder(small_decoder)
     hand = fast.hand()
     q = random_quaternions(3, 22, 1.0, gen)
@@ -203,8 +207,19 @@ def test_gltf_skin_posed_by_an_independent_reader_matches_the_decoder_lbs(small_
     scaled = hand.bind.copy()
     scaled[:, :3, 3] *= 1e-3
     assert np.abs(world - scaled).max() < 1e-6
-    id_rest = small_decoder.identity_corrective().detach() + small_decoder.template
+    # the rest mesh is the decoder's own mesh at the rest pose (the pose corrective there
+    # included); with the relative pose input that corrective is zero: template + identity
+    q_rest = torch.zeros(1, 22, 4)
+    q_rest[..., 0] = 1
+    with torch.no_grad():
+        id_rest = small_decoder(q_rest)[0]
+        at_rest = small_decoder.pose_corrective(q_rest).abs().max()
     assert np.abs(rest * 1e3 - id_rest.numpy()).max() < 1e-3
+    if pose_input == "relative":
+        plain = small_decoder.identity_corrective().detach() + small_decoder.template
+        assert np.abs(rest * 1e3 - plain.numpy()).max() < 1e-3
+    else:
+        assert at_rest > 0.1  # the absolute input has a pose corrective at rest: the check means something
 
     # posed by each animation frame == the decoder's own skinning of the rest mesh
     R = quaternion_to_matrix(q)
