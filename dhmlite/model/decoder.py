@@ -253,13 +253,9 @@ class Decoder(nn.Module):
         """``(B, V, 3)`` mm, the pose corrective D_pose(q) (None if switched off)."""
         if self.pose_mlp is None:
             return None
-        x = pose_vector(quaternions)
-        if self.spec.pose_input == "absolute" and self.spec.pose_scale == 1.0:
-            out = self.pose_mlp(x)
-        else:
-            w1, b1, w2, b2 = self.pose_layers()
-            out = nn.functional.linear(torch.relu(nn.functional.linear(x, w1, b1)), w2, b2)
-        return out.view(quaternions.shape[0], self.n_verts, 3)
+        w1, b1, w2, b2 = self.pose_layers()
+        h = torch.relu(nn.functional.linear(pose_vector(quaternions), w1, b1))
+        return nn.functional.linear(h, w2, b2).view(quaternions.shape[0], self.n_verts, 3)
 
     def rest(self, quaternions: torch.Tensor | None = None) -> torch.Tensor:
         """The corrected rest-pose mesh, before skinning: ``(V, 3)`` without quaternions or

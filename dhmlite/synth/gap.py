@@ -35,8 +35,9 @@ POSE_REGION_MM = 1.0
 
 
 def _posed(folder: Path, ids):
-    """The template re-proportioned to the true bone lengths, the true poses of ``ids``
-    and the true rest mesh: ``(hand_bl tensors, R, root, rest_true)``, float64."""
+    """The template re-proportioned to the true bone lengths (as a HandModel and as its
+    float64 tensors), the true poses of ``ids`` and the true rest mesh:
+    ``(hand_bl, tensors, R (N, 22, 3, 3), root (N, 3), rest_true (V, 3))``."""
     template = load_hand_model(folder / "hand_model")
     lengths = np.load(folder / "truth" / "bone_lengths.npy")
     rest_true, _ = load_mesh(folder / "truth" / "rest.ply")
