@@ -9,7 +9,7 @@ posed by forward kinematics on SUBJECT's template, keypoints with 2 mm noise, po
 the keypoints (PoseSolver), then 24 selected (fps and ransac), median wall time of
 ``--repeats``. Cleaning: ``--frames`` raw scans of SUBJECT cleaned into a temporary folder
 (one process), each compared with its true surface including the forearm (rebuilt with the
-studio's code, see dhmlite.curate.metrics) before and after cleaning. Prints tables, then
+studio's code, see dhmlite.surface) before and after cleaning. Prints tables, then
 one JSON line. The machine may be shared: the load average is printed with the results.
 """
 
@@ -29,10 +29,10 @@ import torch
 
 def bench_select(subject: Path, n_library: int, repeats: int, seed: int = 0) -> dict:
     from dhmlite.curate.select import SelectSettings, select_poses
-    from dhmlite.hand import KEYPOINT_TO_JOINT
     from dhmlite.io import load_hand_model
-    from dhmlite.model.kinematics import forward_kinematics
-    from dhmlite.model.pose import PoseSolver
+    from dhmlite.pose.solver import PoseSolver
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.kinematics import forward_kinematics
     from dhmlite.synth import poses as P
 
     hand = load_hand_model(subject / "hand_model")
@@ -64,8 +64,9 @@ def bench_select(subject: Path, n_library: int, repeats: int, seed: int = 0) -> 
 
 def bench_clean(subject: Path, n_frames: int) -> dict:
     from dhmlite.curate.clean import CleanSettings, clean_scan
-    from dhmlite.curate.metrics import compare_surfaces, point_to_surface, truth_with_forearm
     from dhmlite.io import load_mesh
+    from dhmlite.surface import compare_surfaces, point_to_surface
+    from dhmlite.synth.scans import truth_with_forearm
 
     planted = json.loads((subject / "truth" / "scans.json").read_text())
     ids = sorted(planted)

@@ -63,7 +63,7 @@ def _template():
 
         return build_template(), "studio"
     except ImportError:
-        from dhmlite.model.runtime import stand_in_hand
+        from dhmlite.runtime.fast import stand_in_hand
 
         return stand_in_hand(12553), "stand-in"
 
@@ -72,7 +72,7 @@ def _decoder(args):
     from dhmlite.model.decoder import Decoder
 
     if args.run:
-        from dhmlite.model.runtime_commands import load_model
+        from dhmlite.runtime.stream import load_model
 
         return load_model(args.run), str(args.run)
     hand, name = _template()
@@ -81,9 +81,9 @@ def _decoder(args):
 
 
 def _keypoints(decoder, n: int, seed: int) -> torch.Tensor:
-    from dhmlite.hand import KEYPOINT_TO_JOINT
-    from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
-    from dhmlite.model.runtime import random_quaternions
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
+    from dhmlite.runtime.fast import random_quaternions
 
     gen = torch.Generator().manual_seed(seed)
     q = random_quaternions(n, decoder.n_joints, 0.5, gen)
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-onnx", action="store_true", help="skip the onnxruntime timings")
     args = ap.parse_args(argv)
 
-    from dhmlite.model.runtime import (
+    from dhmlite.runtime.fast import (
         FastDecoder,
         int8_weight_kernel,
         precision_error,
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
         try:
             import onnxruntime as ort
 
-            from dhmlite.model.export import export_keypoints_onnx, export_onnx
+            from dhmlite.runtime.export import export_keypoints_onnx, export_onnx
 
             tmpdir = Path(tempfile.mkdtemp(prefix="dhm_bench_"))
             onnx_path = tmpdir / "decoder.onnx"

@@ -35,14 +35,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
-from dhmlite.model.pose import (
+from dhmlite.pose.solver import (
     DIGIT_JOINTS,
     PoseSolver,
     bone_direction_errors,
     flexion_angles,
     mean_bone_lengths,
 )
+from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
 
 DIGIT = [j for d in DIGIT_JOINTS for j in d]  # the 15 joints with a flexion
 PALM_BONES = [JOINT_NAMES.index(n) - 1 for n in ("b_r_thumb0", "b_r_thumb1", "b_r_index1", "b_r_middle1",

@@ -33,8 +33,8 @@ def main() -> int:
 
     from dhmlite.io import load_mesh, load_subject
     from dhmlite.render import camera_rays, hand_cameras, raycast_depth
-    from dhmlite.render.commands import RenderSettings, render_views
     from dhmlite.render.raycast import make_scene
+    from dhmlite.render.subject import RenderSettings, render_views
     from dhmlite.render.viewbank import save_views
 
     if not (args.subject / "manifest.json").exists():

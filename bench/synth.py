@@ -41,8 +41,8 @@ def main() -> None:
     ap.add_argument("--full", metavar="OUT", default=None, help="also run the full dataset into OUT")
     args = ap.parse_args()
 
-    from dhmlite.hand import PARENTS
-    from dhmlite.model.kinematics import forward_kinematics
+    from dhmlite.rig.hand import PARENTS
+    from dhmlite.rig.kinematics import forward_kinematics
     from dhmlite.synth import build_template, load_config
     from dhmlite.synth.scans import make_scan
     from dhmlite.synth.studio import SUBJECT, _rng, make_poses, torch_threads

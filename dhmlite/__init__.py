@@ -1,13 +1,19 @@
 """dhmlite: personalised hand meshes from a few scans, posed in real time from keypoints.
 
-Subpackages: ``io`` (file formats), ``synth`` (the synthetic subject studio), ``curate``
-(stage 1), ``render`` (cameras and depth), ``model`` (stage 2: kinematics, decoder,
-losses, training). See the README and ``DESIGN.md`` for the data flow.
+Subpackages, each a stage, with imports that only point down (docs/architecture.md):
+``rig`` (the hand model, kinematics, skeletons, skinning weights), ``io`` (file formats),
+``pose`` (keypoints to pose), ``render`` (cameras and depth), ``curate`` (stage 1),
+``model`` (stage 2: decoder, losses, training), ``evaluate`` (the paper's protocol,
+experiments), ``runtime`` (fast decode, streaming, export) and ``synth`` (the synthetic
+studio subject).
 """
 
+from dhmlite._lazy import install_aliases, lazy_exports
 from dhmlite.errors import DhmliteError, InputError
-from dhmlite.hand import HandModel
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = ["DhmliteError", "HandModel", "InputError", "__version__"]
+
+install_aliases()
+__getattr__, __dir__ = lazy_exports(globals(), {"HandModel": "dhmlite.rig.hand"})

@@ -28,9 +28,9 @@ COMMAND_MODULES = (
     "dhmlite.io.commands",  # info
     "dhmlite.synth.commands",  # synth
     "dhmlite.curate.commands",  # curate clean|select|render|template
-    "dhmlite.model.train_commands",  # train
-    "dhmlite.model.eval_commands",  # evaluate, experiments
-    "dhmlite.model.runtime_commands",  # decode, export
+    "dhmlite.model.commands",  # train
+    "dhmlite.evaluate.commands",  # evaluate, experiments
+    "dhmlite.runtime.commands",  # decode, export
     "dhmlite.demo",  # demo
 )
 

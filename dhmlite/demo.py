@@ -7,10 +7,10 @@ Stages (each the library function its command calls; no subprocesses):
    ``selection.json``
 3. ``clean``: the raw scans of the frames the later stages use (the selected and the test
    frames; :func:`dhmlite.curate.clean.clean_folder`) -> ``scans/clean/<id>.ply``
-4. ``render``: their depth view banks (:func:`dhmlite.render.commands.render_subject`) ->
+4. ``render``: their depth view banks (:func:`dhmlite.render.subject.render_subject`) ->
    ``views/<id>.npz``
 5. ``train``: ``train --quick``'s settings (:func:`dhmlite.model.train.train`) -> ``OUT/run``
-6. ``evaluate``: the paper's protocol (:func:`dhmlite.model.evaluate.evaluate_run`) ->
+6. ``evaluate``: the paper's protocol (:func:`dhmlite.evaluate.protocol.evaluate_run`) ->
    ``OUT/run/eval/report.md``
 
 Selection needs only keypoints, so it runs before cleaning, and only the scans that the
@@ -129,7 +129,7 @@ class _State:
 
 def needed_frames(subject) -> list[str]:
     """The frames the view bank needs: the selection's and the test frames (subject order)."""
-    from dhmlite.render.commands import frames_to_render
+    from dhmlite.render.subject import frames_to_render
 
     return frames_to_render(subject)
 
@@ -222,7 +222,7 @@ def run_demo(out: str | os.PathLike = "demo", settings: DemoSettings = DemoSetti
     # 4. render
     if stage(4, "render", f"depth view banks, {settings.views}+4 views of {settings.size} px, {len(ids)} frames",
              lambda: all((subject / "views" / f"{i}.npz").exists() for i in ids)):
-        from dhmlite.render.commands import RenderSettings, render_subject
+        from dhmlite.render.subject import RenderSettings, render_subject
 
         t0 = time.perf_counter()
         info = render_subject(subject, RenderSettings(views=settings.views, size=settings.size,
@@ -248,7 +248,7 @@ def run_demo(out: str | os.PathLike = "demo", settings: DemoSettings = DemoSetti
 
     # 6. evaluate
     report = run / "eval" / "report.md"
-    from dhmlite.model.evaluate import EvalSettings, evaluate_run
+    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
 
     if stage(6, "evaluate", "test frames at the 4 fixed views, vertex error, figures -> run/eval",
              lambda: report.exists() and (run / "eval" / "metrics.json").exists()):
@@ -265,8 +265,8 @@ def run_demo(out: str | os.PathLike = "demo", settings: DemoSettings = DemoSetti
 
 
 def summary_line(metrics: dict) -> str:
-    """:meth:`dhmlite.model.evaluate.Evaluation.summary` from a ``metrics.json`` dict."""
-    from dhmlite.model.evaluate import Evaluation
+    """:meth:`dhmlite.evaluate.protocol.Evaluation.summary` from a ``metrics.json`` dict."""
+    from dhmlite.evaluate.protocol import Evaluation
 
     return Evaluation(metrics, [], [], None, None).summary()
 

@@ -28,9 +28,17 @@ def main(argv=None) -> None:
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
 
+    from dhmlite.evaluate.protocol import (
+        decode_all,
+        load_true_poses,
+        load_truth_meshes,
+        render_values,
+        side_cameras,
+        template_keypoints,
+        test_frames,
+        vertex_errors,
+    )
     from dhmlite.io import load_subject
-    from dhmlite.model.evaluate import (decode_all, load_true_poses, load_truth_meshes, render_values,
-                                        side_cameras, template_keypoints, test_frames, vertex_errors)
     from dhmlite.model.run import load_run
     from dhmlite.synth.gap import pose_effects
 

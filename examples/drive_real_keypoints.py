@@ -40,7 +40,7 @@ def load_decoder(run: str | None):
     from dhmlite.model.decoder import Decoder
 
     if run:
-        from dhmlite.model.runtime_commands import load_model
+        from dhmlite.runtime.stream import load_model
 
         return load_model(run)
     try:
@@ -48,7 +48,7 @@ def load_decoder(run: str | None):
 
         hand = build_template()
     except ImportError:
-        from dhmlite.model.runtime import stand_in_hand
+        from dhmlite.runtime.fast import stand_in_hand
 
         hand = stand_in_hand()
     # an untrained decoder: random weights whose correctives start near zero (< 0.1 mm)
@@ -58,7 +58,7 @@ def load_decoder(run: str | None):
 def palm_normal_view(kp: np.ndarray) -> np.ndarray:
     """A viewing direction along the mean palm normal (wrist, index and pinky MCPs) of
     ``kp (T, 21, 3)``: ``(3,)`` unit vector; the camera faces the palm or the back."""
-    from dhmlite.hand import KEYPOINT_NAMES
+    from dhmlite.rig.hand import KEYPOINT_NAMES
 
     w, i, p = (KEYPOINT_NAMES.index(n) for n in ("b_r_wrist", "b_r_index1", "b_r_pinky1"))
     n = np.cross(kp[:, i] - kp[:, w], kp[:, p] - kp[:, w]).mean(0)
@@ -91,8 +91,8 @@ def main(argv=None) -> int:
         print("real keypoints not found (../shared/data/real/keypoints); nothing to do")
         return 0
     from dhmlite.io.realdata import load_real_keypoints
-    from dhmlite.model.runtime import FastDecoder
-    from dhmlite.model.runtime_commands import frame_error
+    from dhmlite.runtime.fast import FastDecoder
+    from dhmlite.runtime.stream import frame_error
 
     cap = load_real_keypoints(folder / args.capture)
     kp = cap.keypoints[:: args.every][: args.max_frames]

@@ -42,7 +42,7 @@ def tiny_demo(folder: Path, echo=None):
 
 def _check_outputs(out: Path, res):
     from dhmlite.demo import STAGES
-    from dhmlite.model.evaluate import METRIC_KEYS
+    from dhmlite.evaluate.protocol import METRIC_KEYS
 
     studio, run = out / "studio", out / "run"
     manifest = json.loads((studio / "manifest.json").read_text())

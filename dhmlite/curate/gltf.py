@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, KEYPOINT_NAMES
+from dhmlite.rig.hand import JOINT_NAMES, KEYPOINT_NAMES
 
 _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}

@@ -45,7 +45,7 @@ import numpy as np
 
 from dhmlite.checks import check_finite, check_positive_int, check_shape
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, N_JOINTS, PARENTS
+from dhmlite.rig.hand import JOINT_NAMES, N_JOINTS, PARENTS
 
 METHODS = ("fps", "ransac")
 

@@ -1,4 +1,5 @@
-"""``selection.json``: pose selection for a subject folder, and its reader.
+"""``selection.json``: pose selection for a subject folder (read back by
+:func:`dhmlite.io.selection.read_selection`).
 
 Format (docs/contracts.md)::
 
@@ -19,15 +20,13 @@ import numpy as np
 
 from dhmlite.curate.select import SelectSettings, select_poses
 from dhmlite.errors import InputError
-from dhmlite.io.files import read_json
-
-SELECTION = "selection.json"
+from dhmlite.io.selection import SELECTION
 
 
 def library_poses(subject, pose_source: str = "keypoints", split: str = "train"):
     """The pose library of ``subject``: ``(ids, quaternions (N, 22, 4) float64)``.
 
-    ``pose_source``: ``"keypoints"`` (``dhmlite.model.pose.keypoints_to_pose`` of each frame's
+    ``pose_source``: ``"keypoints"`` (``dhmlite.pose.solver.keypoints_to_pose`` of each frame's
     21 keypoints) or ``"truth"`` (``truth/poses.npz``, studio subjects only). Frames with
     an invalid keypoint are left out of a keypoint library.
     """
@@ -38,7 +37,7 @@ def library_poses(subject, pose_source: str = "keypoints", split: str = "train")
             raise InputError("no truth/poses.npz (only studio subjects have one; use --poses keypoints)", path)
         import torch
 
-        from dhmlite.model.kinematics import matrix_to_quaternion
+        from dhmlite.rig.kinematics import matrix_to_quaternion
 
         data = np.load(path)
         index = {str(i): k for k, i in enumerate(data["ids"])}
@@ -53,7 +52,7 @@ def library_poses(subject, pose_source: str = "keypoints", split: str = "train")
     if not frames:
         raise InputError(f"no {split} frame with all 21 keypoints valid", subject.root)
     try:
-        from dhmlite.model.pose import PoseSolver
+        from dhmlite.pose.solver import PoseSolver
     except ImportError:
         raise InputError("dhmlite.model.keypoints_to_pose is not available in this install; "
                          "use --poses truth on a studio subject", "--poses") from None  # fmt: skip
@@ -101,24 +100,3 @@ def select_subject(folder: str | os.PathLike, settings: SelectSettings | None = 
     path = Path(out) if out is not None else Path(folder) / SELECTION
     write_json(path, obj)
     return {**obj, "path": str(path), "library_size": len(ids), "seconds": time.perf_counter() - t0}
-
-
-def read_selection(path: str | os.PathLike, frame_ids) -> list[str]:
-    """Read a ``selection.json`` and check it against a subject's ``frame_ids``.
-
-    Returns the selected ids; raises :class:`InputError` naming the file when it does not
-    parse, holds no frame list, repeats a frame or names frames the subject lacks.
-    """
-    path = Path(path)
-    obj = read_json(path, missing="selection file not found (run `curate select SUBJECT`)")
-    frames = obj.get("frames") if isinstance(obj, dict) else None
-    if not isinstance(frames, list) or not frames or not all(isinstance(f, str) for f in frames):
-        raise InputError("expected a non-empty 'frames' list of frame ids", path)
-    if len(set(frames)) != len(frames):
-        raise InputError("names a frame more than once", path)
-    known = set(map(str, frame_ids))
-    missing = [f for f in frames if f not in known]
-    if missing:
-        raise InputError(f"names {len(missing)} frame(s) the subject does not have: "
-                         f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}", path)  # fmt: skip
-    return frames

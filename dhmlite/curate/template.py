@@ -1,7 +1,7 @@
 """A rigged template from a rest-pose scan of the user's own hand and its 21 keypoints, for
 users who have no DeepHandMesh template.
 
-:func:`build_template` (arrays in, a :class:`dhmlite.hand.HandModel` out):
+:func:`build_template` (arrays in, a :class:`dhmlite.rig.hand.HandModel` out):
 
 1. clean the scan (:func:`dhmlite.curate.clean.clean_mesh`), keep its largest component,
    cut a forearm off ``wrist_cut`` mm proximal of the wrist keypoint (along the wrist ->
@@ -11,12 +11,12 @@ users who have no DeepHandMesh template.
 3. the 22-joint skeleton: the 21 keypoints plus ``b_r_thumb0`` on the segment from the
    wrist to the thumb CMC (``thumb0_fraction`` of the way), as DeepHandMesh has it;
 4. bind frames in the convention of docs/contracts.md with the studio's
-   :func:`dhmlite.synth.skeleton.bind_frames`: x towards the child, y palmar (the palm
+   :func:`dhmlite.rig.skeleton.bind_frames`: x towards the child, y palmar (the palm
    normal ``(index1 - wrist) x (pinky1 - wrist)`` of a right hand, orthogonalised; the
    thumb's pad faces palmar and towards the fingers, as the studio's template has it),
    z = x cross y;
 5. skinning weights from the studio's bone-heat code
-   (:func:`dhmlite.synth.skinning.compute_weights`, at most 4 influences).
+   (:func:`dhmlite.rig.skinning.compute_weights`, at most 4 influences).
 
 :func:`build_template_files` reads the inputs (keypoints from a keypoint file or from the
 joints of a skinned glTF), converts metres/centimetres to mm with a warning, and writes the
@@ -35,7 +35,7 @@ import numpy as np
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.curate.clean import CleanSettings, boundary_loops, clean_mesh, component_diagonals
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, PARENTS, HandModel
+from dhmlite.rig.hand import JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, PARENTS, HandModel
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 
@@ -100,7 +100,7 @@ def bind_from_joints(joints, palmar) -> np.ndarray:
     """``(22, 4, 4)`` bind poses (docs/contracts.md) from joints and palmar directions;
     where a bone nearly parallels its palmar direction (a finger curled by ~90 degrees at
     rest) the parent's flexion axis is used to define the plane instead."""
-    from dhmlite.synth.skeleton import bind_frames, frame_child
+    from dhmlite.rig.skeleton import bind_frames, frame_child
 
     joints = np.asarray(joints, dtype=np.float64)
     palmar = np.array(palmar, dtype=np.float64)
@@ -216,7 +216,7 @@ def build_template(verts, faces, keypoints, settings: TemplateSettings | None = 
     """
     import trimesh
 
-    from dhmlite.synth.skinning import compute_weights
+    from dhmlite.rig.skinning import compute_weights
 
     s = settings or TemplateSettings()
     joints = skeleton_from_keypoints(keypoints, s.thumb0_fraction)

@@ -3,16 +3,29 @@
 All return millimetres. Writers are atomic (temporary name, then rename).
 """
 
-from dhmlite.io.atomic import atomic_dir, atomic_open, atomic_path, save_npz, write_json
-from dhmlite.io.hand_model import load_hand_model, save_hand_model
-from dhmlite.io.keypoints import load_keypoints, read_pts, save_keypoints, write_pts
-from dhmlite.io.meshes import load_mesh, save_mesh
-from dhmlite.io.subject import Frame, Subject, load_manifest, load_subject, save_manifest
-from dhmlite.io.units import guess_units, to_mm
+from dhmlite._lazy import lazy_exports
 
-__all__ = [
-    "Frame", "Subject", "atomic_dir", "atomic_open", "atomic_path", "guess_units",
-    "load_hand_model", "load_keypoints", "load_manifest", "load_mesh", "load_subject",
-    "read_pts", "save_hand_model", "save_keypoints", "save_manifest", "save_mesh", "save_npz",
-    "to_mm", "write_json", "write_pts",
-]  # fmt: skip
+_EXPORTS = {
+    "Frame": "dhmlite.io.subject",
+    "Subject": "dhmlite.io.subject",
+    "atomic_dir": "dhmlite.io.atomic",
+    "atomic_open": "dhmlite.io.atomic",
+    "atomic_path": "dhmlite.io.atomic",
+    "guess_units": "dhmlite.io.units",
+    "load_hand_model": "dhmlite.io.hand_model",
+    "load_keypoints": "dhmlite.io.keypoints",
+    "load_manifest": "dhmlite.io.subject",
+    "load_mesh": "dhmlite.io.meshes",
+    "load_subject": "dhmlite.io.subject",
+    "read_pts": "dhmlite.io.keypoints",
+    "save_hand_model": "dhmlite.io.hand_model",
+    "save_keypoints": "dhmlite.io.keypoints",
+    "save_manifest": "dhmlite.io.subject",
+    "save_mesh": "dhmlite.io.meshes",
+    "save_npz": "dhmlite.io.atomic",
+    "to_mm": "dhmlite.io.units",
+    "write_json": "dhmlite.io.atomic",
+    "write_pts": "dhmlite.io.keypoints",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import HandModel
 from dhmlite.io.atomic import atomic_dir
+from dhmlite.rig.hand import HandModel
 
 CM_TO_MM = 10.0
 FILES = ("hand.obj", "skeleton.txt", "skinning_weight.txt", "local_pose.txt",

@@ -1,7 +1,7 @@
 """Keypoint files: DeepHandMesh ``.pts``, NumPy ``.npy``/``.npz`` and ``.json``.
 
 Every reader returns the right hand's 21 keypoints in DeepHandMesh's keypoint order
-(:data:`dhmlite.hand.KEYPOINT_NAMES`: thumb tip first, wrist last), in millimetres,
+(:data:`dhmlite.rig.hand.KEYPOINT_NAMES`: thumb tip first, wrist last), in millimetres,
 with a ``(21,)`` validity mask. Invalid keypoints are 0.
 
 - ``.pts``: lines ``joint_idx x y z score num_view``; rows 0-20 the right hand, 21-41 the
@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import N_KEYPOINTS
 from dhmlite.io.atomic import atomic_open, atomic_path
 from dhmlite.io.files import load_npy, load_npz, read_json
 from dhmlite.io.units import UNIT_SCALE, to_mm
+from dhmlite.rig.hand import N_KEYPOINTS
 
 
 def _finite(kp: np.ndarray, path) -> None:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import KEYPOINT_NAMES
+from dhmlite.rig.hand import KEYPOINT_NAMES
 
 __all__ = [
     "WEBXR_JOINT_NAMES", "LEAP_JOINT_NAMES", "WEBXR_TO_KEYPOINT", "LEAP_TO_KEYPOINT",
@@ -75,7 +75,7 @@ def _leap_table() -> tuple[int, ...]:
     return tuple(-1 if src[n] is None else LEAP_JOINT_NAMES.index(src[n]) for n in KEYPOINT_NAMES)
 
 
-#: For each DeepHandMesh keypoint (:data:`dhmlite.hand.KEYPOINT_NAMES`), its WebXR joint index.
+#: For each DeepHandMesh keypoint (:data:`dhmlite.rig.hand.KEYPOINT_NAMES`), its WebXR joint index.
 WEBXR_TO_KEYPOINT: tuple[int, ...] = _webxr_table()
 #: For each DeepHandMesh keypoint, its Leap point index (-1: the wrist, estimated).
 LEAP_TO_KEYPOINT: tuple[int, ...] = _leap_table()
@@ -142,7 +142,7 @@ class RealKeypoints:
     """Captured keypoints mapped to DeepHandMesh's order.
 
     Attributes:
-        keypoints: ``(N, 21, 3)`` float64 mm, :data:`dhmlite.hand.KEYPOINT_NAMES` order.
+        keypoints: ``(N, 21, 3)`` float64 mm, :data:`dhmlite.rig.hand.KEYPOINT_NAMES` order.
         source: ``"webxr"`` or ``"leap"``.
         names: ``(N,)`` pose names (Handy.js) or None.
         timestamp_us: ``(N,)`` capture times (Leap) or None.

@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import N_JOINTS, HandModel
 from dhmlite.io.atomic import write_json
 from dhmlite.io.files import read_json
 from dhmlite.io.hand_model import load_hand_model
 from dhmlite.io.keypoints import load_keypoints
 from dhmlite.io.meshes import MESH_SUFFIXES
+from dhmlite.rig.hand import N_JOINTS, HandModel
 
 MANIFEST = "manifest.json"
 SPLITS = ("train", "test")

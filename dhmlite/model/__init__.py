@@ -1,38 +1,23 @@
-"""Stage 2: kinematics (FK, LBS, DQS), pose from keypoints, decoder, losses, training."""
+"""Stage 2: the decoder (template + identity and pose correctives, skinned), its losses,
+the training data, configuration, pose refinement, runs and the trainer.
 
-from dhmlite.model.decoder import Decoder, DecoderSpec
-from dhmlite.model.kinematics import (
-    canonical_quaternion,
-    dqs,
-    forward_kinematics,
-    lbs,
-    matrix_to_quaternion,
-    pose_mesh,
-    quaternion_to_matrix,
-    skin,
-    skinning_transforms,
-)
+The kinematics and the pose solver moved to :mod:`dhmlite.rig` and :mod:`dhmlite.pose`;
+their names still resolve here, with a :class:`DeprecationWarning`, until dhmlite 0.3.
+"""
 
-__all__ = [
-    "canonical_quaternion", "dqs", "forward_kinematics", "lbs", "matrix_to_quaternion",
-    "pose_mesh", "quaternion_to_matrix", "skin", "skinning_transforms",
-]  # fmt: skip
-from dhmlite.model.run import load_run, open_run  # noqa: E402
+from dhmlite._lazy import lazy_exports
 
-__all__ += ["Decoder", "DecoderSpec", "load_run", "open_run"]  # decoder and runs (issue 7)
-
-from dhmlite.model.pose import (  # noqa: E402
-    Pose,
-    PoseSolver,
-    flexion_angles,
-    keypoints_to_joints,
-    keypoints_to_pose,
-    mean_bone_lengths,
-    mirror_points,
-    normalize_bone_lengths,
-)
-
-__all__ += [
-    "Pose", "PoseSolver", "flexion_angles", "keypoints_to_joints", "keypoints_to_pose",
-    "mean_bone_lengths", "mirror_points", "normalize_bone_lengths",
-]  # pose from keypoints (issue 4)
+_EXPORTS = {
+    "Decoder": "dhmlite.model.decoder",
+    "DecoderSpec": "dhmlite.model.decoder",
+    "load_run": "dhmlite.model.run",
+    "open_run": "dhmlite.model.run",
+}
+_MOVED = {
+    **dict.fromkeys(["canonical_quaternion", "dqs", "forward_kinematics", "lbs", "matrix_to_quaternion",
+                     "pose_mesh", "quaternion_to_matrix", "skin", "skinning_transforms"], "dhmlite.rig.kinematics"),
+    **dict.fromkeys(["Pose", "PoseSolver", "flexion_angles", "keypoints_to_joints", "keypoints_to_pose",
+                     "mean_bone_lengths", "mirror_points", "normalize_bone_lengths"], "dhmlite.pose.solver"),
+}  # fmt: skip
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS, _MOVED)

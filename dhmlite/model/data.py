@@ -68,7 +68,7 @@ def training_frame_ids(subject, config) -> list[str]:
     if not path.exists():
         raise InputError("no selection.json: run `curate select SUBJECT` first (or train with "
                          "--frames all / --frames random)", path)
-    from dhmlite.curate.selection import read_selection
+    from dhmlite.io.selection import read_selection
 
     ids = read_selection(path, [f.id for f in subject.frames])
     not_train = [i for i in ids if subject.frame(i).split != "train"]
@@ -79,7 +79,7 @@ def training_frame_ids(subject, config) -> list[str]:
 
 def subject_bone_lengths(subject, hand) -> np.ndarray:
     """``(22,)`` mm: the mean bone lengths over the keypoints of all training frames."""
-    from dhmlite.model.pose import mean_bone_lengths
+    from dhmlite.pose.solver import mean_bone_lengths
 
     frames = subject.split("train")
     kp = np.stack([f.keypoints for f in frames])
@@ -89,7 +89,7 @@ def subject_bone_lengths(subject, hand) -> np.ndarray:
 
 def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Poses of frames ``ids`` from their keypoints: ``quaternions (N, 22, 4)``, ``root (N, 3)``
-    (float64), with ``solver`` a :class:`dhmlite.model.pose.PoseSolver` of the decoder's
+    (float64), with ``solver`` a :class:`dhmlite.pose.solver.PoseSolver` of the decoder's
     template and ``bone_lengths (22,)`` its bone lengths (as evaluation and decoding pass them)."""
     frames = [subject.frame(i) for i in ids]
     bad = [f.id for f in frames if not bool(np.all(f.valid))]
@@ -261,7 +261,7 @@ class DepthObjective:
     def __init__(self, hand, faces: torch.Tensor, config, terms=("depth", "penetration", "laplacian"),
                  vertex_error: bool = False):
         from dhmlite.model import losses
-        from dhmlite.model.kinematics import local_bind
+        from dhmlite.rig.kinematics import local_bind
 
         self.losses = losses
         self.faces = torch.as_tensor(faces, dtype=torch.int64)
@@ -299,7 +299,7 @@ class DepthObjective:
     def joints(self, batch) -> torch.Tensor:
         """``(B, J, 3)`` posed joint positions of the batch's poses (no correctives move
         joints, so they carry no gradient to the decoder)."""
-        from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
+        from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
 
         q = batch.quaternions
         G = forward_kinematics(quaternion_to_matrix(q), self._moved("bind", q), self.parents, batch.root,
@@ -350,7 +350,7 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
     """Load a curated subject and build the decoder, sources and objectives for ``config``."""
     from dhmlite.io import load_subject
     from dhmlite.model.decoder import Decoder, DecoderSpec
-    from dhmlite.model.pose import PoseSolver
+    from dhmlite.pose.solver import PoseSolver
 
     subject = load_subject(subject_folder)
     if not (subject.root / "views").is_dir():

@@ -13,7 +13,7 @@ start near zero, so an untrained decoder is the template posed by skinning alone
 
 The pure functions (:func:`corrected_rest`, :func:`decode`) do the work; :class:`Decoder`
 holds the buffers and the two MLPs. The decoder is a function of the quaternions alone
-(rotation matrices come from :func:`~dhmlite.model.kinematics.quaternion_to_matrix`), so it
+(rotation matrices come from :func:`~dhmlite.rig.kinematics.quaternion_to_matrix`), so it
 traces and exports to ONNX as one graph.
 """
 
@@ -27,8 +27,8 @@ from torch import nn
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
-from dhmlite.hand import HandModel, tree_levels
-from dhmlite.model.kinematics import (
+from dhmlite.rig.hand import HandModel, tree_levels
+from dhmlite.rig.kinematics import (
     SKINNING,
     canonical_quaternion,
     forward_kinematics,

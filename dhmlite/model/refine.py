@@ -1,6 +1,6 @@
 """Per-frame pose refinement during training (beyond the paper).
 
-The training poses are solved from noisy keypoints (:class:`dhmlite.model.pose.PoseSolver`):
+The training poses are solved from noisy keypoints (:class:`dhmlite.pose.solver.PoseSolver`):
 on the studio, 2 mm of keypoint noise puts the wrist 3.3 mm off on average and turns the
 digits by a few degrees. Trained on such poses, the correctives learn to undo each
 frame's pose error instead of the hand's shape, and the vertex error to the truth grows
@@ -38,7 +38,7 @@ from torch import nn
 from dhmlite.errors import InputError
 from dhmlite.model.config import CHOICES
 from dhmlite.model.decoder import corrected_rest
-from dhmlite.model.kinematics import quaternion_multiply
+from dhmlite.rig.kinematics import quaternion_multiply
 
 MODES = CHOICES["refine_pose"]  # ("none", "root", "full"), TrainConfig.refine_pose
 

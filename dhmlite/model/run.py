@@ -31,10 +31,10 @@ import numpy as np
 import torch
 
 from dhmlite.errors import CheckpointError, InputError
-from dhmlite.hand import HandModel
 from dhmlite.io.atomic import atomic_path, write_json
 from dhmlite.io.files import read_json
 from dhmlite.model.decoder import Decoder
+from dhmlite.rig.hand import HandModel
 
 RUN_FORMAT = "dhmlite-run"
 CHECKPOINT_FORMAT = "dhmlite-checkpoint"

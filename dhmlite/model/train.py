@@ -225,8 +225,8 @@ def compare_runs(subject: str | os.PathLike, runs: dict, *, stride: int = 1, fra
     """
     from dhmlite.io import load_subject
     from dhmlite.model.data import DepthObjective, ViewBankSource, frame_poses, validation_ids
-    from dhmlite.model.pose import PoseSolver
     from dhmlite.model.run import load_run
+    from dhmlite.pose.solver import PoseSolver
 
     subj = load_subject(subject)
     ids = list(frames) if frames is not None else validation_ids(subj, 0)

@@ -7,23 +7,27 @@ differentiable depth with silhouette gradients (for the training loss).
 - :func:`render`, :func:`render_depth` (diff.py): differentiable depth of a batch of meshes
 """
 
-from dhmlite.render.cameras import (
-    FIXED_VIEWS,
-    Cameras,
-    Framing,
-    fixed_directions,
-    frame_cameras,
-    hand_axes,
-    hand_cameras,
-    look_at,
-    sphere_directions,
-)
-from dhmlite.render.diff import DepthRender, DiffRenderSettings, render, render_depth
-from dhmlite.render.raycast import camera_rays, raycast_depth
-from dhmlite.render.viewbank import ViewBank, load_views, save_views
+from dhmlite._lazy import lazy_exports
 
-__all__ = [
-    "FIXED_VIEWS", "Cameras", "DepthRender", "DiffRenderSettings", "Framing", "ViewBank",
-    "camera_rays", "fixed_directions", "frame_cameras", "hand_axes", "hand_cameras", "load_views",
-    "look_at", "raycast_depth", "render", "render_depth", "save_views", "sphere_directions",
-]  # fmt: skip
+_EXPORTS = {
+    "Cameras": "dhmlite.render.cameras",
+    "DepthRender": "dhmlite.render.diff",
+    "DiffRenderSettings": "dhmlite.render.diff",
+    "FIXED_VIEWS": "dhmlite.render.cameras",
+    "Framing": "dhmlite.render.cameras",
+    "ViewBank": "dhmlite.render.viewbank",
+    "camera_rays": "dhmlite.render.raycast",
+    "fixed_directions": "dhmlite.render.cameras",
+    "frame_cameras": "dhmlite.render.cameras",
+    "hand_axes": "dhmlite.render.cameras",
+    "hand_cameras": "dhmlite.render.cameras",
+    "load_views": "dhmlite.render.viewbank",
+    "look_at": "dhmlite.render.cameras",
+    "raycast_depth": "dhmlite.render.raycast",
+    "render": "dhmlite.render.diff",
+    "render_depth": "dhmlite.render.diff",
+    "save_views": "dhmlite.render.viewbank",
+    "sphere_directions": "dhmlite.render.cameras",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -29,7 +29,7 @@ import numpy as np
 
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
-from dhmlite.hand import KEYPOINT_NAMES
+from dhmlite.rig.hand import KEYPOINT_NAMES
 
 #: The four fixed evaluation views, in the order :func:`fixed_directions` returns them.
 FIXED_VIEWS: tuple[str, ...] = ("top", "bottom", "left", "right")

@@ -3,14 +3,19 @@ with effects linear blend skinning cannot make, a grasp library, spoiled raw sca
 noisy keypoints, written as a subject folder (``dhmlite synth``).
 
 Public entry points: :func:`make_studio`, :func:`load_config`, :func:`build_template`,
-:func:`dhmlite.synth.skinning.compute_weights`, :func:`lbs_gap`.
+:func:`dhmlite.rig.skinning.compute_weights`, :func:`lbs_gap`.
 """
 
-from dhmlite.synth.config import StudioConfig, load_config
-from dhmlite.synth.gap import lbs_gap
-from dhmlite.synth.skinning import compute_weights
-from dhmlite.synth.studio import load_truth, make_studio
-from dhmlite.synth.template import build_template
+from dhmlite._lazy import lazy_exports
 
-__all__ = ["StudioConfig", "build_template", "compute_weights", "lbs_gap", "load_config", "load_truth",
-           "make_studio"]
+_EXPORTS = {
+    "StudioConfig": "dhmlite.synth.config",
+    "build_template": "dhmlite.synth.template",
+    "compute_weights": "dhmlite.rig.skinning",
+    "lbs_gap": "dhmlite.synth.gap",
+    "load_config": "dhmlite.synth.config",
+    "load_truth": "dhmlite.synth.studio",
+    "make_studio": "dhmlite.synth.studio",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

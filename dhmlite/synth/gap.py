@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from dhmlite.io import load_hand_model, load_mesh, load_subject
-from dhmlite.model.kinematics import pose_mesh
+from dhmlite.rig.kinematics import pose_mesh
 
 
 def _summary(err: np.ndarray) -> dict:

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dhmlite.hand import DIGITS, N_JOINTS, PARENTS
-from dhmlite.model.kinematics import forward_kinematics
+from dhmlite.rig.hand import DIGITS, N_JOINTS, PARENTS
+from dhmlite.rig.kinematics import forward_kinematics
 
 FINGERS = ("index", "middle", "ring", "pinky")
 ANGLE_NAMES: tuple[str, ...] = tuple(

@@ -12,7 +12,9 @@ spikes, floating fragments, duplicate and degenerate faces.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -277,3 +279,31 @@ def make_scan(verts, faces, wrist_transform, rng: np.random.Generator, cfg: Scan
     stats.update({"forearm_mm": length, "forearm_axis": arm.axis.tolist(), "wrist": arm.wrist.tolist(),
                   "clean_faces": int(clean_faces)})
     return v, f, stats
+
+
+def truth_with_forearm(subject: str | Path, frame_id: str):
+    """``(verts, faces)`` the studio scan's surface before spoiling: the true posed mesh
+    joined to the forearm that ``truth/scans.json`` records, remeshed as the studio does."""
+    import torch
+
+    from dhmlite.io import load_hand_model, load_mesh
+    from dhmlite.synth.config import load_config
+    from dhmlite.synth.scans import Forearm, hand_with_forearm
+
+    root = Path(subject)
+    st = json.loads((root / "truth" / "scans.json").read_text())[frame_id]
+    cfg = json.loads((root / "truth" / "subject.json").read_text())["config"]
+    scans_cfg = load_config().scans
+    spacing = float(cfg.get("scans", {}).get("spacing_mm", scans_cfg.spacing_mm))
+    blend = float(cfg.get("scans", {}).get("forearm_blend_mm", scans_cfg.forearm_blend_mm))
+    poses = np.load(root / "truth" / "poses.npz")
+    k = int(np.flatnonzero(poses["ids"] == frame_id)[0])
+    hand = load_hand_model(root / "hand_model")  # the truth's joint frames are the template's
+    wrist_rot = hand.bind[0, :3, :3] @ poses["rotations"][k, 0]
+    axis = np.asarray(st["forearm_axis"])
+    if abs(wrist_rot[:, 0] @ axis) < 0.999:
+        raise ValueError(f"{frame_id}: recorded forearm axis does not match the wrist's x-axis")
+    arm = Forearm(np.asarray(st["wrist"]), axis, wrist_rot[:, 1].copy(), float(st["forearm_mm"]))
+    tv, tf = load_mesh(root / "truth" / "meshes" / f"{frame_id}.ply")
+    torch.set_num_threads(1)
+    return hand_with_forearm(tv, tf, arm, spacing, blend)

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dhmlite.checks import check_finite, check_shape
-from dhmlite.errors import InputError
-from dhmlite.hand import DIGITS, JOINT_NAMES, N_JOINTS, PARENTS
+from dhmlite.rig.hand import DIGITS, N_JOINTS, PARENTS
+from dhmlite.rig.skeleton import bind_frames
 
 #: Direction the thumb's pad faces at rest (its flexion side), template world frame.
 THUMB_PALMAR = np.array([0.55, 0.0, -0.835])
@@ -48,61 +47,6 @@ def template_joints(scale: float = 1.0) -> np.ndarray:
     for k, L in enumerate(_THUMB_LENGTHS):
         p[t[k + 2]] = p[t[k + 1]] + L * d
     return p * scale
-
-
-def frame_child(parents) -> np.ndarray:
-    """``(J,)`` the child that defines each joint's x-axis (-1 for tips): the wrist's is
-    ``b_r_middle1``, otherwise a joint's first child."""
-    parents = np.asarray(parents)
-    child = np.full(len(parents), -1)
-    for j in range(len(parents) - 1, -1, -1):  # first child wins
-        if parents[j] >= 0:
-            child[parents[j]] = j
-    if len(parents) == N_JOINTS:
-        child[0] = JOINT_NAMES.index("b_r_middle1")
-    return child
-
-
-def bind_frames(joints, parents, palmar) -> np.ndarray:
-    """Bind poses from joint positions, in the convention of docs/contracts.md.
-
-    Args:
-        joints: ``(J, 3)`` joint positions, mm.
-        parents: ``(J,)`` parent indices (-1 root).
-        palmar: ``(J, 3)`` or ``(3,)`` direction each joint flexes towards (the palmar
-            side); made orthogonal to the bone.
-
-    Returns:
-        ``(J, 4, 4)`` joint-to-world transforms: x = -(child - joint)/|.|, y = palmar
-        (orthogonalised), z = x cross y; tips (no child) take their parent's orientation.
-    """
-    joints = np.asarray(joints, dtype=np.float64)
-    J = check_shape(joints, ("J", 3), "joints")["J"]
-    check_finite(joints, "joints")
-    parents = np.asarray(parents, dtype=np.int64)
-    check_shape(parents, (J,), "parents")
-    palmar = np.broadcast_to(np.asarray(palmar, dtype=np.float64), (J, 3))
-    child = frame_child(parents)
-    has = child >= 0
-    x = np.zeros((J, 3))
-    x[has] = -(joints[child[has]] - joints[has])
-    n = np.linalg.norm(x, axis=1, keepdims=True)
-    if (n[has] < 1e-9).any():
-        raise InputError("a joint coincides with its child", "joints")
-    x[has] /= n[has]
-    y = palmar - (palmar * x).sum(1, keepdims=True) * x
-    ny = np.linalg.norm(y, axis=1, keepdims=True)
-    if (ny[has] < 1e-6).any():
-        raise InputError("a palmar direction is parallel to its bone", "palmar")
-    y = y / np.maximum(ny, 1e-12)
-    z = np.cross(x, y)
-    R = np.stack([x, y, z], axis=2)  # columns are the axes
-    tips = np.flatnonzero(~has)
-    R[tips] = R[parents[tips]]
-    bind = np.tile(np.eye(4), (J, 1, 1))
-    bind[:, :3, :3] = R
-    bind[:, :3, 3] = joints
-    return bind
 
 
 def template_palmar() -> np.ndarray:

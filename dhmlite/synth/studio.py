@@ -20,10 +20,10 @@ import numpy as np
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.hand import KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.io import save_hand_model, save_manifest, save_mesh, save_npz, write_json, write_pts
 from dhmlite.io.meshes import load_mesh
-from dhmlite.model.kinematics import forward_kinematics
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT, PARENTS
+from dhmlite.rig.kinematics import forward_kinematics
 from dhmlite.synth import poses as P
 from dhmlite.synth.config import StudioConfig
 from dhmlite.synth.subject import TrueSubject, make_subject

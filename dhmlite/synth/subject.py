@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from dhmlite.hand import DIGITS, N_JOINTS, PARENTS, HandModel
-from dhmlite.model.kinematics import dqs, forward_kinematics, skinning_transforms
+from dhmlite.rig.hand import DIGITS, N_JOINTS, PARENTS, HandModel
+from dhmlite.rig.kinematics import dqs, forward_kinematics, skinning_transforms
 from dhmlite.synth.config import SubjectConfig
 from dhmlite.synth.poses import FINGERS, flexion_angles
 
@@ -37,7 +37,7 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def segment_offsets(verts: np.ndarray, joints: np.ndarray, parents) -> np.ndarray:
     """``(V, J, 3)``: each vertex minus its closest point on the bone from joint ``j`` to
     its first child (zeros for tips)."""
-    from dhmlite.synth.skeleton import frame_child
+    from dhmlite.rig.skeleton import frame_child
 
     child = frame_child(parents)
     a = joints

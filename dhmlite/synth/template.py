@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
-from dhmlite.hand import DIGITS, JOINT_NAMES, PARENTS, HandModel
+from dhmlite.rig.hand import DIGITS, JOINT_NAMES, PARENTS, HandModel
 from dhmlite.synth import sdf
 from dhmlite.synth.config import TemplateConfig
 from dhmlite.synth.skeleton import template_bind, template_joints
@@ -176,7 +176,7 @@ def _cache_dir() -> Path:
 def build_template(cfg: TemplateConfig | None = None, cache: bool = True) -> HandModel:
     """The studio's template :class:`HandModel` (deterministic from ``cfg``; cached under
     ``$DHMLITE_CACHE`` or ``~/.cache/dhmlite``)."""
-    from dhmlite.synth.skinning import compute_weights
+    from dhmlite.rig.skinning import compute_weights
 
     cfg = cfg or TemplateConfig()
     if cfg.target_verts < 500:

@@ -13,9 +13,9 @@ def mini_subject(folder: Path, n: int = 200, seed: int = 0, scans: dict | None =
     ``scans``: optional ``{frame index: (verts, faces)}`` written as raw scans."""
     import torch
 
-    from dhmlite.hand import JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
     from dhmlite.io import save_hand_model, save_keypoints, save_manifest, save_mesh
-    from dhmlite.model.kinematics import forward_kinematics
+    from dhmlite.rig.hand import JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
+    from dhmlite.rig.kinematics import forward_kinematics
     from dhmlite.synth import poses as P
     from dhmlite.synth.skeleton import template_bind
 

@@ -19,9 +19,9 @@ from dhmlite.curate.select import (
     rotation_vectors,
     select_poses,
 )
-from dhmlite.curate.selection import read_selection
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS
+from dhmlite.io.selection import read_selection
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS
 
 
 def _quats(rotvecs):

@@ -14,9 +14,9 @@ from scipy.spatial import cKDTree
 from dhmlite.curate.gltf import dhm_joint_for, load_skinned_gltf
 from dhmlite.curate.template import TemplateSettings, build_template, read_template_inputs
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS
 from dhmlite.io import load_hand_model, save_keypoints
-from dhmlite.model.kinematics import forward_kinematics, pose_mesh
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS
+from dhmlite.rig.kinematics import forward_kinematics, pose_mesh
 
 FILES = ("godot_xr_hand_r.gltf", "webxr_generic_hand_right.glb")
 J = {n: i for i, n in enumerate(JOINT_NAMES)}
@@ -55,7 +55,7 @@ def test_valid_watertight_template(built):
     d = cKDTree(trimesh.sample.sample_surface_even(trimesh.Trimesh(verts, built[2]), 200000, seed=0)[0]).query(hand.verts)[0]
     assert np.median(d) < 1.0 and d.max() < 4.0
     # the skeleton is the keypoints; thumb0 between wrist and thumb CMC
-    from dhmlite.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
 
     np.testing.assert_allclose(hand.joint_positions[list(KEYPOINT_TO_JOINT)], kp, atol=1e-9)
     np.testing.assert_allclose(hand.joint_positions[J["b_r_thumb0"]], 0.5 * (kp[-1] + kp[3]), atol=1e-9)

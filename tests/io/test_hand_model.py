@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel
 from dhmlite.io import load_hand_model, save_hand_model
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel
 
 
 def test_toy_fixture_parses_to_expected_arrays(toy_hand_folder):

@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, KEYPOINT_NAMES, PARENTS, HandModel
 from dhmlite.io.realdata import (
     LEAP_JOINT_NAMES,
     LEAP_TO_KEYPOINT,
@@ -19,7 +18,8 @@ from dhmlite.io.realdata import (
     load_real_keypoints,
     webxr_to_keypoints,
 )
-from dhmlite.model.pose import DIGIT_JOINTS, PoseSolver, bone_direction_errors, mean_bone_lengths
+from dhmlite.pose.solver import DIGIT_JOINTS, PoseSolver, bone_direction_errors, mean_bone_lengths
+from dhmlite.rig.hand import JOINT_NAMES, KEYPOINT_NAMES, PARENTS, HandModel
 
 # the tables written out by hand, from the README's mapping (independent of the code's)
 WEBXR_EXPECTED = {

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel
 from dhmlite.model.decoder import Decoder, DecoderSpec, lbs_baseline
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel
 
 
 def toy_hand(rings: int = 3, sides: int = 5, seed: int = 0, rigid: bool = False) -> HandModel:

@@ -7,7 +7,6 @@ import torch
 import trimesh
 
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS
 from dhmlite.model.losses import (
     DepthLossSettings,
     PenetrationSpheres,
@@ -20,6 +19,7 @@ from dhmlite.model.losses import (
     uniform_laplacian,
     wrist_mask,
 )  # fmt: skip
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS
 
 
 # ------------------------------------------------------------------ opening / wrist mask

@@ -5,9 +5,6 @@ the truth on clean poses than the same fit without refinement."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -15,7 +12,6 @@ from scipy.spatial.transform import Rotation
 
 from dhmlite.errors import InputError
 from dhmlite.model.decoder import Decoder
-from dhmlite.model.kinematics import quaternion_to_matrix
 from dhmlite.model.refine import (
     PoseRefinement,
     RefinedDecoder,
@@ -25,10 +21,9 @@ from dhmlite.model.refine import (
     tangential_part,
 )
 from dhmlite.model.train import fit
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_decoder import random_quats, toy_hand  # noqa: E402
-from test_train_loop import CFG, ToySource, VertexObjective  # noqa: E402
+from dhmlite.rig.kinematics import quaternion_to_matrix
+from tests.model.test_decoder import random_quats, toy_hand
+from tests.model.test_train_loop import CFG, ToySource, VertexObjective
 
 
 def test_gibbs_quaternion_against_scipy():

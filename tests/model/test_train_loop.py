@@ -24,10 +24,9 @@ from dhmlite.model.data import Batch
 from dhmlite.model.decoder import Decoder
 from dhmlite.model.run import load_checkpoint, open_run, save_checkpoint
 from dhmlite.model.train import epoch_batches, fit, item_views, shard
+from tests.model.test_decoder import random_quats, slow_lbs, toy_hand
 
 HERE = Path(__file__).parent
-sys.path.insert(0, str(HERE))
-from test_decoder import random_quats, slow_lbs, toy_hand  # noqa: E402
 
 
 class ToySource:
@@ -152,8 +151,8 @@ def test_resume_equals_uninterrupted_and_corrupt_checkpoints(tmp_path):
 DDP_SCRIPT = textwrap.dedent("""
     import sys, numpy as np, torch
     sys.path.insert(0, {here!r})
-    from test_train_loop import ToySource, VertexObjective, CFG
-    from test_decoder import toy_hand
+    from tests.model.test_train_loop import ToySource, VertexObjective, CFG
+    from tests.model.test_decoder import toy_hand
     from dhmlite.model.decoder import Decoder
     from dhmlite.model.train import fit
     torch.set_num_threads(1)
@@ -184,7 +183,7 @@ def run_group(cmd, env, timeout):
 
 def test_ddp_two_processes_match_one(tmp_path):
     script = tmp_path / "ddp_fit.py"
-    script.write_text(DDP_SCRIPT.format(here=str(HERE)))
+    script.write_text(DDP_SCRIPT.format(here=str(HERE.parent.parent)))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("WORLD_SIZE", None)
     one = run_group([sys.executable, str(script), str(tmp_path / "one.npy")], env, 120)

@@ -16,13 +16,11 @@ import pytest
 import torch
 
 from dhmlite.cli import main
-from dhmlite.hand import KEYPOINT_TO_JOINT
 from dhmlite.io import save_hand_model, save_keypoints, save_manifest, save_mesh
 from dhmlite.model import load_run, open_run
-from dhmlite.model.kinematics import forward_kinematics, pose_mesh
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_decoder import toy_hand  # noqa: E402
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+from dhmlite.rig.kinematics import forward_kinematics, pose_mesh
+from tests.model.test_decoder import toy_hand
 
 RINGS, SIDES = 4, 8
 
@@ -170,8 +168,8 @@ def test_bad_input(tmp_path, subject, trained, capsys):
 
 def test_compare_runs_held_out(subject, trained):
     from dhmlite.io import load_mesh, load_subject
-    from dhmlite.model.pose import keypoints_to_pose
     from dhmlite.model.train import compare_runs, comparison_table
+    from dhmlite.pose.solver import keypoints_to_pose
 
     run, _ = trained
     res = compare_runs(subject, {"ours": run})

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from dhmlite.hand import KEYPOINT_NAMES
+from dhmlite.rig.hand import KEYPOINT_NAMES
 
 
 def ellipsoid(radii, centre, subdivisions=3):

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel
 from dhmlite.io import save_hand_model, save_keypoints, save_manifest, save_mesh
 from dhmlite.render import FIXED_VIEWS, hand_cameras, load_views, raycast_depth, save_views
-from dhmlite.render.commands import frame_seed, register_curate_render
+from dhmlite.render.commands import register_curate_render
+from dhmlite.render.subject import frame_seed
 from dhmlite.render.viewbank import ViewBank
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel
 from tests.render.conftest import blobs
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dhmlite.model.decoder import Decoder
-from dhmlite.model.runtime import stand_in_hand
+from dhmlite.runtime.fast import stand_in_hand
 
 
 @pytest.fixture(scope="session")
@@ -28,8 +28,8 @@ def small_decoder(small_hand):
 
 def keypoints_of(decoder, quaternions, root=None) -> torch.Tensor:
     """``(B, 21, 3)`` keypoints of the decoder's skeleton posed by ``quaternions``."""
-    from dhmlite.hand import KEYPOINT_TO_JOINT
-    from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
 
     G = forward_kinematics(quaternion_to_matrix(quaternions), decoder.bind, decoder.parents, root)
     return G[:, list(KEYPOINT_TO_JOINT), :3, 3]

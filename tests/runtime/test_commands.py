@@ -14,8 +14,8 @@ import torch
 
 from dhmlite.cli import main
 from dhmlite.io import save_hand_model, write_pts
-from dhmlite.model.runtime import FastDecoder, random_quaternions
-from dhmlite.model.runtime_commands import StreamDecoder, load_model, read_frames
+from dhmlite.runtime.fast import FastDecoder, random_quaternions
+from dhmlite.runtime.stream import StreamDecoder, load_model, read_frames
 from tests.runtime.conftest import keypoints_of
 
 

@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.model import export as ex
 from dhmlite.model.decoder import decode
-from dhmlite.model.kinematics import quaternion_to_matrix
-from dhmlite.model.runtime import FastDecoder, random_quaternions
+from dhmlite.rig.kinematics import quaternion_to_matrix
+from dhmlite.runtime import export as ex
+from dhmlite.runtime.fast import FastDecoder, random_quaternions
 
 
 @pytest.mark.parametrize("graph", ["fast", "decoder"])
@@ -55,8 +55,8 @@ def test_onnx_of_a_relative_pose_input_decoder(small_hand, tmp_path, gen, graph)
 
 
 def test_horn_rotation_matches_the_svd_kabsch(gen):
-    from dhmlite.model.kinematics import quaternion_to_matrix
-    from dhmlite.model.pose import kabsch
+    from dhmlite.pose.solver import kabsch
+    from dhmlite.rig.kinematics import quaternion_to_matrix
 
     B = 200
     Q = quaternion_to_matrix(torch.randn(B, 4, generator=gen, dtype=torch.float64))
@@ -72,7 +72,7 @@ def test_horn_rotation_matches_the_svd_kabsch(gen):
 
 def test_keypoints_onnx_matches_the_solver_and_decoder(small_decoder, tmp_path, gen):
     ort = pytest.importorskip("onnxruntime")
-    from dhmlite.model.pose import PoseSolver
+    from dhmlite.pose.solver import PoseSolver
     from tests.runtime.conftest import keypoints_of
 
     kp = keypoints_of(small_decoder, random_quaternions(5, 22, 0.6, gen)).float()

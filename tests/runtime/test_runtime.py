@@ -9,15 +9,15 @@ import pytest
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.hand import HandModel
 from dhmlite.model.decoder import Decoder
-from dhmlite.model.runtime import (
+from dhmlite.rig.hand import HandModel
+from dhmlite.runtime.fast import (
     INT8_ONEDNN_BATCH,
     FastDecoder,
     _level_plan,
-    _quat_outer_to_matrix,
     int8_weight_kernel,
     precision_error,
+    quat_outer_to_matrix,
     random_quaternions,
     stand_in_hand,
 )
@@ -138,7 +138,7 @@ def test_quaternion_outer_product_map():
     q = random_quaternions(50, 1, 3.0, torch.Generator().manual_seed(0))[:, 0].double()
     q = q / q.norm(dim=-1, keepdim=True)
     outer = (q[:, :, None] * q[:, None, :]).reshape(50, 16)
-    R = (outer @ _quat_outer_to_matrix()).view(50, 3, 3).numpy()
+    R = (outer @ quat_outer_to_matrix()).view(50, 3, 3).numpy()
     ref = np.stack([_np_quat_to_matrix(x) for x in q.numpy()])
     assert np.abs(R - ref).max() < 1e-12
 
@@ -172,7 +172,7 @@ def test_any_joint_order(small_hand, gen):
 
 
 def test_from_keypoints_matches_pose_solver_then_decoder(small_decoder, gen):
-    from dhmlite.model.pose import keypoints_to_pose
+    from dhmlite.pose.solver import keypoints_to_pose
 
     fast = FastDecoder.from_decoder(small_decoder)
     q = random_quaternions(6, 22, 0.5, gen)
@@ -189,7 +189,7 @@ def test_from_keypoints_matches_pose_solver_then_decoder(small_decoder, gen):
 
 
 def test_traced_pose_solve_is_the_eager_solve(small_decoder, gen, monkeypatch):
-    import dhmlite.model.runtime as runtime
+    import dhmlite.runtime.fast as runtime
 
     fast = FastDecoder.from_decoder(small_decoder)
     q = random_quaternions(6, 22, 0.5, gen)

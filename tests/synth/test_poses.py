@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from dhmlite.hand import DIGITS
+from dhmlite.rig.hand import DIGITS
 from dhmlite.synth import poses as P
 from dhmlite.synth.skeleton import template_bind
 from dhmlite.synth.template import FINGER_RADII, THUMB_RADII
@@ -99,8 +99,8 @@ def test_resolve_penetration_backs_out_and_keeps_free_poses():
 
 
 def test_close_contacts_brings_thumb_to_the_index_tip():
-    from dhmlite.hand import PARENTS
-    from dhmlite.model.kinematics import forward_kinematics
+    from dhmlite.rig.hand import PARENTS
+    from dhmlite.rig.kinematics import forward_kinematics
 
     bind = template_bind()
     a, g, names = P.sample_grasps(np.random.default_rng(5), 6, ["pinch", "ok", "flat"])

@@ -3,12 +3,11 @@ import pytest
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.hand import DIGITS, JOINT_NAMES, PARENTS
-from dhmlite.model.kinematics import forward_kinematics
+from dhmlite.rig.hand import DIGITS, JOINT_NAMES, PARENTS
+from dhmlite.rig.kinematics import forward_kinematics
+from dhmlite.rig.skeleton import bind_frames, frame_child
 from dhmlite.synth.poses import angles_to_rotations
 from dhmlite.synth.skeleton import (
-    bind_frames,
-    frame_child,
     template_bind,
     template_joints,
     template_palmar,

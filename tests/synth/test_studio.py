@@ -8,8 +8,8 @@ import torch
 from scipy.sparse.csgraph import connected_components
 
 from dhmlite.cli import main
-from dhmlite.hand import DIGITS, KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.io import load_hand_model, load_keypoints, load_mesh, load_subject, read_pts
+from dhmlite.rig.hand import DIGITS, KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.synth import lbs_gap, load_config, make_studio
 from dhmlite.synth import poses as P
 from dhmlite.synth.gap import pose_effects
@@ -114,7 +114,7 @@ def test_scans_carry_forearm_fragments_and_bad_faces(quick_studio, quick_cfg):
 def test_scan_noise_and_holes_at_1mm(subject, template):
     """One scan at 1 mm: the noise along the normal has the drawn sigma (robust spread of
     the signed distance to the truth), and the truth has uncovered patches (holes)."""
-    from dhmlite.model.kinematics import forward_kinematics
+    from dhmlite.rig.kinematics import forward_kinematics
     from dhmlite.synth.config import ScanConfig
     from dhmlite.synth.scans import make_scan
 

@@ -1,8 +1,8 @@
 import numpy as np
 import torch
 
-from dhmlite.hand import DIGITS, PARENTS
-from dhmlite.model.kinematics import forward_kinematics, lbs, skinning_transforms
+from dhmlite.rig.hand import DIGITS, PARENTS
+from dhmlite.rig.kinematics import forward_kinematics, lbs, skinning_transforms
 from dhmlite.synth import load_config
 from dhmlite.synth import poses as P
 

@@ -1,8 +1,8 @@
 import numpy as np
 import trimesh
 
-from dhmlite.hand import JOINT_NAMES
 from dhmlite.io import load_hand_model, save_hand_model
+from dhmlite.rig.hand import JOINT_NAMES
 
 from .conftest import edge_pairs
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dhmlite.hand import tree_levels
+from dhmlite.rig.hand import tree_levels
 
 
 def _parents_cpu(parents) -> torch.Tensor:
@@ -250,3 +250,25 @@ def pose_mesh(hand_tensors: dict, rotations: torch.Tensor, root: torch.Tensor | 
     A = skinning_transforms(G, hand_tensors["bind"])
     v = hand_tensors["verts"] if verts is None else verts
     return skin(v, hand_tensors["weights"], A, method)
+
+
+def quat_outer_to_matrix() -> torch.Tensor:
+    """``(16, 9)``: flattened ``q q^T`` (w, x, y, z) of a unit quaternion -> its flattened
+    rotation matrix (row-major). Each entry of R is a quadratic form in q."""
+    w, x, y, z = range(4)
+    M = np.zeros((4, 4, 9))
+    terms = {  # R_rc = sum coef * q_i q_j
+        0: [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)],
+        1: [(x, y, 2), (w, z, -2)],
+        2: [(x, z, 2), (w, y, 2)],
+        3: [(x, y, 2), (w, z, 2)],
+        4: [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)],
+        5: [(y, z, 2), (w, x, -2)],
+        6: [(x, z, 2), (w, y, -2)],
+        7: [(y, z, 2), (w, x, 2)],
+        8: [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)],
+    }
+    for k, lst in terms.items():
+        for i, j, c in lst:
+            M[i, j, k] += c
+    return torch.as_tensor(M.reshape(16, 9))

@@ -21,7 +21,7 @@
 
 Call ``fast(quaternions (B, 22, 4), root=None, out=None) -> (B, V, 3)`` mm, or
 ``fast.from_keypoints(keypoints (B, 21, 3))`` for the whole path (needs the pose solver
-of :mod:`dhmlite.model.pose`). Inference only: no autograd, float32 (or bf16 or int8
+of :mod:`dhmlite.pose.solver`). Inference only: no autograd, float32 (or bf16 or int8
 weights for the pose corrective's big layer, ``precision="bf16"|"int8"|"int8w"``), on
 the decoder's device.
 Not thread-safe: one FastDecoder per thread (workspaces are shared between calls).
@@ -38,9 +38,10 @@ from torch import nn
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
-from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
+from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
+from dhmlite.rig.kinematics import quat_outer_to_matrix
+from dhmlite.runtime import PRECISIONS
 
-PRECISIONS = ("fp32", "bf16", "int8", "int8w")
 #: Run :meth:`FastDecoder.from_keypoints`'s pose solve as a TorchScript graph
 #: (:meth:`FastDecoder.solve_graph`); False: the eager solve.
 TRACE_SOLVE = True
@@ -117,28 +118,6 @@ def _pack_int8(q: torch.Tensor, scale: torch.Tensor, engines=("x86", "fbgemm", "
         torch.backends.quantized.engine = engine
 
 
-def _quat_outer_to_matrix() -> torch.Tensor:
-    """``(16, 9)``: flattened ``q q^T`` (w, x, y, z) of a unit quaternion -> its flattened
-    rotation matrix (row-major). Each entry of R is a quadratic form in q."""
-    w, x, y, z = range(4)
-    M = np.zeros((4, 4, 9))
-    terms = {  # R_rc = sum coef * q_i q_j
-        0: [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)],
-        1: [(x, y, 2), (w, z, -2)],
-        2: [(x, z, 2), (w, y, 2)],
-        3: [(x, y, 2), (w, z, 2)],
-        4: [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)],
-        5: [(y, z, 2), (w, x, -2)],
-        6: [(x, z, 2), (w, y, -2)],
-        7: [(y, z, 2), (w, x, 2)],
-        8: [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)],
-    }
-    for k, lst in terms.items():
-        for i, j, c in lst:
-            M[i, j, k] += c
-    return torch.as_tensor(M.reshape(16, 9))
-
-
 @dataclass(frozen=True)
 class _Level:
     start: int  # first joint of this level (level order)
@@ -179,7 +158,7 @@ def _conjugation_maps(bind: np.ndarray) -> np.ndarray:
     skinning transforms then follow the tree as ``A_j = A_parent(j) @ C_j`` (because
     ``bind_parent @ bind_local_j = bind_j``), so FK runs directly on skinning transforms.
     """
-    M = _quat_outer_to_matrix().numpy().reshape(16, 3, 3)
+    M = quat_outer_to_matrix().numpy().reshape(16, 3, 3)
     Rb = bind[:, :3, :3]
     pos = bind[:, :3, 3]
     rot = np.einsum("pbd,jab,jcd->jpac", M, Rb, Rb)  # (J, 16, 3, 3)
@@ -427,19 +406,19 @@ class FastDecoder(nn.Module):
 
     # ------------------------------------------------------------------ keypoints
     def pose_solver(self):
-        """The :class:`dhmlite.model.pose.PoseSolver` for this decoder's skeleton (built on
+        """The :class:`dhmlite.pose.solver.PoseSolver` for this decoder's skeleton (built on
         first use, kept on the decoder's device)."""
         if self._solver is None:
             try:
-                from dhmlite.model.pose import PoseSolver
+                from dhmlite.pose.solver import PoseSolver
             except ImportError:
-                raise InputError("the pose solver (dhmlite.model.pose) is not available in this "
+                raise InputError("the pose solver (dhmlite.pose.solver) is not available in this "
                                  "installation", "keypoints") from None
             self._solver = PoseSolver(self.hand()).to(self.rest.device)
         return self._solver
 
     def solve(self, keypoints: torch.Tensor, side: str = "right"):
-        """``keypoints (B, 21, 3)`` mm -> :class:`~dhmlite.model.pose.Pose` (quaternions,
+        """``keypoints (B, 21, 3)`` mm -> :class:`~dhmlite.pose.solver.Pose` (quaternions,
         root) for this decoder: bone lengths normalised to the decoder's."""
         return self.pose_solver()(self._keypoints(keypoints), self.bone_lengths, side=side)
 
@@ -451,7 +430,7 @@ class FastDecoder(nn.Module):
     def from_keypoints(self, keypoints: torch.Tensor, out: torch.Tensor | None = None,
                        side: str = "right") -> torch.Tensor:
         """The whole path: ``keypoints (B, 21, 3)`` mm (DeepHandMesh's keypoint order,
-        :data:`dhmlite.hand.KEYPOINT_NAMES`) -> ``(B, V, 3)`` posed vertices, mm. A left
+        :data:`dhmlite.rig.hand.KEYPOINT_NAMES`) -> ``(B, V, 3)`` posed vertices, mm. A left
         hand (``side="left"``) is mirrored into right-hand space, decoded, mirrored back.
 
         The pose solve runs as a traced graph (:meth:`solve_graph`) where it can: the same
@@ -465,7 +444,7 @@ class FastDecoder(nn.Module):
                 pose = self.pose_solver()(kp, self.bone_lengths, side=side)
                 quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
             else:
-                from dhmlite.model.pose import mirror_points
+                from dhmlite.pose.solver import mirror_points
 
                 mirrored = side == "left"
                 quaternions, root = graph(mirror_points(kp) if mirrored else kp)

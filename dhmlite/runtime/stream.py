@@ -1,34 +1,25 @@
-"""``dhmlite decode`` and ``dhmlite export``: the real-time decode loop and the exporters.
-
-Argument parsing and the loop only; the work is in :mod:`dhmlite.model.runtime` and
-:mod:`dhmlite.model.export`.
+"""Keypoint frames in, meshes out: reading keypoint files and streams, loading a model for
+decoding, decoding a batch of frames with per-frame errors, and the JSON-lines stream loop
+of ``dhmlite decode --keypoints -``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.hand import KEYPOINT_NAMES, N_KEYPOINTS
-from dhmlite.model.runtime import PRECISIONS
+from dhmlite.rig.hand import KEYPOINT_NAMES, N_KEYPOINTS
+from dhmlite.runtime import STREAM_FORMATS
 
 log = logging.getLogger(__name__)
 
-STREAM_FORMATS = ("f32", "jsonl")
 KEYPOINT_SUFFIXES = (".npy", ".npz", ".json", ".pts")
 
-_MODEL_HELP = (
-    "RUN: a run folder written by `train` (its best checkpoint), a checkpoint .pt, or a\n"
-    "hand_model/ folder or subject folder (then an untrained decoder on that template:\n"
-    "skinning with near-zero correctives)."
-)
 
 
 # ---------------------------------------------------------------------------- loading
@@ -317,59 +308,6 @@ class StreamDecoder:
         return self.errors
 
 
-def run_decode(args) -> int:
-    from dhmlite.model.runtime import FastDecoder
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    decoder = load_model(args.run)
-    fast = FastDecoder.from_decoder(decoder, args.precision)
-    if str(args.keypoints) == "-":
-        stream = StreamDecoder(fast, args.stream_format, args.side)
-        print(f"dhmlite decode: streaming; {fast.n_verts} vertices per frame"
-              + (f" ({fast.n_verts * 12} bytes of float32)" if args.stream_format == "f32" else ""),
-              file=sys.stderr, flush=True)  # fmt: skip
-        out = sys.stdout.buffer if args.stream_format == "f32" else sys.stdout
-        try:
-            stream.run(sys.stdin, out, sys.stderr)
-        except BrokenPipeError:
-            return 0
-        return 0
-    kp, valid, names = read_frames(args.keypoints)
-    bad = []
-
-    def on_error(i, msg):
-        bad.append({"frame": int(i), "name": names[i], "error": msg})
-        print(f"dhmlite decode: frame {i} ({names[i]}): {msg}", file=sys.stderr, flush=True)
-
-    t0 = time.perf_counter()
-    verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error)
-    dt = time.perf_counter() - t0
-    if args.out == "-":
-        out = sys.stdout.buffer if args.stream_format == "f32" else sys.stdout
-        stream_out(verts, out, args.stream_format)
-        return 0
-    from dhmlite.io.atomic import save_npz, write_json
-    from dhmlite.model.export import export_posed_meshes
-
-    folder = Path(args.out or f"{Path(args.keypoints).stem}_decoded")
-    folder.mkdir(parents=True, exist_ok=True)
-    faces = fast.faces.cpu().numpy()
-    if args.side == "left":
-        faces = faces[:, ::-1].copy()  # mirrored meshes keep their outside out
-    save_npz(folder / "verts.npz", compressed=False, verts=verts, faces=faces, names=np.asarray(names))
-    if args.meshes:
-        ok = [i for i in range(len(verts)) if np.isfinite(verts[i]).all()]
-        export_posed_meshes(verts[ok], faces, folder / "meshes", args.meshes, [names[i] for i in ok])
-    summary = {"frames": len(verts), "decoded": len(verts) - len(bad), "bad": bad,
-               "verts": fast.n_verts, "seconds": round(dt, 4),
-               "ms_per_frame": round(1e3 * dt / max(1, len(verts)), 4), "precision": args.precision}  # fmt: skip
-    write_json(folder / "decode.json", summary)
-    print(f"decoded {summary['decoded']}/{summary['frames']} frames ({summary['ms_per_frame']} ms/frame) "
-          f"-> {folder}/verts.npz" + (f", {folder}/meshes/*.{args.meshes}" if args.meshes else ""))
-    return 0
-
-
 def stream_out(verts: np.ndarray, out, fmt: str) -> None:
     """Write ``verts (T, V, 3)`` as ``f32`` frames or ``jsonl`` records (see StreamDecoder)."""
     for i, v in enumerate(verts):
@@ -383,156 +321,3 @@ def stream_out(verts: np.ndarray, out, fmt: str) -> None:
 
 
 # ---------------------------------------------------------------------------- export
-def run_export(args) -> int:
-    from dhmlite.model import export as ex
-    from dhmlite.model.runtime import FastDecoder
-
-    decoder = load_model(args.run)
-    fmt = args.format
-    default = {"onnx": "hand.onnx", "torchscript": "hand.torchscript.pt", "obj": "posed_obj",
-               "ply": "posed_ply", "gltf": "hand.glb"}[fmt]  # fmt: skip
-    out = Path(args.out or default)
-    if fmt == "onnx":
-        info = ex.export_onnx(decoder, out, check=not args.no_check, graph=args.graph)
-        print(f"wrote {out} ({info['bytes'] / 1e6:.1f} MB): quaternions (B, 22, 4), root (B, 3) -> verts (B, V, 3) mm"
-              + ("" if info["max_diff_mm"] is None else f"; onnxruntime vs torch max diff {info['max_diff_mm']:.2g} mm"))
-        if args.from_keypoints:
-            kp = _example_keypoints(decoder)[: args.keypoints_batch]
-            kout = out.with_name(out.stem + "_keypoints.onnx")
-            kinfo = ex.export_keypoints_onnx(decoder, kout, kp)
-            if kinfo["path"]:
-                print(f"wrote {kout}: keypoints ({len(kp)}, 21, 3) -> verts ({len(kp)}, V, 3) (batch fixed); "
-                      f"onnxruntime vs torch max diff {kinfo['max_diff_mm']:.2g} mm")
-            else:
-                print(f"keypoints -> verts graph not exported: {kinfo['reason']}", file=sys.stderr)
-        return 0
-    if fmt == "torchscript":
-        info = ex.export_torchscript(decoder, out, check=not args.no_check)
-        print(f"wrote {out} ({info['bytes'] / 1e6:.1f} MB): torch.jit.load(path)(quaternions, root) -> verts")
-        return 0
-    fast = FastDecoder.from_decoder(decoder)
-    kp = valid = names = None
-    if args.keypoints:
-        kp, valid, names = read_frames(args.keypoints)
-
-    def on_error(i, msg):
-        print(f"dhmlite export: frame {i} ({names[i]}): {msg}", file=sys.stderr)
-
-    if fmt in ("obj", "ply"):
-        if kp is None:
-            with torch.inference_mode():
-                verts = fast(torch.tensor([[1.0, 0, 0, 0]]).repeat(1, fast.n_joints, 1))
-            names = ["rest"]
-        else:
-            verts = decode_frames(fast, kp, valid, on_error=on_error)
-            ok = np.isfinite(verts).all((1, 2))
-            verts, names = verts[ok], [n for n, o in zip(names, ok, strict=True) if o]
-        paths = ex.export_posed_meshes(verts, fast.faces, out, fmt, names)
-        print(f"wrote {len(paths)} {fmt.upper()} mesh(es) to {out}/")
-        return 0
-    # gltf
-    poses = root = None
-    if kp is not None:
-        ok = np.array([frame_error(kp[i], valid[i]) is None for i in range(len(kp))])
-        for i in np.flatnonzero(~ok):
-            on_error(int(i), frame_error(kp[i], valid[i]))
-        with torch.inference_mode():
-            pose = fast.solve(torch.as_tensor(kp[ok], dtype=torch.float32))
-        poses, root = pose.quaternions, pose.root
-    if out.suffix.lower() not in (".gltf", ".glb"):
-        out = out.with_suffix(".glb")
-    info = ex.export_gltf(fast.hand(), out, poses=poses, root=root, fps=args.fps, scale=args.scale)
-    print(f"wrote {out} ({info['bytes'] / 1e6:.2f} MB): {info['verts']} vertices, {info['joints']} joints"
-          + (f", an animation of {len(poses)} frames at {args.fps:g} fps" if poses is not None else ""))
-    return 0
-
-
-def _example_keypoints(decoder) -> torch.Tensor:
-    """A few plausible keypoint frames for the decoder's skeleton (for tracing/checking)."""
-    from dhmlite.hand import KEYPOINT_TO_JOINT
-    from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
-    from dhmlite.model.runtime import random_quaternions
-
-    q = random_quaternions(64, decoder.n_joints, 0.4, torch.Generator().manual_seed(3))
-    G = forward_kinematics(quaternion_to_matrix(q), decoder.bind, decoder.parents)
-    return G[:, list(KEYPOINT_TO_JOINT), :3, 3].float()
-
-
-# ---------------------------------------------------------------------------- parsers
-def register(sub, formatter):
-    p = sub.add_parser(
-        "decode",
-        help="pose the hand from keypoints: a file of frames, or a stream on stdin",
-        description=(
-            "Decode keypoint frames into posed meshes: 21 keypoints (mm, DeepHandMesh's order:\n"
-            "thumb tip first, wrist last) -> pose solve -> decoder -> vertices, on the fast path\n"
-            "(identity corrective baked in, FK per tree level, fused LBS).\n\n"
-            + _MODEL_HELP + "\n\n"
-            "From a file (--keypoints FILE): .npy (T, 21, 3), .npz ('keypoints', or a WebXR/Leap\n"
-            "capture), .json (a list of frames), a .pts file or a folder of .pts files. Writes OUT/verts.npz (verts\n"
-            "(T, V, 3) float32 mm, faces, names; NaN for bad frames), OUT/decode.json and, with\n"
-            "--meshes, OUT/meshes/<name>.ply|obj. --out - writes the frames to stdout instead.\n\n"
-            "Streaming (--keypoints -): one JSON frame per line on stdin, a list of 21 [x, y, z]\n"
-            "(null for a missing keypoint) or {\"keypoints\": [...], \"units\": \"mm\", \"id\": ...};\n"
-            "one frame out per line on stdout, flushed: --stream-format f32 writes V*3\n"
-            "little-endian float32 (NaN for a bad frame), jsonl writes {\"frame\", \"verts\"} or\n"
-            "{\"frame\", \"error\"}. A bad line (NaN, missing keypoints, wrong count, not JSON)\n"
-            "prints an error for that frame on stderr and the stream goes on.\n\n"
-            "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
-            "OMP_WAIT_POLICY=PASSIVE: spinning OpenMP workers can make a frame 10-20x slower.\n\n"
-            "example:  producer | dhmlite decode RUN --keypoints - --stream-format jsonl"
-        ),
-        formatter_class=formatter,
-    )
-    p.add_argument("run", metavar="RUN", help="run folder, checkpoint .pt, or hand_model/subject folder")
-    p.add_argument("--keypoints", "-k", required=True, metavar="FILE|-", help="keypoint frames, or - for stdin")
-    p.add_argument("--out", "-o", default=None, metavar="DIR|-",
-                   help="output folder (default: <keypoints>_decoded), or - for stdout (streaming: always stdout)")
-    p.add_argument("--stream-format", choices=STREAM_FORMATS, default="f32",
-                   help="stdout format: raw float32 frames or JSON lines")
-    p.add_argument("--meshes", choices=("ply", "obj"), default=None, help="also write one mesh per frame")
-    p.add_argument("--side", choices=("right", "left"), default="right",
-                   help="left: mirror the keypoints into right-hand space and the meshes back")
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                   help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
-                        "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
-                        "(torch._weight_int8pack_mm); see bench/decode.py for speed and error")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.set_defaults(func=run_decode)
-
-    e = sub.add_parser(
-        "export",
-        help="export the decoder (ONNX, TorchScript), posed meshes (OBJ/PLY) or a skinned glTF",
-        description=(
-            "Export a trained hand.\n\n" + _MODEL_HELP + "\n\n"
-            "  onnx         quaternions (B, 22, 4) w,x,y,z + root (B, 3) mm -> verts (B, V, 3) mm; checked\n"
-            "               against torch with onnxruntime (refused above 1e-3 mm). --from-keypoints\n"
-            "               also writes OUT_keypoints.onnx: keypoints (N, 21, 3) -> verts, the pose\n"
-            "               solve included (its SVD palm fit replaced by Horn's method), batch N fixed.\n"
-            "  torchscript  the same signature, traced (torch.jit.load).\n"
-            "  obj, ply     posed meshes, one per frame of --keypoints (the rest pose without), in OUT/.\n"
-            "  gltf         .glb (default) or .gltf: the personalised rest mesh (the decoder's mesh at\n"
-            "               the rest pose: template + identity corrective + the pose corrective there,\n"
-            "               zero with pose_input 'relative') with its skin: one node per joint in the bind hierarchy,\n"
-            "               inverse bind matrices, 4 weights per vertex; metres (glTF's unit) unless\n"
-            "               --scale 1; with --keypoints an animation of those frames. The pose\n"
-            "               corrective is not part of a glTF skin.\n"
-        ),
-        formatter_class=formatter,
-    )
-    e.add_argument("run", metavar="RUN", help="run folder, checkpoint .pt, or hand_model/subject folder")
-    e.add_argument("--format", "-f", required=True, choices=("onnx", "torchscript", "obj", "ply", "gltf"))
-    e.add_argument("--out", "-o", default=None, metavar="PATH",
-                   help="file (onnx, torchscript, gltf) or folder (obj, ply); default hand.onnx, "
-                        "hand.torchscript.pt, hand.glb, posed_obj/, posed_ply/")
-    e.add_argument("--keypoints", "-k", default=None, metavar="FILE", help="frames to pose (obj, ply, gltf)")
-    e.add_argument("--fps", type=float, default=30.0, help="gltf animation frame rate")
-    e.add_argument("--scale", type=float, default=1e-3, help="gltf: mm -> file units (1e-3: metres)")
-    e.add_argument("--from-keypoints", action="store_true", help="onnx: also try the keypoints -> verts graph")
-    e.add_argument("--graph", choices=("fast", "decoder"), default="fast",
-                   help="onnx: the baked fast path (identity corrective folded in; smaller, faster) "
-                        "or the Decoder's own forward")
-    e.add_argument("--keypoints-batch", type=int, default=1, choices=range(1, 65), metavar="1..64",
-                   help="onnx --from-keypoints: the (fixed) batch size of that graph")
-    e.add_argument("--no-check", action="store_true", help="onnx/torchscript: skip the check against torch")
-    e.set_defaults(func=run_export)

@@ -6,16 +6,12 @@ redone when only its evaluation is missing)."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
 from dhmlite.cli import main
 from dhmlite.errors import InputError
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_train_subject import make_subject  # noqa: E402
+from tests.model.test_train_subject import make_subject
 
 TINY = {"stride": 1, "views": 2, "repeats": 1, "hidden": 32, "val_frames": 2, "epochs": 1}
 
@@ -26,7 +22,7 @@ def subject(tmp_path_factory):
 
 
 def test_plan_arms(subject):
-    from dhmlite.model.experiments import ExperimentSettings, base_config, plan_arms
+    from dhmlite.evaluate.experiments import ExperimentSettings, base_config, plan_arms
 
     full = plan_arms(subject, ExperimentSettings())
     keys = [a.key for a in full]
@@ -55,7 +51,7 @@ def test_plan_arms(subject):
 
 
 def test_experiments_table_and_restart(subject, tmp_path):
-    from dhmlite.model.experiments import PAPER, ExperimentSettings, run_experiments
+    from dhmlite.evaluate.experiments import PAPER, ExperimentSettings, run_experiments
 
     out = tmp_path / "exp"
     settings = ExperimentSettings(quick=True, arms=("a", "b", "c", "e"), draws=2, overrides=TINY)

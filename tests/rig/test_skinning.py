@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from dhmlite.errors import InputError
-from dhmlite.synth.skinning import compute_weights, keep_largest, point_segment_distance
+from dhmlite.rig.skinning import compute_weights, keep_largest, point_segment_distance
 
 
 def tube(length=40.0, radius=5.0, rings=41, n=24):

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +15,7 @@ import torch
 
 from dhmlite.cli import main
 from dhmlite.errors import InputError
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_train_subject import make_subject  # noqa: E402
+from tests.model.test_train_subject import make_subject
 
 QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2)
 
@@ -43,7 +39,7 @@ def reference_depth_loss(pred: np.ndarray, gt: np.ndarray, kernel: int = 13) -> 
 
 
 def test_per_map_depth_loss_matches_a_hand_built_case():
-    from dhmlite.model.evaluate import per_map_depth_loss
+    from dhmlite.evaluate.protocol import per_map_depth_loss
 
     H = W = 64
     yy, xx = np.mgrid[:H, :W]
@@ -74,7 +70,7 @@ def test_per_map_depth_loss_matches_a_hand_built_case():
 
 
 def test_marked_frames_and_error_summary():
-    from dhmlite.model.evaluate import error_summary, marked_frames
+    from dhmlite.evaluate.protocol import error_summary, marked_frames
 
     best, worst = marked_frames(np.array([5.0, 1.0, 3.0, 9.0, 2.0, 7.0]), 2)
     assert list(best) == [1, 4] and list(worst) == [3, 5]
@@ -100,13 +96,13 @@ def run(subject, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def evaluation(run):
-    from dhmlite.model.evaluate import EvalSettings, evaluate_run
+    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
 
     return evaluate_run(run, settings=EvalSettings(timing_frames=8, warmup=1), quiet=True)
 
 
 def test_metrics_keys_are_all_documented(evaluation):
-    from dhmlite.model.evaluate import METRIC_KEYS
+    from dhmlite.evaluate.protocol import METRIC_KEYS
 
     m = json.loads((evaluation.out / "metrics.json").read_text())
     assert set(m) == set(METRIC_KEYS)
@@ -157,7 +153,7 @@ def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
 
     from dhmlite.io import load_hand_model, load_subject
     from dhmlite.model import keypoints_to_pose
-    from dhmlite.model.kinematics import pose_mesh
+    from dhmlite.rig.kinematics import pose_mesh
 
     template = load_hand_model(run / "template")  # the run's re-proportioned template
     bl = np.load(run / "bone_lengths.npy")
@@ -182,11 +178,11 @@ def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
 def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):
     """The mean over frames and views equals the trainer's own validation of the same
     decoder (same renderer, same loss): the per-view bookkeeping loses nothing."""
+    from dhmlite.evaluate.protocol import test_poses
     from dhmlite.io import load_subject
     from dhmlite.model import load_run
     from dhmlite.model.config import TrainConfig
     from dhmlite.model.data import DepthObjective, ViewBankSource
-    from dhmlite.model.evaluate import test_poses
     from dhmlite.model.train import evaluate as trainer_evaluate
 
     dec = load_run(run)
@@ -202,9 +198,9 @@ def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):
 def test_depth_loss_against_open3d_and_numpy(run, subject, tmp_path):
     """Without antialiasing, every frame's and view's loss equals the from-scratch loss
     (SciPy opening, NumPy smooth-L1) on Open3D ray casts of meshes decoded as a user would."""
+    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
     from dhmlite.io import load_subject
     from dhmlite.model import PoseSolver, load_run
-    from dhmlite.model.evaluate import EvalSettings, evaluate_run
     from dhmlite.render import Cameras, raycast_depth
     from dhmlite.render.viewbank import load_views
 
@@ -256,7 +252,7 @@ def test_cli_and_bad_input(run, subject, tmp_path, capsys):
     frames = [f for f in load_manifest(bare)["frames"] if f["split"] == "train"]
     save_manifest(bare, frames, name="no-test")
     with pytest.raises(InputError, match="no test frames"):
-        from dhmlite.model.evaluate import evaluate_run
+        from dhmlite.evaluate.protocol import evaluate_run
 
         evaluate_run(run, bare, tmp_path / "y")
     # the run's subject is gone: say so and ask for --subject

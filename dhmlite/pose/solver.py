@@ -71,7 +71,7 @@ The algorithm, per frame (all of it batched; no loop over joints or samples):
    hand posed by the solved poses 2.7 mm from its true vertices instead of 3.6 mm.
    ``root="wrist"`` keeps the keypoint (the joints shift with the root either way).
 
-Forward kinematics (:func:`dhmlite.model.kinematics.forward_kinematics`) of the returned
+Forward kinematics (:func:`dhmlite.rig.kinematics.forward_kinematics`) of the returned
 rotations on ``hand.with_bone_lengths(bone_lengths)`` with ``root`` reproduces the
 direction of every digit bone exactly; the palm bones (wrist -> MCPs, -> thumb0 ->
 thumb1) are reproduced to the residual of the rigid palm fit.
@@ -93,8 +93,8 @@ from torch import nn
 
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
-from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
-from dhmlite.model.kinematics import _SHEPPERD, matrix_to_quaternion
+from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
+from dhmlite.rig.kinematics import _SHEPPERD, matrix_to_quaternion, quat_outer_to_matrix
 
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
@@ -177,7 +177,7 @@ def kabsch(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def _horn_map() -> np.ndarray:
     """``(9, 16)``: flattened ``H (3, 3)`` (row-major) -> flattened Horn matrix ``N (4, 4)``
     whose top eigenvector is the quaternion (w, x, y, z) of the rotation maximising
-    ``tr(Q H)`` (Horn 1987; the same ``N`` as :func:`dhmlite.model.export.horn_rotation`)."""
+    ``tr(Q H)`` (Horn 1987; the same ``N`` as :func:`dhmlite.runtime.export.horn_rotation`)."""
     M = np.zeros((9, 16))
     for e in range(9):
         S = np.zeros(9)
@@ -195,9 +195,8 @@ def _horn_map() -> np.ndarray:
 def _outer_to_rotation() -> np.ndarray:
     """``(16, 9)``: flattened ``q q^T`` of a unit quaternion (w, x, y, z) -> its flattened
     rotation matrix (row-major); divide by ``tr(q q^T)`` for a quaternion of any length."""
-    from dhmlite.model.runtime import _quat_outer_to_matrix
 
-    return _quat_outer_to_matrix().numpy()
+    return quat_outer_to_matrix().numpy()
 
 
 #: ``P = N / |N|_F * HORN_SCALE + HORN_SHIFT I``: Horn's matrix shifted by 0.6 |sigma| and
@@ -398,7 +397,7 @@ class PoseSolver(nn.Module):
     """Keypoints -> local rotations for one template (its bind frames held as buffers).
 
     Args:
-        hand: a :class:`dhmlite.hand.HandModel` with DeepHandMesh's 22 joints (only its
+        hand: a :class:`dhmlite.rig.hand.HandModel` with DeepHandMesh's 22 joints (only its
             skeleton is used).
         bend_range: degrees, where middle/distal joints pass from the parent's plane to
             their three-point plane (see the module text).
@@ -727,7 +726,7 @@ class PoseSolver(nn.Module):
         return Pose(R, self._quaternions(R), joints[:, 0], joints, mirrored)
 
     def _quaternions(self, R: torch.Tensor) -> torch.Tensor:
-        """:func:`~dhmlite.model.kinematics.matrix_to_quaternion` in fewer ops: ``(B, J, 3,
+        """:func:`~dhmlite.rig.kinematics.matrix_to_quaternion` in fewer ops: ``(B, J, 3,
         3) -> (B, J, 4)``, w >= 0 (Shepperd: the row of ``4 q q^T`` with the largest
         diagonal entry, normalised and signed by its w)."""
         rows = torch.addmm(self.shepperd_b, R.reshape(-1, 9), self.shepperd_w).view(-1, 4, 4)
@@ -779,10 +778,10 @@ def keypoints_to_pose(
 
     Args:
         keypoints: ``(B, 21, 3)`` (or ``(21, 3)``) mm, DeepHandMesh keypoint order
-            (:data:`dhmlite.hand.KEYPOINT_NAMES`: thumb tip first, wrist last).
+            (:data:`dhmlite.rig.hand.KEYPOINT_NAMES`: thumb tip first, wrist last).
         bone_lengths: optional ``(22,)`` mm, the bone lengths ``joints`` are normalised to
             (e.g. :func:`mean_bone_lengths` of the training poses); None keeps the input's.
-        hand: the template (:class:`dhmlite.hand.HandModel`) whose bind frames the local
+        hand: the template (:class:`dhmlite.rig.hand.HandModel`) whose bind frames the local
             rotations refer to. Builds a :class:`PoseSolver` on each call: for many calls
             build one solver and pass ``solver=`` (or call it).
         solver: a prebuilt :class:`PoseSolver` (takes precedence over ``hand``).
@@ -870,7 +869,7 @@ def bone_direction_errors(pose: Pose, hand, reference_joints, bone_lengths=None)
 
     Args:
         pose: from :func:`keypoints_to_pose` for ``hand``.
-        hand: the template (:class:`dhmlite.hand.HandModel`) the rotations refer to.
+        hand: the template (:class:`dhmlite.rig.hand.HandModel`) the rotations refer to.
         reference_joints: ``(B, 22, 3)`` mm joints to compare with (e.g. the true joints,
             or ``pose.joints``); only bone directions are compared.
         bone_lengths: optional ``(22,)`` mm: FK runs on ``hand.with_bone_lengths(...)``
@@ -880,7 +879,7 @@ def bone_direction_errors(pose: Pose, hand, reference_joints, bone_lengths=None)
         ``(B, 21)`` angle between each FK bone (joints 1..21 to their parents, in
         JOINT_NAMES order) and the same bone of ``reference_joints``.
     """
-    from dhmlite.model.kinematics import forward_kinematics
+    from dhmlite.rig.kinematics import forward_kinematics
 
     h = hand if bone_lengths is None else hand.with_bone_lengths(np.asarray(torch.as_tensor(bone_lengths).cpu(), dtype=np.float64))
     R = pose.rotations

@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from dhmlite.model.kinematics import matrix_to_quaternion, quaternion_to_matrix
-from dhmlite.model.pose import PoseSolver, bone_lengths_of, horn_kabsch, kabsch
-from tests.model.test_pose import contract_bind, skeleton_joints  # noqa: F401  (the test hand)
+from dhmlite.pose.solver import PoseSolver, bone_lengths_of, horn_kabsch, kabsch
+from dhmlite.rig.kinematics import matrix_to_quaternion, quaternion_to_matrix
+from tests.pose.test_solver import contract_bind, skeleton_joints  # noqa: F401  (the test hand)
 
 
 @pytest.fixture(scope="module")
 def hands():
-    from dhmlite.hand import JOINT_NAMES, PARENTS, HandModel
-    from dhmlite.model.runtime import stand_in_hand
+    from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel
+    from dhmlite.runtime.fast import stand_in_hand
 
     p = skeleton_joints()
     contract = HandModel(np.zeros((0, 3)), np.zeros((0, 3), int), JOINT_NAMES, PARENTS, contract_bind(p),
@@ -26,7 +26,7 @@ def hands():
 
 
 def _keypoints(hand, n, dtype, seed, noise=6.0):
-    from dhmlite.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
 
     g = torch.Generator().manual_seed(seed)
     rest = torch.as_tensor(np.asarray(hand.joint_positions)[list(KEYPOINT_TO_JOINT)], dtype=dtype)

@@ -11,9 +11,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dhmlite.errors import InputError
-from dhmlite.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
-from dhmlite.model.kinematics import forward_kinematics, quaternion_to_matrix
-from dhmlite.model.pose import (
+from dhmlite.pose.solver import (
     DIGIT_JOINTS,
     PoseSolver,
     bone_lengths_of,
@@ -25,6 +23,8 @@ from dhmlite.model.pose import (
     mirror_points,
     normalize_bone_lengths,
 )
+from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, PARENTS, HandModel
+from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
 
 # --------------------------------------------------------------------------- skeleton
 # Right hand at rest, mm: x ulnar (towards the pinky), y distal, z dorsal; palm faces -z.
@@ -278,7 +278,7 @@ def test_palm_root_against_an_independent_kabsch(hand, solver):
     """On noisy keypoints the root is the translation of the least-squares rigid fit of
     the bind palm onto its six keypoints (scipy's Kabsch, then the mean residual), and on
     average nearer the true wrist than the wrist keypoint."""
-    from dhmlite.model.pose import PALM_JOINTS
+    from dhmlite.pose.solver import PALM_JOINTS
 
     rng = np.random.default_rng(5)
     R = anatomical_rotations(200, seed=5)
@@ -428,7 +428,7 @@ def test_studio_truth_noise_free(tmp_path_factory):
     import sys
 
     from dhmlite.io import load_hand_model
-    from dhmlite.model.pose import bone_direction_errors
+    from dhmlite.pose.solver import bone_direction_errors
 
     folder = tmp_path_factory.mktemp("studio") / "s"
     subprocess.run([sys.executable, "-m", "dhmlite", "-q", "synth", str(folder), "--quick"], check=True)

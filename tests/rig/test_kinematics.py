@@ -11,8 +11,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from dhmlite.errors import InputError
-from dhmlite.hand import PARENTS
-from dhmlite.model.kinematics import (
+from dhmlite.rig.hand import PARENTS
+from dhmlite.rig.kinematics import (
     canonical_quaternion,
     dqs,
     forward_kinematics,

@@ -2,7 +2,7 @@
 
 Each *arm* is a training configuration (a set of :class:`~dhmlite.model.config.TrainConfig`
 overrides on a base: the paper's configuration, or ``train --quick``'s with ``quick``),
-trained into ``EXP/arms/<key>/`` and scored by :func:`dhmlite.model.evaluate.evaluate_run`
+trained into ``EXP/arms/<key>/`` and scored by :func:`dhmlite.evaluate.protocol.evaluate_run`
 (all test frames, the 4 fixed views, the paper's L_DM whatever the arm trained with, and
 the vertex error where there is truth) into ``EXP/arms/<key>/eval/metrics.json``:
 
@@ -175,7 +175,7 @@ def run_arm(subject: Path, arm: Arm, folder: Path, base, settings: ExperimentSet
             quiet: bool = False) -> dict:
     """Train (or resume) and evaluate one arm; returns its ``metrics.json`` dict.
     Skips what is done: a finished evaluation is read back, a finished training is not redone."""
-    from dhmlite.model.evaluate import EvalSettings, evaluate_run
+    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
     from dhmlite.model.train import train
 
     metrics_path = folder / "eval" / "metrics.json"
@@ -370,7 +370,7 @@ def ensure_views(subject: Path, arms: list[Arm], base, quiet: bool = False) -> l
     from dhmlite.io.atomic import write_json
     from dhmlite.model.data import training_frame_ids
     from dhmlite.render.cameras import Framing
-    from dhmlite.render.commands import RenderSettings, render_subject
+    from dhmlite.render.subject import RenderSettings, render_subject
     from dhmlite.render.viewbank import load_views
 
     subj = load_subject(subject)

@@ -154,12 +154,12 @@ def test_poses(frames, hand, bone_lengths, solver=None) -> tuple[torch.Tensor, t
         frames: :class:`dhmlite.io.Frame` list.
         hand: the decoder's template (``run.hand``); its bind frames define the rotations.
         bone_lengths: ``(22,)`` mm, the run's (``run.bone_lengths``).
-        solver: optional prebuilt :class:`dhmlite.model.pose.PoseSolver` of ``hand``.
+        solver: optional prebuilt :class:`dhmlite.pose.solver.PoseSolver` of ``hand``.
 
     Returns:
         ``quaternions (N, 22, 4)`` float64 (w, x, y, z) and ``root (N, 3)`` float64 mm.
     """
-    from dhmlite.model.pose import PoseSolver
+    from dhmlite.pose.solver import PoseSolver
 
     solver = solver or PoseSolver(hand, dtype=torch.float64)
     kp = torch.as_tensor(np.stack([f.keypoints for f in frames]), dtype=torch.float64)
@@ -299,7 +299,7 @@ def load_true_poses(subject, ids) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The true poses of frames ``ids`` (``truth/poses.npz`` of a studio subject:
     ``quaternions (N, 22, 4)``, ``root (N, 3)`` float64), or None where they are not all
     there. They refer to the template's bind orientations, as the solved poses do."""
-    from dhmlite.model.kinematics import matrix_to_quaternion
+    from dhmlite.rig.kinematics import matrix_to_quaternion
 
     path = Path(subject.root) / "truth" / "poses.npz"
     if not path.exists():
@@ -449,8 +449,8 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     from dhmlite import __version__
     from dhmlite.io import load_subject
     from dhmlite.model.decoder import lbs_baseline
-    from dhmlite.model.pose import PoseSolver
     from dhmlite.model.run import open_run
+    from dhmlite.pose.solver import PoseSolver
 
     t_start = time.perf_counter()
     r = open_run(run, settings.which)
@@ -700,7 +700,7 @@ def plot_depth_grid(path: Path, ev: Evaluation, decoder, base, q, root, views: F
 
 def template_keypoints(hand) -> np.ndarray:
     """``(21, 3)`` mm, the keypoints of a hand's bind skeleton (DeepHandMesh order)."""
-    from dhmlite.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
 
     return np.asarray(hand.joint_positions)[list(KEYPOINT_TO_JOINT)]
 

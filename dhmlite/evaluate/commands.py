@@ -1,6 +1,6 @@
 """``dhmlite evaluate`` and ``dhmlite experiments``: argument parsing only; the work is
-:func:`dhmlite.model.evaluate.evaluate_run` and
-:func:`dhmlite.model.experiments.run_experiments`."""
+:func:`dhmlite.evaluate.protocol.evaluate_run` and
+:func:`dhmlite.evaluate.experiments.run_experiments`."""
 
 from __future__ import annotations
 
@@ -82,7 +82,7 @@ def register(sub, formatter):
 
 
 def run_evaluate(args) -> int:
-    from dhmlite.model.evaluate import EvalSettings, evaluate_run
+    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
 
     settings = EvalSettings(stride=args.stride, batch_size=args.batch_size, timing_frames=args.timing_frames,
                             device=args.device, which=args.checkpoint, figures=not args.no_figures)
@@ -92,6 +92,7 @@ def run_evaluate(args) -> int:
 
 
 def run_experiments_cmd(args) -> int:
+    from dhmlite.evaluate.experiments import ExperimentSettings, plan_arms, run_experiments
     from dhmlite.model.config import (
         TrainConfig,
         apply_values,
@@ -99,7 +100,6 @@ def run_experiments_cmd(args) -> int:
         parse_overrides,
         read_config_file,
     )
-    from dhmlite.model.experiments import ExperimentSettings, plan_arms, run_experiments
 
     overrides = {}
     for path in args.config or []:

@@ -54,7 +54,7 @@ class _DecoderGraph(nn.Module):
             raise InputError(f"expected one of {GRAPHS}, got {graph!r}", "graph")
         self.graph = graph
         if graph == "fast":
-            from dhmlite.model.runtime import FastDecoder
+            from dhmlite.runtime.fast import FastDecoder
 
             self.decoder = FastDecoder.from_decoder(decoder)
         else:
@@ -67,7 +67,7 @@ class _DecoderGraph(nn.Module):
 
 
 def _example_inputs(decoder, batch: int, seed: int = 0):
-    from dhmlite.model.runtime import random_quaternions
+    from dhmlite.runtime.fast import random_quaternions
 
     gen = torch.Generator().manual_seed(seed)
     q = random_quaternions(batch, decoder.n_joints, 0.8, gen).to(decoder.template.dtype)
@@ -135,7 +135,7 @@ def horn_rotation(H: torch.Tensor, squarings: int = 12) -> torch.Tensor:
     repeated squaring (power 2^squarings) of the matrix shifted to be positive
     semi-definite. Matrix products only, so it exports to ONNX; agrees with the SVD
     solution unless the two largest eigenvalues nearly coincide (an ill-posed fit)."""
-    from dhmlite.model.kinematics import quaternion_to_matrix
+    from dhmlite.rig.kinematics import quaternion_to_matrix
 
     Sxx, Sxy, Sxz = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
     Syx, Syy, Syz = H[:, 1, 0], H[:, 1, 1], H[:, 1, 2]
@@ -162,9 +162,9 @@ def _palm_rotation_horn(self, keypoints: torch.Tensor) -> torch.Tensor:
 
 
 def onnx_pose_solver(hand):
-    """A :class:`dhmlite.model.pose.PoseSolver` whose palm fit (an SVD, which ONNX lacks)
+    """A :class:`dhmlite.pose.solver.PoseSolver` whose palm fit (an SVD, which ONNX lacks)
     is :func:`horn_rotation`; everything else is the solver's own."""
-    from dhmlite.model.pose import PoseSolver
+    from dhmlite.pose.solver import PoseSolver
 
     solver = PoseSolver(hand)
     if not hasattr(solver, "kabsch_m") or not hasattr(solver, "palm_rotation"):
@@ -208,7 +208,7 @@ def export_keypoints_onnx(decoder, path: str | os.PathLike, keypoints: torch.Ten
 
             sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
             got = sess.run(None, {"keypoints": kp.numpy()})[0]
-            from dhmlite.model.pose import PoseSolver
+            from dhmlite.pose.solver import PoseSolver
 
             with torch.no_grad():
                 ref = _KeypointGraph(PoseSolver(decoder.hand()), decoder, "decoder")(kp).numpy()
@@ -330,7 +330,7 @@ def top_influences(weights: np.ndarray, k: int = 4) -> tuple[np.ndarray, np.ndar
 
 def _rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """``(..., 3, 3)`` rotations -> ``(..., 4)`` quaternions (x, y, z, w), w >= 0."""
-    from dhmlite.model.kinematics import matrix_to_quaternion
+    from dhmlite.rig.kinematics import matrix_to_quaternion
 
     q = matrix_to_quaternion(torch.as_tensor(R, dtype=torch.float64)).numpy()  # w, x, y, z
     return np.concatenate([q[..., 1:], q[..., :1]], -1)
@@ -379,7 +379,7 @@ def gltf_document(hand, *, scale: float = 1e-3, poses=None, root=None, fps: floa
     """The glTF 2.0 document (JSON dict) and its binary buffer for a rigged hand.
 
     Args:
-        hand: a :class:`~dhmlite.hand.HandModel` (e.g. ``FastDecoder.hand()``: the
+        hand: a :class:`~dhmlite.rig.hand.HandModel` (e.g. ``FastDecoder.hand()``: the
             personalised rest mesh), mm. Its bind frames must be rotations (+ translation).
         scale: mm -> file units (glTF's are metres: 0.001).
         poses: optional ``(T, J, 4)`` local rotations as quaternions (w, x, y, z) in
@@ -454,7 +454,7 @@ def gltf_document(hand, *, scale: float = 1e-3, poses=None, root=None, fps: floa
         q = np.asarray(poses.detach().cpu() if torch.is_tensor(poses) else poses, dtype=np.float64)
         check_shape(q, ("T", J, 4), "poses")
         check_finite(q, "poses")
-        from dhmlite.model.kinematics import quaternion_to_matrix
+        from dhmlite.rig.kinematics import quaternion_to_matrix
 
         R = quaternion_to_matrix(torch.as_tensor(q)).numpy()  # (T, J, 3, 3)
         rot = _rotation_to_quat_xyzw(R_local[None] @ R)  # node rotation = bind_local_rot @ R
@@ -505,3 +505,14 @@ def export_gltf(hand, path: str | os.PathLike, **kwargs) -> dict:
             f.write(struct.pack("<I4s", len(data), b"BIN\0") + data)
     return {"path": str(path), "bytes": path.stat().st_size, "verts": len(hand.verts),
             "joints": len(hand.joint_names)}
+
+
+def example_keypoints(decoder) -> torch.Tensor:
+    """A few plausible keypoint frames for the decoder's skeleton (for tracing/checking)."""
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
+    from dhmlite.runtime.fast import random_quaternions
+
+    q = random_quaternions(64, decoder.n_joints, 0.4, torch.Generator().manual_seed(3))
+    G = forward_kinematics(quaternion_to_matrix(q), decoder.bind, decoder.parents)
+    return G[:, list(KEYPOINT_TO_JOINT), :3, 3].float()
