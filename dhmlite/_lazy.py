@@ -69,20 +69,17 @@ class _MovedModule(types.ModuleType):
         self.__dict__["_target"] = target
         self.__dict__["_module"] = None
 
-    def _load(self):
-        if self.__dict__["_module"] is None:
-            warnings.warn(f"{self.__name__} moved to {self._target}; the old path goes in dhmlite 0.3",
-                          DeprecationWarning, stacklevel=3)  # fmt: skip
-            self.__dict__["_module"] = importlib.import_module(self._target)
-        return self.__dict__["_module"]
-
     def __getattr__(self, name: str):
         if name.startswith("__") and name.endswith("__"):
             raise AttributeError(name)
-        return getattr(self._load(), name)
+        warnings.warn(f"{self.__name__} moved to {self._target}; the old path goes in dhmlite 0.3",
+                      DeprecationWarning, stacklevel=2)  # fmt: skip
+        if self.__dict__["_module"] is None:
+            self.__dict__["_module"] = importlib.import_module(self._target)
+        return getattr(self.__dict__["_module"], name)
 
     def __dir__(self):
-        return dir(self._load())
+        return dir(importlib.import_module(self._target))
 
 
 class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dhmlite._lazy import lazy_exports
 from dhmlite.curate.select import SelectSettings, select_poses
 from dhmlite.errors import InputError
 from dhmlite.io.selection import SELECTION
@@ -100,3 +101,7 @@ def select_subject(folder: str | os.PathLike, settings: SelectSettings | None = 
     path = Path(out) if out is not None else Path(folder) / SELECTION
     write_json(path, obj)
     return {**obj, "path": str(path), "library_size": len(ids), "seconds": time.perf_counter() - t0}
+
+
+# dhmlite 0.1 read the file here; the reader moved to dhmlite.io.selection.
+__getattr__, _ = lazy_exports(globals(), {}, {"read_selection": "dhmlite.io.selection"})
