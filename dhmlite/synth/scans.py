@@ -288,7 +288,6 @@ def truth_with_forearm(subject: str | Path, frame_id: str):
 
     from dhmlite.io import load_hand_model, load_mesh
     from dhmlite.synth.config import load_config
-    from dhmlite.synth.scans import Forearm, hand_with_forearm
 
     root = Path(subject)
     st = json.loads((root / "truth" / "scans.json").read_text())[frame_id]
