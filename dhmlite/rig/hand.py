@@ -81,6 +81,22 @@ def tree_levels(parents) -> list[np.ndarray]:
     return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
 
 
+def _check_rotations(R: np.ndarray, names, tol: float, where: str) -> None:
+    """Raise :class:`InputError` naming the first joint whose ``R (J, 3, 3)`` is not a
+    rotation (off orthonormal by more than ``tol``, or a reflection)."""
+    off = np.abs(R.transpose(0, 2, 1) @ R - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero(off > tol)
+    if len(bad):
+        j = bad[0]
+        raise InputError(f"joint {names[j]!r} is not a rotation: max |R^T R - I| = {off[j]:.3g} "
+                         f"(tolerance {tol:g}; a scaled or sheared frame)", where)  # fmt: skip
+    det = np.linalg.det(R)
+    bad = np.flatnonzero(det < 0)
+    if len(bad):
+        raise InputError(f"joint {names[bad[0]]!r} is not a rotation: a reflection (determinant "
+                         f"{det[bad[0]]:.3g})", where)  # fmt: skip
+
+
 @dataclass
 class HandModel:
     """A rigged template hand.
@@ -119,8 +135,16 @@ class HandModel:
             self.face_uv = np.asarray(self.face_uv, dtype=np.int64)
 
     # ------------------------------------------------------------------ checks
-    def validate(self, where: str = "hand model", weight_tol: float = 1e-3) -> HandModel:
-        """Check shapes, indices, the tree and the weights; raise :class:`InputError`."""
+    def validate(self, where: str = "hand model", weight_tol: float = 1e-3,
+                 rotation_tol: float = 1e-3) -> HandModel:
+        """Check shapes, indices, the tree, the bind frames and the weights; raise
+        :class:`InputError`.
+
+        Each bind frame's ``(3, 3)`` part must be a rotation: ``max |R^T R - I| <=
+        rotation_tol`` and ``det R > 0`` (the fast decoder inverts it by transposing). The
+        default, 1e-3, passes matrices written with 4 or more decimals (DeepHandMesh's text
+        files) and rejects a 0.1% scale or shear.
+        """
         sizes = check_shape(self.verts, ("V", 3), f"{where}: verts")
         check_shape(self.faces, ("F", 3), f"{where}: faces")
         J = len(self.joint_names)
@@ -130,6 +154,7 @@ class HandModel:
         check_finite(self.verts, f"{where}: verts")
         check_finite(self.bind, f"{where}: bind")
         check_finite(self.weights, f"{where}: weights")
+        _check_rotations(self.bind[:, :3, :3], self.joint_names, rotation_tol, f"{where}: bind")
         if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= len(self.verts)):
             raise InputError(
                 f"face indices must lie in [0, {len(self.verts) - 1}], got "

@@ -145,3 +145,39 @@ def test_inconsistent_pose_files(toy_copy):
 def test_not_a_folder(tmp_path):
     with pytest.raises(InputError, match="not a folder"):
         load_hand_model(tmp_path / "nope")
+
+
+def _scale_pose_line(path, joint, s):
+    """Scale the rotation part of ``joint``'s matrix in a ``*_pose.txt`` file by ``s``."""
+    lines = []
+    for line in path.read_text().splitlines():
+        tok = line.split()
+        if tok and tok[0] == joint:
+            m = np.array([float(t) for t in tok[1:]]).reshape(4, 4)
+            m[:3, :3] *= s
+            line = joint + " " + " ".join(repr(float(x)) for x in m.reshape(-1))
+        lines.append(line)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_non_rigid_bind_frame_is_rejected_on_load(tmp_path):
+    hand = _random_hand(np.random.default_rng(2))
+    save_hand_model(hand, tmp_path / "hand_model")
+    _scale_pose_line(tmp_path / "hand_model" / "global_pose.txt", "b_r_ring2", 1.02)
+    with pytest.raises(InputError, match=r"hand_model: bind: joint 'b_r_ring2' .*not a rotation"):
+        load_hand_model(tmp_path / "hand_model", check_poses=False)
+
+
+def test_pose_files_with_limited_decimals_load(tmp_path):
+    """DeepHandMesh's pose files are text with a few decimals: their frames are rotations
+    only to about 1e-4, and load."""
+    hand = _random_hand(np.random.default_rng(3))
+    save_hand_model(hand, tmp_path / "hand_model")
+    for name in ("local_pose.txt", "global_pose.txt", "global_pose_inv.txt"):
+        path = tmp_path / "hand_model" / name
+        path.write_text("".join(
+            tok[0] + " " + " ".join(f"{float(t):.4f}" for t in tok[1:]) + "\n"
+            for tok in (line.split() for line in path.read_text().splitlines())))  # fmt: skip
+    back = load_hand_model(tmp_path / "hand_model")
+    R = back.bind[:, :3, :3]
+    assert 1e-6 < np.abs(R.transpose(0, 2, 1) @ R - np.eye(3)).max() < 1e-3
