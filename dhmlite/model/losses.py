@@ -208,6 +208,10 @@ class PenetrationSpheres:
         bone_points: ``(nb, k)`` int64, the spheres of each bone, parent end first.
         rigid_pairs: ``(Q, 2)`` int64 pairs of bones (rows of ``bone_points``) that share
             no joint: their spheres must not overlap.
+        rest_overlap: ``(Q, k, k)`` float mm, how much each of those sphere pairs overlaps
+            at rest (``max(0, r_i + r_j - |c_i - c_j|)``, often > 0 in the palm, where no
+            skin lies between the bones): the rigid part counts only overlap beyond it.
+            None: counted from 0 (DeepHandMesh's, not zero at the rest pose).
         tip_bones: ``(T,)`` int64 the last bone of each finger but the thumb.
         skin: ``(G, S)`` int64 vertex indices of the skin of each non-rigid joint's
             segment (vertices whose largest skinning weight is that joint's), padded with
@@ -223,11 +227,14 @@ class PenetrationSpheres:
     tip_bones: torch.Tensor
     skin: torch.Tensor
     skin_valid: torch.Tensor
+    rest_overlap: torch.Tensor | None = None
 
     def to(self, device=None, dtype=None) -> PenetrationSpheres:
         out = {}
         for k, v in self.__dict__.items():
-            out[k] = v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device)
+            if v is not None:
+                v = v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device)
+            out[k] = v
         return PenetrationSpheres(**out)
 
 
@@ -235,6 +242,23 @@ def _sphere_radius(centres: torch.Tensor, verts: torch.Tensor, chunk: int = 64) 
     """``(..., P)`` distance from each centre ``(..., P, 3)`` to its nearest vertex ``(..., V, 3)``."""
     return torch.cat([torch.cdist(centres[..., s:s + chunk, :], verts).amin(-1)
                       for s in range(0, centres.shape[-2], chunk)], -1)  # fmt: skip
+
+
+def _centres(joints: torch.Tensor, sp: PenetrationSpheres) -> torch.Tensor:
+    """``(B, P, 3)`` sphere centres of the posed ``joints (B, J, 3)``."""
+    step = sp.step.to(joints.dtype)
+    return joints[:, sp.start] + (joints[:, sp.end] - joints[:, sp.start]) * step[:, None]
+
+
+def _rigid_overlap(centres: torch.Tensor, sp: PenetrationSpheres) -> torch.Tensor:
+    """``(B, Q, k, k)`` mm, ``r_i + r_j - |c_i - c_j|`` for the sphere pairs of each rigid
+    bone pair (> 0: they overlap)."""
+    radius = sp.radius.to(centres.dtype)
+    ia = sp.bone_points[sp.rigid_pairs[:, 0]]  # (Q, k)
+    ib = sp.bone_points[sp.rigid_pairs[:, 1]]
+    ca, cb = centres[:, ia], centres[:, ib]  # (B, Q, k, 3)
+    dist = (ca[:, :, :, None] - cb[:, :, None, :]).norm(dim=-1)  # (B, Q, k, k)
+    return radius[ia][:, :, None] + radius[ib][:, None, :] - dist
 
 
 def penetration_spheres(rest_joints, rest_verts, parents, weights, joint_names,
@@ -283,13 +307,16 @@ def penetration_spheres(rest_joints, rest_verts, parents, weights, joint_names,
     width = max(len(g) for g in groups)
     skin = np.stack([np.concatenate([g, np.full(width - len(g), g[0])]) for g in groups])
     valid = np.stack([np.arange(width) < len(g) for g in groups])
-    return PenetrationSpheres(
+    sp = PenetrationSpheres(
         start=torch.as_tensor(start), end=torch.as_tensor(end),
         step=torch.as_tensor(step, dtype=torch.float32), radius=radius.float(),
         bone_points=torch.arange(len(start)).view(len(bones), k), rigid_pairs=torch.as_tensor(pairs),
         tip_bones=torch.as_tensor(np.array(tips, dtype=np.int64)), skin=torch.as_tensor(skin),
         skin_valid=torch.as_tensor(valid),
     )  # fmt: skip
+    # measured as penetration_loss measures (the stored step and radius), so it is exactly 0 there in float64
+    sp.rest_overlap = _rigid_overlap(_centres(rest_joints[None], sp), sp)[0].clamp_min(0)
+    return sp
 
 
 def penetration_loss(joints: torch.Tensor, verts: torch.Tensor, spheres: PenetrationSpheres,
@@ -298,7 +325,9 @@ def penetration_loss(joints: torch.Tensor, verts: torch.Tensor, spheres: Penetra
     """L_P, DeepHandMesh's penetration loss, vectorised over the batch.
 
     Rigid part: for every pair of bones that share no joint, the mean over their sphere
-    pairs of ``max(0, r_i + r_j - |c_i - c_j|)``, averaged over the bone pairs.
+    pairs of ``max(0, r_i + r_j - |c_i - c_j| - o_ij)``, averaged over the bone pairs;
+    ``o_ij`` is the pair's overlap at rest (``spheres.rest_overlap``), so the rigid part is
+    0 at the rest pose and grows as bones move into each other (DeepHandMesh: ``o = 0``).
     Non-rigid part: for each fingertip bone (not the thumb's) and each non-rigid joint's
     skin, ``d_i`` = distance from sphere ``i`` to the nearest skin vertex; if some sphere
     is inside the skin (``d_i < r_i``), ``|mean_{i >= first such}(d_i - r_i)|``, else 0;
@@ -314,16 +343,13 @@ def penetration_loss(joints: torch.Tensor, verts: torch.Tensor, spheres: Penetra
     check_shape(joints, ("B", "J", 3), "joints")
     check_shape(verts, (joints.shape[0], "V", 3), "verts")
     sp = spheres
-    step = sp.step.to(joints.dtype)
-    centres = joints[:, sp.start] + (joints[:, sp.end] - joints[:, sp.start]) * step[:, None]  # (B, P, 3)
+    centres = _centres(joints, sp)  # (B, P, 3)
     radius = sp.radius.to(joints.dtype)
     # rigid: spheres of bone a against spheres of bone b, for the pairs that share no joint
-    ia = sp.bone_points[sp.rigid_pairs[:, 0]]  # (Q, k)
-    ib = sp.bone_points[sp.rigid_pairs[:, 1]]
-    ca, cb = centres[:, ia], centres[:, ib]  # (B, Q, k, 3)
-    dist = (ca[:, :, :, None] - cb[:, :, None, :]).norm(dim=-1)  # (B, Q, k, k)
-    thr = radius[ia][:, :, None] + radius[ib][:, None, :]
-    rigid = (thr - dist).clamp_min(0).mean((2, 3)).sum(1) / max(len(ia), 1)  # (B,)
+    overlap = _rigid_overlap(centres, sp)  # (B, Q, k, k)
+    if sp.rest_overlap is not None:
+        overlap = overlap - sp.rest_overlap.to(overlap.dtype)
+    rigid = overlap.clamp_min(0).mean((2, 3)).sum(1) / max(len(sp.rigid_pairs), 1)  # (B,)
     # non-rigid: fingertip bones against the skin of the non-rigid joints
     tip = sp.bone_points[sp.tip_bones]  # (T, k)
     ct = centres[:, tip]  # (B, T, k, 3)

@@ -171,8 +171,10 @@ def test_laplacian_loss_gradcheck_and_zero_on_a_plane_interior():
 
 
 # ------------------------------------------------------------------ L_P
-def _hand_skeleton():
-    """22 joints of a flat hand (mm) and a mesh of points around its bones."""
+def _hand_skeleton(palm: bool = True):
+    """22 joints of a flat hand (mm) and a mesh of points around its bones (without
+    ``palm``, none around the bones from the wrist: the palm's spheres grow to the
+    fingers' skin and overlap the thumb's and the fingers' at rest)."""
     J = np.zeros((22, 3))
     J[0] = [0, 0, 0]
     bases = {"thumb": (1, [25, 15, 0], [1, 1, 0]), "index": (6, [25, 80, 0], [0.1, 1, 0]),
@@ -186,7 +188,7 @@ def _hand_skeleton():
     # a "mesh": rings of points of radius 8 mm around every bone
     pts = []
     for j, p in enumerate(PARENTS):
-        if p < 0:
+        if p < 0 or (p == 0 and not palm):
             continue
         for s in np.linspace(0, 1, 6):
             c = J[p] + s * (J[j] - J[p])
@@ -276,3 +278,62 @@ def test_opening_default_engine_identical_at_the_training_size():
     """The default engine on maps of the training's size (bench/losses.py times 480)."""
     m = _shapes(n=4, h=256, w=256, seed=3)
     assert torch.equal(binary_opening(m, 13), binary_opening(m, 13, "kornia"))
+
+
+def _parallel_bones(gap):
+    """Two 8 mm bones along x, ``gap`` mm apart in y (joints 0->1 at y = 0, 2->3 at y =
+    gap), and four mesh vertices 5 mm outside them: two spheres a bone (x = 0 and 8), each
+    of radius 5."""
+    joints = np.array([[0, 0, 0], [16, 0, 0], [0, gap, 0], [16, gap, 0]], dtype=np.float64)
+    verts = np.array([[0, -5, 0], [8, -5, 0], [0, gap + 5, 0], [8, gap + 5, 0]], dtype=np.float64)
+    W = np.array([[1.0, 0, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 1, 0]])
+    return joints, verts, W
+
+
+def test_penetration_rigid_part_is_measured_from_the_rest_pose():
+    rest, verts, W = _parallel_bones(8.0)
+    sp = penetration_spheres(rest, verts, [-1, 0, -1, 2], W, ["a0", "a1", "b0", "b1"], step_size=0.5)
+    sp = sp.to(dtype=torch.float64)
+    np.testing.assert_allclose(sp.radius.numpy(), 5.0)
+    # at rest the facing spheres overlap by 10 - 8 = 2 mm; the diagonal ones (8 apart in x)
+    # do not: 10 - sqrt(64 + 64) < 0. That is the rest shape, not a collision.
+    j = torch.tensor(rest)[None]
+    assert penetration_loss(j, torch.tensor(verts)[None], sp, non_rigid_weight=0).item() == 0.0
+    # push bone b to 2 mm from bone a: facing pairs overlap 10 - 2 = 8 (2 of them at rest),
+    # diagonal pairs 10 - sqrt(64 + 4) (none at rest); the mean over the 2 x 2 sphere pairs
+    pushed, pverts, _ = _parallel_bones(2.0)
+    want = (2 * (8.0 - 2.0) + 2 * (10 - np.sqrt(68.0))) / 4
+    got = penetration_loss(torch.tensor(pushed)[None], torch.tensor(pverts)[None], sp, non_rigid_weight=0)
+    assert got.item() == pytest.approx(want, rel=1e-12)
+
+
+def test_penetration_loss_is_zero_at_the_rest_pose_of_an_overlapping_hand():
+    J, verts, W = _hand_skeleton(palm=False)
+    sp = penetration_spheres(J, verts, PARENTS, W, JOINT_NAMES)
+    j, v = torch.tensor(J, dtype=torch.float32)[None], torch.tensor(verts, dtype=torch.float32)[None]
+    # this hand's spheres overlap at rest (the thumb's base against the index's, ...)
+    c = j[0, sp.start] + (j[0, sp.end] - j[0, sp.start]) * sp.step[:, None]
+    ia, ib = sp.bone_points[sp.rigid_pairs[:, 0]], sp.bone_points[sp.rigid_pairs[:, 1]]
+    gap = (c[ia][:, :, None] - c[ib][:, None, :]).norm(dim=-1) - sp.radius[ia][:, :, None] - sp.radius[ib][:, None, :]
+    assert (gap < -1).any()
+    assert penetration_loss(j, v, sp).item() == pytest.approx(0.0, abs=1e-6)
+    # the index tip bent onto the middle finger's still costs: each bone pair that shares
+    # no joint, sphere pair by sphere pair, overlapping more than at rest (a slow reference)
+    bent = J.copy()
+    bent[9] = J[12]
+    bones = [(p, c) for c, p in enumerate(PARENTS) if p >= 0]
+    r = sp.radius.double().numpy().reshape(len(bones), -1)
+    t = sp.step.double().numpy()[: r.shape[1], None]
+
+    def overlap(pose, a, b):
+        ca = pose[bones[a][0]] + t * (pose[bones[a][1]] - pose[bones[a][0]])
+        cb = pose[bones[b][0]] + t * (pose[bones[b][1]] - pose[bones[b][0]])
+        return r[a][:, None] + r[b][None, :] - np.linalg.norm(ca[:, None] - cb[None], axis=-1)
+
+    apart = [(a, b) for a in range(len(bones)) for b in range(a + 1, len(bones))
+             if not {*bones[a]} & {*bones[b]}]  # fmt: skip
+    want = np.mean([np.maximum(0, overlap(bent, a, b) - np.maximum(0, overlap(J, a, b))).mean()
+                    for a, b in apart])  # fmt: skip
+    got = penetration_loss(torch.tensor(bent)[None], torch.tensor(verts)[None], sp.to(dtype=torch.float64),
+                           non_rigid_weight=0)  # fmt: skip
+    assert want > 0.01 and got.item() == pytest.approx(want, rel=1e-9)
