@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dhmlite.model.config import add_config_arguments, config_from_args, load_config, preset
+from dhmlite.model.config import add_config_arguments, given_settings, preset
 
 DESCRIPTION = """\
 Train a personalised hand decoder on a curated subject folder (DeepHandMesh-Lite, the
@@ -44,7 +44,9 @@ def register(sub, formatter):
     p.add_argument("--quick", action="store_true",
                    help="few views, small maps, few epochs (configs/quick.toml): a demo in under 2 minutes")
     p.add_argument("--resume", nargs="?", const=True, default=False, metavar="CHECKPOINT",
-                   help="continue the run in --out from checkpoints/last.pt (or from CHECKPOINT)")
+                   help="continue the run in --out from checkpoints/last.pt (or from CHECKPOINT) with the run's "
+                        "own settings; --epochs N raises its epochs to extend it, --device and --threads may "
+                        "change, any other setting given must equal the run's")
     p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     add_config_arguments(p)
     p.set_defaults(func=run_train)
@@ -53,11 +55,11 @@ def register(sub, formatter):
 def run_train(args) -> int:
     from dhmlite.model.train import train
 
-    base = load_config(preset("quick")) if args.quick else None
-    config = config_from_args(args, base=base)
+    # only the settings given count: on --resume they are checked against the run's
+    given = given_settings(args, [("--quick", preset("quick"))] if args.quick else [])
     resume = args.resume if args.resume is True or args.resume is False else Path(args.resume)
-    result = train(args.subject, config, args.out, resume=resume, overwrite=args.overwrite,
-                   quiet=getattr(args, "quiet", False))
+    result = train(args.subject, None, args.out, resume=resume, overwrite=args.overwrite,
+                   quiet=getattr(args, "quiet", False), given=given)
     if result.folder is not None and result.rank == 0:
         key = next(iter(next(iter(result.baselines.values()), {})), None)
         base_txt = ", ".join(f"{k} {v[key]:.4g}" for k, v in result.baselines.items())

@@ -257,16 +257,79 @@ def config_path(path) -> Path:
     return p
 
 
-def config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
-    """The configuration an argparse namespace from :func:`add_config_arguments` asks for:
-    ``base`` (or the defaults) < ``--config`` files < ``--set`` < per-field flags."""
-    config = load_config(*(config_path(p) for p in getattr(args, "config", None) or []), base=base)
-    values = parse_overrides(getattr(args, "overrides", None))
+#: What a resumed run may take from the command line when given: ``epochs`` (raised, to
+#: extend the run) and where it runs (``device``, ``threads``). Any other setting given with
+#: ``--resume`` must equal the run's.
+RESUME_MAY_CHANGE = ("epochs", "device", "threads")
+
+
+@dataclass(frozen=True)
+class GivenSettings:
+    """The settings a command line gives, and nothing for a flag it does not give.
+
+    ``layers``: ``(where, {name: (value, flag)})`` in the order they apply (presets such as
+    ``--quick``, each ``--config`` file, then ``--set`` and the per-field flags together as
+    ``"command line"``); ``value`` as read (typed when applied), ``flag`` the text that
+    gave it, for messages (``--lr``, ``--set lr=1e-4``, ``--config FILE``).
+    """
+
+    layers: tuple = ()
+
+    def apply(self, base: TrainConfig | None = None) -> TrainConfig:
+        """``base`` (or the defaults) with every layer applied in turn, each validated."""
+        config = (base or TrainConfig()).validate("defaults")
+        for where, values in self.layers:
+            config = apply_values(config, {k: v for k, (v, _) in values.items()}, where)
+        return config
+
+    def resume(self, saved: TrainConfig, where: str = "--resume") -> TrainConfig:
+        """The settings of a resumed run: ``saved``, with only the given settings of
+        :data:`RESUME_MAY_CHANGE` changed (``epochs`` only raised); any other given setting
+        that differs from ``saved`` raises :class:`InputError` naming the flag, the run's
+        value and the given one."""
+        given = {}
+        for src, values in self.layers:
+            given.update({k: (coerce(k, v, src), flag) for k, (v, flag) in values.items()})
+        for name, (value, flag) in given.items():
+            old = getattr(saved, name)
+            if value == old or (name in RESUME_MAY_CHANGE and (name != "epochs" or value > old)):
+                continue
+            how = ("; --epochs can only raise it, to extend the run" if name == "epochs" else
+                   f"; only {', '.join(RESUME_MAY_CHANGE)} may change on --resume")  # fmt: skip
+            raise InputError(f"{flag} gives {name} = {value!r}, but the run being resumed was trained with "
+                             f"{name} = {old!r}{how} (leave the flag out to continue the run as it was, or "
+                             "start a new run in another --out)", where)  # fmt: skip
+        return apply_values(saved, {k: v for k, (v, _) in given.items()}, "command line")
+
+    @classmethod
+    def of(cls, config: TrainConfig, where: str = "config") -> GivenSettings:
+        """Every setting of ``config`` as given (a library caller's full configuration)."""
+        return cls(((where, {k: (v, f"{where}.{k}") for k, v in config.to_dict().items()}),))
+
+
+def given_settings(args, presets=()) -> GivenSettings:
+    """The settings an argparse namespace from :func:`add_config_arguments` gives: each
+    ``(flag, path)`` of ``presets`` (``("--quick", preset("quick"))``) < ``--config`` files
+    < ``--set`` < per-field flags. A flag left out gives nothing (its default is None)."""
+    layers = [(str(path), {k: (v, flag) for k, v in read_config_file(path).items()}) for flag, path in presets]
+    for p in getattr(args, "config", None) or []:
+        path = config_path(p)
+        layers.append((str(path), {k: (v, f"--config {path}") for k, v in read_config_file(path).items()}))
+    items = getattr(args, "overrides", None) or []
+    values = {k: (v, f"--set {item}") for item in items for k, v in parse_overrides([item]).items()}
     for name in FIELDS:
         text = getattr(args, f"cfg_{name}", None)
         if text is not None:
-            values[name] = parse_value(name, text, "--" + name.replace("_", "-"))
-    return apply_values(config, values, "command line")
+            flag = "--" + name.replace("_", "-")
+            values[name] = (parse_value(name, text, flag), flag)
+    layers.append(("command line", values))
+    return GivenSettings(tuple(layers))
+
+
+def config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
+    """The configuration an argparse namespace from :func:`add_config_arguments` asks for:
+    ``base`` (or the defaults) < ``--config`` files < ``--set`` < per-field flags."""
+    return given_settings(args).apply(base)
 
 
 def save_config(config: TrainConfig, path: str | os.PathLike, header: dict | None = None) -> None:

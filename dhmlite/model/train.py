@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from dhmlite.errors import CheckpointError, InputError
-from dhmlite.model.config import TrainConfig
+from dhmlite.model.config import GivenSettings, TrainConfig
 from dhmlite.model.decoder import Decoder, lbs_baseline
 from dhmlite.model.refine import PoseRefinement, RefinedDecoder, skinned_joints
 from dhmlite.model.run import (
@@ -552,7 +552,8 @@ def fit(decoder: Decoder, source, objective, config: TrainConfig, out: str | os.
 
 # ------------------------------------------------------------------ from a subject
 def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: str | os.PathLike | None = None,
-          *, resume: bool | str | os.PathLike = False, overwrite: bool = False, quiet: bool = False) -> FitResult:
+          *, resume: bool | str | os.PathLike = False, overwrite: bool = False, quiet: bool = False,
+          given: GivenSettings | None = None) -> FitResult:
     """Train a decoder on a subject folder (curated: ``selection.json`` and ``views/``).
 
     Args:
@@ -560,28 +561,35 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
         config: settings (default: the paper's configuration).
         out: the run folder (default ``runs/<subject name>``).
         resume: ``True`` continues from ``out/checkpoints/last.pt``; a path continues from
-            that checkpoint. The run's saved settings are used (``epochs`` may be raised).
+            that checkpoint. The run's saved settings are used: a setting given (in
+            ``given``, or every field of ``config``) must equal the run's, but for those of
+            :data:`~dhmlite.model.config.RESUME_MAY_CHANGE` (``epochs`` raised extends the
+            run, and run.json says so); a conflict raises :class:`InputError`.
         overwrite: replace an existing run in ``out`` instead of refusing.
         quiet: no progress bar.
+        given: the settings a command line gave (:func:`~dhmlite.model.config.given_settings`),
+            applied over ``config`` (or, with ``resume``, over the run's).
     """
     from dhmlite.model import data
 
-    config = (config or TrainConfig()).validate()
     subject = Path(subject)
     out = Path(out) if out is not None else Path("runs") / subject.resolve().name
-    dist = init_distributed(config.device)
     ckpt = None
     if resume:
         ckpt = out / "checkpoints" / "last.pt" if resume is True else Path(resume)
         meta = read_run_json(out)
         saved = TrainConfig(**{k: v for k, v in meta["config"].items()})
-        if config.epochs != saved.epochs:
-            saved = saved.replace(epochs=config.epochs)
-        config = saved
+        layers = (GivenSettings.of(config).layers if config is not None else ()) + (given.layers if given else ())
+        config = GivenSettings(layers).resume(saved)
         load_checkpoint(ckpt)  # fail early, with the file's name, if it is corrupt
-    elif (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")) and not overwrite:
-        raise InputError("already holds a run: continue it with --resume, or pass --overwrite "
-                         "(or choose another --out)", out)
+    else:
+        config = (given or GivenSettings()).apply(config)
+        if (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")) and not overwrite:
+            raise InputError("already holds a run: continue it with --resume, or pass --overwrite "
+                             "(or choose another --out)", out)
+    dist = init_distributed(config.device)
+    if dist.main and resume and config != saved:
+        update_run_json(out, config=config.to_dict())  # an extended run says so for the next --resume
     setup = data.prepare(subject, config, quiet=quiet or not dist.main)
     decoder = setup.decoder
     if dist.main and not resume:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+import re
 import tomllib
 
 import pytest
@@ -115,3 +117,80 @@ def test_cli_help_explains(capsys):
         main(["train", "--help"])
     out = capsys.readouterr().out
     assert "selection.json" in out and "--resume" in out and "torchrun" in out and "--lr" in out
+
+
+# ------------------------------------------------------------------ --resume
+def _saved_run(tmp_path, config: TrainConfig):
+    """A run folder as `train` leaves it (run.json with the run's settings, a last.pt that
+    loads), without a training: enough for `train --resume` up to the data."""
+    from dhmlite.io.atomic import write_json
+    from dhmlite.model.run import RUN_FORMAT, RUN_JSON, save_checkpoint
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    write_json(run / RUN_JSON, {"format": RUN_FORMAT, "config": config.to_dict()})
+    save_checkpoint(run / "checkpoints" / "last.pt", {"decoder": {}, "model": {}, "epoch": 3})
+    (tmp_path / "subject").mkdir()
+    return run
+
+
+@pytest.fixture
+def resumed(tmp_path, monkeypatch):
+    """``resumed(saved_config, *flags)``: run `train --resume` on a saved run, stopped where
+    it would read the subject; returns ``(exit status, config it would train with, run)``."""
+    from dhmlite.model import data
+
+    seen = {}
+
+    def stop(subject, config, quiet=False):
+        seen["config"] = config
+        raise InputError("stopped before the data", subject)
+
+    monkeypatch.setattr(data, "prepare", stop)
+
+    def run(saved, *flags):
+        seen.clear()
+        folder = _saved_run(tmp_path, saved) if not (tmp_path / "run").exists() else tmp_path / "run"
+        code = main(["-q", "train", str(tmp_path / "subject"), "--out", str(folder), "--resume", *flags])
+        return code, seen.get("config"), folder
+
+    return run
+
+
+def test_resume_keeps_the_saved_runs_settings(resumed):
+    quick = load_config(preset("quick"))
+    code, config, _ = resumed(quick)
+    assert code == 2 and config == quick and config.epochs == 8  # not the default's 25
+    # flags that say what the run says are fine, --quick among them
+    code, config, _ = resumed(quick, "--quick", "--views", "6", "--set", "stride=2")
+    assert config == quick
+
+
+def test_resume_extends_epochs_only_when_given(resumed):
+    refined = load_config(preset("refined"))
+    code, config, run = resumed(refined, "--epochs", "40")
+    assert config == refined.replace(epochs=40)
+    assert json.loads((run / "run.json").read_text())["config"]["epochs"] == 40  # the run now says 40
+    code, config, _ = resumed(refined)  # a later resume keeps the extended run
+    assert config.epochs == 40
+    code, config, _ = resumed(refined, "--device", "cpu", "--threads", "1")  # where it runs may change
+    assert (config.device, config.threads, config.epochs) == ("cpu", 1, 40)
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--views", "7"], r"--views gives views = 7.*resumed.*views = 6"),
+    (["--set", "lr=0.01"], r"--set lr=0.01 gives lr = 0.01.*lr = 0.0003"),
+    (["--epochs", "4"], r"--epochs gives epochs = 4.*epochs = 8.*only raise"),
+    (["--config", "paper"], r"--config .*paper.toml gives \w+ = .*resumed"),
+])  # fmt: skip
+def test_resume_with_a_conflicting_flag_is_an_error(resumed, capsys, flags, match):
+    code, config, _ = resumed(load_config(preset("quick")), *flags)
+    err = capsys.readouterr().err
+    assert code == 2 and config is None and len(err.strip().splitlines()) == 1
+    assert re.search(match, err), err
+
+
+def test_resume_with_quick_on_a_paper_run_is_an_error(resumed, capsys):
+    code, config, _ = resumed(TrainConfig(), "--quick")
+    err = capsys.readouterr().err
+    assert code == 2 and config is None and re.search(r"--quick gives \w+ = .*resumed", err), err
