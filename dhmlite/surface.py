@@ -9,6 +9,11 @@ points sampled evenly on each surface (trimesh), in mm:
 - ``scan_to_truth_p99``: the 99th percentile of scan -> truth (spikes, fragments);
 - ``truth_covered``: the fraction of the true surface within ``tol`` mm of the scan.
 
+:func:`surface_distance` is the symmetric (chamfer) distance alone, of one mesh pair;
+:func:`surface_distances` the same for sequences of candidate meshes against one sequence
+of true meshes (``evaluate``: the model and the LBS baseline against the truth), each
+true surface sampled and its scene built once for all candidates.
+
 For a studio scan, :func:`dhmlite.synth.scans.truth_with_forearm` rebuilds the surface
 the scanner should have seen.
 """
@@ -16,6 +21,8 @@ the scanner should have seen.
 from __future__ import annotations
 
 import numpy as np
+
+from dhmlite.errors import InputError
 
 
 def _scene(verts, faces):
@@ -27,12 +34,15 @@ def _scene(verts, faces):
     return scene
 
 
-def point_to_surface(points, verts, faces) -> np.ndarray:
-    """``(N,)`` distance of ``points (N, 3)`` to the surface ``(verts, faces)``, mm."""
+def _distance(scene, points) -> np.ndarray:
     import open3d as o3d
 
-    d = _scene(verts, faces).compute_distance(o3d.core.Tensor(np.asarray(points, np.float32)))
-    return d.numpy().astype(np.float64)
+    return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy().astype(np.float64)
+
+
+def point_to_surface(points, verts, faces) -> np.ndarray:
+    """``(N,)`` distance of ``points (N, 3)`` to the surface ``(verts, faces)``, mm."""
+    return _distance(_scene(verts, faces), points)
 
 
 def sample_surface(verts, faces, n: int, seed: int = 0) -> tuple[np.ndarray, float]:
@@ -60,3 +70,50 @@ def compare_surfaces(scan_v, scan_f, truth_v, truth_f, n: int = 30000, tol: floa
         "truth_area_mm2": area,
         "_t2s": t2s,
     }
+
+
+def surface_distances(candidates: dict, faces, truth, truth_faces, n: int = 5000, seed: int = 0) -> dict:
+    """Symmetric surface-to-surface distance of candidate meshes to true meshes, frame by frame.
+
+    For each frame, ``n`` points are sampled evenly on the candidate (seed ``seed``) and
+    ``n`` on the truth (seed ``seed + 1``; the same points for every candidate); each
+    point's exact distance to the other mesh's triangles is taken (Open3D), and the two
+    directed means are averaged.
+
+    Args:
+        candidates: ``{name: verts (N, V, 3)}`` mm, all with the triangles ``faces (F, 3)``.
+        truth: ``(N, W, 3)`` mm, with the triangles ``truth_faces (G, 3)``.
+        n: points sampled on each surface (fixed, so that the cost is known: 2 (1 + C) x
+            ``n`` queries a frame for ``C`` candidates).
+        seed: the sampling seed (fixed: the same meshes give the same value).
+
+    Returns:
+        ``{name: (N,) float64 mm}``.
+    """
+    from dhmlite.checks import check_shape
+
+    if not isinstance(n, int | np.integer) or isinstance(n, bool) or n < 1:
+        raise InputError(f"expected an integer >= 1, got {n!r}", "n")
+    truth = np.asarray(truth, np.float64)
+    N = check_shape(truth, ("N", "W", 3), "truth")["N"]
+    for name, v in candidates.items():
+        check_shape(np.asarray(v), (N, "V", 3), f"candidates[{name!r}]")
+    out = {name: np.empty(N) for name in candidates}
+    for i in range(N):
+        tp, _ = sample_surface(truth[i], truth_faces, n, seed + 1)
+        truth_scene = _scene(truth[i], truth_faces)
+        for name, verts in candidates.items():
+            v = np.asarray(verts[i], np.float64)
+            cp, _ = sample_surface(v, faces, n, seed)
+            c2t = _distance(truth_scene, cp)
+            t2c = point_to_surface(tp, v, faces)
+            out[name][i] = 0.5 * (c2t.mean() + t2c.mean())
+    return out
+
+
+def surface_distance(verts_a, faces_a, verts_b, faces_b, n: int = 5000, seed: int = 0) -> float:
+    """Symmetric surface distance of two meshes, mm: the mean of the two directed mean
+    point-to-triangle distances of ``n`` points sampled evenly on each (see
+    :func:`surface_distances`; ``a`` takes ``seed``, ``b`` ``seed + 1``)."""
+    a = np.asarray(verts_a, np.float64)[None]
+    return float(surface_distances({"a": a}, faces_a, np.asarray(verts_b, np.float64)[None], faces_b, n, seed)["a"][0])
