@@ -12,7 +12,9 @@ frame (the rest -> pose -> rest sequences), posed from its keypoints by the run'
 solver (as a user's decode), rendered at the 4 fixed views of the view bank (top,
 bottom, left, right) and scored by L_DM, the training loss; the same for the template
 posed by LBS alone (no correctives, the same poses). Where the subject has true meshes
-(the studio's truth/meshes), the vertex error in mm too.
+(the studio's truth/meshes), the vertex error in mm too; with the true poses as well
+(truth/poses.npz), the vertex error and the symmetric surface-to-surface distance of
+both meshes decoded at the true poses.
 
 Writes OUT (default RUN/eval): metrics.json (every key documented in report.md),
 frames.csv, report.md, eval_per_frame.png (Figure 4), eval_depth_grid.png (Figure 5),
@@ -61,6 +63,8 @@ def register(sub, formatter):
     p.add_argument("--timing-frames", type=int, default=64, help="decodes to time (0: skip timing)")
     p.add_argument("--device", default="cpu", help="where to decode: cpu, cuda, cuda:N")
     p.add_argument("--no-figures", action="store_true", help="metrics and report only")
+    p.add_argument("--surface-points", type=int, default=5000,
+                   help="points sampled on each surface for the surface distance at the true poses (0: skip)")
     p.set_defaults(func=run_evaluate)
 
     q = sub.add_parser("experiments", help="the paper's comparisons (a)-(f) as one table",
@@ -85,7 +89,8 @@ def run_evaluate(args) -> int:
     from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
 
     settings = EvalSettings(stride=args.stride, batch_size=args.batch_size, timing_frames=args.timing_frames,
-                            device=args.device, which=args.checkpoint, figures=not args.no_figures)
+                            device=args.device, which=args.checkpoint, figures=not args.no_figures,
+                            surface_points=args.surface_points)
     ev = evaluate_run(args.run, args.subject, args.out, settings, quiet=getattr(args, "quiet", False))
     print(f"{ev.report}: {ev.summary()}")
     return 0

@@ -12,7 +12,13 @@ correctives, the same poses), which needs no training and shows what learning bo
 
 Where the subject has true meshes (``truth/meshes/<id>.ply``, the template's topology),
 the vertex error (Euclidean distance of each predicted vertex to its true position, mm)
-is measured too.
+is measured too. Where it also has the true poses (``truth/poses.npz``, the studio's), the
+model and the baseline are decoded at those poses as well, and both the vertex error and
+the symmetric surface distance to the truth (:func:`dhmlite.surface.surface_distances`:
+points sampled evenly on each surface, a fixed number with a fixed seed, exact distances
+to the other mesh's triangles, the two directed means averaged) are measured there: the
+shape error without the keypoints' noise, the latter blind to vertices sliding along the
+skin.
 
 :func:`evaluate_run` writes to ``OUT`` (default ``RUN/eval``):
 
@@ -73,6 +79,19 @@ METRIC_KEYS: dict[str, str] = {
                                            "ones: the shape error, without the keypoints' noise (null "
                                            "without true poses)",
     "baseline_lbs_vertex_error_true_pose_mm_mean": "the same for the LBS baseline",
+    "test_surface_distance_true_pose_mm_mean": "symmetric surface-to-surface distance of the model to the truth "
+                                               "at the true poses, mm, mean over test frames: per frame, the "
+                                               "mean of the two directed mean point-to-triangle distances of "
+                                               "points sampled evenly on each surface (dhmlite.surface; null "
+                                               "without true poses)",
+    "test_surface_distance_true_pose_mm_max": "the largest per-frame surface distance of the model, mm",
+    "test_surface_distance_true_pose_mm_per_frame": "{frame id: the model's surface distance at the true pose, mm}",
+    "baseline_lbs_surface_distance_true_pose_mm_mean": "the same mean for the LBS baseline",
+    "baseline_lbs_surface_distance_true_pose_mm_max": "the largest per-frame surface distance of the LBS baseline",
+    "baseline_lbs_surface_distance_true_pose_mm_per_frame": "{frame id: the LBS baseline's surface distance, mm}",
+    "surface_distance_points": "points sampled on each surface per frame (EvalSettings.surface_points; seed 0 "
+                               "for the prediction, 1 for the truth)",
+    "surface_distance_seconds": "wall time of the surface distances (all frames, both meshes)",
     "test_vertex_error_pose_region_mm_mean": "the same mean at the true poses, over only the vertices "
                                              "(of each frame) that the truth's pose effects move more "
                                              "than 1 mm: where the pose corrective has work to do "
@@ -113,6 +132,9 @@ class EvalSettings:
         figures: draw the figures (False: metrics only, e.g. for experiments' sweeps).
         antialias: blend silhouette pixels when rendering the predictions, as training does
             (default); False gives plain ray-cast depth, equal to Open3D's.
+        surface_points: points sampled on each surface for the surface distance at the
+            true poses (fixed seeds; the standard error of a frame's mean is well under
+            0.05 mm at 5000). 0: not measured.
     """
 
     stride: int = 1
@@ -124,10 +146,11 @@ class EvalSettings:
     which: str = "best"
     figures: bool = True
     antialias: bool = True
+    surface_points: int = 5000
 
     def __post_init__(self):
         for name, lo in (("stride", 1), ("batch_size", 1), ("n_marked", 1), ("timing_frames", 0),
-                         ("warmup", 0)):
+                         ("warmup", 0), ("surface_points", 0)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise InputError(f"expected an integer >= {lo}, got {v!r}", name)
@@ -384,6 +407,8 @@ class Evaluation:
         ids, sequences: the test frames, in manifest order.
         losses, baseline_losses: ``(N, 4)`` L_DM per frame and fixed view.
         vertex_error, baseline_vertex_error: ``(N, V)`` mm, or None without truth.
+        surface_distance: ``{"test": (N,), "baseline_lbs": (N,)}`` mm, the symmetric surface
+            distance at the true poses, or None without them.
         out: the output folder; ``report``: its report.md.
     """
 
@@ -394,6 +419,7 @@ class Evaluation:
     baseline_losses: np.ndarray
     vertex_error: np.ndarray | None = None
     baseline_vertex_error: np.ndarray | None = None
+    surface_distance: dict | None = None
     out: Path | None = None
     figures: dict = field(default_factory=dict)
 
@@ -476,7 +502,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     N = len(ids)
     truth = load_truth_meshes(frames, decoder.n_verts)
     true_poses = None if truth is None else load_true_poses(subj, ids)
-    steps = 2 * N + (2 if truth is not None else 0) + (2 if true_poses is not None else 0)
+    steps = 2 * N + (2 if truth is not None else 0) + (3 if true_poses is not None else 0)
     bar = tqdm(total=steps, disable=quiet, unit="frame", desc="evaluate", dynamic_ncols=True)
     try:
         bar.set_description("evaluate: model depth")
@@ -490,19 +516,30 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             bar.update(1)
             err_b = vertex_errors(decode_all(base, q, root, settings.batch_size), truth).astype(np.float32)
             bar.update(1)
-        true_err, region_err, region = {}, {}, None
+        true_err, region_err, region, surf, surf_s = {}, {}, None, None, None
         if true_poses is not None:
+            from dhmlite.surface import surface_distances
             from dhmlite.synth.gap import POSE_REGION_MM, pose_effects
 
             effects = pose_effects(subj.root, ids, truth)
             region = None if effects is None else effects > POSE_REGION_MM
             bar.set_description("evaluate: vertex error at the true poses")
+            at_true = {}
             for name, dec in (("test", decoder), ("baseline_lbs", base)):
-                e = vertex_errors(decode_all(dec, *true_poses, settings.batch_size), truth)
+                at_true[name] = decode_all(dec, *true_poses, settings.batch_size)
+                e = vertex_errors(at_true[name], truth)
                 true_err[name] = float(e.mean())
                 if region is not None and region.any():
                     region_err[name] = float(e[region].mean())
                 bar.update(1)
+            if settings.surface_points:
+                bar.set_description("evaluate: surface distance at the true poses")
+                faces = decoder.faces.cpu().numpy()  # the truth meshes have the template's topology
+                t_surf = time.perf_counter()
+                surf = surface_distances(at_true, faces, truth, faces, settings.surface_points, seed=0)
+                surf_s = time.perf_counter() - t_surf
+            del at_true
+            bar.update(1)
         bar.set_description("evaluate: timing")
         times = times_b = solve = None
         if settings.timing_frames:
@@ -532,6 +569,14 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
         m[f"{name}_vertex_error_true_pose_mm_mean"] = true_err.get(name)
         m[f"{name}_vertex_error_pose_region_mm_mean"] = region_err.get(name)
     m["pose_region_fraction"] = None if region is None else float(region.mean())
+    for name in ("test", "baseline_lbs"):
+        d = None if surf is None else surf[name]
+        key = f"{name}_surface_distance_true_pose_mm"
+        m[f"{key}_mean"] = None if d is None else float(d.mean())
+        m[f"{key}_max"] = None if d is None else float(d.max())
+        m[f"{key}_per_frame"] = None if d is None else {i: float(x) for i, x in zip(ids, d, strict=True)}
+    m["surface_distance_points"] = settings.surface_points if surf is not None else None
+    m["surface_distance_seconds"] = surf_s
     m["vertex_error_reduction_pct"] = (
         None if err is None else 100.0 * (1.0 - m["test_vertex_error_mm_mean"] / max(m["baseline_lbs_vertex_error_mm_mean"], 1e-12)))
     m["decode_ms_median"] = None if times is None else float(np.median(times))
@@ -542,7 +587,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     m["worst_frames"] = [ids[i] for i in worst]
     m.update(run=str(r.folder), checkpoint=str(r.checkpoint), epoch=r.epoch, subject=str(subj.root),
              settings=asdict(settings), dhmlite=__version__)
-    ev = Evaluation(m, ids, seqs, L, Lb, err, err_b, out)
+    ev = Evaluation(m, ids, seqs, L, Lb, err, err_b, surf, out)
     from dhmlite.io.atomic import write_json
 
     out.mkdir(parents=True, exist_ok=True)
@@ -556,12 +601,14 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
 
 
 def write_frames_csv(path: Path, ev: Evaluation) -> None:
-    """``frames.csv``: id, sequence, per-view L_DM and mean, vertex error, model and LBS."""
+    """``frames.csv``: id, sequence, per-view L_DM and mean, vertex error, model and LBS,
+    and the surface distance at the true poses (empty without them)."""
     from dhmlite.io.atomic import atomic_open
 
     names = ev.metrics["views"]
     head = ["frame", "sequence", *[f"depth_{v}" for v in names], "depth", *[f"lbs_depth_{v}" for v in names],
-            "lbs_depth", "vertex_mm_mean", "vertex_mm_max", "lbs_vertex_mm_mean", "lbs_vertex_mm_max"]
+            "lbs_depth", "vertex_mm_mean", "vertex_mm_max", "lbs_vertex_mm_mean", "lbs_vertex_mm_max",
+            "surface_mm_true_pose", "lbs_surface_mm_true_pose"]
     with atomic_open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(head)
@@ -570,6 +617,8 @@ def write_frames_csv(path: Path, ev: Evaluation) -> None:
                    ev.baseline_losses[i].mean()]
             for e in (ev.vertex_error, ev.baseline_vertex_error):
                 row += ["", ""] if e is None else [e[i].mean(), e[i].max()]
+            sd = ev.surface_distance
+            row += ["", ""] if sd is None else [sd["test"][i], sd["baseline_lbs"][i]]
             w.writerow([f"{x:.6g}" if isinstance(x, (float, np.floating)) else x for x in row])
 
 
@@ -831,6 +880,13 @@ def write_report(path: Path, ev: Evaluation) -> None:
         a, b = m["test_vertex_error_true_pose_mm_mean"], m["baseline_lbs_vertex_error_true_pose_mm_mean"]
         lines.append(f"| vertex error mean at the true poses, mm | {_fmt(a, 2)} | {_fmt(b, 2)} | "
                      f"{_fmt(100 * (a / max(b, 1e-12) - 1), 1)}% |")
+    if m.get("test_surface_distance_true_pose_mm_mean") is not None:
+        a, b = m["test_surface_distance_true_pose_mm_mean"], m["baseline_lbs_surface_distance_true_pose_mm_mean"]
+        lines.append(f"| surface distance mean at the true poses (symmetric), mm | {_fmt(a, 2)} | {_fmt(b, 2)} | "
+                     f"{_fmt(100 * (a / max(b, 1e-12) - 1), 1)}% |")
+        lines.append(f"| surface distance of the worst frame at the true poses, mm | "
+                     f"{_fmt(m['test_surface_distance_true_pose_mm_max'], 2)} | "
+                     f"{_fmt(m['baseline_lbs_surface_distance_true_pose_mm_max'], 2)} | |")
     if m.get("test_vertex_error_pose_region_mm_mean") is not None:
         a, b = m["test_vertex_error_pose_region_mm_mean"], m["baseline_lbs_vertex_error_pose_region_mm_mean"]
         lines.append(f"| the same where the pose effects exceed 1 mm ({_fmt(100 * m['pose_region_fraction'], 1)}% "
@@ -845,6 +901,14 @@ def write_report(path: Path, ev: Evaluation) -> None:
               "| ours | " + " | ".join(_fmt(m["test_depth_loss_per_view"][v]) for v in m["views"]) + " |",
               "| LBS only | " + " | ".join(_fmt(m["baseline_lbs_depth_loss_per_view"][v]) for v in m["views"]) + " |",
               "", f"Best frames: {', '.join(m['best_frames'])}. Worst frames: {', '.join(m['worst_frames'])}.", ""]
+    if m.get("test_surface_distance_true_pose_mm_per_frame") is not None:
+        ours, lbs = m["test_surface_distance_true_pose_mm_per_frame"], m["baseline_lbs_surface_distance_true_pose_mm_per_frame"]
+        lines += ["<details><summary>Surface distance at the true poses, per frame "
+                  f"({m['surface_distance_points']} points sampled on each surface, "
+                  f"{_fmt(m['surface_distance_seconds'], 1)} s in all; also in frames.csv)</summary>", "",
+                  "| frame | ours, mm | LBS only, mm |", "| --- | --- | --- |"]
+        lines += [f"| {i} | {_fmt(ours[i], 2)} | {_fmt(lbs[i], 2)} |" for i in ours]
+        lines += ["", "</details>", ""]
     captions = {
         "per_frame": "Depth loss per test frame (the paper's Figure 4): the 4 best frames in green, the "
                      "4 worst in red; LBS alone dashed.",

@@ -173,6 +173,27 @@ def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
                         torch.as_tensor(z["root"][sel])).numpy()
     err_true = np.linalg.norm(at_true - truth, axis=-1)
     assert evaluation.metrics["baseline_lbs_vertex_error_true_pose_mm_mean"] == pytest.approx(err_true.mean(), rel=1e-3)
+    # the surface distance there: dhmlite.surface on these meshes and the truth files' own triangles
+    from dhmlite.surface import surface_distance
+
+    m = evaluation.metrics
+    n = m["surface_distance_points"]
+    want = [surface_distance(at_true[i], template.faces, truth[i], np.asarray(trimesh.load(f.truth, process=False).faces),
+                             n=n) for i, f in enumerate(test)]  # fmt: skip
+    got = m["baseline_lbs_surface_distance_true_pose_mm_per_frame"]
+    assert list(got) == [f.id for f in test]
+    np.testing.assert_allclose(list(got.values()), want, rtol=1e-3)
+    assert m["baseline_lbs_surface_distance_true_pose_mm_mean"] == pytest.approx(np.mean(want), rel=1e-3)
+    assert m["baseline_lbs_surface_distance_true_pose_mm_max"] == pytest.approx(np.max(want), rel=1e-3)
+    # the truth is 0.5 radius thicker everywhere: the surfaces lie about that far apart
+    assert 0.5 < np.mean(want) < err_true.mean()
+    assert m["test_surface_distance_true_pose_mm_mean"] < m["baseline_lbs_surface_distance_true_pose_mm_mean"]
+    assert 0 < m["surface_distance_seconds"] < 60
+    rows = list(csv.DictReader(open(evaluation.out / "frames.csv")))
+    np.testing.assert_allclose([float(r["lbs_surface_mm_true_pose"]) for r in rows], want, rtol=1e-3)
+    report = (evaluation.out / "report.md").read_text()
+    assert "| surface distance mean at the true poses (symmetric), mm |" in report
+    assert f"| {test[0].id} | {m['test_surface_distance_true_pose_mm_per_frame'][test[0].id]:.2f} |" in report
 
 
 def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):
