@@ -128,7 +128,8 @@ class _State:
 
 
 def needed_frames(subject) -> list[str]:
-    """The frames the view bank needs: the selection's and the test frames (subject order)."""
+    """The frames the view bank needs: the selection's, the validation and the test frames
+    (subject order)."""
     from dhmlite.render.subject import frames_to_render
 
     return frames_to_render(subject)
@@ -191,7 +192,7 @@ def run_demo(out: str | os.PathLike = "demo", settings: DemoSettings = DemoSetti
         cfg.workers = settings.workers
         validate_config(cfg)
         info = make_studio(subject, cfg, progress=not quiet)
-        finish("synth", t0, frames=info["frames"], train=info["train"], test=info["test"])
+        finish("synth", t0, frames=info["frames"], train=info["train"], val=info["val"], test=info["test"])
 
     # 2. select
     if stage(2, "select", f"{settings.n_select} training poses that cover the library",
@@ -210,7 +211,7 @@ def run_demo(out: str | os.PathLike = "demo", settings: DemoSettings = DemoSetti
 
     # 3. clean (the frames the view bank needs)
     clean_dir = subject / "scans" / "clean"
-    if stage(3, "clean", f"{len(ids)} raw scans (selected + test frames) -> scans/clean",
+    if stage(3, "clean", f"{len(ids)} raw scans (selected, validation and test frames) -> scans/clean",
              lambda: all((clean_dir / f"{i}.ply").exists() for i in ids)):
         from dhmlite.curate.clean import CleanSettings, clean_folder
 

@@ -39,7 +39,9 @@ def describe(path: Path) -> dict:
                 "extent_mm": ext.round(1).tolist()}  # fmt: skip
     if path.is_dir():
         subject = io.load_subject(path)
-        splits = {s: len(subject.split(s)) for s in ("train", "test")}
+        from dhmlite.io.subject import SPLITS
+
+        splits = {s: len(subject.split(s)) for s in SPLITS}
         return {"kind": "subject", "name": subject.name, "frames": len(subject.frames), **splits,
                 "sequences": len({f.sequence for f in subject.frames}),
                 "template_verts": subject.hand.n_verts,

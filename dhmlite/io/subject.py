@@ -20,8 +20,11 @@
                  "truth": "truth/meshes/train_0000.ply"}, ...]}
 
 Paths are relative to the subject folder; ``scan`` and ``truth`` may be null. ``split`` is
-``train`` or ``test``. A DeepHandMesh folder without a manifest is read by pairing
-``keypoints/**/*.pts`` with scans of the same stem (all frames ``train``).
+``train`` (the library training draws its poses from), ``val`` (held out for choosing
+epochs and checkpoints; the studio writes sequences of its own) or ``test`` (held out for
+evaluation only; nothing is ever chosen on it). A DeepHandMesh folder without a manifest
+is read by pairing ``keypoints/**/*.pts`` with scans of the same stem (all frames
+``train``).
 """
 
 from __future__ import annotations
@@ -41,7 +44,9 @@ from dhmlite.io.meshes import MESH_SUFFIXES
 from dhmlite.rig.hand import N_JOINTS, HandModel
 
 MANIFEST = "manifest.json"
-SPLITS = ("train", "test")
+#: the splits a frame may belong to (see the module docstring)
+SPLITS = ("train", "val", "test")
+_SPLITS_TEXT = " or ".join(f"'{s}'" for s in SPLITS)
 
 
 @dataclass
@@ -52,7 +57,7 @@ class Frame:
     keypoints: np.ndarray
     valid: np.ndarray
     scan: Path | None
-    split: str
+    split: str  #: one of :data:`SPLITS`
     sequence: str
     truth: Path | None = None
     keypoints_path: Path | None = None
@@ -96,7 +101,7 @@ def load_manifest(folder: str | os.PathLike) -> dict:
         if not isinstance(fr, dict) or "id" not in fr or "keypoints" not in fr:
             raise InputError(f"frame {i}: needs at least 'id' and 'keypoints'", path)
         if fr.get("split", "train") not in SPLITS:
-            raise InputError(f"frame {fr['id']!r}: split must be 'train' or 'test', got {fr.get('split')!r}", path)
+            raise InputError(f"frame {fr['id']!r}: split must be {_SPLITS_TEXT}, got {fr.get('split')!r}", path)
     ids = [fr["id"] for fr in obj["frames"]]
     if len(set(ids)) != len(ids):
         raise InputError("frame ids are not unique", path)
@@ -108,7 +113,8 @@ def save_manifest(folder: str | os.PathLike, frames: list[dict], name: str = "su
     keypoints, scan, truth (paths relative to ``folder``)."""
     for fr in frames:
         if fr.get("split", "train") not in SPLITS:
-            raise InputError(f"frame {fr.get('id')!r}: split must be 'train' or 'test'", "frames")
+            raise InputError(f"frame {fr.get('id')!r}: split must be {_SPLITS_TEXT}, got {fr.get('split')!r}",
+                             "frames")
     obj = {"format": "dhmlite-subject", "version": 1, "name": name, "units": "mm", **extra,
            "frames": frames}  # fmt: skip
     write_json(Path(folder) / MANIFEST, obj)

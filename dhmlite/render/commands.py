@@ -21,8 +21,9 @@ def register_curate_render(csub, formatter_class) -> None:
             "image, depth as camera-space z in mm (0 = background), stored compressed with the\n"
             "cameras in SUBJECT/views/<id>.npz (format: dhmlite.render.viewbank).\n\n"
             "Frames: those of --frames (a selection.json), else SUBJECT/selection.json if present,\n"
-            "else all; plus the test-split frames (evaluation needs their fixed views) unless\n"
-            "--no-test. Mesh: scans/clean/<id>.ply when present, else the raw scan.\n"
+            "else all; plus the held-out frames, splits val and test (training validates and\n"
+            "evaluation scores on their fixed views) unless --no-test. Mesh: scans/clean/<id>.ply\n"
+            "when present, else the raw scan.\n"
             "Frames already rendered are skipped unless --force.\n\n"
             "example:\n  curate render studio --views 60 --size 256"
         ),
@@ -34,7 +35,7 @@ def register_curate_render(csub, formatter_class) -> None:
     p.add_argument("--frames", type=Path, default=None, help="selection.json naming the frames")
     p.add_argument("--seed", type=int, default=0, help="base seed of the random views")
     p.add_argument("--distance", type=float, default=Framing.distance, help="camera distance, mm")
-    p.add_argument("--no-test", action="store_true", help="do not add the test-split frames")
+    p.add_argument("--no-test", action="store_true", help="do not add the held-out (val and test split) frames")
     p.add_argument("--force", action="store_true", help="re-render frames that already have views")
     p.set_defaults(func=run_render)
 

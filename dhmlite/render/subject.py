@@ -3,8 +3,8 @@ writes it.
 
 Which frames: ``--frames FILE`` (a ``selection.json``: ``{"frames": [ids], ...}``), else
 the subject's own ``selection.json`` when it has one, else every frame; and always the
-test-split frames as well, because evaluation compares against their 4 fixed views
-(``--no-test`` leaves them out). Which mesh: ``scans/clean/<id>.ply`` when ``curate
+held-out frames as well (splits ``val`` and ``test``), because training validates and
+evaluation scores on their 4 fixed views (``--no-test`` leaves them out). Which mesh: ``scans/clean/<id>.ply`` when ``curate
 clean`` made one, else the frame's raw scan. Cameras are framed on the frame's 21
 keypoints (the hand only, so a scan's forearm does not set the crop).
 
@@ -77,7 +77,7 @@ def frames_to_render(subject, frames_file: str | os.PathLike | None = None,
     else:
         chosen = set(ids)
     if with_test:
-        chosen |= {f.id for f in subject.split("test")}
+        chosen |= {f.id for f in subject.frames if f.split in ("val", "test")}
     return [i for i in ids if i in chosen]
 
 

@@ -56,6 +56,7 @@ class PoseConfig:
 
     n_train: int = 1070  #: training poses
     n_test_sequences: int = 11  #: test sequences rest -> target -> rest
+    n_val_sequences: int = 3  #: validation sequences, the same kind (split "val": what train validates on)
     sequence_frames: tuple[int, int] = (73, 84)  #: full-rate frames per test sequence (range)
     keep_every: int = 6  #: keep every k-th frame of a test sequence
     jitter_deg: float = 6.0  #: per-joint angle jitter around a grasp's prototype
@@ -174,6 +175,7 @@ def validate_config(cfg: StudioConfig) -> StudioConfig:
 
     need(cfg.poses.n_train >= 1, "poses.n_train must be >= 1")
     need(cfg.poses.n_test_sequences >= 0, "poses.n_test_sequences must be >= 0")
+    need(cfg.poses.n_val_sequences >= 0, "poses.n_val_sequences must be >= 0")
     need(cfg.poses.keep_every >= 1, "poses.keep_every must be >= 1")
     need(cfg.poses.sequence_frames[0] >= 3, "poses.sequence_frames must be >= 3")
     need(cfg.template.target_verts >= 500, "template.target_verts must be >= 500")

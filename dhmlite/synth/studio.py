@@ -1,9 +1,18 @@
 """``dhmlite synth``: write a synthetic subject folder whose truth is known.
 
 Stages (each seeded from ``(seed, stage)``, so parallel work stays deterministic):
-template (cached) -> hidden subject -> poses (grasp library + test sequences) -> truth
-meshes and joints -> keypoints (+ noise) -> raw scans (parallel workers) -> manifest.
+template (cached) -> hidden subject -> poses (grasp library + test sequences +
+validation sequences) -> truth meshes and joints -> keypoints (+ noise) -> raw scans
+(parallel workers) -> manifest.
 A rerun with the same settings into the same folder keeps the scans already written.
+
+Splits (``manifest.json``): ``train`` (``train_NNNN``, the grasp library), ``test``
+(``test_SS_KKK``, sequences ``seqSS_<grasp>``) and ``val`` (``val_SS_KKK``, sequences
+``valSS_<grasp>``): rest -> target -> rest sequences like the test ones, drawn from a
+stage of their own, with targets far from every training pose, so that ``train`` can
+choose epochs and checkpoints without ever seeing a test frame. The validation frames
+come last, so the train and test frames are those a studio without them has (the same
+seeds, the same scans).
 """
 
 from __future__ import annotations
@@ -32,10 +41,10 @@ from dhmlite.synth.template import FINGER_RADII, THUMB_RADII, build_template
 log = logging.getLogger(__name__)
 STATE = ".synth.json"
 #: bumped when the generator's output changes for the same settings (restarts then redo all)
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 
 #: the seeds of each stage: np.random.default_rng([seed, STAGE])
-SUBJECT, TRAIN, TEST, GLOBAL, KEYPOINTS, SCANS = range(1, 7)
+SUBJECT, TRAIN, TEST, GLOBAL, KEYPOINTS, SCANS, VAL = range(1, 8)
 
 
 @dataclass
@@ -105,49 +114,64 @@ def sample_free_poses(rng, n, subject: TrueSubject, cfg, names=None, max_rounds:
     return a[order][:n], [names[k] for k in g[order][:n]]
 
 
-def make_poses(cfg: StudioConfig, subject: TrueSubject) -> PoseSet:
-    """The training library and the test sequences."""
+def held_out_sequences(rng, n: int, offset: int, split: str, subject: TrueSubject, cfg: StudioConfig,
+                       train_a: np.ndarray) -> tuple[list, list, list, list]:
+    """``n`` rest -> target -> rest sequences of the held-out split ``split`` (``"test"``
+    or ``"val"``), drawn from ``rng``: targets are grasps in turn (the ``offset + 5 s``-th,
+    cycled), each at least ``poses.min_test_distance_deg`` (RMS) from every training pose
+    ``train_a (N, 21)``; every ``keep_every``-th frame of a sequence of
+    ``sequence_frames`` frames is kept. Returns ``ids, angles (21,) each, sequence names,
+    sequence index`` per frame."""
     pc = cfg.poses
-    rng = _rng(cfg, TRAIN)
-    train_a, train_names = sample_free_poses(rng, pc.n_train, subject, cfg)
-    # test targets: grasps in turn, each far enough from every training pose
-    rng_t = _rng(cfg, TEST)
-    seq_names = [list(P.GRASPS)[(3 + 5 * s) % len(P.GRASPS)] for s in range(pc.n_test_sequences)]
+    seq_names = [list(P.GRASPS)[(offset + 5 * s) % len(P.GRASPS)] for s in range(n)]
     targets = []
     for name in seq_names:
         for _ in range(50):
-            a, _ = sample_free_poses(rng_t, 1, subject, cfg, [name])
+            a, _ = sample_free_poses(rng, 1, subject, cfg, [name])
             dist = np.sqrt(((train_a - a) ** 2).mean(1)).min()
             if dist >= pc.min_test_distance_deg:
                 break
         else:
-            raise InputError(f"no test target for {name!r} far enough from the training poses "
+            raise InputError(f"no {split} target for {name!r} far enough from the training poses "
                              "(lower poses.min_test_distance_deg)", "studio config")
         targets.append(a[0])
-    ids, angles, split, seq, group = [], [], [], [], []
-    for i, (a, name) in enumerate(zip(train_a, train_names, strict=True)):
-        ids.append(f"train_{i:04d}")
-        angles.append(a)
-        split.append("train")
-        seq.append(name)
-        group.append(i)
+    seq_prefix = "seq" if split == "test" else split
+    ids, angles, seq, index = [], [], [], []
     for s, (tgt, name) in enumerate(zip(targets, seq_names, strict=True)):
-        T = int(rng_t.integers(pc.sequence_frames[0], pc.sequence_frames[1] + 1))
+        T = int(rng.integers(pc.sequence_frames[0], pc.sequence_frames[1] + 1))
         t = np.arange(0, T, pc.keep_every)
         alpha = 0.5 - 0.5 * np.cos(2 * np.pi * t / (T - 1))  # rest -> target -> rest
         for k, al in zip(t, alpha, strict=True):
-            ids.append(f"test_{s:02d}_{k:03d}")
+            ids.append(f"{split}_{s:02d}_{k:03d}")
             angles.append(al * tgt)
-            split.append("test")
-            seq.append(f"seq{s:02d}_{name}")
-            group.append(pc.n_train + s)  # one global placement per sequence
-    angles = np.stack(angles)
+            seq.append(f"{seq_prefix}{s:02d}_{name}")
+            index.append(s)
+    return ids, angles, seq, index
+
+
+def make_poses(cfg: StudioConfig, subject: TrueSubject) -> PoseSet:
+    """The training library, the test sequences and the validation sequences."""
+    pc = cfg.poses
+    rng = _rng(cfg, TRAIN)
+    train_a, train_names = sample_free_poses(rng, pc.n_train, subject, cfg)
+    test = held_out_sequences(_rng(cfg, TEST), pc.n_test_sequences, 3, "test", subject, cfg, train_a)
+    rng_v = _rng(cfg, VAL)
+    val = held_out_sequences(rng_v, pc.n_val_sequences, 1, "val", subject, cfg, train_a)
+    ids = [f"train_{i:04d}" for i in range(pc.n_train)] + test[0] + val[0]
+    angles = np.stack([*train_a, *test[1], *val[1]])
+    split = ["train"] * pc.n_train + ["test"] * len(test[0]) + ["val"] * len(val[0])
+    seq = list(train_names) + test[2] + val[2]
     R = P.angles_to_rotations(angles, pc.thumb_twist)
+    # one global placement per training pose and per sequence; the validation sequences'
+    # from their own stage, so that the others' are those of a studio without them
     n_groups = pc.n_train + pc.n_test_sequences
     rng_g = _rng(cfg, GLOBAL)
     W = P.random_rotations(rng_g, n_groups, pc.wrist_rotation_deg)
     roots = rng_g.uniform(-pc.root_jitter_mm, pc.root_jitter_mm, size=(n_groups, 3))
-    group = np.asarray(group)
+    W = np.concatenate([W, P.random_rotations(rng_v, pc.n_val_sequences, pc.wrist_rotation_deg)])
+    roots = np.concatenate([roots, rng_v.uniform(-pc.root_jitter_mm, pc.root_jitter_mm, (pc.n_val_sequences, 3))])
+    group = np.concatenate([np.arange(pc.n_train), pc.n_train + np.asarray(test[3], dtype=int),
+                            n_groups + np.asarray(val[3], dtype=int)]).astype(int)
     R = P.with_wrist(R, W[group], subject.bind)
     return PoseSet(ids, angles, R.numpy(), roots[group], split, seq)
 
@@ -253,9 +277,8 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
         write_json(stats_path, {k: stats[k] for k in ps.ids})
     save_manifest(out, frames, name=cfg.name, generator="dhmlite synth", seed=cfg.seed,
                   config_digest=digest)
-    n_test = sum(s == "test" for s in ps.split)
-    return {"folder": str(out), "frames": N, "train": N - n_test, "test": n_test,
-            "template_verts": template.n_verts, "digest": digest}
+    n = {s: sum(x == s for x in ps.split) for s in ("train", "val", "test")}
+    return {"folder": str(out), "frames": N, **n, "template_verts": template.n_verts, "digest": digest}
 
 
 def _save_npy(path: Path, arr) -> None:

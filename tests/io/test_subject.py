@@ -46,12 +46,24 @@ def test_deephandmesh_layout_without_manifest(subject):
     assert all(f.scan is not None and f.scan.stem == f.id for f in s.frames)
 
 
+def test_val_split(subject):
+    """A validation split is read and written like the others."""
+    m = json.loads((subject / "manifest.json").read_text())
+    m["frames"][1]["split"] = "val"
+    save_manifest(subject, m["frames"], name="with-val")
+    s = load_subject(subject)
+    assert [f.split for f in s.frames] == ["train", "val", "test"]
+    assert [f.id for f in s.split("val")] == [m["frames"][1]["id"]]
+
+
 def test_bad_manifests(subject):
     m = json.loads((subject / "manifest.json").read_text())
-    m["frames"][0]["split"] = "val"
+    m["frames"][0]["split"] = "holdout"
     (subject / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(InputError, match="split must be 'train' or 'test'"):
+    with pytest.raises(InputError, match="split must be 'train' or 'val' or 'test', got 'holdout'"):
         load_subject(subject)
+    with pytest.raises(InputError, match="split must be"):
+        save_manifest(subject, m["frames"])
     m["frames"][0]["split"] = "train"
     m["frames"][1]["id"] = "f0"
     (subject / "manifest.json").write_text(json.dumps(m))

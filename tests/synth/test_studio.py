@@ -34,7 +34,8 @@ def test_test_sequences_go_rest_target_rest(quick_studio):
     ids = [str(i) for i in z["ids"]]
     ang = z["angles"]
     train = np.array([i.startswith("train") for i in ids])
-    seqs = sorted({i[:7] for i in ids if i.startswith("test")})
+    seqs = sorted({i[: len(p) + 3] for i in ids for p in ("test", "val") if i.startswith(p + "_")})
+    assert any(sq.startswith("val_") for sq in seqs) and any(sq.startswith("test_") for sq in seqs)
     for sq in seqs:
         k = np.array([i.startswith(sq) for i in ids])
         a = ang[k]
@@ -45,6 +46,25 @@ def test_test_sequences_go_rest_target_rest(quick_studio):
         target = a[np.abs(a).sum(1).argmax()]
         rms = np.sqrt(((ang[train] - target) ** 2).mean(1)).min()
         assert rms > 3.0  # the target is not in the training library
+
+
+def test_val_split_is_its_own(quick_studio, quick_cfg):
+    """The studio writes a validation split of its own sequences: disjoint from train and
+    test in frames, sequences and poses; rendered by `curate render` beside the test frames."""
+    from dhmlite.render.subject import frames_to_render
+
+    s = load_subject(quick_studio)
+    val, test, train = s.split("val"), s.split("test"), s.split("train")
+    assert len(val) + len(test) + len(train) == len(s.frames)
+    assert len({f.sequence for f in val}) == quick_cfg.poses.n_val_sequences >= 1
+    assert all(f.id.startswith("val_") for f in val) and len(val) >= 10
+    ids = [{f.id for f in x} for x in (train, val, test)]
+    seqs = [{f.sequence for f in x} for x in (train, val, test)]
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        assert not ids[a] & ids[b] and not seqs[a] & seqs[b]
+    kp = {n: np.stack([f.keypoints for f in x]) for n, x in (("val", val), ("test", test))}
+    assert np.abs(kp["val"][:, None] - kp["test"][None]).max(-1).max(-1).min() > 1.0  # no shared pose
+    assert {f.id for f in val} | {f.id for f in test} <= set(frames_to_render(s, with_test=True))
 
 
 def test_truth_skeleton_and_rotations(quick_studio):
