@@ -11,11 +11,13 @@ DESCRIPTION = """\
 Train a personalised hand decoder on a curated subject folder (DeepHandMesh-Lite, the
 paper's configuration by default): the 24 poses of selection.json, each 3 times per
 epoch in batches of 8, 60 random depth views per pose from views/<id>.npz, Adam at 1e-3,
-25 epochs, L = L_P + L_DM + 5 L_L; validation every epoch on the held-out (test) frames
-at their 4 fixed views, beside the template posed by LBS alone.
+25 epochs, L = L_P + L_DM + 5 L_L; validation every epoch on the subject's validation
+frames (split "val", which `dhmlite synth` writes; without one, the training frames
+outside the selection that have a view bank; never a test frame) at their 4 fixed views,
+beside the template posed by LBS alone. The log and run.json say which were used.
 
 The subject needs selection.json (`curate select SUBJECT`) and a view bank for the
-training frames and the test frames (`curate render SUBJECT`).
+training frames and the held-out frames (`curate render SUBJECT`).
 
 Writes RUN/ (default runs/<subject>): run.json and config.toml (settings and code
 version), checkpoints/best.pt and last.pt (atomic; --resume continues from last.pt and

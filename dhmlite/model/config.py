@@ -48,7 +48,8 @@ class TrainConfig:
     forearm_cone: float = _f(0.0, "leave out training views within this many degrees of looking up the "
                              "forearm at the wrist (0 = keep all, the paper); see ViewBankSource")
     stride: int = _f(1, "use every stride-th pixel of the view bank's depth maps (1 = full size)")
-    val_frames: int = _f(0, "held-out (test) frames to validate on, evenly spaced (0 = all)")
+    val_frames: int = _f(0, "validation frames to use, evenly spaced (0 = all): the subject's 'val' split, "
+                         "else its unselected training frames with a view bank; never a test frame")
     # ------------------------------------------------------------- model
     correctives: str = _f("both", "'both' (identity + pose), 'identity' only, or 'none' (LBS only)")
     skinning: str = _f("lbs", "skinning method: 'lbs' or 'dqs'")

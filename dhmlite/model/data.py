@@ -338,12 +338,31 @@ class Setup:
     notes: dict = field(default_factory=dict)
 
 
-def validation_ids(subject, n: int) -> list[str]:
-    """The held-out (test) frames, ``n`` of them evenly spaced (0 = all)."""
-    test = [f.id for f in subject.split("test")]
-    if n and n < len(test):
-        test = [test[i] for i in np.linspace(0, len(test) - 1, n).round().astype(int)]
-    return test
+#: where :func:`validation_ids` found the frames (run.json's ``views_source.val_source``)
+VAL_SPLIT, VAL_UNSELECTED, VAL_NONE = "val split", "unselected training frames", "none"
+
+
+def validation_ids(subject, n: int, train_ids) -> tuple[list[str], str]:
+    """The frames ``train`` validates on (and so chooses its best epoch on), and where they
+    come from. Never a test frame:
+
+    - :data:`VAL_SPLIT`: the subject's ``val`` split (``dhmlite synth`` writes one);
+    - :data:`VAL_UNSELECTED`: without one (older studio folders, real data), the
+      training-split frames not in ``train_ids`` that have a view bank
+      (``views/<id>.npz``): the rest of the library, unseen by the trainer;
+    - :data:`VAL_NONE`: neither (``[]``).
+
+    ``n`` of them, evenly spaced in subject order (0 = all).
+    """
+    ids, source = [f.id for f in subject.split("val")], VAL_SPLIT
+    if not ids:
+        chosen = set(train_ids)
+        ids = [f.id for f in subject.split("train")
+               if f.id not in chosen and (subject.root / "views" / f"{f.id}.npz").exists()]
+        source = VAL_UNSELECTED if ids else VAL_NONE
+    if n and n < len(ids):
+        ids = [ids[i] for i in np.linspace(0, len(ids) - 1, n).round().astype(int)]
+    return ids, source
 
 
 def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> Setup:
@@ -366,15 +385,22 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
     q, root = frame_poses(subject, ids, solver, bl)
     source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone)
     objective = DepthObjective(template, decoder.faces, config)
-    val_ids = validation_ids(subject, config.val_frames)
+    val_ids, val_from = validation_ids(subject, config.val_frames, ids)
     val_source = val_objective = None
+    if val_from == VAL_SPLIT:
+        log.info("%s: validating on %d frames of the 'val' split", subject.root, len(val_ids))
+    elif val_from == VAL_UNSELECTED:
+        log.warning("%s: no 'val' split: validating on %d training frames that are not trained on "
+                    "(not in the %d selected)", subject.root, len(val_ids), len(ids))
+    else:
+        log.warning("%s: no 'val' split and no unselected training frame with a view bank: training without "
+                    "validation (best.pt = the lowest training loss; `curate render SUBJECT --frames FILE` "
+                    "renders more training frames)", subject.root)
     if val_ids:
         vq, vroot = frame_poses(subject, val_ids, solver, bl)
         val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True)
         val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
                                        vertex_error=val_source.truth is not None)
-    else:
-        log.warning("%s: no test frames: training without validation", subject.root)
-    notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "image_size": list(source.size),
-             "stride": config.stride}  # fmt: skip
+    notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,
+             "image_size": list(source.size), "stride": config.stride}  # fmt: skip
     return Setup(decoder, source, objective, val_source, val_objective, ids, val_ids, bl, notes)

@@ -224,12 +224,12 @@ def compare_runs(subject: str | os.PathLike, runs: dict, *, stride: int = 1, fra
         poses are solved from the keypoints with its own template, as at inference.
     """
     from dhmlite.io import load_subject
-    from dhmlite.model.data import DepthObjective, ViewBankSource, frame_poses, validation_ids
+    from dhmlite.model.data import DepthObjective, ViewBankSource, frame_poses
     from dhmlite.model.run import load_run
     from dhmlite.pose.solver import PoseSolver
 
     subj = load_subject(subject)
-    ids = list(frames) if frames is not None else validation_ids(subj, 0)
+    ids = list(frames) if frames is not None else [f.id for f in subj.split("test")]
     if not ids:
         raise InputError("no frames to compare on (the subject has no test frames)", subj.root)
     decoders = {n: (r if isinstance(r, Decoder) else load_run(r)) for n, r in runs.items()}

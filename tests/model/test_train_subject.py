@@ -50,29 +50,32 @@ def flexion_rotations(rng, n, J=22, max_deg=50.0):
     return R
 
 
-def make_subject(root: Path, n_train=12, n_test=6, views=12, size=48, seed=0) -> Path:
+def make_subject(root: Path, n_train=12, n_test=6, views=12, size=48, seed=0, n_val=0) -> Path:
+    """The toy subject: ``n_train`` training frames (the first 8 selected), then ``n_test``
+    test frames and ``n_val`` frames of a 'val' split (those two with fixed views only)."""
     from dhmlite.render import ViewBank, hand_cameras, raycast_depth, save_views
 
     rng = np.random.default_rng(seed)
     hand, radial = _outward(toy_hand(rings=RINGS, sides=SIDES))
     save_hand_model(hand, root / "hand_model")
     true_rest = hand.verts + 0.5 * radial  # thicker fingers: 2 mm on a 4 mm radius
-    n = n_train + n_test
+    n = n_train + n_test + n_val
     R = torch.as_tensor(flexion_rotations(rng, n))
     root_pos = torch.as_tensor(rng.normal(0, 10, (n, 3)))
+    splits = ["train"] * n_train + ["test"] * n_test + ["val"] * n_val
     T = hand.tensors(dtype=torch.float64)
     verts = pose_mesh(T, R, root_pos, verts=torch.as_tensor(true_rest)).numpy()
     joints = forward_kinematics(R, T["bind"], T["parents"], root_pos)[..., :3, 3].numpy()
     frames = []
     for i in range(n):
-        fid = f"{'train' if i < n_train else 'test'}_{i:04d}"
+        fid = f"{splits[i]}_{i:04d}"
         kp = joints[i, list(KEYPOINT_TO_JOINT)]
         save_keypoints(root / "keypoints" / f"{fid}.pts", kp)
         save_mesh(root / "truth" / "meshes" / f"{fid}.ply", verts[i], hand.faces)
         cams, fixed = hand_cameras(kp, views if i < n_train else 0, size, seed=i)
         depth = raycast_depth(verts[i], hand.faces, cams)
         save_views(root / "views" / f"{fid}.npz", ViewBank(fid, depth, cams, fixed))
-        frames.append({"id": fid, "sequence": "toy", "split": "train" if i < n_train else "test",
+        frames.append({"id": fid, "sequence": "toy", "split": splits[i],
                        "keypoints": f"keypoints/{fid}.pts", "scan": None,
                        "truth": f"truth/meshes/{fid}.ply"})  # fmt: skip
     save_manifest(root, frames, name="toy")
@@ -164,6 +167,53 @@ def test_bad_input(tmp_path, subject, trained, capsys):
     err = capsys.readouterr().err
     assert "last.pt" in err and "corrupt" in err and "best.pt" in err and len(err.strip().splitlines()) == 1
     assert len(last.read_bytes()) == 1000
+
+
+def test_validation_never_on_test_frames(subject, trained, tmp_path, caplog):
+    """Validation frames: the 'val' split where there is one; else the training frames
+    outside the selection that have a view bank; else none (said so, and training goes on
+    without). Never a test frame."""
+    import logging
+    import shutil
+
+    from dhmlite.io import load_subject
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.data import VAL_NONE, VAL_SPLIT, VAL_UNSELECTED, prepare, validation_ids
+
+    s = load_subject(subject)
+    test = {f.id for f in s.split("test")}
+    selected = [f.id for f in s.split("train")][:8]
+    # the fallback: this subject has no 'val' split; train_0008..11 are not selected
+    ids, src = validation_ids(s, 0, selected)
+    assert src == VAL_UNSELECTED and ids == [f"train_{i:04d}" for i in range(8, 12)]
+    assert validation_ids(s, 2, selected) == (["train_0008", "train_0011"], VAL_UNSELECTED)
+    meta = json.loads((trained[0] / "run.json").read_text())  # what `train` did with it
+    assert meta["val_frames"] == ids and meta["views_source"]["val_source"] == VAL_UNSELECTED
+    assert not set(meta["val_frames"]) & (test | set(meta["train_frames"]))
+    # only frames with a view bank: one removed is left out
+    bare = tmp_path / "bare"
+    shutil.copytree(subject, bare)
+    (bare / "views" / "train_0009.npz").unlink()
+    assert validation_ids(load_subject(bare), 0, selected)[0] == ["train_0008", "train_0010", "train_0011"]
+    # every training frame trained on: nothing left, and training goes on without validation
+    cfg = TrainConfig(frames="all", views=4, stride=1, hidden=16)
+    with caplog.at_level(logging.WARNING, logger="dhmlite.model.data"):
+        setup = prepare(subject, cfg, quiet=True)
+    assert setup.val_ids == [] and setup.val_source is None and setup.notes["val_source"] == VAL_NONE
+    assert "training without validation" in caplog.text
+    run = tmp_path / "no_val"
+    assert _train([str(subject), "--out", str(run), *QUICK, "--epochs", "1", "--set", "frames=all"]) == 0
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["val_frames"] == [] and meta["views_source"]["val_source"] == VAL_NONE
+    assert (run / "checkpoints" / "best.pt").exists()
+    # a subject with a 'val' split validates on it, whatever else is there
+    with_val = make_subject(tmp_path / "with_val", n_train=10, n_test=3, n_val=4, views=4, size=32)
+    sv = load_subject(with_val)
+    setup = prepare(with_val, cfg.replace(frames="selection"), quiet=True)
+    assert setup.val_ids == [f.id for f in sv.split("val")] and len(setup.val_ids) == 4
+    assert setup.notes["val_source"] == VAL_SPLIT and setup.val_source.n_frames == 4
+    assert not set(setup.val_ids) & {f.id for f in sv.split("test")}
+    assert setup.val_source.truth is not None  # the vertex error is validated too
 
 
 def test_compare_runs_held_out(subject, trained):
