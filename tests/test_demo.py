@@ -50,10 +50,13 @@ def _check_outputs(out: Path, res):
     test = [f["id"] for f in manifest["frames"] if f["split"] == "test"]
     sel = json.loads((studio / "selection.json").read_text())["frames"]
     assert set(sel) <= ids and len(sel) == json.loads((out / "demo.json").read_text())["settings"]["n_select"]
-    for fid in sel + test:  # cleaned and rendered: what training and evaluation need
+    val = [f["id"] for f in manifest["frames"] if f["split"] == "val"]
+    for fid in sel + val + test:  # cleaned and rendered: what training and evaluation need
         assert (studio / "scans" / "clean" / f"{fid}.ply").exists()
         assert (studio / "views" / f"{fid}.npz").exists()
     assert (run / "checkpoints" / "best.pt").exists() and (run / "run.json").exists()
+    meta = json.loads((run / "run.json").read_text())
+    assert val and meta["val_frames"] and set(meta["val_frames"]) <= set(val)  # validated on val, never test
     m = json.loads((run / "eval" / "metrics.json").read_text())
     assert set(m) == set(METRIC_KEYS) and m["n_test_frames"] == len(test)
     assert res.metrics["test_depth_loss"] == m["test_depth_loss"]

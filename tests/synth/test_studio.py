@@ -65,6 +65,9 @@ def test_val_split_is_its_own(quick_studio, quick_cfg):
     kp = {n: np.stack([f.keypoints for f in x]) for n, x in (("val", val), ("test", test))}
     assert np.abs(kp["val"][:, None] - kp["test"][None]).max(-1).max(-1).min() > 1.0  # no shared pose
     assert {f.id for f in val} | {f.id for f in test} <= set(frames_to_render(s, with_test=True))
+    from dhmlite.model.data import VAL_SPLIT, validation_ids
+
+    assert validation_ids(s, 0, [f.id for f in train][:24]) == ([f.id for f in val], VAL_SPLIT)
 
 
 def test_truth_skeleton_and_rotations(quick_studio):
