@@ -71,6 +71,19 @@ The algorithm, per frame (all of it batched; no loop over joints or samples):
    hand posed by the solved poses 2.7 mm from its true vertices instead of 3.6 mm.
    ``root="wrist"`` keeps the keypoint (the joints shift with the root either way).
 
+**Handedness.** Mirrored keypoints (a left hand given as a right one) still solve to
+proper rotations, with bones off by degrees (tens at worst) and no sign of trouble, so
+the solver checks the palm first (:meth:`PoseSolver.handedness`): with ``H`` the palm
+fit's matrix (the template's centred palm points against the keypoints'),
+``det(H) / |H|_F^3``, divided by its value for the template itself, is +1 for the
+template's palm moved, turned and scaled, -1 for its mirror image, and near +1 for noisy
+keypoints of the same hand. Frames below ``-HANDEDNESS_MARGIN`` (-0.5) are refused with
+an :class:`~dhmlite.errors.InputError` that says which side to pass. On the studio (2 mm
+keypoint noise per axis) right hands stay above +0.1. A palm has a handedness only where
+its six points are not coplanar (real palms arch, and the thumb's CMC lies palmar of the
+knuckles); for a template whose palm is flat (third singular value of the centred points
+below ``FLAT_PALM`` = 3 % of the first) left and right look alike and nothing is checked.
+
 Forward kinematics (:func:`dhmlite.rig.kinematics.forward_kinematics`) of the returned
 rotations on ``hand.with_bone_lengths(bone_lengths)`` with ``root`` reproduces the
 direction of every digit bone exactly; the palm bones (wrist -> MCPs, -> thumb0 ->
@@ -99,12 +112,18 @@ from dhmlite.rig.kinematics import _SHEPPERD, matrix_to_quaternion, quat_outer_t
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
     "normalize_bone_lengths", "bone_lengths_of", "flexion_angles", "mirror_points",
-    "PALM_JOINTS", "DIGIT_JOINTS", "bone_direction_errors",
+    "PALM_JOINTS", "DIGIT_JOINTS", "bone_direction_errors", "HANDEDNESS_MARGIN",
 ]  # fmt: skip
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 #: Where :class:`PoseSolver` puts the wrist: the rigid palm's least-squares fit, or the wrist keypoint.
 ROOT_MODES = ("palm", "wrist")
+#: Keypoints whose palm handedness (+1: the template's, -1: its mirror image) is below
+#: ``-HANDEDNESS_MARGIN`` are refused as the other hand (see the module text).
+HANDEDNESS_MARGIN = 0.5
+#: A template palm flatter than this (third singular value of its centred points over the
+#: first) shows no handedness: :meth:`PoseSolver.handedness` is 0 and nothing is refused.
+FLAT_PALM = 0.03
 W_, T0, T1, T2 = _J["b_r_wrist"], _J["b_r_thumb0"], _J["b_r_thumb1"], _J["b_r_thumb2"]
 I1, M1, R1, P1 = _J["b_r_index1"], _J["b_r_middle1"], _J["b_r_ring1"], _J["b_r_pinky1"]
 
@@ -408,7 +427,8 @@ class PoseSolver(nn.Module):
             least-squares fit of the rigid palm to its six keypoints; ``"wrist"``, the wrist
             keypoint itself.
 
-    Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right") -> Pose``.
+    Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right") -> Pose``;
+    keypoints of the other hand than ``side`` raise :class:`InputError` (:meth:`check_side`).
     ``solver.to(device)`` moves it; inputs of another dtype/device are served by a
     converted copy of the buffers (cached; convert the solver to avoid the copy).
     """
@@ -484,6 +504,11 @@ class PoseSolver(nn.Module):
         buf("kabsch_m", kabsch_m)
         buf("palm_mean", to_kp(palm_mean))  # (1, 21): the palm keypoints' centroid
         buf("palm_offset", palm_offset[:, None])  # (3, 1)
+        palm_c = bind_palm - bind_palm.mean(0)
+        sv = np.linalg.svd(palm_c, compute_uv=False)
+        H0 = palm_c.T @ palm_c  # kabsch_m @ the template's own keypoints
+        flat = sv[2] < FLAT_PALM * sv[0]
+        buf("handedness_scale", 0.0 if flat else np.linalg.norm(H0) ** 3 / np.linalg.det(H0))
         buf("offset_fallback", np.stack([offset.numpy(), zb.numpy()], -1))  # (5, 3, 2)
         buf("calibration", calib.numpy())
         buf("bind_rot_root", B_rot[[W_, T0]])  # (2, 3, 3) wrist, thumb0
@@ -590,6 +615,30 @@ class PoseSolver(nn.Module):
         d = torch.where(det < 0, -1.0, 1.0).to(H.dtype)
         return (Vh.transpose(-1, -2) * (self.sign_last + (1 - self.sign_last) * d[:, None, None])) @ U.transpose(-1, -2)
 
+    def handedness(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """``(B, 21, 3)`` keypoints -> ``(B,)`` the palm's handedness against the template's
+        (module text): +1 for the template's palm moved, turned or scaled, -1 for its mirror
+        image, 0 where the template's palm is flat (no handedness to compare)."""
+        H = self.kabsch_m @ keypoints  # (B, 3, 3), as palm_rotation
+        det = (torch.cross(H[:, 0], H[:, 1], dim=-1) * H[:, 2]).sum(-1)
+        norm3 = (H * H).sum((-2, -1)).pow(1.5).clamp_min(torch.finfo(H.dtype).tiny)  # |H|_F^3
+        return det / norm3 * self.handedness_scale
+
+    def check_side(self, keypoints: torch.Tensor, side: str = "right", where="keypoints") -> None:
+        """Raise :class:`InputError` (naming ``where``) if any of the ``(B, 21, 3)`` keypoints
+        (as given, before mirroring) look like the other hand than ``side``: handedness of
+        the right-hand (mirrored for ``side="left"``) points below ``-HANDEDNESS_MARGIN``."""
+        h = self.handedness(mirror_points(keypoints) if side == "left" else keypoints)
+        if bool((h < -HANDEDNESS_MARGIN).any()):
+            bad = torch.nonzero(h < -HANDEDNESS_MARGIN)[:, 0].tolist()
+            other = "right" if side == "left" else "left"
+            frames = "" if len(keypoints) == 1 else f"frame(s) {', '.join(map(str, bad[:5]))}" + (
+                f" and {len(bad) - 5} more" if len(bad) > 5 else "") + " "
+            raise InputError(
+                f"{frames}look{'s' if len(bad) == 1 else ''} like a {other} hand (palm handedness "
+                f"{float(h[bad[0]]):.2f}; +1 is the template's {side} palm, -1 its mirror image): "
+                f'pass side="{other}" (--side {other})', where)
+
     def palm_root(self, keypoints: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
         """``(B, 3)`` the wrist of the rigid bind palm turned by ``Q`` and moved onto its six
         keypoints in the least-squares sense: their centroid minus ``Q`` times the bind's
@@ -661,6 +710,8 @@ class PoseSolver(nn.Module):
             if not keypoints.is_floating_point():
                 keypoints = keypoints.to(ref.dtype)
             solver = _converted(self, keypoints.dtype, keypoints.device)
+        if not torch.jit.is_tracing():
+            solver.check_side(keypoints.detach(), side)
         if side == "left":
             keypoints = mirror_points(keypoints)
         if bone_lengths is not None:
@@ -786,6 +837,8 @@ def keypoints_to_pose(
             build one solver and pass ``solver=`` (or call it).
         solver: a prebuilt :class:`PoseSolver` (takes precedence over ``hand``).
         side: ``"right"``, or ``"left"`` to mirror a left hand into right-hand space first.
+            Frames whose palm is the other hand's raise :class:`InputError`
+            (:meth:`PoseSolver.check_side`).
 
     Returns:
         :class:`Pose` with ``rotations (B, 22, 3, 3)``, ``quaternions (B, 22, 4)``,

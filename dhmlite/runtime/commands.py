@@ -56,7 +56,7 @@ def run_decode(args) -> int:
         print(f"dhmlite decode: frame {i} ({names[i]}): {msg}", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error)
+    verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error, where=args.keypoints)
     dt = time.perf_counter() - t0
     if args.out == "-":
         out = sys.stdout.buffer if args.stream_format == "f32" else sys.stdout
@@ -167,8 +167,12 @@ def register(sub, formatter):
             "(null for a missing keypoint) or {\"keypoints\": [...], \"units\": \"mm\", \"id\": ...};\n"
             "one frame out per line on stdout, flushed: --stream-format f32 writes V*3\n"
             "little-endian float32 (NaN for a bad frame), jsonl writes {\"frame\", \"verts\"} or\n"
-            "{\"frame\", \"error\"}. A bad line (NaN, missing keypoints, wrong count, not JSON)\n"
-            "prints an error for that frame on stderr and the stream goes on.\n\n"
+            "{\"frame\", \"error\"}. A bad line (NaN, missing keypoints, wrong count, not JSON, a\n"
+            "hand of the other side than --side) prints an error for that frame on stderr and the\n"
+            "stream goes on.\n\n"
+            "Handedness: each frame's palm is compared with the template's; a left hand given as\n"
+            "right (or the reverse) is a bad frame, and a file whose frames all are the other\n"
+            "hand is refused with a message to pass --side.\n\n"
             "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
             "OMP_WAIT_POLICY=PASSIVE: spinning OpenMP workers can make a frame 10-20x slower.\n\n"
             "example:  producer | dhmlite decode RUN --keypoints - --stream-format jsonl"
@@ -183,7 +187,8 @@ def register(sub, formatter):
                    help="stdout format: raw float32 frames or JSON lines")
     p.add_argument("--meshes", choices=("ply", "obj"), default=None, help="also write one mesh per frame")
     p.add_argument("--side", choices=("right", "left"), default="right",
-                   help="left: mirror the keypoints into right-hand space and the meshes back")
+                   help="left: mirror the keypoints into right-hand space and the meshes back. Frames whose "
+                        "palm is the other hand's are refused (a file all of them: exit 2, naming --side)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
                         "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "

@@ -431,7 +431,9 @@ class FastDecoder(nn.Module):
                        side: str = "right") -> torch.Tensor:
         """The whole path: ``keypoints (B, 21, 3)`` mm (DeepHandMesh's keypoint order,
         :data:`dhmlite.rig.hand.KEYPOINT_NAMES`) -> ``(B, V, 3)`` posed vertices, mm. A left
-        hand (``side="left"``) is mirrored into right-hand space, decoded, mirrored back.
+        hand (``side="left"``) is mirrored into right-hand space, decoded, mirrored back;
+        keypoints of the other hand than ``side`` raise :class:`InputError`
+        (:meth:`dhmlite.pose.solver.PoseSolver.check_side`).
 
         The pose solve runs as a traced graph (:meth:`solve_graph`) where it can: the same
         ops as :meth:`solve`, without Python between them."""
@@ -440,12 +442,13 @@ class FastDecoder(nn.Module):
             graph = None
             if side in ("right", "left") and bool(torch.isfinite(kp).all()):
                 graph = self.solve_graph(kp.shape[0])
-            if graph is None:  # the eager solver; it names a bad side or a frame with NaN
+            if graph is None:  # the eager solver; it names a bad side, a frame with NaN or of the other hand
                 pose = self.pose_solver()(kp, self.bone_lengths, side=side)
                 quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
             else:
                 from dhmlite.pose.solver import mirror_points
 
+                self.pose_solver().check_side(kp, side)  # the graph has no branches: refuse the other hand here
                 mirrored = side == "left"
                 quaternions, root = graph(mirror_points(kp) if mirrored else kp)
             verts = self._decode(quaternions, root, out)

@@ -194,10 +194,35 @@ def frame_error(kp: np.ndarray, valid: np.ndarray) -> str | None:
 
 
 # ---------------------------------------------------------------------------- decode
+def check_side_of_frames(fast, kp: np.ndarray, valid: np.ndarray, side: str = "right", where=None) -> None:
+    """Refuse a whole capture of the other hand: raise :class:`InputError` (naming ``where``)
+    when every frame of ``kp (T, 21, 3)`` whose palm shows a handedness (beyond the margin
+    of :meth:`~dhmlite.pose.solver.PoseSolver.handedness`) is the other hand than ``side``.
+    A few such frames among many of the right side are left to :func:`decode_frames`,
+    which reports them one by one."""
+    from dhmlite.pose.solver import HANDEDNESS_MARGIN, mirror_points
+
+    good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i]) is None]
+    if not good:
+        return
+    k = torch.as_tensor(kp[good], dtype=torch.float32)
+    with torch.inference_mode():
+        h = fast.pose_solver().handedness(mirror_points(k) if side == "left" else k)
+    clear = h.abs() >= HANDEDNESS_MARGIN
+    if bool(clear.any()) and bool((h[clear] < 0).all()):
+        other = "right" if side == "left" else "left"
+        raise InputError(f"all {len(good)} frames look like a {other} hand, not {side} (median palm handedness "
+                         f"{float(h.median()):.2f}, -1 is the mirror image of the template's palm): "
+                         f"pass --side {other}", where)  # fmt: skip
+
+
 def decode_frames(fast, kp: np.ndarray, valid: np.ndarray, batch: int = 64, side: str = "right",
-                  on_error=None) -> np.ndarray:
+                  on_error=None, where=None) -> np.ndarray:
     """Decode ``kp (T, 21, 3)`` mm in batches: ``(T, V, 3)`` float32 mm, NaN rows for the
-    frames :func:`frame_error` refuses (``on_error(index, message)`` is told of each)."""
+    frames :func:`frame_error` or the pose solver refuses (``on_error(index, message)`` is
+    told of each). A capture all of the other hand than ``side`` raises
+    :class:`InputError` naming ``where`` (:func:`check_side_of_frames`)."""
+    check_side_of_frames(fast, kp, valid, side, where)
     T = len(kp)
     out = np.full((T, fast.n_verts, 3), np.nan, dtype=np.float32)
     good = []

@@ -356,6 +356,72 @@ def test_left_hand_is_mirrored(hand, solver):
     assert torch.allclose(mirror_points(mirror_points(kp)), kp)
 
 
+def _orthogonal_procrustes_det(hand, kp: torch.Tensor) -> np.ndarray:
+    """Independent reference: the sign of det of the best orthogonal map (reflections
+    allowed) from the template's six palm points onto the keypoints' (NumPy SVD)."""
+    from dhmlite.pose.solver import PALM_JOINTS
+
+    palm_kp = [KEYPOINT_TO_JOINT.index(j) for j in PALM_JOINTS]
+    b = hand.joint_positions[list(PALM_JOINTS)]
+    b = b - b.mean(0)
+    out = []
+    for x in kp.numpy()[:, palm_kp]:
+        U, _, Vt = np.linalg.svd(b.T @ (x - x.mean(0)))
+        out.append(np.sign(np.linalg.det(U @ Vt)))
+    return np.asarray(out)
+
+
+def test_palm_handedness_closed_form(hand, solver):
+    """A rotated, scaled, moved copy of the template's palm has handedness +1 exactly, its
+    mirror image -1; the sign agrees with an orthogonal Procrustes fit that may reflect."""
+    kp0 = torch.as_tensor(hand.joint_positions[list(KEYPOINT_TO_JOINT)])
+    Q = torch.as_tensor(Rotation.random(8, random_state=3).as_matrix())
+    scale = torch.linspace(0.001, 3.0, 8, dtype=torch.float64)[:, None, None]  # metres to a giant
+    kp = scale * kp0 @ Q.transpose(1, 2) + torch.randn(8, 1, 3, dtype=torch.float64) * 100
+    assert torch.allclose(solver.handedness(kp), torch.ones(8, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(solver.handedness(mirror_points(kp)), -torch.ones(8, dtype=torch.float64), atol=1e-9)
+    R = anatomical_rotations(64, seed=5)
+    kp, _ = pose_keypoints(hand, R)
+    noisy = kp + torch.randn(kp.shape, generator=torch.Generator().manual_seed(0), dtype=kp.dtype) * 2.0
+    for k in (kp, noisy, mirror_points(noisy)):
+        assert (np.sign(solver.handedness(k).numpy()) == _orthogonal_procrustes_det(hand, k)).all()
+
+
+def test_left_keypoints_as_right_are_refused(hand, solver):
+    """Mirrored (left) keypoints given as a right hand, or right ones given as left, raise an
+    InputError naming the frames and the side to pass; noisy right hands never do."""
+    R = anatomical_rotations(6, seed=31)
+    kp, _ = pose_keypoints(hand, R, np.full((6, 3), 40.0))
+    left = mirror_points(kp)
+    mixed = torch.cat([kp[:3], left[3:4], kp[4:]])
+    with pytest.raises(InputError, match=r'keypoints: frame\(s\) 3 .*left hand.*side="left"'):
+        solver(mixed)
+    with pytest.raises(InputError, match='right hand.*side="right"'):
+        keypoints_to_pose(kp, solver=solver, side="left")
+    with pytest.raises(InputError, match='side="left"'):
+        PoseSolver(hand)(left[0].float())
+    assert solver(left, side="left").mirrored  # the same frames, declared left: fine
+    # 2 mm of noise per axis (the studio's) on 2000 right hands in every pose: never refused
+    R = anatomical_rotations(2000, seed=37, flex=(-0.3, 1.5), abd=0.4)
+    kp, _ = pose_keypoints(hand, R)
+    noisy = kp + torch.randn(kp.shape, generator=torch.Generator().manual_seed(1), dtype=kp.dtype) * 2.0
+    h = solver.handedness(noisy)
+    assert h.min() > 0.0, f"a noisy right hand came within {float(h.min()):.2f} of the mirrored side"
+    solver(noisy)
+
+
+def test_flat_palm_template_has_no_handedness():
+    """A template whose palm points are coplanar (no arch) cannot tell left from right by
+    the palm: handedness 0, nothing refused."""
+    p = skeleton_joints()
+    p[:, 2] = 0.0
+    flat = make_hand(contract_bind(p))
+    s = PoseSolver(flat, dtype=torch.float64)
+    kp, _ = pose_keypoints(flat, anatomical_rotations(4, seed=41))
+    assert s.handedness(kp).abs().max() == 0.0 and s.handedness(mirror_points(kp)).abs().max() == 0.0
+    s(mirror_points(kp))
+
+
 def test_template_off_contract_is_calibrated(hand):
     """A template whose frames are twisted about their bones (and tilted) still gives the
     bind identity and FK that reproduces every bone."""
@@ -444,3 +510,9 @@ def test_studio_truth_noise_free(tmp_path_factory):
     flex = torch.rad2deg(flexion_angles(pose.rotations[:, digit]) - flexion_angles(torch.as_tensor(truth["rotations"])[:, digit]))
     assert bone.mean() < 1.0, f"bone directions off by {bone.mean():.3f} deg on average"
     assert flex.abs().mean() < 2.0, f"flexion off by {flex.abs().mean():.3f} deg on average"
+    # the studio's keypoints (2 mm noise per axis): right hands, well clear of the margin
+    from dhmlite.io import load_subject
+
+    noisy = torch.as_tensor(np.stack([f.keypoints for f in load_subject(folder).frames]))
+    assert torch.allclose(solver.handedness(kp), torch.ones(len(kp), dtype=kp.dtype), atol=0.1)
+    assert solver.handedness(noisy).min() > 0.0 and solver.handedness(mirror_points(noisy)).max() < 0.0

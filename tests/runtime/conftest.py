@@ -16,6 +16,25 @@ def small_hand():
     return stand_in_hand(1500, seed=1)
 
 
+def arched(hand, depth: float = 0.004):
+    """``hand`` with its palm arched like a real one (the stand-in's is flat, so it has no
+    handedness): every point moved by ``-depth x^2`` mm along z, thumb CMC and pinky
+    furthest; bind rotations kept (the pose solver calibrates them)."""
+    import dataclasses
+
+    def warp(p):
+        return p - depth * np.stack([0 * p[:, 0], 0 * p[:, 0], p[:, 0] ** 2], 1)
+
+    bind = hand.bind.copy()
+    bind[:, :3, 3] = warp(bind[:, :3, 3])
+    return dataclasses.replace(hand, verts=warp(hand.verts), bind=bind).validate("arched hand")
+
+
+@pytest.fixture(scope="session")
+def arched_hand(small_hand):
+    return arched(small_hand)
+
+
 def make_decoder(hand, correctives: str = "both", seed: int = 0, scale: float = 0.05) -> Decoder:
     """A decoder with random weights whose correctives reach a few mm."""
     return Decoder(hand, correctives=correctives, seed=seed, init_scale=scale).eval()

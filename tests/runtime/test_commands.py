@@ -55,6 +55,55 @@ def test_decode_file_writes_verts_and_meshes(model_dir, fast_and_frames, tmp_pat
     assert sorted(p.name for p in (out / "meshes").iterdir()) == [f"{i:06d}.ply" for i in good]
 
 
+@pytest.fixture(scope="module")
+def arched_model(tmp_path_factory, arched_hand):
+    """A template whose palm arches (so it has a handedness), right-hand frames and their
+    meshes decoded as right hands."""
+    folder = tmp_path_factory.mktemp("arched") / "hand_model"
+    save_hand_model(arched_hand, folder)
+    dec = load_model(folder)
+    fast = FastDecoder.from_decoder(dec)
+    q = random_quaternions(5, 22, 0.5, torch.Generator().manual_seed(7))
+    kp = keypoints_of(dec, q, torch.randn(5, 3, generator=torch.Generator().manual_seed(8)) * 10).float()
+    return folder, fast, kp.numpy().astype(np.float64), fast.from_keypoints(kp).numpy()
+
+
+def test_decode_refuses_a_left_file_given_as_right(arched_model, tmp_path, capsys):
+    """A file of mirrored (left-hand) frames decoded as right exits 2 naming the file and
+    --side left; with --side left its meshes are the right hand's mirrored; a single
+    mirrored frame in a right-hand file is reported as a bad frame, the others decoded."""
+    folder, fast, kp, ref = arched_model
+    left = kp * np.array([-1.0, 1.0, 1.0])
+    np.save(tmp_path / "left.npy", left)
+    assert main(["decode", str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "left.npy" in err[0] and "--side left" in err[0], err
+    assert main(["decode", str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "b"),
+                 "--side", "left"]) == 0  # fmt: skip
+    got = np.load(tmp_path / "b" / "verts.npz")
+    assert np.abs(got["verts"] - ref * np.array([-1.0, 1.0, 1.0])).max() < 1e-3
+    assert (got["faces"] == fast.faces.numpy()[:, ::-1]).all()
+    mixed = kp.copy()
+    mixed[3] = left[3]
+    np.save(tmp_path / "mixed.npy", mixed)
+    assert main(["decode", str(folder), "-k", str(tmp_path / "mixed.npy"), "-o", str(tmp_path / "c")]) == 0
+    v = np.load(tmp_path / "c" / "verts.npz")["verts"]
+    assert np.isnan(v[3]).all() and np.abs(v[[0, 1, 2, 4]] - ref[[0, 1, 2, 4]]).max() < 1e-3
+    bad = json.loads((tmp_path / "c" / "decode.json").read_text())["bad"]
+    assert [b["frame"] for b in bad] == [3] and "left hand" in bad[0]["error"]
+
+
+def test_stream_reports_a_mirrored_frame_and_goes_on(arched_model):
+    _, fast, kp, ref = arched_model
+    lines = [json.dumps(kp[0].tolist()), json.dumps((kp[1] * [-1.0, 1.0, 1.0]).tolist()), json.dumps(kp[2].tolist())]
+    out, err = io.StringIO(), io.StringIO()
+    assert StreamDecoder(fast, "jsonl").run(lines, out, err) == 1
+    recs = [json.loads(r) for r in out.getvalue().splitlines()]
+    assert "left hand" in recs[1]["error"] and 'side="left"' in recs[1]["error"]
+    assert np.abs(np.array(recs[2]["verts"]) - ref[2]).max() < 2e-3
+    assert err.getvalue().startswith("dhmlite decode: frame 1: looks like a left hand")
+
+
 def test_read_frames_formats(fast_and_frames, tmp_path):
     _, kp, _ = fast_and_frames
     (tmp_path / "a.json").write_text(json.dumps([k.tolist() for k in kp]))
