@@ -11,9 +11,9 @@ with a ``(21,)`` validity mask. Invalid keypoints are 0.
 - ``.json``: ``{"keypoints": [[x, y, z] x 21], "valid": [...], "units": "mm"}`` or a bare
   list of 21 triples.
 
-Units: ``.json`` may say ``"units": "m"|"cm"|"mm"``; otherwise a hand whose extent is
-below 0.5 is taken to be in metres and one below 50 in centimetres, converted with a
-warning (:func:`dhmlite.io.units.to_mm`).
+Units: ``.json`` may say ``"units": "m"|"cm"|"mm"``; otherwise they are guessed from the
+hand's size, wrist to middle-finger MCP (below 1.5 metres, below 15 centimetres), and
+converted with a warning (:func:`dhmlite.io.units.keypoints_to_mm`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 from dhmlite.errors import InputError
 from dhmlite.io.atomic import atomic_open, atomic_path
 from dhmlite.io.files import load_npy, load_npz, read_json
-from dhmlite.io.units import UNIT_SCALE, to_mm
+from dhmlite.io.units import UNIT_SCALE, keypoints_to_mm
 from dhmlite.rig.hand import N_KEYPOINTS
 
 
@@ -165,7 +165,7 @@ def load_keypoints(path: str | os.PathLike, hand: str = "right", units: str | No
             raise InputError(f"unknown units {units!r} (use mm, cm or m)", path)
         kp = kp * UNIT_SCALE[units]
     else:
-        kp = to_mm(kp, valid, where=path)
+        kp = keypoints_to_mm(kp[None], valid[None] & np.isfinite(kp).all(-1)[None], where=path)[0]
     kp[~valid] = 0.0
     return kp, valid
 

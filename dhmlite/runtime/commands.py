@@ -48,7 +48,7 @@ def run_decode(args) -> int:
         except BrokenPipeError:
             return 0
         return 0
-    kp, valid, names = read_frames(args.keypoints)
+    kp, valid, names = read_frames(args.keypoints, args.units)
     bad = []
 
     def on_error(i, msg):
@@ -115,7 +115,7 @@ def run_export(args) -> int:
     fast = FastDecoder.from_decoder(decoder)
     kp = valid = names = None
     if args.keypoints:
-        kp, valid, names = read_frames(args.keypoints)
+        kp, valid, names = read_frames(args.keypoints, args.units)
 
     def on_error(i, msg):
         print(f"dhmlite export: frame {i} ({names[i]}): {msg}", file=sys.stderr)
@@ -160,7 +160,10 @@ def register(sub, formatter):
             "(identity corrective baked in, FK per tree level, fused LBS).\n\n"
             + _MODEL_HELP + "\n\n"
             "From a file (--keypoints FILE): .npy (T, 21, 3), .npz ('keypoints', or a WebXR/Leap\n"
-            "capture), .json (a list of frames), a .pts file or a folder of .pts files. Writes OUT/verts.npz (verts\n"
+            "capture), .json (a list of frames), a .pts file or a folder of .pts files; in mm, or\n"
+            "--units, or each frame's units guessed from its hand's size (wrist to middle-finger MCP),\n"
+            "never from how far the hand moves: frames that disagree, or a hand more than 2x the\n"
+            "template's size either way, are refused. Writes OUT/verts.npz (verts\n"
             "(T, V, 3) float32 mm, faces, names; NaN for bad frames), OUT/decode.json and, with\n"
             "--meshes, OUT/meshes/<name>.ply|obj. --out - writes the frames to stdout instead.\n\n"
             "Streaming (--keypoints -): one JSON frame per line on stdin, a list of 21 [x, y, z]\n"
@@ -189,6 +192,9 @@ def register(sub, formatter):
     p.add_argument("--side", choices=("right", "left"), default="right",
                    help="left: mirror the keypoints into right-hand space and the meshes back. Frames whose "
                         "palm is the other hand's are refused (a file all of them: exit 2, naming --side)")
+    p.add_argument("--units", choices=("mm", "cm", "m"), default=None,
+                   help="units of the keypoint file (default: guessed per frame from the hand's size, wrist to "
+                        "middle-finger MCP; a file whose frames disagree is refused)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
                         "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
@@ -222,6 +228,8 @@ def register(sub, formatter):
                    help="file (onnx, torchscript, gltf) or folder (obj, ply); default hand.onnx, "
                         "hand.torchscript.pt, hand.glb, posed_obj/, posed_ply/")
     e.add_argument("--keypoints", "-k", default=None, metavar="FILE", help="frames to pose (obj, ply, gltf)")
+    e.add_argument("--units", choices=("mm", "cm", "m"), default=None,
+                   help="units of --keypoints (default: guessed per frame from the hand's size)")
     e.add_argument("--fps", type=float, default=30.0, help="gltf animation frame rate")
     e.add_argument("--scale", type=float, default=1e-3, help="gltf: mm -> file units (1e-3: metres)")
     e.add_argument("--from-keypoints", action="store_true", help="onnx: also try the keypoints -> verts graph")

@@ -97,7 +97,7 @@ def _frame_from_json(obj, where) -> tuple[np.ndarray, np.ndarray, str | None]:
     return kp, ok, units
 
 
-def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def read_frames(path: str | Path, units: str | None = None) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Keypoint frames from a file or folder: ``(keypoints (T, 21, 3) mm, valid (T, 21),
     names (T,))``, right hand, DeepHandMesh's keypoint order.
 
@@ -107,30 +107,32 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
     of frames (each 21 triples or ``{"keypoints": ...}``), ``{"frames": [...]}`` or one
     frame; ``.pts``: one DeepHandMesh frame; a folder: its ``.pts`` files in name order.
     Frames are checked one by one later (:func:`frame_error`), so one bad frame does not
-    spoil a file. Units: mm, or converted from m/cm with a warning (guessed from the size).
+    spoil a file. Units: ``units`` (mm, cm or m) for every frame; else a JSON frame's own
+    ``"units"``; else guessed per frame from the hand's size
+    (:func:`~dhmlite.io.units.keypoints_to_mm`: m/cm converted with a warning, frames that
+    disagree refused).
     """
     from dhmlite.io import load_keypoints
     from dhmlite.io.files import load_npy, load_npz, read_json
-    from dhmlite.io.units import guess_units, to_mm
+    from dhmlite.io.units import UNIT_SCALE, keypoints_to_mm
 
     path = Path(path)
     if not path.exists():
         raise InputError("keypoint file not found", path)
+    if units is not None and units not in UNIT_SCALE:
+        raise InputError(f"unknown units {units!r} (use mm, cm or m)", "--units")
     names = None
-    units_given = False
-    if path.is_dir():
-        files = sorted(path.glob("*.pts"))
+    units_given = None  # (T,) frames whose units the file gives
+    suffix = path.suffix.lower()
+    if path.is_dir() or suffix == ".pts":
+        files = sorted(path.glob("*.pts")) if path.is_dir() else [path]
         if not files:
             raise InputError("no .pts files in this folder", path)
-        frames = [load_keypoints(f) for f in files]
+        frames = [load_keypoints(f, units="mm") for f in files]  # as written; units below
         kp = np.stack([f[0] for f in frames])
         valid = np.stack([f[1] for f in frames])
-        return kp, valid, [f.stem for f in files]
-    suffix = path.suffix.lower()
-    if suffix == ".pts":
-        k, v = load_keypoints(path)
-        return k[None], v[None], [path.stem]
-    if suffix == ".npy":
+        names = [f.stem for f in files]
+    elif suffix == ".npy":
         kp, valid = _frames_from_array(load_npy(path), path)
     elif suffix == ".npz":
         data = load_npz(path)
@@ -164,14 +166,17 @@ def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
         parsed = [_frame_from_json(o, f"{path} (frame {i})") for i, o in enumerate(items)]
         kp = np.stack([p[0] for p in parsed])
         valid = np.stack([p[1] for p in parsed])
-        units_given = all(p[2] is not None for p in parsed)
+        units_given = np.array([p[2] is not None for p in parsed])
     else:
         raise InputError(f"unknown keypoint format {suffix!r} (use .npy, .npz, .json, .pts or a folder of .pts)",
                          path)  # fmt: skip
-    if not units_given:
-        sel = valid & np.isfinite(kp).all(-1)
-        if sel.any() and guess_units(kp[sel]) != "mm":
-            kp = to_mm(kp.reshape(-1, 3), sel.reshape(-1), where=path).reshape(kp.shape)
+    if units_given is None:
+        units_given = np.zeros(len(kp), dtype=bool)
+    if units is not None:
+        kp = np.where(units_given[:, None, None], kp, kp * UNIT_SCALE[units])
+    elif not units_given.all():
+        guess = ~units_given
+        kp[guess] = keypoints_to_mm(kp[guess], valid[guess] & np.isfinite(kp[guess]).all(-1), where=path)
     if names is None or len(names) != len(kp):
         names = [f"{i:06d}" for i in range(len(kp))]
     return kp, valid, names
@@ -194,6 +199,39 @@ def frame_error(kp: np.ndarray, valid: np.ndarray) -> str | None:
 
 
 # ---------------------------------------------------------------------------- decode
+#: Keypoints whose bones are more than this many times the template's (or less than its
+#: inverse) are refused: wrong units, or another hand's template.
+MAX_SIZE_RATIO = 2.0
+
+
+def size_ratio(fast, kp: np.ndarray) -> np.ndarray:
+    """``(T,)`` the summed bone lengths of each frame of ``kp (T, 21, 3)`` mm (joints as the
+    pose solver places them) over the decoder's (``fast.bone_lengths``)."""
+    from dhmlite.pose.solver import bone_lengths_of, keypoints_to_joints
+
+    with torch.inference_mode():
+        joints = keypoints_to_joints(torch.as_tensor(kp, dtype=torch.float64), fast.pose_solver())
+        return (bone_lengths_of(joints).sum(-1) / fast.bone_lengths.double().cpu().sum()).numpy()
+
+
+def size_error(ratio: float, what: str = "the hand") -> str | None:
+    """Why keypoints whose bones are ``ratio`` times the template's can't be decoded, or None."""
+    if 1 / MAX_SIZE_RATIO <= ratio <= MAX_SIZE_RATIO:
+        return None
+    return (f"{what} is {ratio:.1f}x the size of the template (its bone lengths against the template's): wrong "
+            "units (pass --units, or \"units\" in a JSON frame) or another hand's template")
+
+
+def check_size_of_frames(fast, kp: np.ndarray, valid: np.ndarray, where=None) -> None:
+    """Raise :class:`InputError` (naming ``where``) when the frames' median :func:`size_ratio`
+    is beyond :data:`MAX_SIZE_RATIO` either way."""
+    good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i]) is None]
+    if good:
+        err = size_error(float(np.median(size_ratio(fast, kp[good]))), f"the hand (median of {len(good)} frames)")
+        if err is not None:
+            raise InputError(err, where)
+
+
 def check_side_of_frames(fast, kp: np.ndarray, valid: np.ndarray, side: str = "right", where=None) -> None:
     """Refuse a whole capture of the other hand: raise :class:`InputError` (naming ``where``)
     when every frame of ``kp (T, 21, 3)`` whose palm shows a handedness (beyond the margin
@@ -220,8 +258,10 @@ def decode_frames(fast, kp: np.ndarray, valid: np.ndarray, batch: int = 64, side
                   on_error=None, where=None) -> np.ndarray:
     """Decode ``kp (T, 21, 3)`` mm in batches: ``(T, V, 3)`` float32 mm, NaN rows for the
     frames :func:`frame_error` or the pose solver refuses (``on_error(index, message)`` is
-    told of each). A capture all of the other hand than ``side`` raises
-    :class:`InputError` naming ``where`` (:func:`check_side_of_frames`)."""
+    told of each). A capture all of the other hand than ``side``, or of another size than
+    the template, raises :class:`InputError` naming ``where`` (:func:`check_side_of_frames`,
+    :func:`check_size_of_frames`)."""
+    check_size_of_frames(fast, kp, valid, where)
     check_side_of_frames(fast, kp, valid, side, where)
     T = len(kp)
     out = np.full((T, fast.n_verts, 3), np.nan, dtype=np.float32)
@@ -283,11 +323,14 @@ class StreamDecoder:
             return None, e.detail, fid
         err = frame_error(kp, valid)
         if err is None:
-            from dhmlite.io.units import guess_units
+            from dhmlite.io.units import guess_keypoint_units, palm_length
 
-            if not (isinstance(obj, dict) and obj.get("units")) and guess_units(kp) != "mm":
-                err = (f"looks like {guess_units(kp)}, not mm (the hand spans {np.ptp(kp, 0).max():.3g}); "
+            units = guess_keypoint_units(kp)[0]
+            if not (isinstance(obj, dict) and obj.get("units")) and units != "mm":
+                err = (f"looks like {units}, not mm (wrist to middle MCP {palm_length(kp)[0]:.3g}); "
                        "give \"units\" in the frame")  # fmt: skip
+            else:
+                err = size_error(float(size_ratio(self.fast, kp[None])[0]))
         if err is not None:
             return None, err, fid
         try:

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from dhmlite.cli import main
+from dhmlite.errors import InputError
 from dhmlite.io import save_hand_model, write_pts
 from dhmlite.runtime.fast import FastDecoder, random_quaternions
 from dhmlite.runtime.stream import StreamDecoder, load_model, read_frames
@@ -120,6 +121,43 @@ def test_read_frames_formats(fast_and_frames, tmp_path):
     with pytest.warns(UserWarning, match="m"):
         got, _, _ = read_frames(tmp_path / "m.npy")
     assert np.abs(got - kp).max() < 1e-6
+
+
+def test_read_frames_units_per_frame_not_from_the_travel(fast_and_frames, tmp_path):
+    """A capture in metres that moves 0.6 m, or in centimetres that moves 50 cm, is read in
+    mm with its root where it was (the units come from each frame's hand size); a capture
+    whose frames disagree is refused, naming the file and the frames."""
+    _, kp, _ = fast_and_frames
+    moved = kp + np.linspace(0, 600.0, len(kp))[:, None, None] * np.array([1.0, 0.2, 0.0])
+    for units, scale in (("m", 1e-3), ("cm", 0.1)):
+        np.save(tmp_path / f"{units}.npy", moved * scale)
+        with pytest.warns(UserWarning, match=f"looks like {units}"):
+            got, _, _ = read_frames(tmp_path / f"{units}.npy")
+        assert np.abs(got - moved).max() < 1e-6, units
+    mixed = moved.copy()
+    mixed[2] *= 1e-3
+    np.save(tmp_path / "mixed.npy", mixed)
+    with pytest.raises(InputError, match=r"mixed\.npy: .*frame\(s\) 2 .*m"):
+        read_frames(tmp_path / "mixed.npy")
+
+
+def test_decode_refuses_keypoints_of_another_size_than_the_template(model_dir, fast_and_frames, tmp_path,
+                                                                   capsys):
+    """Keypoints 3x the template's bone lengths (in mm, so no unit guess catches them)
+    exit 2, naming the file and the ratio; --units says what they are."""
+    _, kp, ref = fast_and_frames
+    np.save(tmp_path / "big.npy", kp * 3.0)
+    assert main(["decode", str(model_dir), "-k", str(tmp_path / "big.npy"), "-o", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "big.npy" in err[0] and "3.0x" in err[0] and "--units" in err[0], err
+    np.save(tmp_path / "cm.npy", kp / 10.0)
+    assert main(["decode", str(model_dir), "-k", str(tmp_path / "cm.npy"), "-o", str(tmp_path / "b"),
+                 "--units", "cm"]) == 0  # fmt: skip
+    assert np.abs(np.load(tmp_path / "b" / "verts.npz")["verts"] - ref).max() < 1e-3
+    out, err = io.StringIO(), io.StringIO()  # a stream: that frame reported, the next decoded
+    assert StreamDecoder(fast_and_frames[0], "jsonl").run([json.dumps((kp[0] * 3).tolist()),
+                                                          json.dumps(kp[1].tolist())], out, err) == 1
+    assert "frame 0: the hand is 3.0x the size" in err.getvalue()
 
 
 def test_read_frames_real_capture(real_data):
