@@ -13,8 +13,9 @@ from dhmlite.runtime import PRECISIONS, STREAM_FORMATS
 
 _MODEL_HELP = (
     "RUN: a run folder written by `train` (its best checkpoint), a checkpoint .pt, or a\n"
-    "hand_model/ folder or subject folder (then an untrained decoder on that template:\n"
-    "skinning with near-zero correctives)."
+    "hand_model/ folder or subject folder: then no trained model (a warning says so), the\n"
+    "template posed by skinning alone (no correctives), with a subject folder's mean bone\n"
+    "lengths over its training keypoints (as `train` computes them), else the template's."
 )
 
 
@@ -85,9 +86,17 @@ def run_export(args) -> int:
     import numpy as np
     import torch
 
+    from dhmlite.errors import InputError
     from dhmlite.runtime import export as ex
     from dhmlite.runtime.fast import FastDecoder
-    from dhmlite.runtime.stream import decode_frames, frame_error, load_model, read_frames
+    from dhmlite.runtime.stream import (
+        check_side_of_frames,
+        check_size_of_frames,
+        decode_frames,
+        frame_error,
+        load_model,
+        read_frames,
+    )
 
     decoder = load_model(args.run)
     fmt = args.format
@@ -120,30 +129,48 @@ def run_export(args) -> int:
     def on_error(i, msg):
         print(f"dhmlite export: frame {i} ({names[i]}): {msg}", file=sys.stderr)
 
+    left = args.side == "left"
     if fmt in ("obj", "ply"):
         if kp is None:
             with torch.inference_mode():
-                verts = fast(torch.tensor([[1.0, 0, 0, 0]]).repeat(1, fast.n_joints, 1))
+                verts = fast(torch.tensor([[1.0, 0, 0, 0]]).repeat(1, fast.n_joints, 1)).numpy()
+            if left:
+                verts = verts * np.array([-1.0, 1.0, 1.0], dtype=verts.dtype)
             names = ["rest"]
         else:
-            verts = decode_frames(fast, kp, valid, on_error=on_error)
+            verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error, where=args.keypoints)
             ok = np.isfinite(verts).all((1, 2))
             verts, names = verts[ok], [n for n, o in zip(names, ok, strict=True) if o]
-        paths = ex.export_posed_meshes(verts, fast.faces, out, fmt, names)
+        faces = fast.faces.cpu().numpy()
+        paths = ex.export_posed_meshes(verts, faces[:, ::-1].copy() if left else faces, out, fmt, names)
         print(f"wrote {len(paths)} {fmt.upper()} mesh(es) to {out}/")
         return 0
-    # gltf
+    # gltf: the right hand's skin and poses (left frames mirrored into right-hand space),
+    # mirrored as a whole for a left hand
     poses = root = None
     if kp is not None:
-        ok = np.array([frame_error(kp[i], valid[i]) is None for i in range(len(kp))])
-        for i in np.flatnonzero(~ok):
-            on_error(int(i), frame_error(kp[i], valid[i]))
-        with torch.inference_mode():
-            pose = fast.solve(torch.as_tensor(kp[ok], dtype=torch.float32))
-        poses, root = pose.quaternions, pose.root
+        check_size_of_frames(fast, kp, valid, args.keypoints)
+        check_side_of_frames(fast, kp, valid, args.side, args.keypoints)
+        solved = []
+        for i in range(len(kp)):
+            err = frame_error(kp[i], valid[i])
+            if err is None:
+                try:
+                    with torch.inference_mode():
+                        solved.append(fast.solve(torch.as_tensor(kp[i:i + 1], dtype=torch.float32), side=args.side))
+                except InputError as e:
+                    err = e.detail
+            if err is not None:
+                on_error(i, err)
+        if solved:
+            poses = torch.cat([p.quaternions for p in solved])
+            root = torch.cat([p.root for p in solved])
+    hand = fast.hand()
+    if left:
+        hand, poses, root = ex.mirror_skin(hand, poses, root)
     if out.suffix.lower() not in (".gltf", ".glb"):
         out = out.with_suffix(".glb")
-    info = ex.export_gltf(fast.hand(), out, poses=poses, root=root, fps=args.fps, scale=args.scale)
+    info = ex.export_gltf(hand, out, poses=poses, root=root, fps=args.fps, scale=args.scale)
     print(f"wrote {out} ({info['bytes'] / 1e6:.2f} MB): {info['verts']} vertices, {info['joints']} joints"
           + (f", an animation of {len(poses)} frames at {args.fps:g} fps" if poses is not None else ""))
     return 0
@@ -193,8 +220,8 @@ def register(sub, formatter):
                    help="left: mirror the keypoints into right-hand space and the meshes back. Frames whose "
                         "palm is the other hand's are refused (a file all of them: exit 2, naming --side)")
     p.add_argument("--units", choices=("mm", "cm", "m"), default=None,
-                   help="units of the keypoint file (default: guessed per frame from the hand's size, wrist to "
-                        "middle-finger MCP; a file whose frames disagree is refused)")
+                   help="units of the keypoint file; unset: guessed per frame from the hand's size, wrist to "
+                        "middle-finger MCP (a file whose frames disagree is refused)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
                         "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
@@ -213,12 +240,15 @@ def register(sub, formatter):
             "               solve included (its SVD palm fit replaced by Horn's method), batch N fixed.\n"
             "  torchscript  the same signature, traced (torch.jit.load).\n"
             "  obj, ply     posed meshes, one per frame of --keypoints (the rest pose without), in OUT/.\n"
+            "               --side left: the keypoints are a left hand; meshes mirrored as decode does.\n"
             "  gltf         .glb (default) or .gltf: the personalised rest mesh (the decoder's mesh at\n"
             "               the rest pose: template + identity corrective + the pose corrective there,\n"
             "               zero with pose_input 'relative') with its skin: one node per joint in the bind hierarchy,\n"
             "               inverse bind matrices, 4 weights per vertex; metres (glTF's unit) unless\n"
             "               --scale 1; with --keypoints an animation of those frames. The pose\n"
-            "               corrective is not part of a glTF skin.\n"
+            "               corrective is not part of a glTF skin. --side left: the skin (mesh, bind\n"
+            "               matrices) and animation mirrored, for the frames of a left hand.\n"
+            "\nKeypoints: units and handedness as for `dhmlite decode` (--units, --side).\n"
         ),
         formatter_class=formatter,
     )
@@ -229,7 +259,11 @@ def register(sub, formatter):
                         "hand.torchscript.pt, hand.glb, posed_obj/, posed_ply/")
     e.add_argument("--keypoints", "-k", default=None, metavar="FILE", help="frames to pose (obj, ply, gltf)")
     e.add_argument("--units", choices=("mm", "cm", "m"), default=None,
-                   help="units of --keypoints (default: guessed per frame from the hand's size)")
+                   help="units of --keypoints; unset: guessed per frame from the hand's size")
+    e.add_argument("--side", choices=("right", "left"), default="right",
+                   help="obj, ply, gltf: left: the keypoints are a left hand (mirrored into right-hand space "
+                        "for the pose solve) and the meshes, or the glTF's skin and animation, are mirrored "
+                        "back; frames of the other hand than --side are refused")
     e.add_argument("--fps", type=float, default=30.0, help="gltf animation frame rate")
     e.add_argument("--scale", type=float, default=1e-3, help="gltf: mm -> file units (1e-3: metres)")
     e.add_argument("--from-keypoints", action="store_true", help="onnx: also try the keypoints -> verts graph")

@@ -483,6 +483,30 @@ def gltf_document(hand, *, scale: float = 1e-3, poses=None, root=None, fps: floa
     return doc, bytes(buf.data)
 
 
+def mirror_skin(hand, poses=None, root=None):
+    """A right hand's skin and animation carried to the left: reflection ``M`` through
+    x = 0 (what :func:`dhmlite.pose.solver.mirror_points` does to keypoints).
+
+    ``hand`` (HandModel, mm) -> verts ``M v``, faces with their winding flipped (outside
+    stays out), bind ``M B M`` (still rotations); ``poses (T, J, 4)`` local rotations
+    (w, x, y, z) -> those of ``M R M``, ``(w, x, -y, -z)``; ``root (T, 3)`` -> ``M root``.
+    Skinned, the mirrored skin gives the mirror image of the right hand's posed mesh.
+    Returns ``(hand, poses, root)`` (None stays None).
+    """
+    import dataclasses
+
+    M = np.diag([-1.0, 1.0, 1.0, 1.0])
+    faces = np.asarray(hand.faces)[:, ::-1].copy()
+    face_uv = None if hand.face_uv is None else np.asarray(hand.face_uv)[:, ::-1].copy()
+    out = dataclasses.replace(hand, verts=np.asarray(hand.verts) * M.diagonal()[:3], faces=faces,
+                              bind=M @ np.asarray(hand.bind) @ M, face_uv=face_uv)  # fmt: skip
+    if poses is not None:
+        poses = torch.as_tensor(poses) * torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=torch.as_tensor(poses).dtype)
+    if root is not None:
+        root = torch.as_tensor(root) * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.as_tensor(root).dtype)
+    return out, poses, root
+
+
 def export_gltf(hand, path: str | os.PathLike, **kwargs) -> dict:
     """Write :func:`gltf_document` as ``.gltf`` (buffer embedded as a data URI) or ``.glb``
     (binary), chosen by ``path``'s suffix. Returns ``{"path", "bytes", "verts", "joints"}``."""

@@ -25,8 +25,14 @@ KEYPOINT_SUFFIXES = (".npy", ".npz", ".json", ".pts")
 # ---------------------------------------------------------------------------- loading
 def load_model(spec: str | Path):
     """A :class:`~dhmlite.model.decoder.Decoder` from a run folder, a checkpoint, or a
-    template folder (``hand_model/`` or a subject folder holding one); eval mode."""
-    from dhmlite.model.decoder import Decoder
+    template folder (``hand_model/`` or a subject folder holding one); eval mode.
+
+    A template is no trained model: it decodes as the template posed by skinning alone
+    (:func:`~dhmlite.model.decoder.lbs_baseline`, no correctives), re-proportioned to a
+    subject's mean bone lengths over its training keypoints where a subject folder with
+    keypoints is given (as training does, :func:`~dhmlite.model.data.subject_bone_lengths`),
+    else with the template's own; a warning says so."""
+    from dhmlite.model.decoder import lbs_baseline
 
     p = Path(spec)
     if not p.exists():
@@ -34,11 +40,26 @@ def load_model(spec: str | Path):
     if p.is_dir() and (p / "hand.obj").exists():
         from dhmlite.io import load_hand_model
 
-        return Decoder(load_hand_model(p)).eval()
+        log.warning("%s: no trained model (a template): decoding the template posed by skinning alone, no "
+                    "correctives, with the template's bone lengths", p)  # fmt: skip
+        return lbs_baseline(load_hand_model(p)).eval()
     if p.is_dir() and (p / "hand_model" / "hand.obj").exists() and not (p / "run.json").exists():
-        from dhmlite.io import load_hand_model
+        from dhmlite.io import load_hand_model, load_subject
+        from dhmlite.io.subject import MANIFEST
+        from dhmlite.model.data import subject_bone_lengths
 
-        return Decoder(load_hand_model(p / "hand_model")).eval()
+        hand = load_hand_model(p / "hand_model")
+        if (p / MANIFEST).exists() or any((p / "keypoints").rglob("*.pts")):
+            subject = load_subject(p, hand)
+            if subject.split("train"):
+                n = len(subject.split("train"))
+                log.warning("%s: no trained model (a subject folder): decoding its template posed by skinning "
+                            "alone, no correctives, with the subject's mean bone lengths over %d training "
+                            "frame(s)", p, n)  # fmt: skip
+                return lbs_baseline(hand.with_bone_lengths(subject_bone_lengths(subject, hand))).eval()
+        log.warning("%s: no trained model (a subject folder without training keypoints): decoding its template "
+                    "posed by skinning alone, no correctives, with the template's bone lengths", p)  # fmt: skip
+        return lbs_baseline(hand).eval()
     from dhmlite.model.run import load_run
 
     return load_run(p).eval()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import subprocess
 import sys
 
@@ -103,6 +104,71 @@ def test_stream_reports_a_mirrored_frame_and_goes_on(arched_model):
     assert "left hand" in recs[1]["error"] and 'side="left"' in recs[1]["error"]
     assert np.abs(np.array(recs[2]["verts"]) - ref[2]).max() < 2e-3
     assert err.getvalue().startswith("dhmlite decode: frame 1: looks like a left hand")
+
+
+def test_a_template_decodes_by_skinning_alone_and_says_so(model_dir, caplog):
+    """``load_model`` on a hand_model/ folder: the template posed by LBS alone (a NumPy
+    reference, no correctives) and a warning that no trained model is used."""
+    from dhmlite.io import load_hand_model
+    from tests.runtime.conftest import make_decoder
+    from tests.runtime.test_runtime import reference_decode
+
+    with caplog.at_level(logging.WARNING):
+        dec = load_model(model_dir)
+    assert "no trained model" in caplog.text and "skinning alone" in caplog.text
+    gen = torch.Generator().manual_seed(9)
+    q = random_quaternions(3, 22, 0.6, gen)
+    root = torch.randn(3, 3, generator=gen) * 30
+    ref = reference_decode(make_decoder(load_hand_model(model_dir), "none"), q, root)
+    with torch.no_grad():
+        assert np.abs(dec(q, root).double().numpy() - ref).max() < 1e-4
+
+
+def test_a_subject_folder_decodes_with_the_subjects_bone_lengths(small_hand, tmp_path, caplog):
+    """A subject whose keypoints are a hand 1.1x the template's: the decoder's bone lengths
+    are 1.1x the template's (mean over its frames), its skeleton re-proportioned to them."""
+    from dhmlite.io import load_hand_model
+    from dhmlite.model.decoder import Decoder
+
+    folder = tmp_path / "subject"
+    save_hand_model(small_hand, folder / "hand_model")
+    hand = load_hand_model(folder / "hand_model")
+    big = hand.with_bone_lengths(hand.bone_lengths() * 1.1)
+    q = random_quaternions(4, 22, 0.5, torch.Generator().manual_seed(10))
+    q[:, 1] = torch.tensor([1.0, 0, 0, 0])  # thumb0 at rest: |thumb CMC - wrist| is the bind's
+    kp = keypoints_of(Decoder(big, correctives="none"), q).double().numpy()
+    (folder / "keypoints").mkdir()
+    for i in range(len(kp)):
+        write_pts(folder / "keypoints" / f"{i:03d}.pts", kp[i])
+    with caplog.at_level(logging.WARNING):
+        dec = load_model(folder)
+    assert "no trained model" in caplog.text and "bone lengths" in caplog.text
+    assert dec.pose_mlp is None and dec.identity_mlp is None
+    assert np.abs(dec.bone_lengths.double().numpy() - 1.1 * hand.bone_lengths()).max() < 1e-3
+    assert np.abs(dec.bind.double().numpy() - big.bind).max() < 1e-3
+
+
+def test_export_side_left(arched_model, tmp_path, capsys):
+    """``export --side left``: OBJ meshes and the glTF's skin posed by its animation (read
+    by pygltflib) are the right hand's mirrored; without it the left frames are refused."""
+    from tests.runtime.test_export import _gltf_lbs
+
+    folder, fast, kp, ref = arched_model
+    np.save(tmp_path / "left.npy", kp * np.array([-1.0, 1.0, 1.0]))
+    mirrored = ref * np.array([-1.0, 1.0, 1.0])
+    args = ["export", str(folder), "-k", str(tmp_path / "left.npy")]
+    assert main(args + ["-f", "obj", "-o", str(tmp_path / "a")]) == 2
+    assert "--side left" in capsys.readouterr().err
+    assert main(args + ["-f", "obj", "-o", str(tmp_path / "objs"), "--side", "left"]) == 0
+    import trimesh
+
+    m = trimesh.load(tmp_path / "objs" / "000001.obj", process=False, force="mesh")
+    assert np.abs(np.asarray(m.vertices) - mirrored[1]).max() < 1e-3
+    assert (np.asarray(m.faces) == fast.faces.numpy()[:, ::-1]).all()
+    assert main(args + ["-f", "gltf", "-o", str(tmp_path / "h.glb"), "--side", "left"]) == 0
+    for f in (0, 3):
+        posed, _, _ = _gltf_lbs(tmp_path / "h.glb", frame=f)
+        assert np.abs(posed * 1e3 - mirrored[f]).max() < 1e-2, f
 
 
 def test_read_frames_formats(fast_and_frames, tmp_path):
