@@ -13,8 +13,9 @@ from dhmlite.runtime import PRECISIONS, STREAM_FORMATS
 
 _MODEL_HELP = (
     "RUN: a run folder written by `train` (its best checkpoint), a checkpoint .pt, or a\n"
-    "hand_model/ folder or subject folder (then an untrained decoder on that template:\n"
-    "skinning with near-zero correctives)."
+    "hand_model/ folder or subject folder: then no trained model (a warning says so), the\n"
+    "template posed by skinning alone (no correctives), with a subject folder's mean bone\n"
+    "lengths over its training keypoints (as `train` computes them), else the template's."
 )
 
 
@@ -48,7 +49,7 @@ def run_decode(args) -> int:
         except BrokenPipeError:
             return 0
         return 0
-    kp, valid, names = read_frames(args.keypoints)
+    kp, valid, names = read_frames(args.keypoints, args.units)
     bad = []
 
     def on_error(i, msg):
@@ -56,7 +57,7 @@ def run_decode(args) -> int:
         print(f"dhmlite decode: frame {i} ({names[i]}): {msg}", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error)
+    verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error, where=args.keypoints)
     dt = time.perf_counter() - t0
     if args.out == "-":
         out = sys.stdout.buffer if args.stream_format == "f32" else sys.stdout
@@ -85,9 +86,17 @@ def run_export(args) -> int:
     import numpy as np
     import torch
 
+    from dhmlite.errors import InputError
     from dhmlite.runtime import export as ex
     from dhmlite.runtime.fast import FastDecoder
-    from dhmlite.runtime.stream import decode_frames, frame_error, load_model, read_frames
+    from dhmlite.runtime.stream import (
+        check_side_of_frames,
+        check_size_of_frames,
+        decode_frames,
+        frame_error,
+        load_model,
+        read_frames,
+    )
 
     decoder = load_model(args.run)
     fmt = args.format
@@ -115,35 +124,53 @@ def run_export(args) -> int:
     fast = FastDecoder.from_decoder(decoder)
     kp = valid = names = None
     if args.keypoints:
-        kp, valid, names = read_frames(args.keypoints)
+        kp, valid, names = read_frames(args.keypoints, args.units)
 
     def on_error(i, msg):
         print(f"dhmlite export: frame {i} ({names[i]}): {msg}", file=sys.stderr)
 
+    left = args.side == "left"
     if fmt in ("obj", "ply"):
         if kp is None:
             with torch.inference_mode():
-                verts = fast(torch.tensor([[1.0, 0, 0, 0]]).repeat(1, fast.n_joints, 1))
+                verts = fast(torch.tensor([[1.0, 0, 0, 0]]).repeat(1, fast.n_joints, 1)).numpy()
+            if left:
+                verts = verts * np.array([-1.0, 1.0, 1.0], dtype=verts.dtype)
             names = ["rest"]
         else:
-            verts = decode_frames(fast, kp, valid, on_error=on_error)
+            verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error, where=args.keypoints)
             ok = np.isfinite(verts).all((1, 2))
             verts, names = verts[ok], [n for n, o in zip(names, ok, strict=True) if o]
-        paths = ex.export_posed_meshes(verts, fast.faces, out, fmt, names)
+        faces = fast.faces.cpu().numpy()
+        paths = ex.export_posed_meshes(verts, faces[:, ::-1].copy() if left else faces, out, fmt, names)
         print(f"wrote {len(paths)} {fmt.upper()} mesh(es) to {out}/")
         return 0
-    # gltf
+    # gltf: the right hand's skin and poses (left frames mirrored into right-hand space),
+    # mirrored as a whole for a left hand
     poses = root = None
     if kp is not None:
-        ok = np.array([frame_error(kp[i], valid[i]) is None for i in range(len(kp))])
-        for i in np.flatnonzero(~ok):
-            on_error(int(i), frame_error(kp[i], valid[i]))
-        with torch.inference_mode():
-            pose = fast.solve(torch.as_tensor(kp[ok], dtype=torch.float32))
-        poses, root = pose.quaternions, pose.root
+        check_size_of_frames(fast, kp, valid, args.keypoints)
+        check_side_of_frames(fast, kp, valid, args.side, args.keypoints)
+        solved = []
+        for i in range(len(kp)):
+            err = frame_error(kp[i], valid[i])
+            if err is None:
+                try:
+                    with torch.inference_mode():
+                        solved.append(fast.solve(torch.as_tensor(kp[i:i + 1], dtype=torch.float32), side=args.side))
+                except InputError as e:
+                    err = e.detail
+            if err is not None:
+                on_error(i, err)
+        if solved:
+            poses = torch.cat([p.quaternions for p in solved])
+            root = torch.cat([p.root for p in solved])
+    hand = fast.hand()
+    if left:
+        hand, poses, root = ex.mirror_skin(hand, poses, root)
     if out.suffix.lower() not in (".gltf", ".glb"):
         out = out.with_suffix(".glb")
-    info = ex.export_gltf(fast.hand(), out, poses=poses, root=root, fps=args.fps, scale=args.scale)
+    info = ex.export_gltf(hand, out, poses=poses, root=root, fps=args.fps, scale=args.scale)
     print(f"wrote {out} ({info['bytes'] / 1e6:.2f} MB): {info['verts']} vertices, {info['joints']} joints"
           + (f", an animation of {len(poses)} frames at {args.fps:g} fps" if poses is not None else ""))
     return 0
@@ -160,15 +187,22 @@ def register(sub, formatter):
             "(identity corrective baked in, FK per tree level, fused LBS).\n\n"
             + _MODEL_HELP + "\n\n"
             "From a file (--keypoints FILE): .npy (T, 21, 3), .npz ('keypoints', or a WebXR/Leap\n"
-            "capture), .json (a list of frames), a .pts file or a folder of .pts files. Writes OUT/verts.npz (verts\n"
+            "capture), .json (a list of frames), a .pts file or a folder of .pts files; in mm, or\n"
+            "--units, or each frame's units guessed from its hand's size (wrist to middle-finger MCP),\n"
+            "never from how far the hand moves: frames that disagree, or a hand more than 2x the\n"
+            "template's size either way, are refused. Writes OUT/verts.npz (verts\n"
             "(T, V, 3) float32 mm, faces, names; NaN for bad frames), OUT/decode.json and, with\n"
             "--meshes, OUT/meshes/<name>.ply|obj. --out - writes the frames to stdout instead.\n\n"
             "Streaming (--keypoints -): one JSON frame per line on stdin, a list of 21 [x, y, z]\n"
             "(null for a missing keypoint) or {\"keypoints\": [...], \"units\": \"mm\", \"id\": ...};\n"
             "one frame out per line on stdout, flushed: --stream-format f32 writes V*3\n"
             "little-endian float32 (NaN for a bad frame), jsonl writes {\"frame\", \"verts\"} or\n"
-            "{\"frame\", \"error\"}. A bad line (NaN, missing keypoints, wrong count, not JSON)\n"
-            "prints an error for that frame on stderr and the stream goes on.\n\n"
+            "{\"frame\", \"error\"}. A bad line (NaN, missing keypoints, wrong count, not JSON, a\n"
+            "hand of the other side than --side) prints an error for that frame on stderr and the\n"
+            "stream goes on.\n\n"
+            "Handedness: each frame's palm is compared with the template's; a left hand given as\n"
+            "right (or the reverse) is a bad frame, and a file whose frames all are the other\n"
+            "hand is refused with a message to pass --side.\n\n"
             "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
             "OMP_WAIT_POLICY=PASSIVE: spinning OpenMP workers can make a frame 10-20x slower.\n\n"
             "example:  producer | dhmlite decode RUN --keypoints - --stream-format jsonl"
@@ -183,7 +217,11 @@ def register(sub, formatter):
                    help="stdout format: raw float32 frames or JSON lines")
     p.add_argument("--meshes", choices=("ply", "obj"), default=None, help="also write one mesh per frame")
     p.add_argument("--side", choices=("right", "left"), default="right",
-                   help="left: mirror the keypoints into right-hand space and the meshes back")
+                   help="left: mirror the keypoints into right-hand space and the meshes back. Frames whose "
+                        "palm is the other hand's are refused (a file all of them: exit 2, naming --side)")
+    p.add_argument("--units", choices=("mm", "cm", "m"), default=None,
+                   help="units of the keypoint file; unset: guessed per frame from the hand's size, wrist to "
+                        "middle-finger MCP (a file whose frames disagree is refused)")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="bf16: pose corrective's last layer in bfloat16 (faster batches); int8: int8 weights, "
                         "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
@@ -202,12 +240,15 @@ def register(sub, formatter):
             "               solve included (its SVD palm fit replaced by Horn's method), batch N fixed.\n"
             "  torchscript  the same signature, traced (torch.jit.load).\n"
             "  obj, ply     posed meshes, one per frame of --keypoints (the rest pose without), in OUT/.\n"
+            "               --side left: the keypoints are a left hand; meshes mirrored as decode does.\n"
             "  gltf         .glb (default) or .gltf: the personalised rest mesh (the decoder's mesh at\n"
             "               the rest pose: template + identity corrective + the pose corrective there,\n"
             "               zero with pose_input 'relative') with its skin: one node per joint in the bind hierarchy,\n"
             "               inverse bind matrices, 4 weights per vertex; metres (glTF's unit) unless\n"
             "               --scale 1; with --keypoints an animation of those frames. The pose\n"
-            "               corrective is not part of a glTF skin.\n"
+            "               corrective is not part of a glTF skin. --side left: the skin (mesh, bind\n"
+            "               matrices) and animation mirrored, for the frames of a left hand.\n"
+            "\nKeypoints: units and handedness as for `dhmlite decode` (--units, --side).\n"
         ),
         formatter_class=formatter,
     )
@@ -217,6 +258,12 @@ def register(sub, formatter):
                    help="file (onnx, torchscript, gltf) or folder (obj, ply); default hand.onnx, "
                         "hand.torchscript.pt, hand.glb, posed_obj/, posed_ply/")
     e.add_argument("--keypoints", "-k", default=None, metavar="FILE", help="frames to pose (obj, ply, gltf)")
+    e.add_argument("--units", choices=("mm", "cm", "m"), default=None,
+                   help="units of --keypoints; unset: guessed per frame from the hand's size")
+    e.add_argument("--side", choices=("right", "left"), default="right",
+                   help="obj, ply, gltf: left: the keypoints are a left hand (mirrored into right-hand space "
+                        "for the pose solve) and the meshes, or the glTF's skin and animation, are mirrored "
+                        "back; frames of the other hand than --side are refused")
     e.add_argument("--fps", type=float, default=30.0, help="gltf animation frame rate")
     e.add_argument("--scale", type=float, default=1e-3, help="gltf: mm -> file units (1e-3: metres)")
     e.add_argument("--from-keypoints", action="store_true", help="onnx: also try the keypoints -> verts graph")

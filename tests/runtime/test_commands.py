@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import subprocess
 import sys
 
@@ -13,6 +14,7 @@ import pytest
 import torch
 
 from dhmlite.cli import main
+from dhmlite.errors import InputError
 from dhmlite.io import save_hand_model, write_pts
 from dhmlite.runtime.fast import FastDecoder, random_quaternions
 from dhmlite.runtime.stream import StreamDecoder, load_model, read_frames
@@ -55,6 +57,120 @@ def test_decode_file_writes_verts_and_meshes(model_dir, fast_and_frames, tmp_pat
     assert sorted(p.name for p in (out / "meshes").iterdir()) == [f"{i:06d}.ply" for i in good]
 
 
+@pytest.fixture(scope="module")
+def arched_model(tmp_path_factory, arched_hand):
+    """A template whose palm arches (so it has a handedness), right-hand frames and their
+    meshes decoded as right hands."""
+    folder = tmp_path_factory.mktemp("arched") / "hand_model"
+    save_hand_model(arched_hand, folder)
+    dec = load_model(folder)
+    fast = FastDecoder.from_decoder(dec)
+    q = random_quaternions(5, 22, 0.5, torch.Generator().manual_seed(7))
+    kp = keypoints_of(dec, q, torch.randn(5, 3, generator=torch.Generator().manual_seed(8)) * 10).float()
+    return folder, fast, kp.numpy().astype(np.float64), fast.from_keypoints(kp).numpy()
+
+
+def test_decode_refuses_a_left_file_given_as_right(arched_model, tmp_path, capsys):
+    """A file of mirrored (left-hand) frames decoded as right exits 2 naming the file and
+    --side left; with --side left its meshes are the right hand's mirrored; a single
+    mirrored frame in a right-hand file is reported as a bad frame, the others decoded."""
+    folder, fast, kp, ref = arched_model
+    left = kp * np.array([-1.0, 1.0, 1.0])
+    np.save(tmp_path / "left.npy", left)
+    assert main(["decode", str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "left.npy" in err[0] and "--side left" in err[0], err
+    assert main(["decode", str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "b"),
+                 "--side", "left"]) == 0  # fmt: skip
+    got = np.load(tmp_path / "b" / "verts.npz")
+    assert np.abs(got["verts"] - ref * np.array([-1.0, 1.0, 1.0])).max() < 1e-3
+    assert (got["faces"] == fast.faces.numpy()[:, ::-1]).all()
+    mixed = kp.copy()
+    mixed[3] = left[3]
+    np.save(tmp_path / "mixed.npy", mixed)
+    assert main(["decode", str(folder), "-k", str(tmp_path / "mixed.npy"), "-o", str(tmp_path / "c")]) == 0
+    v = np.load(tmp_path / "c" / "verts.npz")["verts"]
+    assert np.isnan(v[3]).all() and np.abs(v[[0, 1, 2, 4]] - ref[[0, 1, 2, 4]]).max() < 1e-3
+    bad = json.loads((tmp_path / "c" / "decode.json").read_text())["bad"]
+    assert [b["frame"] for b in bad] == [3] and "left hand" in bad[0]["error"]
+
+
+def test_stream_reports_a_mirrored_frame_and_goes_on(arched_model):
+    _, fast, kp, ref = arched_model
+    lines = [json.dumps(kp[0].tolist()), json.dumps((kp[1] * [-1.0, 1.0, 1.0]).tolist()), json.dumps(kp[2].tolist())]
+    out, err = io.StringIO(), io.StringIO()
+    assert StreamDecoder(fast, "jsonl").run(lines, out, err) == 1
+    recs = [json.loads(r) for r in out.getvalue().splitlines()]
+    assert "left hand" in recs[1]["error"] and 'side="left"' in recs[1]["error"]
+    assert np.abs(np.array(recs[2]["verts"]) - ref[2]).max() < 2e-3
+    assert err.getvalue().startswith("dhmlite decode: frame 1: looks like a left hand")
+
+
+def test_a_template_decodes_by_skinning_alone_and_says_so(model_dir, caplog):
+    """``load_model`` on a hand_model/ folder: the template posed by LBS alone (a NumPy
+    reference, no correctives) and a warning that no trained model is used."""
+    from dhmlite.io import load_hand_model
+    from tests.runtime.conftest import make_decoder
+    from tests.runtime.test_runtime import reference_decode
+
+    with caplog.at_level(logging.WARNING):
+        dec = load_model(model_dir)
+    assert "no trained model" in caplog.text and "skinning alone" in caplog.text
+    gen = torch.Generator().manual_seed(9)
+    q = random_quaternions(3, 22, 0.6, gen)
+    root = torch.randn(3, 3, generator=gen) * 30
+    ref = reference_decode(make_decoder(load_hand_model(model_dir), "none"), q, root)
+    with torch.no_grad():
+        assert np.abs(dec(q, root).double().numpy() - ref).max() < 1e-4
+
+
+def test_a_subject_folder_decodes_with_the_subjects_bone_lengths(small_hand, tmp_path, caplog):
+    """A subject whose keypoints are a hand 1.1x the template's: the decoder's bone lengths
+    are 1.1x the template's (mean over its frames), its skeleton re-proportioned to them."""
+    from dhmlite.io import load_hand_model
+    from dhmlite.model.decoder import Decoder
+
+    folder = tmp_path / "subject"
+    save_hand_model(small_hand, folder / "hand_model")
+    hand = load_hand_model(folder / "hand_model")
+    big = hand.with_bone_lengths(hand.bone_lengths() * 1.1)
+    q = random_quaternions(4, 22, 0.5, torch.Generator().manual_seed(10))
+    q[:, 1] = torch.tensor([1.0, 0, 0, 0])  # thumb0 at rest: |thumb CMC - wrist| is the bind's
+    kp = keypoints_of(Decoder(big, correctives="none"), q).double().numpy()
+    (folder / "keypoints").mkdir()
+    for i in range(len(kp)):
+        write_pts(folder / "keypoints" / f"{i:03d}.pts", kp[i])
+    with caplog.at_level(logging.WARNING):
+        dec = load_model(folder)
+    assert "no trained model" in caplog.text and "bone lengths" in caplog.text
+    assert dec.pose_mlp is None and dec.identity_mlp is None
+    assert np.abs(dec.bone_lengths.double().numpy() - 1.1 * hand.bone_lengths()).max() < 1e-3
+    assert np.abs(dec.bind.double().numpy() - big.bind).max() < 1e-3
+
+
+def test_export_side_left(arched_model, tmp_path, capsys):
+    """``export --side left``: OBJ meshes and the glTF's skin posed by its animation (read
+    by pygltflib) are the right hand's mirrored; without it the left frames are refused."""
+    from tests.runtime.test_export import _gltf_lbs
+
+    folder, fast, kp, ref = arched_model
+    np.save(tmp_path / "left.npy", kp * np.array([-1.0, 1.0, 1.0]))
+    mirrored = ref * np.array([-1.0, 1.0, 1.0])
+    args = ["export", str(folder), "-k", str(tmp_path / "left.npy")]
+    assert main(args + ["-f", "obj", "-o", str(tmp_path / "a")]) == 2
+    assert "--side left" in capsys.readouterr().err
+    assert main(args + ["-f", "obj", "-o", str(tmp_path / "objs"), "--side", "left"]) == 0
+    import trimesh
+
+    m = trimesh.load(tmp_path / "objs" / "000001.obj", process=False, force="mesh")
+    assert np.abs(np.asarray(m.vertices) - mirrored[1]).max() < 1e-3
+    assert (np.asarray(m.faces) == fast.faces.numpy()[:, ::-1]).all()
+    assert main(args + ["-f", "gltf", "-o", str(tmp_path / "h.glb"), "--side", "left"]) == 0
+    for f in (0, 3):
+        posed, _, _ = _gltf_lbs(tmp_path / "h.glb", frame=f)
+        assert np.abs(posed * 1e3 - mirrored[f]).max() < 1e-2, f
+
+
 def test_read_frames_formats(fast_and_frames, tmp_path):
     _, kp, _ = fast_and_frames
     (tmp_path / "a.json").write_text(json.dumps([k.tolist() for k in kp]))
@@ -71,6 +187,43 @@ def test_read_frames_formats(fast_and_frames, tmp_path):
     with pytest.warns(UserWarning, match="m"):
         got, _, _ = read_frames(tmp_path / "m.npy")
     assert np.abs(got - kp).max() < 1e-6
+
+
+def test_read_frames_units_per_frame_not_from_the_travel(fast_and_frames, tmp_path):
+    """A capture in metres that moves 0.6 m, or in centimetres that moves 50 cm, is read in
+    mm with its root where it was (the units come from each frame's hand size); a capture
+    whose frames disagree is refused, naming the file and the frames."""
+    _, kp, _ = fast_and_frames
+    moved = kp + np.linspace(0, 600.0, len(kp))[:, None, None] * np.array([1.0, 0.2, 0.0])
+    for units, scale in (("m", 1e-3), ("cm", 0.1)):
+        np.save(tmp_path / f"{units}.npy", moved * scale)
+        with pytest.warns(UserWarning, match=f"looks like {units}"):
+            got, _, _ = read_frames(tmp_path / f"{units}.npy")
+        assert np.abs(got - moved).max() < 1e-6, units
+    mixed = moved.copy()
+    mixed[2] *= 1e-3
+    np.save(tmp_path / "mixed.npy", mixed)
+    with pytest.raises(InputError, match=r"mixed\.npy: .*frame\(s\) 2 .*m"):
+        read_frames(tmp_path / "mixed.npy")
+
+
+def test_decode_refuses_keypoints_of_another_size_than_the_template(model_dir, fast_and_frames, tmp_path,
+                                                                   capsys):
+    """Keypoints 3x the template's bone lengths (in mm, so no unit guess catches them)
+    exit 2, naming the file and the ratio; --units says what they are."""
+    _, kp, ref = fast_and_frames
+    np.save(tmp_path / "big.npy", kp * 3.0)
+    assert main(["decode", str(model_dir), "-k", str(tmp_path / "big.npy"), "-o", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "big.npy" in err[0] and "3.0x" in err[0] and "--units" in err[0], err
+    np.save(tmp_path / "cm.npy", kp / 10.0)
+    assert main(["decode", str(model_dir), "-k", str(tmp_path / "cm.npy"), "-o", str(tmp_path / "b"),
+                 "--units", "cm"]) == 0  # fmt: skip
+    assert np.abs(np.load(tmp_path / "b" / "verts.npz")["verts"] - ref).max() < 1e-3
+    out, err = io.StringIO(), io.StringIO()  # a stream: that frame reported, the next decoded
+    assert StreamDecoder(fast_and_frames[0], "jsonl").run([json.dumps((kp[0] * 3).tolist()),
+                                                          json.dumps(kp[1].tolist())], out, err) == 1
+    assert "frame 0: the hand is 3.0x the size" in err.getvalue()
 
 
 def test_read_frames_real_capture(real_data):
