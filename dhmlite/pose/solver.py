@@ -176,21 +176,27 @@ def _frame(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, z], -1)
 
 
-def kabsch(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Rotation ``Q (B, 3, 3)`` minimising ``sum_i |Q (s_i - s_bar) - (t_i - t_bar)|^2``.
-
-    ``source (P, 3)`` or ``(B, P, 3)``, ``target (B, P, 3)``. Reflections are excluded
-    (det Q = +1).
-    """
-    s = source - source.mean(-2, keepdim=True)
-    t = target - target.mean(-2, keepdim=True)
-    H = s.transpose(-1, -2) @ t  # (B, 3, 3) = sum_i s_i t_i^T
+def kabsch_rotation(H: torch.Tensor) -> torch.Tensor:
+    """The rotation ``Q (..., 3, 3)`` maximising ``tr(Q H)`` for ``H (..., 3, 3) = sum_i b_i
+    x_i^T`` (both point sets centred): Q maps the b_i onto the x_i, det Q = +1 (Kabsch's SVD
+    solution; the reference for :func:`horn_outer`'s palm fit in the fused solve)."""
     U, _, Vh = torch.linalg.svd(H)
     V = Vh.transpose(-1, -2)
     d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
     d = torch.where(d == 0, torch.ones_like(d), d)
     V = torch.cat([V[..., :2], V[..., 2:] * d[..., None, None]], -1)
     return V @ U.transpose(-1, -2)
+
+
+def kabsch(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Rotation ``Q (B, 3, 3)`` minimising ``sum_i |Q (s_i - s_bar) - (t_i - t_bar)|^2``.
+
+    ``source (P, 3)`` or ``(B, P, 3)``, ``target (B, P, 3)``. Reflections are excluded
+    (det Q = +1): :func:`kabsch_rotation` of the centred sets' cross-covariance.
+    """
+    s = source - source.mean(-2, keepdim=True)
+    t = target - target.mean(-2, keepdim=True)
+    return kabsch_rotation(s.transpose(-1, -2) @ t)  # H = sum_i s_i t_i^T
 
 
 def _horn_map() -> np.ndarray:
@@ -523,7 +529,6 @@ class PoseSolver(nn.Module):
         buf("parents_ext", np.asarray(PARENTS) + 1, torch.long)  # into [I, G_0..G_21]
         buf("parents_1", np.asarray(PARENTS[1:]), torch.long)
         buf("tip_parent_slot", [3 * k + 2 for k in range(5)], torch.long)
-        buf("sign_last", np.array([1.0, 1.0, 0.0]))
         buf("base_parent_slot", [1, 0, 0, 0, 0], torch.long)  # thumb1 -> thumb0, MCPs -> wrist
         buf("digit_local_rot_T", np.swapaxes(local[dj, :3, :3], -1, -2))
         buf("perm_local", np.argsort([W_, *dj.reshape(-1).tolist(), T0, *_TIPS]), torch.long)
@@ -609,11 +614,7 @@ class PoseSolver(nn.Module):
     # ---------------------------------------------------------------- pieces
     def palm_rotation(self, keypoints: torch.Tensor) -> torch.Tensor:
         """``(B, 3, 3)`` rotation of the palm points from the bind (Kabsch, det +1)."""
-        H = self.kabsch_m @ keypoints  # (B, 3, 3) = sum_i b_i x_i^T, both centred
-        U, _, Vh = torch.linalg.svd(H)
-        det = (torch.cross(H[:, 0], H[:, 1], dim=-1) * H[:, 2]).sum(-1)  # sign = det(U) det(V)
-        d = torch.where(det < 0, -1.0, 1.0).to(H.dtype)
-        return (Vh.transpose(-1, -2) * (self.sign_last + (1 - self.sign_last) * d[:, None, None])) @ U.transpose(-1, -2)
+        return kabsch_rotation(self.kabsch_m @ keypoints)  # H (B, 3, 3) = sum_i b_i x_i^T, both centred
 
     def handedness(self, keypoints: torch.Tensor) -> torch.Tensor:
         """``(B, 21, 3)`` keypoints -> ``(B,)`` the palm's handedness against the template's
