@@ -153,7 +153,10 @@ def test_pose_corrective_sees_the_pose_identity_only_does_not(hand):
     q = random_quats(2, seed=2)
     r_both, r_id = both.rest(q), ident.rest(q)
     assert (r_both[0] - r_both[1]).abs().max() > 1e-3
-    assert r_id.shape == (hand.n_verts, 3)  # no batch: pose-independent
+    # no batch: pose-independent, the template plus the identity MLP's output
+    want = torch.as_tensor(hand.verts) + ident.identity_mlp(ident.alpha).view(hand.n_verts, 3)
+    torch.testing.assert_close(r_id, want.detach(), rtol=0, atol=1e-12)
+    assert (r_id - torch.as_tensor(hand.verts)).abs().max() > 1e-3  # the corrective is not trivially 0
     assert ident.pose_mlp is None and Decoder(hand, correctives="none").identity_mlp is None
 
 

@@ -167,7 +167,7 @@ def test_laplacian_loss_gradcheck_and_zero_on_a_plane_interior():
     lx = uniform_laplacian(faces, len(verts), torch.float64).to_dense() @ torch.tensor(verts)
     interior = ((xx > 0) & (xx < n - 1) & (yy > 0) & (yy < n - 1)).ravel()
     assert torch.allclose(lx[interior], torch.zeros(1, dtype=torch.float64), atol=1e-12)
-    assert per.shape == (1,)
+    torch.testing.assert_close(per, lx.pow(2).sum(-1).mean()[None], rtol=1e-12, atol=0)  # mean |L x|^2
 
 
 # ------------------------------------------------------------------ L_P

@@ -185,13 +185,27 @@ def test_dqs_closed_form_two_joint_blend():
 
 
 def test_dqs_takes_the_short_way_across_hemispheres():
-    """Quaternions q and -q are the same rotation: DQS must not blend them to zero."""
+    """Quaternions q and -q are the same rotation: DQS must blend the pivot's hemisphere.
+
+    Turns of +2 and -2 rad about z have canonical (w >= 0) quaternions ``(cos 1, 0, 0,
+    +-sin 1)`` whose dot product is ``cos 2 < 0``: the second is flipped to ``(-cos 1, 0, 0,
+    sin 1)`` (the turn by ``2 pi - 2``), so weights 0.7 / 0.3 blend to ``(0.4 cos 1, 0, 0,
+    sin 1)``, the turn by ``phi = 2 atan2(sin 1, 0.4 cos 1)`` (about 151 degrees; the long
+    way would give about 64). Both joints share the translation ``t``, so the dual part
+    gives ``R_z(phi) p + t``.
+    """
     A = torch.eye(4, dtype=torch.float64).repeat(1, 2, 1, 1)
-    A[0, :, :3, :3] = torch.as_tensor(Rotation.from_rotvec([0, 0, 3.0]).as_matrix())
-    A[0, 1, :3, :3] = torch.as_tensor(Rotation.from_rotvec([0, 0, -3.2]).as_matrix())  # ~ same, far in angle
-    p = torch.tensor([[10.0, 0.0, 0.0]], dtype=torch.float64)
-    out = dqs(p, torch.tensor([[0.5, 0.5]], dtype=torch.float64), A)
-    assert out.norm() == pytest.approx(10.0, rel=1e-9)
+    A[0, 0, :3, :3] = torch.as_tensor(Rotation.from_rotvec([0, 0, 2.0]).as_matrix())
+    A[0, 1, :3, :3] = torch.as_tensor(Rotation.from_rotvec([0, 0, -2.0]).as_matrix())
+    t = torch.tensor([5.0, -3.0, 7.0], dtype=torch.float64)
+    A[0, :, :3, 3] = t
+    q = matrix_to_quaternion(A[0, :, :3, :3])
+    assert (q[0] * q[1]).sum() < -0.4  # opposite hemispheres after canonicalisation
+    p = torch.tensor([[10.0, 0.0, 0.0], [3.0, -4.0, 5.0]], dtype=torch.float64)
+    out = dqs(p, torch.tensor([[0.7, 0.3], [0.7, 0.3]], dtype=torch.float64), A)
+    phi = 2 * np.arctan2(np.sin(1.0), 0.4 * np.cos(1.0))
+    want = p @ torch.as_tensor(Rotation.from_rotvec([0, 0, phi]).as_matrix()).T + t
+    torch.testing.assert_close(out[0], want, rtol=0, atol=1e-12)
 
 
 def cylinder_rig(length=100.0, radius=10.0, sections=48, rings=60):
@@ -248,8 +262,10 @@ def test_quaternions_against_scipy():
         assert torch.allclose(torch.minimum((q - ref).abs().amax(-1), (q + ref).abs().amax(-1)),
                               torch.zeros(len(q), dtype=torch.float64), atol=1e-7)  # fmt: skip
         assert torch.allclose(quaternion_to_matrix(q), R, atol=1e-9)
-    # batch shapes are kept
-    assert matrix_to_quaternion(torch.eye(3).expand(2, 5, 3, 3)).shape == (2, 5, 4)
+    # batch shapes are kept, each quaternion in its place
+    R = torch.as_tensor(rots.as_matrix()).view(20, 25, 3, 3)
+    ref = canonical_quaternion(torch.as_tensor(rots.as_quat()[:, [3, 0, 1, 2]])).view(20, 25, 4)
+    torch.testing.assert_close(matrix_to_quaternion(R), ref, rtol=0, atol=1e-7)
 
 
 def test_quaternion_multiply_composes_rotations():
