@@ -69,9 +69,15 @@ def test_fused_solve_float32_is_as_close_to_float64_as_the_reference(hands):
 def test_fused_solve_gradients_flow(hands):
     solver = PoseSolver(hands["contract"], dtype=torch.float64)
     kp = _keypoints(hands["contract"], 2, torch.float64, 2).requires_grad_()
-    pose = solver(kp)
-    pose.quaternions.sum().backward()
-    assert torch.isfinite(kp.grad).all() and kp.grad.abs().sum() > 0
+    # the fused path's Jacobian (solver(kp) with a gradient) against central differences
+    lengths = bone_lengths_of(solver._solve_reference(kp.detach(), None, False).joints) * 1.1
+
+    def pose(k):
+        p = solver(k)
+        q = solver(k, bone_lengths=lengths)
+        return p.quaternions, p.joints, q.joints
+
+    assert torch.autograd.gradcheck(pose, (kp,), eps=1e-6, atol=1e-6, fast_mode=True)
 
 
 def test_horn_kabsch_matches_the_svd_kabsch():

@@ -393,10 +393,15 @@ def test_gradients_flow_when_keypoints_require_grad(hand, solver):
     R = anatomical_rotations(2, seed=29, flex=(0.4, 0.9))
     kp, _ = pose_keypoints(hand, R)
     kp = kp.clone().requires_grad_(True)
-    q = solver(kp).quaternions
-    assert q.requires_grad
-    q[..., 1:].sum().backward()
-    assert torch.isfinite(kp.grad).all() and kp.grad.abs().sum() > 0
+    assert solver(kp).quaternions.requires_grad
+    # the Jacobian against central differences in float64 (fast mode: random projections
+    # u^T J v, so a missing or wrong entry anywhere shows)
+    for lengths in (None, mean_bone_lengths(kp.detach(), solver)):
+        def pose(k, lengths=lengths):
+            p = solver(k, bone_lengths=lengths)
+            return p.quaternions, p.joints
+
+        assert torch.autograd.gradcheck(pose, (kp,), eps=1e-6, atol=1e-6, fast_mode=True)
 
 
 def test_input_errors(hand, solver):

@@ -159,7 +159,9 @@ def test_edge_table_pairs_each_edge_with_its_two_faces():
 
 
 # ------------------------------------------------------------------ gradients
-def _sphere_scene(h=40, w=44, subdivisions=2):
+def _sphere_scene(h=40, w=44, subdivisions=1):
+    """An icosphere of radius 40 mm seen by one camera (subdivision 1: 126 coordinates, few
+    enough to difference every one)."""
     m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
     unit = torch.tensor(m.vertices, dtype=torch.float64)
     faces = torch.tensor(m.faces)
@@ -169,19 +171,25 @@ def _sphere_scene(h=40, w=44, subdivisions=2):
     return unit, faces, centre, _torch_cams(cams, torch.float64), (h, w)
 
 
-def _fd_check(fn, x, h, n_check=6, seed=0):
-    """Autograd vs central differences on the ``n_check`` largest gradient entries."""
+def _fd_check(fn, x, h, n_check=6, n_random=6, seed=0):
+    """Autograd vs central differences of every entry of ``x``, compared on the
+    ``n_check`` entries with the largest autograd gradient, the ``n_check`` with the
+    largest finite difference (a gradient autograd misses is large there) and
+    ``n_random`` more drawn at random. Returns ``(autograd, finite differences)`` there."""
     x = x.detach().clone().requires_grad_(True)
     fn(x).backward()
     g = x.grad.reshape(-1)
-    idx = torch.argsort(g.abs(), descending=True)[:n_check]
-    fd = []
-    for i in idx.tolist():
-        xp, xm = x.detach().clone().reshape(-1), x.detach().clone().reshape(-1)
+    flat = x.detach().reshape(-1)
+    fd = torch.empty_like(g)
+    for i in range(len(flat)):
+        xp, xm = flat.clone(), flat.clone()
         xp[i] += h
         xm[i] -= h
-        fd.append((fn(xp.view_as(x)) - fn(xm.view_as(x))).item() / (2 * h))
-    return g[idx], torch.tensor(fd, dtype=g.dtype)
+        fd[i] = (fn(xp.view_as(x)) - fn(xm.view_as(x))).item() / (2 * h)
+    rand = torch.randperm(len(g), generator=torch.Generator().manual_seed(seed))[:n_random]
+    idx = torch.cat([torch.argsort(g.abs(), descending=True)[:n_check],
+                     torch.argsort(fd.abs(), descending=True)[:n_check], rand]).unique()  # fmt: skip
+    return g[idx], fd[idx]
 
 
 def test_gradients_of_interior_pixels_match_finite_differences():
@@ -199,7 +207,7 @@ def test_gradients_of_interior_pixels_match_finite_differences():
         return (render(v[None], faces, K, R, t, H, W).depth[0, 0] * wts).sum()
 
     g, fd = _fd_check(fn, base, 1e-4)
-    assert g.abs().min() > 1e-3
+    assert fd.abs().max() > 1.0  # the compared entries include large ones
     assert torch.allclose(g, fd, rtol=1e-4, atol=1e-6), (g, fd)
 
 
