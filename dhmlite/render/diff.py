@@ -13,6 +13,9 @@ its own ``N`` cameras, in three steps:
    pixel's ray in torch, ``z = n . (v0 - o) / n . d`` (``n`` the triangle's normal, ``o``
    the camera centre, ``d = R^T K^-1 (u, v, 1)`` with unit camera z), with a hand-written
    backward (``dz/dn = -X / (n . d)``, ``dz/d(n . v0) = 1 / (n . d)``, ``X`` the hit point).
+   Both grow as ``1 / cos`` of the angle between ray and normal; past
+   :data:`GRAZING_DEGREES` the backward uses the value at that angle instead (the depth
+   itself stays exact), so that a few grazing pixels cannot dominate a step.
 3. **Antialiasing** (differentiable in the silhouette edges' end points), as nvdiffrast's
    ``antialias`` does it: for every pair of horizontally or vertically neighbouring
    pixels that see different triangles, the occluder (the nearer; background is
@@ -134,14 +137,26 @@ def _check_inputs(verts, faces, K, R, t, height, width):
 
 
 # --------------------------------------------------------------------------- depth op
+#: degrees between a pixel's ray and its face's normal past which the depth's gradient is
+#: bounded: :class:`_PlaneDepth`'s backward takes ``1 / (n . d)`` at most
+#: ``1 / (cos(GRAZING_DEGREES) |n| |d|)`` in magnitude, 11.5 times the head-on value (the
+#: exact one grows as ``1 / cos`` without bound). 85 degrees is also where the tests stop
+#: comparing depth with Open3D's float32 rays.
+GRAZING_DEGREES = 85.0
+
+
 class _PlaneDepth(torch.autograd.Function):
-    """``z = (h - n . o) / (n . d)`` per pixel from a per-face plane table ``(n, h)``."""
+    """``z = (h - n . o) / (n . d)`` per pixel from a per-face plane table ``(n, h)``; the
+    backward's ``1 / (n . d)`` is bounded past :data:`GRAZING_DEGREES`."""
 
     @staticmethod
     def forward(ctx, table, key, origin, dirs):
         g = table[key]
-        inv_q = 1.0 / (g[:, :3] * dirs).sum(1)
+        n_d = (g[:, :3] * dirs).sum(1)
+        inv_q = 1.0 / n_d
         z = (g[:, 3] - (g[:, :3] * origin).sum(1)) * inv_q
+        floor = math.cos(math.radians(GRAZING_DEGREES)) * g[:, :3].norm(dim=1) * dirs.norm(dim=1)
+        inv_q = torch.where(n_d.abs() < floor, torch.copysign(1.0 / floor, n_d), inv_q)
         ctx.save_for_backward(key, origin, dirs, z, inv_q)
         ctx.n_rows = table.shape[0]
         return z

@@ -17,7 +17,7 @@ from dhmlite.render import (
     render_depth,
     sphere_directions,
 )  # fmt: skip
-from dhmlite.render.diff import edge_table, vertex_reach
+from dhmlite.render.diff import GRAZING_DEGREES, edge_table, vertex_reach
 from tests.render.reference import numpy_raycast
 
 NO_AA = DiffRenderSettings(antialias=False)
@@ -211,7 +211,9 @@ def test_gradients_of_interior_pixels_match_finite_differences():
     assert torch.allclose(g, fd, rtol=1e-4, atol=1e-6), (g, fd)
 
 
-def test_gradients_of_silhouette_pixels_match_finite_differences():
+def test_gradients_of_silhouette_pixels_match_finite_differences(monkeypatch):
+    # the rim's occluder pixels are grazing: the exact gradient needs the bound off
+    monkeypatch.setattr("dhmlite.render.diff.GRAZING_DEGREES", 90.0)
     unit, faces, centre, (K, R, t), (H, W) = _sphere_scene()
     base = unit * 40 + centre
     hard = render(base[None], faces, K, R, t, H, W, NO_AA).depth[0, 0]
@@ -232,6 +234,49 @@ def test_gradients_of_silhouette_pixels_match_finite_differences():
 
     g2, fd2 = _fd_check(shift, torch.zeros(3, dtype=torch.float64), 1e-5, n_check=3)
     assert g2.abs().max() > 1.0 and torch.allclose(g2, fd2, rtol=1e-3, atol=1e-3), (g2, fd2)
+
+
+def _tilted_quad(alpha, H=40, W=40, f=400.0):
+    """A 200 x 400 mm quad through the origin whose unit normal ``n`` makes ``alpha``
+    degrees with the optical axis of a camera 500 mm away (``R = I``)."""
+    a = np.radians(alpha)
+    n = np.array([0.0, np.sin(a), -np.cos(a)])  # towards the camera
+    e1, e2 = np.array([1.0, 0, 0]), np.cross(n, [1.0, 0, 0])
+    corners = np.array([100 * i * e1 + 200 * j * e2 for i, j in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]])
+    cams = tuple(torch.tensor(x)[None] for x in (K, np.eye(3), [0.0, 0, 500]))
+    return torch.tensor(corners), torch.tensor([[0, 1, 2], [0, 2, 3]]), n, cams, (H, W)
+
+
+@pytest.mark.parametrize("alpha", [30.0, 88.0])
+def test_depth_gradient_is_bounded_at_grazing_angles(alpha):
+    """Moving the quad by ``s`` along its normal moves pixel ``p``'s depth by ``s / (n . d_p)``
+    (``d_p`` its ray, unit camera z), which grows as 1 / cos of the angle between ``n`` and
+    ``d_p``; the backward uses ``cos(GRAZING_DEGREES) |d_p|`` where ``|n . d_p|`` is smaller.
+    Head-on, the gradient is the exact one (and finite differences'); grazing, it is the
+    bounded one, far below the exact one."""
+    verts, faces, n, (K, R, t), (H, W) = _tilted_quad(alpha)
+    mask = render(verts[None], faces, K, R, t, H, W, NO_AA).mask[0, 0].numpy()
+    inner = mask & np.roll(mask, 1, 0) & np.roll(mask, -1, 0) & np.roll(mask, 1, 1) & np.roll(mask, -1, 1)
+    assert inner.sum() > 100
+    wts = torch.tensor(inner, dtype=torch.float64)
+
+    def fn(s):
+        return (render((verts + s * torch.tensor(n))[None], faces, K, R, t, H, W, NO_AA).depth[0, 0] * wts).sum()
+
+    g, fd = _fd_check(fn, torch.zeros(1, dtype=torch.float64), 1e-5, n_check=1, n_random=0)
+    v, u = np.nonzero(inner)
+    d = np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(K[0].numpy()).T  # (P, 3) rays
+    n_d, length = d @ n, np.linalg.norm(d, axis=1)
+    floor = np.cos(np.radians(GRAZING_DEGREES)) * length
+    exact = (1 / n_d).sum()
+    bounded = np.where(np.abs(n_d) < floor, -1 / floor, 1 / n_d).sum()
+    np.testing.assert_allclose(fd.item(), exact, rtol=1e-5)  # finite differences: the exact one
+    np.testing.assert_allclose(g.item(), bounded, rtol=1e-9)
+    if alpha < GRAZING_DEGREES:
+        assert bounded == exact
+    else:
+        assert abs(exact) > 2 * abs(bounded)
 
 
 # ------------------------------------------------------------------ inverse rendering
