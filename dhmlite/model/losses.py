@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from dhmlite.cache import ContentCache
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 
@@ -367,16 +368,13 @@ def uniform_laplacian(faces, n_verts: int, dtype=torch.float32, device=None) -> 
                                    device=device, check_invariants=False).coalesce()  # fmt: skip
 
 
-_LAPLACIAN_CACHE: dict = {}
+_LAPLACIAN_CACHE = ContentCache()
 
 
 def _cached_laplacian(faces: torch.Tensor, n_verts: int, dtype, device) -> torch.Tensor:
-    key = (faces.data_ptr(), tuple(faces.shape), faces._version, n_verts, dtype, str(device))
-    if key not in _LAPLACIAN_CACHE:
-        if len(_LAPLACIAN_CACHE) > 8:
-            _LAPLACIAN_CACHE.clear()
-        _LAPLACIAN_CACHE[key] = uniform_laplacian(faces, n_verts, dtype, device)
-    return _LAPLACIAN_CACHE[key]
+    """:func:`uniform_laplacian`, cached per faces' content."""
+    return _LAPLACIAN_CACHE.get(faces, (n_verts, dtype, str(device)),
+                                lambda: uniform_laplacian(faces, n_verts, dtype, device))  # fmt: skip
 
 
 def laplacian_loss(verts: torch.Tensor, laplacian: torch.Tensor, reduction: str = "mean") -> torch.Tensor:

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from dhmlite.cache import ContentCache
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 
@@ -77,7 +78,7 @@ class DepthRender:
 
 
 # --------------------------------------------------------------------------- topology
-_EDGE_CACHE: dict = {}
+_EDGE_CACHE = ContentCache()
 
 
 def edge_table(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -107,13 +108,9 @@ def edge_table(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _edges(faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    key = (faces.data_ptr(), tuple(faces.shape), str(faces.device), faces._version)
-    if key not in _EDGE_CACHE:
-        if len(_EDGE_CACHE) > 8:
-            _EDGE_CACHE.clear()
-        _EDGE_CACHE[key] = tuple(torch.as_tensor(x, device=faces.device)
-                                 for x in edge_table(faces.cpu().numpy()))  # fmt: skip
-    return _EDGE_CACHE[key]
+    """:func:`edge_table` as tensors on ``faces``' device, cached per faces' content."""
+    return _EDGE_CACHE.get(faces, (str(faces.device),), lambda: tuple(
+        torch.as_tensor(x, device=faces.device) for x in edge_table(faces.cpu().numpy())))  # fmt: skip
 
 
 # --------------------------------------------------------------------------- checks

@@ -152,6 +152,20 @@ def test_sparse_laplacian_equals_deepandmesh_dense():
     assert torch.allclose(laplacian_loss(x, torch.tensor(m.faces)), want.mean())  # built from faces
 
 
+def test_laplacian_from_faces_follows_their_content_not_their_address():
+    """Topologies of one size, each made where the last was freed (the allocator hands
+    the address back, and the version counter is the same): each gets its own Laplacian."""
+    m = trimesh.creation.icosphere(subdivisions=1)
+    nv = len(m.vertices)
+    perm = np.random.default_rng(0).permutation(nv)
+    x = torch.randn(1, nv, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    for faces in [torch.tensor(m.faces), torch.tensor(perm[m.faces])] * 2:
+        f = torch.empty_like(faces).copy_(faces)
+        want = (torch.tensor(_dense_dhm_laplacian(faces.numpy(), nv)) @ x[0]).pow(2).sum(-1).mean()
+        torch.testing.assert_close(laplacian_loss(x, f), want, rtol=1e-6, atol=0)
+        del f
+
+
 def test_laplacian_loss_gradcheck_and_zero_on_a_plane_interior():
     m = trimesh.creation.icosphere(subdivisions=1)
     L = uniform_laplacian(m.faces, len(m.vertices), torch.float64)

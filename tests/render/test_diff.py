@@ -17,7 +17,7 @@ from dhmlite.render import (
     render_depth,
     sphere_directions,
 )  # fmt: skip
-from dhmlite.render.diff import GRAZING_DEGREES, edge_table, vertex_reach
+from dhmlite.render.diff import GRAZING_DEGREES, _edges, edge_table, vertex_reach
 from tests.render.reference import numpy_raycast
 
 NO_AA = DiffRenderSettings(antialias=False)
@@ -137,16 +137,38 @@ def test_crop_keeps_the_pixels_of_long_edges_among_short_ones():
         assert torch.allclose(crop.depth, full.depth, atol=1e-6)  # float64: exact planes
 
 
+def _slow_edges(faces) -> set:
+    """The undirected edges, face by face."""
+    return {frozenset((int(f[i]), int(f[(i + 1) % 3]))) for f in faces for i in range(3)}
+
+
+def _slow_reach(verts, faces) -> np.ndarray:
+    want = np.zeros(len(verts))
+    for a, b in _slow_edges(faces):  # the slow obvious way
+        d = np.linalg.norm(verts[a] - verts[b])
+        want[a], want[b] = max(want[a], d), max(want[b], d)
+    return want
+
+
 def test_vertex_reach_is_the_longest_incident_edge():
     m = trimesh.creation.icosphere(subdivisions=1)
     m.vertices[0] *= 3.0  # one vertex pulled out: its edges are the longest
     v = torch.tensor(m.vertices)[None]
     got = vertex_reach(v, torch.tensor(m.faces))[0].numpy()
-    want = np.zeros(len(m.vertices))
-    for a, b in m.edges_unique:  # the slow obvious way
-        d = np.linalg.norm(m.vertices[a] - m.vertices[b])
-        want[a], want[b] = max(want[a], d), max(want[b], d)
-    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_allclose(got, _slow_reach(m.vertices, m.faces), rtol=1e-12)
+
+
+def test_edge_cache_follows_the_faces_content_not_their_address():
+    """Topologies of one size, each made where the last was freed (the allocator hands
+    the address back, and the version counter is the same): each gets its own edges."""
+    m = trimesh.creation.icosphere(subdivisions=1)
+    v = torch.tensor(m.vertices)[None]
+    perm = np.random.default_rng(0).permutation(len(m.vertices))
+    for faces in [torch.tensor(m.faces), torch.tensor(perm[m.faces])] * 2:
+        f = torch.empty_like(faces).copy_(faces)
+        assert {frozenset(e) for e in _edges(f)[0].tolist()} == _slow_edges(faces.numpy())
+        np.testing.assert_allclose(vertex_reach(v, f)[0].numpy(), _slow_reach(m.vertices, faces.numpy()), rtol=1e-12)
+        del f
 
 
 def test_edge_table_pairs_each_edge_with_its_two_faces():
