@@ -17,7 +17,7 @@ from dhmlite.render import (
     render_depth,
     sphere_directions,
 )  # fmt: skip
-from dhmlite.render.diff import edge_table, vertex_reach
+from dhmlite.render.diff import GRAZING_DEGREES, _edges, edge_table, vertex_reach
 from tests.render.reference import numpy_raycast
 
 NO_AA = DiffRenderSettings(antialias=False)
@@ -137,16 +137,38 @@ def test_crop_keeps_the_pixels_of_long_edges_among_short_ones():
         assert torch.allclose(crop.depth, full.depth, atol=1e-6)  # float64: exact planes
 
 
+def _slow_edges(faces) -> set:
+    """The undirected edges, face by face."""
+    return {frozenset((int(f[i]), int(f[(i + 1) % 3]))) for f in faces for i in range(3)}
+
+
+def _slow_reach(verts, faces) -> np.ndarray:
+    want = np.zeros(len(verts))
+    for a, b in _slow_edges(faces):  # the slow obvious way
+        d = np.linalg.norm(verts[a] - verts[b])
+        want[a], want[b] = max(want[a], d), max(want[b], d)
+    return want
+
+
 def test_vertex_reach_is_the_longest_incident_edge():
     m = trimesh.creation.icosphere(subdivisions=1)
     m.vertices[0] *= 3.0  # one vertex pulled out: its edges are the longest
     v = torch.tensor(m.vertices)[None]
     got = vertex_reach(v, torch.tensor(m.faces))[0].numpy()
-    want = np.zeros(len(m.vertices))
-    for a, b in m.edges_unique:  # the slow obvious way
-        d = np.linalg.norm(m.vertices[a] - m.vertices[b])
-        want[a], want[b] = max(want[a], d), max(want[b], d)
-    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_allclose(got, _slow_reach(m.vertices, m.faces), rtol=1e-12)
+
+
+def test_edge_cache_follows_the_faces_content_not_their_address():
+    """Topologies of one size, each made where the last was freed (the allocator hands
+    the address back, and the version counter is the same): each gets its own edges."""
+    m = trimesh.creation.icosphere(subdivisions=1)
+    v = torch.tensor(m.vertices)[None]
+    perm = np.random.default_rng(0).permutation(len(m.vertices))
+    for faces in [torch.tensor(m.faces), torch.tensor(perm[m.faces])] * 2:
+        f = torch.empty_like(faces).copy_(faces)
+        assert {frozenset(e) for e in _edges(f)[0].tolist()} == _slow_edges(faces.numpy())
+        np.testing.assert_allclose(vertex_reach(v, f)[0].numpy(), _slow_reach(m.vertices, faces.numpy()), rtol=1e-12)
+        del f
 
 
 def test_edge_table_pairs_each_edge_with_its_two_faces():
@@ -159,7 +181,9 @@ def test_edge_table_pairs_each_edge_with_its_two_faces():
 
 
 # ------------------------------------------------------------------ gradients
-def _sphere_scene(h=40, w=44, subdivisions=2):
+def _sphere_scene(h=40, w=44, subdivisions=1):
+    """An icosphere of radius 40 mm seen by one camera (subdivision 1: 126 coordinates, few
+    enough to difference every one)."""
     m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
     unit = torch.tensor(m.vertices, dtype=torch.float64)
     faces = torch.tensor(m.faces)
@@ -169,19 +193,25 @@ def _sphere_scene(h=40, w=44, subdivisions=2):
     return unit, faces, centre, _torch_cams(cams, torch.float64), (h, w)
 
 
-def _fd_check(fn, x, h, n_check=6, seed=0):
-    """Autograd vs central differences on the ``n_check`` largest gradient entries."""
+def _fd_check(fn, x, h, n_check=6, n_random=6, seed=0):
+    """Autograd vs central differences of every entry of ``x``, compared on the
+    ``n_check`` entries with the largest autograd gradient, the ``n_check`` with the
+    largest finite difference (a gradient autograd misses is large there) and
+    ``n_random`` more drawn at random. Returns ``(autograd, finite differences)`` there."""
     x = x.detach().clone().requires_grad_(True)
     fn(x).backward()
     g = x.grad.reshape(-1)
-    idx = torch.argsort(g.abs(), descending=True)[:n_check]
-    fd = []
-    for i in idx.tolist():
-        xp, xm = x.detach().clone().reshape(-1), x.detach().clone().reshape(-1)
+    flat = x.detach().reshape(-1)
+    fd = torch.empty_like(g)
+    for i in range(len(flat)):
+        xp, xm = flat.clone(), flat.clone()
         xp[i] += h
         xm[i] -= h
-        fd.append((fn(xp.view_as(x)) - fn(xm.view_as(x))).item() / (2 * h))
-    return g[idx], torch.tensor(fd, dtype=g.dtype)
+        fd[i] = (fn(xp.view_as(x)) - fn(xm.view_as(x))).item() / (2 * h)
+    rand = torch.randperm(len(g), generator=torch.Generator().manual_seed(seed))[:n_random]
+    idx = torch.cat([torch.argsort(g.abs(), descending=True)[:n_check],
+                     torch.argsort(fd.abs(), descending=True)[:n_check], rand]).unique()  # fmt: skip
+    return g[idx], fd[idx]
 
 
 def test_gradients_of_interior_pixels_match_finite_differences():
@@ -199,11 +229,13 @@ def test_gradients_of_interior_pixels_match_finite_differences():
         return (render(v[None], faces, K, R, t, H, W).depth[0, 0] * wts).sum()
 
     g, fd = _fd_check(fn, base, 1e-4)
-    assert g.abs().min() > 1e-3
+    assert fd.abs().max() > 1.0  # the compared entries include large ones
     assert torch.allclose(g, fd, rtol=1e-4, atol=1e-6), (g, fd)
 
 
-def test_gradients_of_silhouette_pixels_match_finite_differences():
+def test_gradients_of_silhouette_pixels_match_finite_differences(monkeypatch):
+    # the rim's occluder pixels are grazing: the exact gradient needs the bound off
+    monkeypatch.setattr("dhmlite.render.diff.GRAZING_DEGREES", 90.0)
     unit, faces, centre, (K, R, t), (H, W) = _sphere_scene()
     base = unit * 40 + centre
     hard = render(base[None], faces, K, R, t, H, W, NO_AA).depth[0, 0]
@@ -224,6 +256,49 @@ def test_gradients_of_silhouette_pixels_match_finite_differences():
 
     g2, fd2 = _fd_check(shift, torch.zeros(3, dtype=torch.float64), 1e-5, n_check=3)
     assert g2.abs().max() > 1.0 and torch.allclose(g2, fd2, rtol=1e-3, atol=1e-3), (g2, fd2)
+
+
+def _tilted_quad(alpha, H=40, W=40, f=400.0):
+    """A 200 x 400 mm quad through the origin whose unit normal ``n`` makes ``alpha``
+    degrees with the optical axis of a camera 500 mm away (``R = I``)."""
+    a = np.radians(alpha)
+    n = np.array([0.0, np.sin(a), -np.cos(a)])  # towards the camera
+    e1, e2 = np.array([1.0, 0, 0]), np.cross(n, [1.0, 0, 0])
+    corners = np.array([100 * i * e1 + 200 * j * e2 for i, j in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]])
+    cams = tuple(torch.tensor(x)[None] for x in (K, np.eye(3), [0.0, 0, 500]))
+    return torch.tensor(corners), torch.tensor([[0, 1, 2], [0, 2, 3]]), n, cams, (H, W)
+
+
+@pytest.mark.parametrize("alpha", [30.0, 88.0])
+def test_depth_gradient_is_bounded_at_grazing_angles(alpha):
+    """Moving the quad by ``s`` along its normal moves pixel ``p``'s depth by ``s / (n . d_p)``
+    (``d_p`` its ray, unit camera z), which grows as 1 / cos of the angle between ``n`` and
+    ``d_p``; the backward uses ``cos(GRAZING_DEGREES) |d_p|`` where ``|n . d_p|`` is smaller.
+    Head-on, the gradient is the exact one (and finite differences'); grazing, it is the
+    bounded one, far below the exact one."""
+    verts, faces, n, (K, R, t), (H, W) = _tilted_quad(alpha)
+    mask = render(verts[None], faces, K, R, t, H, W, NO_AA).mask[0, 0].numpy()
+    inner = mask & np.roll(mask, 1, 0) & np.roll(mask, -1, 0) & np.roll(mask, 1, 1) & np.roll(mask, -1, 1)
+    assert inner.sum() > 100
+    wts = torch.tensor(inner, dtype=torch.float64)
+
+    def fn(s):
+        return (render((verts + s * torch.tensor(n))[None], faces, K, R, t, H, W, NO_AA).depth[0, 0] * wts).sum()
+
+    g, fd = _fd_check(fn, torch.zeros(1, dtype=torch.float64), 1e-5, n_check=1, n_random=0)
+    v, u = np.nonzero(inner)
+    d = np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(K[0].numpy()).T  # (P, 3) rays
+    n_d, length = d @ n, np.linalg.norm(d, axis=1)
+    floor = np.cos(np.radians(GRAZING_DEGREES)) * length
+    exact = (1 / n_d).sum()
+    bounded = np.where(np.abs(n_d) < floor, -1 / floor, 1 / n_d).sum()
+    np.testing.assert_allclose(fd.item(), exact, rtol=1e-5)  # finite differences: the exact one
+    np.testing.assert_allclose(g.item(), bounded, rtol=1e-9)
+    if alpha < GRAZING_DEGREES:
+        assert bounded == exact
+    else:
+        assert abs(exact) > 2 * abs(bounded)
 
 
 # ------------------------------------------------------------------ inverse rendering
