@@ -9,7 +9,8 @@
 - joints are stored in tree-level order, so forward kinematics is one batched product per
   level of the tree (5 for a hand) on contiguous slices, no gathers or scatters;
 - a quaternion's rotation matrix is linear in its outer product ``q q^T``, so the 22
-  rotations come from one ``(16, 9)`` product instead of a dozen elementwise ops;
+  joints' transforms (each rotation about its joint's bind position) come from one batched
+  ``(16, 16)`` product instead of a dozen elementwise ops;
 - LBS blends the 22 skinning transforms per vertex with one ``(V, J) x (J, 12)`` product
   and applies them with three fused multiply-adds (the translation is the first one's
   addend); all large intermediates live in workspaces allocated once per batch size (no
@@ -18,6 +19,11 @@
   :data:`INT8_ONEDNN_BATCH` frames on: AMX where the CPU has it);
 - :meth:`FastDecoder.from_keypoints` runs the pose solve (some 70 small ops) as a
   TorchScript graph traced once per batch size, so Python does not run between the ops.
+
+The real-time path (``fast(...)``, in place, in workspaces) and
+:meth:`FastDecoder.decode_functional` (no in-place ops, for tracers and ONNX) share the
+forward kinematics (:func:`chain_transforms`) and the skinning (:func:`blend_skin`); both
+are tested against :mod:`dhmlite.rig.kinematics`, the reference.
 
 Call ``fast(quaternions (B, 22, 4), root=None, out=None) -> (B, V, 3)`` mm, or
 ``fast.from_keypoints(keypoints (B, 21, 3))`` for the whole path (needs the pose solver
@@ -122,13 +128,13 @@ def _pack_int8(q: torch.Tensor, scale: torch.Tensor, engines=("x86", "fbgemm", "
 class _Level:
     start: int  # first joint of this level (level order)
     stop: int
-    parent: int | None  # previous level's slice start when the parents are its joints in order
-    parent_index: torch.Tensor | None  # else indices (level order) of the parents
+    parent_index: torch.Tensor | None  # indices of the parents within the previous level;
+    # None when they are its first ``stop - start`` joints in order (a plain slice)
 
 
 def _level_plan(parents) -> tuple[np.ndarray, list[_Level]]:
     """Joint order sorted by tree depth (``perm[i]`` = original index of level-order joint
-    ``i``) and, per level after the root's, where its parents are."""
+    ``i``) and, per level after the root's, where its parents are in the previous level."""
     parents = np.asarray(parents, dtype=np.int64)
     levels = tree_levels(parents)
     if len(levels[0]) != 1:
@@ -136,36 +142,79 @@ def _level_plan(parents) -> tuple[np.ndarray, list[_Level]]:
     perm = np.concatenate(levels)
     where = np.empty_like(perm)
     where[perm] = np.arange(len(perm))
-    plan, start = [], 1
-    prev = (0, 1)
+    plan, start, prev_start = [], 1, 0
     for lv in levels[1:]:
-        p = where[parents[lv]]
+        p = where[parents[lv]] - prev_start  # a parent is one level up: in the previous level
         stop = start + len(lv)
-        if len(p) <= prev[1] - prev[0] and np.array_equal(p, np.arange(prev[0], prev[0] + len(p))):
-            plan.append(_Level(start, stop, int(prev[0]), None))
-        else:
-            plan.append(_Level(start, stop, None, torch.as_tensor(p)))
-        prev = (start, stop)
-        start = stop
+        plan.append(_Level(start, stop, None if np.array_equal(p, np.arange(len(p))) else torch.as_tensor(p)))
+        prev_start, start = start, stop
     return perm, plan
 
 
+def chain_transforms(C: torch.Tensor, plan: list[_Level], out: torch.Tensor | None = None) -> torch.Tensor:
+    """Forward kinematics on skinning transforms, one batched product per tree level:
+    ``A_root = C_root``, ``A_j = A_parent(j) @ C_j``.
+
+    ``C (J, B, 4, 4)``: per joint (level order, :func:`_level_plan`) its rotation about its
+    bind position in world space (:meth:`FastDecoder.conjugations`). Returns ``A (J, B, 4,
+    4)``, the skinning transforms (:func:`dhmlite.rig.kinematics.skinning_transforms` of
+    :func:`~dhmlite.rig.kinematics.forward_kinematics`, in level order). ``out (J, B, 4,
+    4)``: written in place and returned (the real-time path's workspace); None: the
+    levels are concatenated, no in-place op (what tracers and exporters need).
+    """
+    done = [C[:1] if out is None else out[:1].copy_(C[:1])]
+    for lv in plan:
+        prev = done[-1]
+        par = prev[:lv.stop - lv.start] if lv.parent_index is None else prev.index_select(0, lv.parent_index)
+        done.append(torch.matmul(par, C[lv.start:lv.stop], out=None if out is None else out[lv.start:lv.stop]))
+    return torch.cat(done) if out is None else out
+
+
+def blend_skin(a12: torch.Tensor, weights_t: torch.Tensor, x: torch.Tensor, blend: torch.Tensor | None = None,
+               soa: torch.Tensor | None = None) -> torch.Tensor:
+    """Linear blend skinning, component-major (:func:`dhmlite.rig.kinematics.lbs`):
+    ``a12 (C * 12, J)`` each frame's skinning transforms' top 3 x 4 rows, row-major, frame
+    by frame (:func:`_top_rows`); ``weights_t (J, V)``; ``x (C, 3V)`` rest vertices, x of
+    every vertex, then y, then z; mm. Returns ``(C, 3, V)`` posed vertices, mm: the blended
+    transforms as one 2D product, applied with three multiply-adds (the translation is the
+    first one's addend). ``blend (C * 12, V)``, ``soa (C, 3, V)``: workspaces to write
+    into (None: allocated; no in-place op on inputs either way)."""
+    C, V = x.shape[0], weights_t.shape[1]
+    T = torch.mm(a12, weights_t, out=blend).view(C, 3, 4, V)
+    xs = x.view(C, 1, 3, V)
+    acc = torch.addcmul(T[:, :, 3], T[:, :, 0], xs[:, :, 0], out=soa)
+    acc = torch.addcmul(acc, T[:, :, 1], xs[:, :, 1], out=soa)
+    return torch.addcmul(acc, T[:, :, 2], xs[:, :, 2], out=soa)
+
+
+def _top_rows(A: torch.Tensor) -> torch.Tensor:
+    """``A (J, B, 4, 4)`` -> ``(B * 12, J)``: rows 0-2 of each frame's transforms, what
+    :func:`blend_skin` takes."""
+    J, B = A.shape[:2]
+    return A[..., :3, :].permute(1, 2, 3, 0).reshape(B * 12, J)
+
+
 def _conjugation_maps(bind: np.ndarray) -> np.ndarray:
-    """``(J, 16, 12)``: flattened ``q_j q_j^T`` -> the top 3 rows of ``C_j = bind_j
-    [R(q_j) 0; 0 1] bind_j^-1`` (row-major 3 x 4), exact for unit quaternions.
+    """``(J, 16, 16)``: flattened ``q_j q_j^T`` -> ``C_j = bind_j [R(q_j) 0; 0 1]
+    bind_j^-1`` (row-major 4 x 4), exact for unit quaternions.
 
     ``C_j`` is joint j's rotation expressed in world space about its bind position; the
     skinning transforms then follow the tree as ``A_j = A_parent(j) @ C_j`` (because
-    ``bind_parent @ bind_local_j = bind_j``), so FK runs directly on skinning transforms.
+    ``bind_parent @ bind_local_j = bind_j``), so FK runs directly on skinning transforms
+    (:func:`chain_transforms`). The constant entries (the translations' ``pos`` terms, the
+    bottom row's 1) come from ``ww + xx + yy + zz = 1``.
     """
     M = quat_outer_to_matrix().numpy().reshape(16, 3, 3)
     Rb = bind[:, :3, :3]
     pos = bind[:, :3, 3]
     rot = np.einsum("pbd,jab,jcd->jpac", M, Rb, Rb)  # (J, 16, 3, 3)
     diag = np.zeros(16)
-    diag[[0, 5, 10, 15]] = 1.0  # ww + xx + yy + zz = 1 carries the constant terms
+    diag[[0, 5, 10, 15]] = 1.0
     trans = diag[None, :, None] * pos[:, None, :] - np.einsum("jpac,jc->jpa", rot, pos)
-    return np.concatenate([rot, trans[..., None]], -1).reshape(len(bind), 16, 12)
+    top = np.concatenate([rot, trans[..., None]], -1)  # (J, 16, 3, 4)
+    bottom = np.zeros((len(bind), 16, 1, 4))
+    bottom[:, :, 0, 3] = diag
+    return np.concatenate([top, bottom], 2).reshape(len(bind), 16, 16)
 
 
 class FastDecoder(nn.Module):
@@ -177,7 +226,7 @@ class FastDecoder(nn.Module):
     ``pose_input="relative"``, less the MLP's value at rest), mm;
     ``w1t (4J, H)``, ``b1 (H,)`` the pose MLP's first layer; ``w2t (H, 3V)`` its last
     layer (float32; bfloat16 is stored transposed, ``(3V, H)``; int8 too, with
-    ``w2_scale (3V,)``, and prepacked for fbgemm and oneDNN on the CPU); ``conj (J, 16, 12)`` see :func:`_conjugation_maps`;
+    ``w2_scale (3V,)``, and prepacked for fbgemm and oneDNN on the CPU); ``conj (J, 16, 16)`` see :func:`_conjugation_maps`;
     ``weights_t (J, V)``; ``bind (J, 4, 4)`` (original order, for :meth:`hand`).
     """
 
@@ -281,11 +330,8 @@ class FastDecoder(nn.Module):
             if len(self._ws) >= 4:  # keep the few batch sizes in use
                 self._ws.pop(next(iter(self._ws)))
             J, V, dt = self.n_joints, self.n_verts, self.rest.dtype
-            conj = torch.zeros(J, B, 4, 4, dtype=dt, device=device)
-            conj[..., 3, 3] = 1
             ws = {
-                "c12": torch.empty(J, B, 12, dtype=dt, device=device),
-                "conj": conj,  # C_j as 4 x 4 (last row constant)
+                "conj": torch.empty(J, B, 16, dtype=dt, device=device),  # C_j, 4 x 4 row-major
                 "skin": torch.empty(J, B, 4, 4, dtype=dt, device=device),  # A_j
                 "x": torch.empty(B, 3 * V, dtype=dt, device=device),  # component-major
                 "blend": torch.empty(min(B, LBS_CHUNK) * 12, V, dtype=dt, device=device),
@@ -295,6 +341,11 @@ class FastDecoder(nn.Module):
         return ws
 
     # ------------------------------------------------------------------ decoding
+    # Both decode paths, :meth:`_decode` (in place, in workspaces: the real-time path) and
+    # :meth:`decode_functional` (no in-place ops: tracing, ONNX), are built from the same
+    # pieces: :meth:`_level_quaternions`, :meth:`_pose_hidden`, :meth:`conjugations`,
+    # :func:`chain_transforms` (FK) and :func:`blend_skin` (LBS). Only the pose
+    # corrective's last product differs (the precision's kernel, or its exportable form).
     @torch.inference_mode()
     def forward(self, quaternions: torch.Tensor, root: torch.Tensor | None = None,
                 out: torch.Tensor | None = None) -> torch.Tensor:
@@ -309,18 +360,44 @@ class FastDecoder(nn.Module):
             check_shape(out, (B, self.n_verts, 3), "out")
         return self._decode(quaternions, root, out)
 
+    def _level_quaternions(self, quaternions: torch.Tensor) -> torch.Tensor:
+        """``(B, J, 4)`` -> ``(J, B, 4)`` unit quaternions in level order, on this
+        decoder's device and dtype."""
+        q = quaternions.to(device=self.rest.device, dtype=self.rest.dtype).transpose(0, 1).index_select(0, self.perm)
+        return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def _pose_hidden(self, q: torch.Tensor) -> torch.Tensor:
+        """``q (J, B, 4)`` level order -> ``(B, H)`` the pose MLP's hidden layer (its input
+        the canonical (w >= 0) quaternions)."""
+        pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(q.shape[1], -1)
+        return torch.relu(torch.addmm(self.b1, pv, self.w1t))
+
+    def conjugations(self, q: torch.Tensor, root: torch.Tensor | None = None,
+                     out: torch.Tensor | None = None) -> torch.Tensor:
+        """``q (J, B, 4)`` unit quaternions, level order -> ``C (J, B, 4, 4)``: each joint's
+        rotation in world space about its bind position, ``bind_j R(q_j) bind_j^-1``, one
+        product with the maps of :func:`_conjugation_maps`; the root's moved by ``root (B,
+        3)`` mm less its bind position (None: not moved). ``out (J, B, 16)``: written in
+        place (None: no in-place op)."""
+        J, B = q.shape[:2]
+        C = torch.bmm((q[..., :, None] * q[..., None, :]).view(J, B, 16), self.conj, out=out).view(J, B, 4, 4)
+        if root is None:
+            return C
+        shift = root.to(device=C.device, dtype=C.dtype) - self.root_bind  # (B, 3)
+        if out is not None:
+            C[0, :, :3, 3] += shift
+            return C
+        return torch.cat([C[:1] + torch.nn.functional.pad(shift[None, :, :, None], (3, 0, 0, 1)), C[1:]], 0)
+
     def _decode(self, quaternions, root, out):
-        B, J, V = quaternions.shape[0], self.n_joints, self.n_verts
+        B, V = quaternions.shape[0], self.n_verts
         dt, dev = self.rest.dtype, self.rest.device
         ws = self._workspace(B, dev)
-        # (J, B, 4) unit quaternions in level order
-        q = quaternions.to(device=dev, dtype=dt).transpose(0, 1).index_select(0, self.perm)
-        q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min_(1e-12)
+        q = self._level_quaternions(quaternions)
         # corrected rest mesh x = rest + pose corrective (its bias is in rest)
         x = ws["x"]
         if self.has_pose:
-            pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(B, 4 * J)
-            h = torch.addmm(self.b1, pv, self.w1t).relu_()
+            h = self._pose_hidden(q)
             if self.w2t.dtype == dt:
                 torch.addmm(self.rest, h, self.w2t, out=x)
             elif self.precision == "int8w" and dev.type == "cpu":  # int8 weights, bf16 activations
@@ -339,33 +416,14 @@ class FastDecoder(nn.Module):
                 torch.add(self.rest, torch.nn.functional.linear(h.to(self.w2t.dtype), self.w2t), out=x)
         else:
             x.copy_(self.rest.expand(B, -1))
-        # C_j = bind_j R_j bind_j^-1, linear in q q^T; then A_j = A_parent @ C_j per level
-        outer = (q[..., :, None] * q[..., None, :]).view(J, B, 16)
-        conj, skin = ws["conj"], ws["skin"]
-        conj[..., :3, :] = torch.bmm(outer, self.conj, out=ws["c12"]).view(J, B, 3, 4)
-        if root is not None:
-            conj[0, :, :3, 3] += root.to(device=dev, dtype=dt) - self.root_bind
-        skin[0] = conj[0]
-        for lv in self._plan:
-            n = lv.stop - lv.start
-            if lv.parent is not None:
-                par = skin[lv.parent:lv.parent + n]
-            else:
-                par = skin.index_select(0, lv.parent_index)
-            torch.matmul(par, conj[lv.start:lv.stop], out=skin[lv.start:lv.stop])
-        # LBS, component-major, LBS_CHUNK frames at a time (so the blended transforms stay
-        # in cache): blended transforms (C, 12, V) as one 2D product, applied with 3
-        # multiply-adds
-        a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B * 12, J)
+        A = chain_transforms(self.conjugations(q, root, out=ws["conj"]), self._plan, out=ws["skin"])
+        # LBS_CHUNK frames at a time, so that the blended transforms stay in cache
+        a12 = _top_rows(A)
         if out is None:
             out = torch.empty(B, V, 3, dtype=dt, device=dev)
         for s in range(0, B, LBS_CHUNK):
             C = min(LBS_CHUNK, B - s)
-            blend = torch.mm(a12[12 * s:12 * (s + C)], self.weights_t, out=ws["blend"][:12 * C]).view(C, 3, 4, V)
-            xs = x[s:s + C].view(C, 1, 3, V)
-            soa = torch.addcmul(blend[:, :, 3], blend[:, :, 0], xs[:, :, 0], out=ws["soa"][:C])
-            soa.addcmul_(blend[:, :, 1], xs[:, :, 1])
-            soa.addcmul_(blend[:, :, 2], xs[:, :, 2])
+            soa = blend_skin(a12[12 * s:12 * (s + C)], self.weights_t, x[s:s + C], ws["blend"][:12 * C], ws["soa"][:C])
             out[s:s + C].copy_(soa.transpose(1, 2))
         return out
 
@@ -373,36 +431,18 @@ class FastDecoder(nn.Module):
         """The same math as :meth:`forward` without workspaces or in-place ops (what
         tracers and exporters need): ``quaternions (B, J, 4)``, ``root (B, 3)`` mm ->
         ``(B, V, 3)`` mm. Slower in eager torch (it allocates every intermediate)."""
-        B, J, V = quaternions.shape[0], self.n_joints, self.n_verts
-        q = quaternions.transpose(0, 1).index_select(0, self.perm)
-        q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
+        B = quaternions.shape[0]
+        q = self._level_quaternions(quaternions)
         x = self.rest.expand(B, -1)
         if self.has_pose:
-            pv = torch.where(q[..., :1] < 0, -q, q).transpose(0, 1).reshape(B, 4 * J)
-            h = torch.relu(torch.addmm(self.b1, pv, self.w1t))
+            h = self._pose_hidden(q)
             if self.w2t.dtype == torch.int8:  # the dequantised weights (what ONNX gets)
                 w2t = (self.w2t.to(x.dtype) * self.w2_scale[:, None]).t()
             else:
                 w2t = self.w2t if self.w2t.dtype == x.dtype else self.w2t.t()
             x = x + torch.mm(h.to(w2t.dtype), w2t).to(x.dtype)
-        c = torch.bmm((q[..., :, None] * q[..., None, :]).reshape(J, B, 16), self.conj).reshape(J, B, 3, 4)
-        shift = torch.cat([torch.zeros_like(root)[..., None].expand(B, 3, 3),
-                           (root - self.root_bind)[..., None]], -1)  # fmt: skip
-        c = torch.cat([c[:1] + shift[None], c[1:]], 0)
-        bottom = torch.zeros_like(c[:, :, :1, :])
-        bottom[..., 3] = 1
-        C = torch.cat([c, bottom], 2)  # (J, B, 4, 4)
-        skin = C[:1]
-        for lv in self._plan:  # levels are contiguous and in order: skin holds joints [0, start)
-            par = skin[lv.parent:lv.parent + lv.stop - lv.start] if lv.parent is not None \
-                else skin.index_select(0, lv.parent_index)
-            skin = torch.cat([skin, par @ C[lv.start:lv.stop]], 0)
-        a12 = skin[..., :3, :].permute(1, 2, 3, 0).reshape(B, 12, J)
-        blend = (a12 @ self.weights_t).view(B, 3, 4, V)
-        xs = x.view(B, 1, 3, V)
-        soa = blend[:, :, 3] + blend[:, :, 0] * xs[:, :, 0] + blend[:, :, 1] * xs[:, :, 1] \
-            + blend[:, :, 2] * xs[:, :, 2]
-        return soa.transpose(1, 2).contiguous()
+        A = chain_transforms(self.conjugations(q, root), self._plan)
+        return blend_skin(_top_rows(A), self.weights_t, x).transpose(1, 2).contiguous()
 
     # ------------------------------------------------------------------ keypoints
     def pose_solver(self):

@@ -15,6 +15,9 @@ from dhmlite.runtime.fast import (
     INT8_ONEDNN_BATCH,
     FastDecoder,
     _level_plan,
+    _top_rows,
+    blend_skin,
+    chain_transforms,
     int8_weight_kernel,
     precision_error,
     quat_outer_to_matrix,
@@ -101,6 +104,9 @@ def test_fast_matches_decoder_and_reference(small_hand, gen, correctives):
     slow = reference_decode(dec, q, root)
     assert np.abs(got - ref).max() < 1e-3, np.abs(got - ref).max()
     assert np.abs(got - slow).max() < 1e-3, np.abs(got - slow).max()
+    functional = fast.decode_functional(q, root).numpy()  # the traced / exported form
+    assert np.abs(functional - ref).max() < 1e-3, np.abs(functional - ref).max()
+    assert np.abs(functional - slow).max() < 1e-3, np.abs(functional - slow).max()
     if correctives != "none":  # the correctives are really there (a few mm)
         bare = reference_decode(make_decoder(small_hand, "none"), q, root)
         assert np.abs(slow - bare).max() > 0.5
@@ -154,6 +160,51 @@ def _shuffled(hand: HandModel, seed: int = 0) -> HandModel:
     parents = np.array([-1 if hand.parents[o] < 0 else new_of_old[hand.parents[o]] for o in order])
     return HandModel(hand.verts, hand.faces, [f"j{o}" for o in order], parents, hand.bind[order],
                      hand.weights[:, order])  # fmt: skip
+
+
+def _reference_skinning(dec, q, root):
+    """``(B, J, 4, 4)`` skinning transforms by the reference FK of :mod:`dhmlite.rig.kinematics`."""
+    from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix, skinning_transforms
+
+    return skinning_transforms(forward_kinematics(quaternion_to_matrix(q), dec.bind, dec.parents, root), dec.bind)
+
+
+@pytest.mark.parametrize("order", ["tree", "shuffled"])  # shuffled: the plan's gather branch
+@pytest.mark.parametrize("inplace", [True, False])  # the workspace path of _decode / decode_functional's
+def test_fast_forward_kinematics_is_the_reference(small_hand, gen, order, inplace):
+    hand = small_hand if order == "tree" else _shuffled(small_hand, 3)
+    dec = Decoder(hand, correctives="none", dtype=torch.float64).eval()
+    fast = FastDecoder.from_decoder(dec)
+    B = 5
+    q = random_quaternions(B, 22, 1.5, gen).double()
+    for root in (None, torch.randn(B, 3, generator=gen, dtype=torch.float64) * 30):
+        ref = _reference_skinning(dec, q, root)[:, fast.perm].transpose(0, 1)  # (J, B, 4, 4) level order
+        ql = fast._level_quaternions(q)
+        if inplace:
+            ws = fast._workspace(B, ql.device)
+            C = fast.conjugations(ql, root, out=ws["conj"])
+            A = chain_transforms(C, fast._plan, out=ws["skin"])
+            assert A.data_ptr() == ws["skin"].data_ptr()
+        else:
+            A = chain_transforms(fast.conjugations(ql, root), fast._plan)
+        assert (A - ref).abs().max() < 1e-9, float((A - ref).abs().max())
+
+
+@pytest.mark.parametrize("workspaces", [True, False])
+def test_fast_skinning_is_the_reference_lbs(small_hand, gen, workspaces):
+    from dhmlite.rig.kinematics import lbs
+
+    dec = Decoder(small_hand, correctives="none", dtype=torch.float64).eval()
+    B, V = 3, dec.n_verts
+    A = _reference_skinning(dec, random_quaternions(B, 22, 1.5, gen).double(), torch.randn(B, 3, generator=gen))
+    rest = dec.template + torch.randn(B, V, 3, generator=gen, dtype=torch.float64)  # per-frame rest meshes
+    ref = lbs(rest, dec.weights, A)
+    x = rest.transpose(1, 2).reshape(B, 3 * V)  # component-major
+    a12 = _top_rows(A.transpose(0, 1))
+    ws = (torch.empty(B * 12, V, dtype=torch.float64), torch.empty(B, 3, V, dtype=torch.float64)) if workspaces else ()
+    got = blend_skin(a12, dec.weights.t().contiguous(), x, *ws).transpose(1, 2)
+    assert (got - ref).abs().max() < 1e-9, float((got - ref).abs().max())
+    assert (ref - rest).abs().max() > 1.0  # the pose moves the mesh
 
 
 def test_any_joint_order(small_hand, gen):
