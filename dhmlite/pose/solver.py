@@ -107,7 +107,7 @@ from torch import nn
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
-from dhmlite.rig.kinematics import _SHEPPERD, matrix_to_quaternion, quat_outer_to_matrix
+from dhmlite.rig.kinematics import matrix_to_quaternion, quat_outer_to_matrix
 
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
@@ -603,9 +603,6 @@ class PoseSolver(nn.Module):
         anc_full = np.zeros((N_JOINTS, N_JOINTS))
         anc_full[:, 1:] = _ancestors(PARENTS)[:, 1:]
         buf("ancestors_full", anc_full)  # (22, 22), the root's column 0
-        shep_w, shep_b = _SHEPPERD
-        buf("shepperd_w", shep_w)
-        buf("shepperd_b", shep_b)
         self.horn_power = horn_power(dtype)
         self.fallback_scale = 1.0 / 0.09
         lo, hi = self.cos_range
@@ -775,17 +772,7 @@ class PoseSolver(nn.Module):
             joints = torch.baddbmm(p[:, :1], lengths, d)
         if self.root_mode == "palm":  # the wrist where the rigid palm fits its keypoints best
             joints = joints + (centroid - q_palm[:, None] - p[:, :1])
-        return Pose(R, self._quaternions(R), joints[:, 0], joints, mirrored)
-
-    def _quaternions(self, R: torch.Tensor) -> torch.Tensor:
-        """:func:`~dhmlite.rig.kinematics.matrix_to_quaternion` in fewer ops: ``(B, J, 3,
-        3) -> (B, J, 4)``, w >= 0 (Shepperd: the row of ``4 q q^T`` with the largest
-        diagonal entry, normalised and signed by its w)."""
-        rows = torch.addmm(self.shepperd_b, R.reshape(-1, 9), self.shepperd_w).view(-1, 4, 4)
-        q = rows.gather(1, rows.diagonal(dim1=-2, dim2=-1).argmax(-1).view(-1, 1, 1).expand(-1, 1, 4))
-        norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-        q = q / torch.where(q[..., :1] < 0, -norm, norm)
-        return q.view(R.shape[:-2] + (4,))
+        return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, mirrored)
 
     def _solve_reference(self, keypoints: torch.Tensor, bone_lengths, mirrored: bool) -> Pose:
         """The step-by-step construction (SVD palm fit, :meth:`rotations`,

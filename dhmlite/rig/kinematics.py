@@ -153,8 +153,11 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     """``(..., 3, 3)`` rotations -> ``(..., 4)`` unit quaternions (w, x, y, z), w >= 0.
 
     Shepperd's method, branch-free: the four candidate rows ``4 q_k q`` are one linear map
-    of the matrix entries; the row with the largest diagonal ``4 q_k^2`` is normalised. Exact
-    near 180 degrees, few ops (it runs per frame at decode time), exports to ONNX.
+    of the matrix entries; the row with the largest diagonal ``4 q_k^2`` is normalised and
+    signed by its w in one division (the four diagonals sum to 4, so the largest is >= 1
+    and so is that row's norm: no epsilon). Exact near 180 degrees, few ops (the pose
+    solver runs it per frame at decode time, traced), exports to ONNX. The one conversion
+    in the package.
     """
     key = (R.dtype, R.device)
     Wb = _SHEPPERD_CACHE.get(key)
@@ -163,10 +166,9 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
             Wb = tuple(torch.as_tensor(a, dtype=R.dtype, device=R.device) for a in _SHEPPERD)
         _SHEPPERD_CACHE[key] = Wb
     rows = torch.addmm(Wb[1], R.reshape(-1, 9), Wb[0]).view(-1, 4, 4)
-    k = rows.diagonal(dim1=-2, dim2=-1).argmax(-1)
-    q = rows[torch.arange(rows.shape[0], device=R.device), k]
-    q = q * torch.rsqrt((q * q).sum(-1, keepdim=True).clamp_min(1e-24))
-    return canonical_quaternion(q).view(*R.shape[:-2], 4)
+    q = rows.gather(1, rows.diagonal(dim1=-2, dim2=-1).argmax(-1).view(-1, 1, 1).expand(-1, 1, 4))
+    norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    return (q / torch.where(q[..., :1] < 0, -norm, norm)).view(*R.shape[:-2], 4)
 
 
 def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from dhmlite.pose.solver import PoseSolver, bone_lengths_of, horn_kabsch, kabsch
-from dhmlite.rig.kinematics import matrix_to_quaternion, quaternion_to_matrix
+from dhmlite.rig.kinematics import quaternion_to_matrix
 from tests.pose.test_solver import contract_bind, skeleton_joints  # noqa: F401  (the test hand)
 
 
@@ -51,8 +51,6 @@ def test_fused_solve_matches_the_reference(hands, name):
                 assert dr < tol_r and dq < tol_r, (name, dtype, float(dr), float(dq))
                 assert dj < tol_j, (name, dtype, float(dj))
                 assert torch.equal(got.root, got.joints[:, 0])
-        # the fused quaternions are kinematics' matrix_to_quaternion of the same rotations
-        assert (solver._quaternions(got.rotations) - matrix_to_quaternion(got.rotations)).abs().max() < 10 * tol_r
 
 
 def test_fused_solve_float32_is_as_close_to_float64_as_the_reference(hands):
