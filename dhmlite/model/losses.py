@@ -1,5 +1,6 @@
 """The three training losses: depth maps (L_DM, with the wrist mask), penetration (L_P)
-and Laplacian smoothness (L_L); ``L = L_P + L_DM + 5 L_L`` (:func:`total_loss`).
+and Laplacian smoothness (L_L); the trainer weighs them, ``L = L_P + L_DM + 5 L_L`` by
+default (:func:`dhmlite.model.train.total_loss`, the weights ``TrainConfig.w_*``).
 
 Plain functions on batched tensors; dtype and device follow the inputs.
 
@@ -425,27 +426,3 @@ def laplacian_loss(verts: torch.Tensor, laplacian: torch.Tensor, reduction: str 
     if reduction != "mean":
         raise InputError(f"expected 'mean' or 'none', got {reduction!r}", "reduction")
     return per_vertex.mean()
-
-
-# --------------------------------------------------------------------------- total
-LAPLACIAN_WEIGHT = 5.0
-
-
-@dataclass(frozen=True)
-class Losses:
-    """The terms and ``total = penetration + depth + laplacian_weight * laplacian``."""
-
-    total: torch.Tensor
-    penetration: torch.Tensor
-    depth: torch.Tensor
-    laplacian: torch.Tensor
-
-    def items(self) -> dict:
-        """Detached floats of every term (for logging)."""
-        return {k: float(getattr(self, k).detach()) for k in ("total", "penetration", "depth", "laplacian")}
-
-
-def total_loss(penetration: torch.Tensor, depth: torch.Tensor, laplacian: torch.Tensor,
-               laplacian_weight: float = LAPLACIAN_WEIGHT) -> Losses:
-    """``L = L_P + L_DM + 5 L_L`` (the paper's lambda = 5)."""
-    return Losses(penetration + depth + laplacian_weight * laplacian, penetration, depth, laplacian)

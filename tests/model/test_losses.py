@@ -15,7 +15,6 @@ from dhmlite.model.losses import (
     laplacian_loss,
     penetration_loss,
     penetration_spheres,
-    total_loss,
     uniform_laplacian,
     wrist_mask,
 )  # fmt: skip
@@ -283,9 +282,17 @@ def test_penetration_loss_is_batched_and_differentiable():
     assert torch.autograd.gradcheck(lambda a, b: penetration_loss(a, b, small), (j, v))
 
 
-def test_total_loss_weights():
-    out = total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(3.0))
-    assert out.total.item() == 1 + 2 + 5 * 3 and out.items()["laplacian"] == 3.0
+def test_trainers_total_is_the_papers_with_the_default_weights():
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.train import total_loss
+
+    cfg = TrainConfig()
+    weights = {"depth": cfg.w_depth, "penetration": cfg.w_penetration, "laplacian": cfg.w_laplacian}
+    terms = {"penetration": torch.tensor([1.0, 0.5]), "depth": torch.tensor([2.0, 0.0]),
+             "laplacian": torch.tensor([3.0, 0.25])}  # fmt: skip
+    assert torch.equal(total_loss(terms, weights), torch.tensor([1 + 2 + 5 * 3, 0.5 + 0 + 5 * 0.25]))
+    with pytest.raises(InputError, match="objective"):
+        total_loss({"depth": torch.tensor([1.0])}, {"laplacian": 5.0})
 
 
 def test_opening_default_engine_identical_at_the_training_size():
