@@ -199,7 +199,7 @@ def paper_depth_settings(stride: int = 1):
     from dhmlite.model.data import wrist_kernel
     from dhmlite.model.losses import DepthLossSettings
 
-    return DepthLossSettings(mask="either", wrist=True, kernel=wrist_kernel(TrainConfig().wrist_kernel, stride),
+    return DepthLossSettings(mask="union", wrist=True, kernel=wrist_kernel(TrainConfig().wrist_kernel, stride),
                              reduction="none")
 
 

@@ -16,15 +16,19 @@ from pathlib import Path
 
 from dhmlite.errors import InputError
 from dhmlite.io.files import parse_toml, read_text
+from dhmlite.model.decoder import CORRECTIVES, POSE_INPUTS, SKINNING
+from dhmlite.model.losses import DEPTH_MASKS
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
+#: The allowed values of the string settings; the model's own come from the modules that
+#: implement them (the decoder's, the depth loss's), so a new one is added in one place.
 CHOICES = {
     "frames": ("selection", "all", "random"),
-    "depth_mask": ("union", "intersection"),
-    "correctives": ("both", "identity", "none"),
-    "skinning": ("lbs", "dqs"),
-    "pose_input": ("absolute", "relative"),
+    "depth_mask": DEPTH_MASKS,
+    "correctives": CORRECTIVES,
+    "skinning": tuple(SKINNING),
+    "pose_input": POSE_INPUTS,
     "refine_pose": ("none", "root", "full"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }

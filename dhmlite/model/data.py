@@ -267,7 +267,7 @@ class DepthObjective:
         self.faces = torch.as_tensor(faces, dtype=torch.int64)
         self.terms = tuple(terms)
         self.depth_settings = losses.DepthLossSettings(
-            mask={"union": "either", "intersection": "both"}[config.depth_mask],
+            mask=config.depth_mask,
             wrist=config.wrist_mask, kernel=wrist_kernel(config.wrist_kernel, config.stride), reduction="none")
         self.vertex_error = vertex_error
         self.names = self.terms + (("vertex_mm",) if vertex_error else ())

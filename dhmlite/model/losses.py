@@ -8,7 +8,7 @@ Plain functions on batched tensors; dtype and device follow the inputs.
   no counterpart for and that form blobs at least ``kernel x kernel`` wide (the forearm
   and the wrist of a scan), found by a morphological opening of ``GT \\ (GT & pred)``.
 - :func:`depth_loss`: smooth-L1 between rendered and (wrist-masked) ground-truth depth over
-  the pixels where either is foreground (the paper), or only where both are (DeepHandMesh).
+  the union of the two silhouettes (the paper), or their intersection (DeepHandMesh).
 - :func:`penetration_loss`: DeepHandMesh's, rigid (spheres along non-adjacent bones) and
   non-rigid (fingertip bones against the skin of the palm and thumb base).
 - :func:`laplacian_loss`: DeepHandMesh's uniform Laplacian ``|L x|^2`` with a sparse ``L``.
@@ -117,7 +117,9 @@ def wrist_mask(gt_mask: torch.Tensor, pred_mask: torch.Tensor, kernel: int = 13,
 
 
 # --------------------------------------------------------------------------- L_DM
-DEPTH_MASKS = ("either", "both")
+#: The pixels L_DM counts (``TrainConfig.depth_mask``): the union of the rendered and the
+#: (wrist-masked) ground-truth silhouettes, or their intersection.
+DEPTH_MASKS = ("union", "intersection")
 REDUCTIONS = ("pixels", "masked", "none")
 
 
@@ -126,8 +128,9 @@ class DepthLossSettings:
     """Settings of :func:`depth_loss`.
 
     Attributes:
-        mask: ``"either"`` (default, the paper: pixels where the prediction or the masked
-            ground truth is foreground) or ``"both"`` (DeepHandMesh: only where both are).
+        mask: ``"union"`` (default, the paper: pixels where the prediction or the masked
+            ground truth is foreground) or ``"intersection"`` (DeepHandMesh: only where both
+            are); :data:`DEPTH_MASKS`.
         wrist: apply :func:`wrist_mask` to the ground truth (default True).
         kernel: side of the wrist mask's opening (default 13, the paper's).
         engine: morphology engine of the opening (default ``"doubling"``, tested identical
@@ -139,7 +142,7 @@ class DepthLossSettings:
             each the ``"pixels"`` mean of its own maps).
     """
 
-    mask: str = "either"
+    mask: str = "union"
     wrist: bool = True
     kernel: int = 13
     engine: str = "doubling"
@@ -182,7 +185,7 @@ def depth_loss(pred_depth: torch.Tensor, gt_depth: torch.Tensor,
     if settings.wrist:
         gt = masked_ground_truth(pred_depth, gt, settings.kernel, settings.engine)
     pred_fg, gt_fg = pred_depth.detach() != 0, gt != 0
-    mask = (pred_fg | gt_fg) if settings.mask == "either" else (pred_fg & gt_fg)
+    mask = (pred_fg | gt_fg) if settings.mask == "union" else (pred_fg & gt_fg)
     per_pixel = F.smooth_l1_loss(pred_depth, gt, reduction="none", beta=settings.beta) * mask
     if settings.reduction == "none":
         return per_pixel.flatten(1).mean(1)

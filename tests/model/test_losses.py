@@ -93,10 +93,10 @@ def test_depth_loss_masks_closed_form():
     gt[..., 2, :] = 400.0
     pred[..., 2, :] = 400.5  # row 2: both, 0.5 mm apart (quadratic part: 0.125)
     off = DepthLossSettings(wrist=False, reduction="masked")
-    # either: rows 0 and 1 cost |500| - 0.5 each, row 2 0.125; 12 pixels
+    # union: rows 0 and 1 cost |500| - 0.5 each, row 2 0.125; 12 pixels
     want = (8 * 499.5 + 4 * 0.125) / 12
     assert torch.isclose(depth_loss(pred, gt, off), torch.tensor(want, dtype=torch.float64))
-    both = DepthLossSettings(mask="both", wrist=False, reduction="masked")
+    both = DepthLossSettings(mask="intersection", wrist=False, reduction="masked")
     assert torch.isclose(depth_loss(pred, gt, both), torch.tensor(0.125, dtype=torch.float64))
     pixels = DepthLossSettings(wrist=False)  # DeepHandMesh's: over all 16 pixels
     assert torch.isclose(depth_loss(pred, gt, pixels), torch.tensor(want * 12 / 16, dtype=torch.float64))
@@ -124,7 +124,7 @@ def test_depth_loss_checks_shapes():
     with pytest.raises(InputError, match="gt_depth"):
         depth_loss(torch.zeros(1, 2, 8, 8), torch.zeros(1, 2, 8, 9))
     with pytest.raises(InputError, match="mask"):
-        DepthLossSettings(mask="union")
+        DepthLossSettings(mask="either")  # the old word: one vocabulary, the config's
 
 
 # ------------------------------------------------------------------ L_L

@@ -35,6 +35,23 @@ def test_defaults_are_the_paper():
     assert load_config(preset("paper")) == c
 
 
+def test_model_choices_are_the_implementing_modules_own():
+    """Every choice the config accepts is one the decoder or the depth loss accepts (they
+    are the same tuples, not copies)."""
+    from dhmlite.model.config import CHOICES
+    from dhmlite.model.decoder import CORRECTIVES, POSE_INPUTS, DecoderSpec
+    from dhmlite.model.losses import DEPTH_MASKS, DepthLossSettings
+
+    assert CHOICES["correctives"] is CORRECTIVES and CHOICES["pose_input"] is POSE_INPUTS
+    assert CHOICES["depth_mask"] is DEPTH_MASKS
+    for name in ("correctives", "skinning", "pose_input"):
+        for value in CHOICES[name]:
+            DecoderSpec(**{name: value})
+    for value in CHOICES["depth_mask"]:
+        DepthLossSettings(mask=value)
+        TrainConfig(depth_mask=value).validate()
+
+
 def test_toml_and_yaml_files_and_precedence(tmp_path):
     (tmp_path / "a.toml").write_text('lr = 1e-4\nepochs = 3\nskinning = "dqs"\n')
     (tmp_path / "b.yaml").write_text("train:\n  epochs: 5\n  wrist_mask: false\n")

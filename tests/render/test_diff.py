@@ -349,8 +349,8 @@ def test_inverse_rendering_needs_the_silhouette_term_fast():
     r0 = 40.0
     # 60 steps: at 40 the fit had not yet settled on every CPU (0.52 mm off centre on a
     # Cascade Lake, under 0.4 mm on a Sapphire Rapids; 0.06 mm at 60 on the former)
-    with_sil = _inverse_sphere(True, "either", iters=60, size=48)
-    without = _inverse_sphere(False, "either", iters=60, size=48)
+    with_sil = _inverse_sphere(True, "union", iters=60, size=48)
+    without = _inverse_sphere(False, "union", iters=60, size=48)
     assert with_sil[0] < 0.01 * r0 and with_sil[1] < 0.01 * r0, with_sil
     assert without[0] > 10 * with_sil[0] and without[1] > 10 * with_sil[1], (with_sil, without)
 
@@ -358,8 +358,8 @@ def test_inverse_rendering_needs_the_silhouette_term_fast():
 @pytest.mark.slow
 def test_inverse_rendering_of_a_sphere_full():
     r0 = 40.0
-    with_sil = _inverse_sphere(True, "either", iters=80, size=64, free_iters=60)
-    without = _inverse_sphere(False, "either", iters=80, size=64, free_iters=60)
+    with_sil = _inverse_sphere(True, "union", iters=80, size=64, free_iters=60)
+    without = _inverse_sphere(False, "union", iters=80, size=64, free_iters=60)
     print(f"silhouette on: centre {with_sil[0]:.3f} mm, radius {with_sil[1]:.3f} mm, surface "
           f"{with_sil[2]:.3f} mm; off: {without[0]:.3f}, {without[1]:.3f}, {without[2]:.3f} mm")  # fmt: skip
     assert max(with_sil) < 0.01 * r0, with_sil
