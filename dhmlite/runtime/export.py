@@ -128,51 +128,6 @@ def export_onnx(decoder, path: str | os.PathLike, *, opset: int = 17, check: boo
     return {"path": str(path), "max_diff_mm": diff, "bytes": size}
 
 
-def horn_rotation(H: torch.Tensor, squarings: int = 12) -> torch.Tensor:
-    """The rotation ``Q (B, 3, 3)`` maximising ``tr(Q H)`` for ``H (B, 3, 3) = sum_i b_i
-    x_i^T`` (Kabsch's problem: Q maps the b_i onto the x_i, det Q = +1), without an SVD:
-    Horn's quaternion method, the top eigenvector of a symmetric 4 x 4 matrix found by
-    repeated squaring (power 2^squarings) of the matrix shifted to be positive
-    semi-definite. Matrix products only, so it exports to ONNX; agrees with the SVD
-    solution unless the two largest eigenvalues nearly coincide (an ill-posed fit)."""
-    from dhmlite.rig.kinematics import quaternion_to_matrix
-
-    Sxx, Sxy, Sxz = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-    Syx, Syy, Syz = H[:, 1, 0], H[:, 1, 1], H[:, 1, 2]
-    Szx, Szy, Szz = H[:, 2, 0], H[:, 2, 1], H[:, 2, 2]
-    N = torch.stack([
-        torch.stack([Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx], -1),
-        torch.stack([Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz], -1),
-        torch.stack([Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy], -1),
-        torch.stack([Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz], -1),
-    ], -2)  # fmt: skip
-    norm = torch.sqrt((N * N).sum((-1, -2), keepdim=True)).clamp_min(1e-30)
-    P = N / norm + torch.eye(4, dtype=H.dtype, device=H.device)  # eigenvalues in [0, 2]
-    for _ in range(squarings):
-        P = P @ P
-        P = P / torch.sqrt((P * P).sum((-1, -2), keepdim=True)).clamp_min(1e-30)
-    # P ~ u u^T: its largest column is u times its largest |entry|
-    col = torch.argmax((P * P).sum(-2), -1)  # (B,)
-    q = torch.gather(P, 2, col[:, None, None].expand(-1, 4, 1))[..., 0]
-    return quaternion_to_matrix(q)
-
-
-def _palm_rotation_horn(self, keypoints: torch.Tensor) -> torch.Tensor:
-    return horn_rotation(self.kabsch_m @ keypoints)
-
-
-def onnx_pose_solver(hand):
-    """A :class:`dhmlite.pose.solver.PoseSolver` whose palm fit (an SVD, which ONNX lacks)
-    is :func:`horn_rotation`; everything else is the solver's own."""
-    from dhmlite.pose.solver import PoseSolver
-
-    solver = PoseSolver(hand)
-    if not hasattr(solver, "kabsch_m") or not hasattr(solver, "palm_rotation"):
-        raise _NotExported("the pose solver has no palm_rotation/kabsch_m to replace its SVD with")
-    solver.palm_rotation = _palm_rotation_horn.__get__(solver)
-    return solver
-
-
 class _KeypointGraph(nn.Module):
     def __init__(self, solver, decoder, graph: str = "fast"):
         super().__init__()
@@ -191,15 +146,18 @@ def export_keypoints_onnx(decoder, path: str | os.PathLike, keypoints: torch.Ten
     ``keypoints``: example frames, also used for the check against torch; their count is
     the graph's batch size, fixed (the pose solver builds tensors from the batch size,
     which the tracer records as constants): export with one frame for a live loop.
-    The pose solver's palm fit (an SVD) is replaced by :func:`horn_rotation` in the graph;
-    the check compares onnxruntime with the unmodified solver + decoder in torch.
+    The solver's forward path (:meth:`~dhmlite.pose.solver.PoseSolver._solve`) has no SVD
+    (its palm fit is Horn's, :func:`~dhmlite.pose.solver.horn_outer`), so it traces as it
+    is; the check compares onnxruntime with the solver + the torch Decoder itself.
     Returns ``{"path", "max_diff_mm", "bytes"}``, or ``{"path": None, "reason"}`` when the
     pose solver does not export (e.g. an op ONNX lacks) or does not match torch.
     """
     kp = torch.as_tensor(keypoints, dtype=torch.float32)
     path = Path(path)
     try:
-        graph = _KeypointGraph(onnx_pose_solver(decoder.hand()), decoder.eval())
+        from dhmlite.pose.solver import PoseSolver
+
+        graph = _KeypointGraph(PoseSolver(decoder.hand()), decoder.eval())
         with atomic_path(path) as tmp:
             with torch.no_grad(), _quiet_tracing(), _silenced_stdout():
                 torch.onnx.export(graph, (kp,), str(tmp), input_names=["keypoints"], output_names=["verts"],
@@ -208,8 +166,6 @@ def export_keypoints_onnx(decoder, path: str | os.PathLike, keypoints: torch.Ten
 
             sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
             got = sess.run(None, {"keypoints": kp.numpy()})[0]
-            from dhmlite.pose.solver import PoseSolver
-
             with torch.no_grad():
                 ref = _KeypointGraph(PoseSolver(decoder.hand()), decoder, "decoder")(kp).numpy()
             diff = float(np.abs(got - ref).max())

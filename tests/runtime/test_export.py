@@ -54,22 +54,6 @@ def test_onnx_of_a_relative_pose_input_decoder(small_hand, tmp_path, gen, graph)
     assert np.abs(got - ref).max() < 1e-3
 
 
-def test_horn_rotation_matches_the_svd_kabsch(gen):
-    from dhmlite.pose.solver import kabsch
-    from dhmlite.rig.kinematics import quaternion_to_matrix
-
-    B = 200
-    Q = quaternion_to_matrix(torch.randn(B, 4, generator=gen, dtype=torch.float64))
-    src = torch.randn(B, 6, 3, generator=gen, dtype=torch.float64) * torch.tensor([40.0, 30, 8])
-    dst = src @ Q.transpose(-1, -2) + torch.randn(B, 6, 3, generator=gen, dtype=torch.float64) * 2
-    s, t = src - src.mean(1, keepdim=True), dst - dst.mean(1, keepdim=True)
-    H = s.transpose(-1, -2) @ t
-    got = ex.horn_rotation(H)
-    ref = kabsch(src, dst)
-    assert (got - ref).abs().max() < 1e-9
-    assert (ex.horn_rotation(H.float()) - ref).abs().max() < 1e-5
-
-
 def test_keypoints_onnx_matches_the_solver_and_decoder(small_decoder, tmp_path, gen):
     ort = pytest.importorskip("onnxruntime")
     from dhmlite.pose.solver import PoseSolver
