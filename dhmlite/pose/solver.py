@@ -188,21 +188,10 @@ def kabsch_rotation(H: torch.Tensor) -> torch.Tensor:
     return V @ U.transpose(-1, -2)
 
 
-def kabsch(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Rotation ``Q (B, 3, 3)`` minimising ``sum_i |Q (s_i - s_bar) - (t_i - t_bar)|^2``.
-
-    ``source (P, 3)`` or ``(B, P, 3)``, ``target (B, P, 3)``. Reflections are excluded
-    (det Q = +1): :func:`kabsch_rotation` of the centred sets' cross-covariance.
-    """
-    s = source - source.mean(-2, keepdim=True)
-    t = target - target.mean(-2, keepdim=True)
-    return kabsch_rotation(s.transpose(-1, -2) @ t)  # H = sum_i s_i t_i^T
-
-
 def _horn_map() -> np.ndarray:
     """``(9, 16)``: flattened ``H (3, 3)`` (row-major) -> flattened Horn matrix ``N (4, 4)``
     whose top eigenvector is the quaternion (w, x, y, z) of the rotation maximising
-    ``tr(Q H)`` (Horn 1987; the same ``N`` as :func:`dhmlite.runtime.export.horn_rotation`)."""
+    ``tr(Q H)`` (Horn 1987)."""
     M = np.zeros((9, 16))
     for e in range(9):
         S = np.zeros(9)
@@ -269,20 +258,6 @@ def horn_outer(N: torch.Tensor, powers: tuple[int, ...], shift: torch.Tensor | N
             P = P / torch.linalg.vector_norm(P, dim=(-2, -1), keepdim=True)
         P = _matrix_power(P, power)
     return P.view(N.shape)
-
-
-def horn_kabsch(H: torch.Tensor, power: tuple[int, ...] | None = None) -> torch.Tensor:
-    """The rotation ``Q (B, 3, 3)`` maximising ``tr(Q H)`` for ``H (B, 3, 3) = sum_i b_i
-    x_i^T`` (both point sets centred; Q maps the b_i onto the x_i, det Q = +1): what
-    :func:`kabsch` returns, by a fixed number of 4 x 4 matrix products (:func:`horn_outer`,
-    no SVD, exports to ONNX), the rotation read off ``u u^T`` linearly (no sign to choose).
-    ``power`` defaults to :func:`horn_power` of the dtype."""
-    power = horn_power(H.dtype) if power is None else power
-    to_n = torch.as_tensor(_horn_map(), dtype=H.dtype, device=H.device)
-    to_r = torch.as_tensor(_outer_to_rotation(), dtype=H.dtype, device=H.device)
-    P = horn_outer((H.reshape(-1, 9) @ to_n).view(-1, 4, 4), power).reshape(-1, 16)
-    tr = P[:, [0, 5, 10, 15]].sum(-1, keepdim=True)
-    return ((P @ to_r) / tr).view(*H.shape[:-2], 3, 3)
 
 
 def digit_frames(

@@ -1,7 +1,8 @@
 """The fused pose path (PoseSolver._solve: one product for everything linear in the
 keypoints, Horn's palm fit by matrix squaring, batched frames) against the step-by-step
 reference (_solve_reference: SVD Kabsch, digit_frames, per-piece products), and the
-SVD-free palm fit against the SVD Kabsch."""
+SVD-free palm fit (horn_outer, composed below as the fused path does) against the SVD
+Kabsch."""
 
 from __future__ import annotations
 
@@ -9,7 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from dhmlite.pose.solver import PoseSolver, bone_lengths_of, horn_kabsch, kabsch
+from dhmlite.pose.solver import (
+    PoseSolver,
+    _horn_map,
+    _outer_to_rotation,
+    bone_lengths_of,
+    horn_outer,
+    horn_power,
+    kabsch_rotation,
+)
 from dhmlite.rig.kinematics import quaternion_to_matrix
 from tests.pose.test_solver import contract_bind, skeleton_joints  # noqa: F401  (the test hand)
 
@@ -23,6 +32,27 @@ def hands():
     contract = HandModel(np.zeros((0, 3)), np.zeros((0, 3), int), JOINT_NAMES, PARENTS, contract_bind(p),
                          np.zeros((0, 22)))  # fmt: skip
     return {"contract": contract, "stand-in": stand_in_hand(500)}  # calibrated and not
+
+
+def kabsch(source, target):
+    """The SVD fit of two centred point sets (the library's kabsch_rotation)."""
+    s = source - source.mean(-2, keepdim=True)
+    t = target - target.mean(-2, keepdim=True)
+    return kabsch_rotation(s.transpose(-1, -2) @ t)
+
+
+def horn_kabsch(H: torch.Tensor, power: tuple[int, ...] | None = None) -> torch.Tensor:
+    """The rotation ``Q (B, 3, 3)`` maximising ``tr(Q H)`` for ``H (B, 3, 3) = sum_i b_i
+    x_i^T`` (both point sets centred; Q maps the b_i onto the x_i, det Q = +1): what
+    :func:`kabsch` returns, by a fixed number of 4 x 4 matrix products (:func:`horn_outer`,
+    no SVD, exports to ONNX), the rotation read off ``u u^T`` linearly (no sign to choose).
+    ``power`` defaults to :func:`horn_power` of the dtype."""
+    power = horn_power(H.dtype) if power is None else power
+    to_n = torch.as_tensor(_horn_map(), dtype=H.dtype, device=H.device)
+    to_r = torch.as_tensor(_outer_to_rotation(), dtype=H.dtype, device=H.device)
+    P = horn_outer((H.reshape(-1, 9) @ to_n).view(-1, 4, 4), power).reshape(-1, 16)
+    tr = P[:, [0, 5, 10, 15]].sum(-1, keepdim=True)
+    return ((P @ to_r) / tr).view(*H.shape[:-2], 3, 3)
 
 
 def _keypoints(hand, n, dtype, seed, noise=6.0):
