@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 
 
@@ -90,8 +91,6 @@ def surface_distances(candidates: dict, faces, truth, truth_faces, n: int = 5000
     Returns:
         ``{name: (N,) float64 mm}``.
     """
-    from dhmlite.checks import check_shape
-
     if not isinstance(n, int | np.integer) or isinstance(n, bool) or n < 1:
         raise InputError(f"expected an integer >= 1, got {n!r}", "n")
     truth = np.asarray(truth, np.float64)

@@ -123,3 +123,15 @@ def test_moved_modules_still_resolve_with_a_warning():
     assert keypoints_to_pose is new
     with pytest.raises(AttributeError):
         dhmlite.model.no_such_name  # noqa: B018
+
+
+def test_help_imports_no_heavy_library():
+    """`dhmlite --help` builds every command's parser without importing torch, Open3D or
+    trimesh (what made it take seconds); the command's stage loads when it runs."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from dhmlite.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('torch', 'open3d', 'trimesh', 'kornia', 'pymeshlab') if m in sys.modules))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", f"building the parsers imported {out.strip()}"

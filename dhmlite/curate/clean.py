@@ -38,7 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
+from dhmlite.io import load_manifest, load_mesh, save_mesh, write_json
 from dhmlite.io.files import read_toml
+from dhmlite.io.meshes import MESH_SUFFIXES
+from dhmlite.io.units import to_mm
 
 REPORT = "clean_report.json"
 
@@ -187,8 +190,6 @@ def _count_bad_faces(verts, faces):
 # --------------------------------------------------------------------- core
 def check_scan_units(verts, where) -> None:
     """Refuse a scan whose extent says it is not in millimetres."""
-    from dhmlite.io.units import to_mm
-
     to_mm(verts, where=where, refuse=True)
 
 
@@ -334,8 +335,6 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
 # --------------------------------------------------------------------- files
 def clean_scan(src: str | os.PathLike, dst: str | os.PathLike, settings: CleanSettings | None = None) -> dict:
     """Clean the scan file ``src`` into ``dst`` (written atomically; ``src`` is only read)."""
-    from dhmlite.io import load_mesh, save_mesh
-
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise InputError("the cleaned scan would overwrite the raw one", dst)
@@ -375,8 +374,6 @@ def run_clean_jobs(jobs: list[tuple[str, Path, Path]], report_path: Path, settin
     Scans whose ``dst`` exists are skipped unless ``force``. Scans that fail with bad input
     are reported together, after the others are done, as one :class:`InputError`.
     """
-    from dhmlite.io import write_json
-
     report_path = Path(report_path)
     entries: dict = {}
     if report_path.exists() and not force:
@@ -438,9 +435,6 @@ def clean_subject(folder: str | os.PathLike, settings: CleanSettings | None = No
                   workers: int = 0, force: bool = False, quiet: bool = True) -> dict:
     """Clean every frame's raw scan of a subject into ``scans/clean/<id>.ply`` and write
     ``clean_report.json`` in the subject folder."""
-    from dhmlite.io import load_manifest
-    from dhmlite.io.meshes import MESH_SUFFIXES
-
     root = Path(folder)
     if not root.is_dir():
         raise InputError("subject folder not found", root)

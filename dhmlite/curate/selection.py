@@ -21,6 +21,7 @@ import numpy as np
 from dhmlite._lazy import lazy_exports
 from dhmlite.curate.select import SelectSettings, select_poses
 from dhmlite.errors import InputError
+from dhmlite.io import load_subject, write_json
 from dhmlite.io.selection import SELECTION
 
 
@@ -73,8 +74,6 @@ def select_subject(folder: str | os.PathLike, settings: SelectSettings | None = 
 
     Returns the written content plus ``path``, ``library_size`` and ``seconds``.
     """
-    from dhmlite.io import load_subject, write_json
-
     settings = settings or SelectSettings()
     t0 = time.perf_counter()
     subject = load_subject(folder)

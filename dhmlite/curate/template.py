@@ -33,9 +33,20 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.checks import check_finite, check_shape
-from dhmlite.curate.clean import CleanSettings, boundary_loops, clean_mesh, component_diagonals
+from dhmlite.curate.clean import (
+    CleanSettings,
+    boundary_loops,
+    clean_mesh,
+    component_diagonals,
+    face_areas,
+)
+from dhmlite.curate.gltf import load_skinned_gltf
 from dhmlite.errors import InputError
+from dhmlite.io import load_keypoints, load_mesh, save_hand_model
+from dhmlite.io.units import UNIT_SCALE, guess_units
 from dhmlite.rig.hand import JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, PARENTS, HandModel
+from dhmlite.rig.skeleton import bind_frames, frame_child
+from dhmlite.rig.skinning import compute_weights
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 
@@ -100,8 +111,6 @@ def bind_from_joints(joints, palmar) -> np.ndarray:
     """``(22, 4, 4)`` bind poses (docs/contracts.md) from joints and palmar directions;
     where a bone nearly parallels its palmar direction (a finger curled by ~90 degrees at
     rest) the parent's flexion axis is used to define the plane instead."""
-    from dhmlite.rig.skeleton import bind_frames, frame_child
-
     joints = np.asarray(joints, dtype=np.float64)
     palmar = np.array(palmar, dtype=np.float64)
     child = frame_child(np.asarray(PARENTS))
@@ -168,8 +177,6 @@ def remesh_to_count(verts, faces, target_verts: int, tries: int = 3):
     than the target is Loop-subdivided first, so the remesh follows a smooth surface."""
     import pymeshlab
 
-    from dhmlite.curate.clean import face_areas
-
     area = face_areas(verts, faces).sum()
     L = float(np.sqrt(2 * area / (np.sqrt(3) * target_verts)))
     edge = float(np.median(np.linalg.norm(verts[faces[:, 0]] - verts[faces[:, 1]], axis=1)))
@@ -216,8 +223,6 @@ def build_template(verts, faces, keypoints, settings: TemplateSettings | None = 
     """
     import trimesh
 
-    from dhmlite.rig.skinning import compute_weights
-
     s = settings or TemplateSettings()
     joints = skeleton_from_keypoints(keypoints, s.thumb0_fraction)
     lo, hi = np.min(verts, 0), np.max(verts, 0)
@@ -255,10 +260,6 @@ def read_template_inputs(scan, keypoints):
     Metres or centimetres (guessed from the hand's size) are converted with a warning.
     Returns ``(verts, faces, keypoints (21, 3))``.
     """
-    from dhmlite.curate.gltf import load_skinned_gltf
-    from dhmlite.io import load_keypoints, load_mesh
-    from dhmlite.io.units import UNIT_SCALE, guess_units
-
     scan, keypoints = Path(scan), Path(keypoints)
     if scan.suffix.lower() in (".gltf", ".glb"):
         sk = load_skinned_gltf(scan) if _has_skin(scan) else None
@@ -297,8 +298,6 @@ def build_template_files(scan: str | os.PathLike, keypoints: str | os.PathLike, 
                          quiet: bool = True) -> dict:
     """Read the inputs, build the template, write ``out`` as a DeepHandMesh ``hand_model/``
     folder (atomically). An existing ``out`` is kept unless ``force``."""
-    from dhmlite.io import save_hand_model
-
     out = Path(out)
     if out.exists() and not force:
         raise InputError("already exists (use --force to replace it)", out)

@@ -44,6 +44,15 @@ from pathlib import Path
 import numpy as np
 
 from dhmlite.errors import InputError
+from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
+from dhmlite.io import load_subject
+from dhmlite.io.atomic import atomic_open, write_json
+from dhmlite.model.config import TrainConfig, load_config, preset
+from dhmlite.model.data import training_frame_ids
+from dhmlite.model.train import train
+from dhmlite.render.cameras import Framing
+from dhmlite.render.subject import RenderSettings, render_subject
+from dhmlite.render.viewbank import load_views
 
 log = logging.getLogger(__name__)
 
@@ -114,17 +123,12 @@ class ExperimentSettings:
 
 def base_config(settings: ExperimentSettings):
     """The configuration every arm starts from (paper or quick, with ``settings.overrides``)."""
-    from dhmlite.model.config import TrainConfig, load_config, preset
-
     base = load_config(preset("quick")) if settings.quick else TrainConfig()
     return base.replace(**settings.overrides) if settings.overrides else base
 
 
 def plan_arms(subject: str | os.PathLike, settings: ExperimentSettings = ExperimentSettings()) -> list[Arm]:
     """The arms to run on ``subject`` (see the module docstring), in table order."""
-    from dhmlite.io import load_subject
-    from dhmlite.model.data import training_frame_ids
-
     base = base_config(settings)
     subj = load_subject(subject)
     n_sel = len(training_frame_ids(subj, base))
@@ -175,9 +179,6 @@ def run_arm(subject: Path, arm: Arm, folder: Path, base, settings: ExperimentSet
             quiet: bool = False) -> dict:
     """Train (or resume) and evaluate one arm; returns its ``metrics.json`` dict.
     Skips what is done: a finished evaluation is read back, a finished training is not redone."""
-    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
-    from dhmlite.model.train import train
-
     metrics_path = folder / "eval" / "metrics.json"
     if metrics_path.exists():
         return json.loads(metrics_path.read_text(encoding="utf-8"))
@@ -275,8 +276,6 @@ def _p(v):
 
 def write_tables(out: Path, rows: list[dict], lines: list[str], targets: dict, info: dict) -> dict:
     """``experiments.json`` and ``experiments.md``; returns their paths."""
-    from dhmlite.io.atomic import atomic_open, write_json
-
     paper_col = {
         "a": f"{PAPER['ours']} (DeepHandMesh-Lite)",
         "c": "–",
@@ -366,13 +365,6 @@ def ensure_views(subject: Path, arms: list[Arm], base, quiet: bool = False) -> l
     """Render the view banks that the arms' training frames lack ((d) and (e) train on
     frames outside the selection), with the settings of the subject's existing bank.
     Returns the ids rendered."""
-    from dhmlite.io import load_subject
-    from dhmlite.io.atomic import write_json
-    from dhmlite.model.data import training_frame_ids
-    from dhmlite.render.cameras import Framing
-    from dhmlite.render.subject import RenderSettings, render_subject
-    from dhmlite.render.viewbank import load_views
-
     subj = load_subject(subject)
     need: list[str] = []
     for arm in arms:

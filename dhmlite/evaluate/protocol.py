@@ -49,7 +49,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dhmlite import __version__
+from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
+from dhmlite.io import load_subject
+from dhmlite.io.atomic import atomic_open, atomic_path, write_json
+from dhmlite.io.meshes import load_mesh
+from dhmlite.model.config import TrainConfig
+from dhmlite.model.data import subsample_cameras, wrist_kernel
+from dhmlite.model.decoder import lbs_baseline
+from dhmlite.model.losses import DepthLossSettings, depth_loss, masked_ground_truth
+from dhmlite.model.run import open_run
+from dhmlite.pose.solver import PoseSolver
+from dhmlite.render.cameras import FIXED_VIEWS, Framing, fixed_directions, frame_cameras, hand_axes
+from dhmlite.render.diff import render_depth
+from dhmlite.render.raycast import raycast_depth
+from dhmlite.render.viewbank import load_views
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+from dhmlite.rig.kinematics import matrix_to_quaternion
 
 log = logging.getLogger(__name__)
 
@@ -182,8 +199,6 @@ def test_poses(frames, hand, bone_lengths, solver=None) -> tuple[torch.Tensor, t
     Returns:
         ``quaternions (N, 22, 4)`` float64 (w, x, y, z) and ``root (N, 3)`` float64 mm.
     """
-    from dhmlite.pose.solver import PoseSolver
-
     solver = solver or PoseSolver(hand, dtype=torch.float64)
     kp = torch.as_tensor(np.stack([f.keypoints for f in frames]), dtype=torch.float64)
     pose = solver(kp, torch.as_tensor(np.asarray(bone_lengths), dtype=torch.float64))
@@ -195,10 +210,6 @@ def paper_depth_settings(stride: int = 1):
     """The paper's L_DM settings, whatever a run was trained with: union of silhouettes,
     wrist mask (13 x 13 on the view bank's pixels, scaled down for a ``stride`` as the
     trainer scales it), per-map mean (``reduction="none"`` gives one value per map)."""
-    from dhmlite.model.config import TrainConfig
-    from dhmlite.model.data import wrist_kernel
-    from dhmlite.model.losses import DepthLossSettings
-
     return DepthLossSettings(mask="union", wrist=True, kernel=wrist_kernel(TrainConfig().wrist_kernel, stride),
                              reduction="none")
 
@@ -210,9 +221,6 @@ def per_map_depth_loss(pred: torch.Tensor, gt: torch.Tensor, stride: int = 1) ->
     loss, :func:`paper_depth_settings`; ``stride``: the maps' subsampling of the view bank);
     the mean over a frame's ``N`` maps is the value the trainer's validation reports.
     """
-    from dhmlite.checks import check_shape
-    from dhmlite.model.losses import depth_loss
-
     B, N, H, W = check_shape(pred, ("B", "N", "H", "W"), "pred").values()
     check_shape(gt, (B, N, H, W), "gt")
     flat = depth_loss(pred.reshape(B * N, 1, H, W), gt.reshape(B * N, 1, H, W), paper_depth_settings(stride))
@@ -248,10 +256,6 @@ def load_fixed_views(subject, ids, stride: int = 1) -> FixedViews:
     Raises :class:`InputError` naming the folder when a frame has no view bank, and the
     file when image sizes differ between frames.
     """
-    from dhmlite.model.data import subsample_cameras
-    from dhmlite.render.cameras import FIXED_VIEWS
-    from dhmlite.render.viewbank import load_views
-
     folder = subject.root / "views"
     paths = [folder / f"{i}.npz" for i in ids]
     missing = [p.name for p in paths if not p.exists()]
@@ -277,8 +281,6 @@ def load_fixed_views(subject, ids, stride: int = 1) -> FixedViews:
 def render_fixed(decoder, quaternions, root, views: FixedViews, index, antialias: bool = True) -> torch.Tensor:
     """``(b, 4, H, W)`` depth (mm) of the decoder's meshes for frames ``index``, seen from
     their fixed views (the differentiable renderer, as in training, without autograd)."""
-    from dhmlite.render.diff import render_depth
-
     dev, dt = decoder.template.device, decoder.template.dtype
     idx = torch.as_tensor(np.asarray(index), dtype=torch.long)
     with torch.no_grad():
@@ -304,8 +306,6 @@ def fixed_view_losses(decoder, quaternions, root, views: FixedViews, batch_size:
 def load_truth_meshes(frames, n_verts: int) -> np.ndarray | None:
     """``(N, V, 3)`` float64 true vertices of ``frames`` (``truth/meshes/<id>.ply``), or
     None if any frame has none or their vertex count is not the template's ``n_verts``."""
-    from dhmlite.io.meshes import load_mesh
-
     if not all(f.truth is not None and Path(f.truth).exists() for f in frames):
         return None
     meshes = []
@@ -322,8 +322,6 @@ def load_true_poses(subject, ids) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The true poses of frames ``ids`` (``truth/poses.npz`` of a studio subject:
     ``quaternions (N, 22, 4)``, ``root (N, 3)`` float64), or None where they are not all
     there. They refer to the template's bind orientations, as the solved poses do."""
-    from dhmlite.rig.kinematics import matrix_to_quaternion
-
     path = Path(subject.root) / "truth" / "poses.npz"
     if not path.exists():
         return None
@@ -350,8 +348,6 @@ def decode_all(decoder, quaternions, root, batch_size: int = 8) -> np.ndarray:
 def vertex_errors(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``(N, V)`` mm, the distance of each predicted vertex to its true position;
     ``pred, truth (N, V, 3)`` mm in the same topology."""
-    from dhmlite.checks import check_shape
-
     check_shape(truth, tuple(pred.shape), "truth")
     return np.linalg.norm(np.asarray(pred, np.float64) - np.asarray(truth, np.float64), axis=-1)
 
@@ -472,12 +468,6 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     """
     from tqdm.auto import tqdm
 
-    from dhmlite import __version__
-    from dhmlite.io import load_subject
-    from dhmlite.model.decoder import lbs_baseline
-    from dhmlite.model.run import open_run
-    from dhmlite.pose.solver import PoseSolver
-
     t_start = time.perf_counter()
     r = open_run(run, settings.which)
     if subject is None:
@@ -588,8 +578,6 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     m.update(run=str(r.folder), checkpoint=str(r.checkpoint), epoch=r.epoch, subject=str(subj.root),
              settings=asdict(settings), dhmlite=__version__)
     ev = Evaluation(m, ids, seqs, L, Lb, err, err_b, surf, out)
-    from dhmlite.io.atomic import write_json
-
     out.mkdir(parents=True, exist_ok=True)
     write_frames_csv(out / "frames.csv", ev)
     if settings.figures:
@@ -603,8 +591,6 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
 def write_frames_csv(path: Path, ev: Evaluation) -> None:
     """``frames.csv``: id, sequence, per-view L_DM and mean, vertex error, model and LBS,
     and the surface distance at the true poses (empty without them)."""
-    from dhmlite.io.atomic import atomic_open
-
     names = ev.metrics["views"]
     head = ["frame", "sequence", *[f"depth_{v}" for v in names], "depth", *[f"lbs_depth_{v}" for v in names],
             "lbs_depth", "vertex_mm_mean", "vertex_mm_max", "lbs_vertex_mm_mean", "lbs_vertex_mm_max",
@@ -633,8 +619,6 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    from dhmlite.io.atomic import atomic_path
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp)
     _plt().close(fig)
@@ -687,8 +671,6 @@ def plot_depth_grid(path: Path, ev: Evaluation, decoder, base, q, root, views: F
     """Figure 5: for the best and the worst frames (rows), at each frame's worst fixed
     view: ground-truth depth (wrist-masked, the removed forearm in grey), the model's
     depth, model minus ground truth, the LBS baseline's depth and its difference."""
-    from dhmlite.model.losses import masked_ground_truth
-
     plt = _plt()
     per_frame = ev.losses.mean(1)
     best, worst = marked_frames(per_frame, n_marked)
@@ -749,16 +731,12 @@ def plot_depth_grid(path: Path, ev: Evaluation, decoder, base, q, root, views: F
 
 def template_keypoints(hand) -> np.ndarray:
     """``(21, 3)`` mm, the keypoints of a hand's bind skeleton (DeepHandMesh order)."""
-    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
-
     return np.asarray(hand.joint_positions)[list(KEYPOINT_TO_JOINT)]
 
 
 def side_cameras(keypoints: np.ndarray, size: int = 320, points: np.ndarray | None = None):
     """The 4 fixed views (top, bottom, left, right) of a hand framed on ``points``
     (default: the keypoints, grown by the default pad): :class:`Cameras`."""
-    from dhmlite.render.cameras import Framing, fixed_directions, frame_cameras, hand_axes
-
     pts = keypoints if points is None else points
     framing = Framing() if points is None else Framing(pad_mm=2.0, scale=1.05)
     return frame_cameras(pts, fixed_directions(keypoints), size, size, framing, up=hand_axes(keypoints)[0])
@@ -780,8 +758,6 @@ def render_values(verts: np.ndarray, faces: np.ndarray, cameras, values: np.ndar
         headlight, from Open3D's raycast of which face each pixel sees).
     """
     from matplotlib import colormaps
-
-    from dhmlite.render.raycast import raycast_depth
 
     verts, faces = np.asarray(verts, np.float64), np.asarray(faces, np.int64)
     _, face = raycast_depth(verts, faces, cameras, return_faces=True)
@@ -855,8 +831,6 @@ def _fmt(v, nd=3):
 def write_report(path: Path, ev: Evaluation) -> None:
     """``report.md``: the table of the model against the LBS baseline, the figures, the
     per-view losses and what every ``metrics.json`` key means."""
-    from dhmlite.io.atomic import atomic_open
-
     m = ev.metrics
     lines = [
         "# Evaluation", "",

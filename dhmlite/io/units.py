@@ -10,6 +10,7 @@ import warnings
 import numpy as np
 
 from dhmlite.errors import InputError
+from dhmlite.rig.hand import KEYPOINT_NAMES
 
 UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
@@ -60,8 +61,6 @@ def palm_length(keypoints, valid=None) -> np.ndarray:
     """``(T, 21, 3)`` (or ``(21, 3)``) keypoints in DeepHandMesh's order -> ``(T,)`` the
     wrist to middle-finger MCP distance of each frame, in the keypoints' units; NaN where
     either keypoint is missing (``valid (T, 21)`` False) or not finite."""
-    from dhmlite.rig.hand import KEYPOINT_NAMES
-
     kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, len(KEYPOINT_NAMES), 3)
     w, m = KEYPOINT_NAMES.index("b_r_wrist"), KEYPOINT_NAMES.index("b_r_middle1")
     d = np.linalg.norm(kp[:, m] - kp[:, w], axis=-1)

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from dhmlite.errors import InputError
+from dhmlite.io.atomic import atomic_open
 from dhmlite.io.files import parse_toml, read_text
-from dhmlite.model.decoder import CORRECTIVES, POSE_INPUTS, SKINNING
-from dhmlite.model.losses import DEPTH_MASKS
+from dhmlite.model.options import CORRECTIVES, DEPTH_MASKS, POSE_INPUTS, SKINNING_METHODS
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -27,7 +27,7 @@ CHOICES = {
     "frames": ("selection", "all", "random"),
     "depth_mask": DEPTH_MASKS,
     "correctives": CORRECTIVES,
-    "skinning": tuple(SKINNING),
+    "skinning": SKINNING_METHODS,
     "pose_input": POSE_INPUTS,
     "refine_pose": ("none", "root", "full"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
@@ -339,8 +339,6 @@ def config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
 
 def save_config(config: TrainConfig, path: str | os.PathLike, header: dict | None = None) -> None:
     """Write ``config`` as TOML (atomically), with ``header`` entries as a leading comment."""
-    from dhmlite.io.atomic import atomic_open
-
     lines = [f"# {k}: {v}" for k, v in (header or {}).items()]
     for k, v in config.to_dict().items():
         if isinstance(v, bool):

@@ -24,6 +24,15 @@ import numpy as np
 import torch
 
 from dhmlite.errors import InputError
+from dhmlite.io import load_subject
+from dhmlite.io.meshes import load_mesh
+from dhmlite.io.selection import read_selection
+from dhmlite.model import losses
+from dhmlite.model.decoder import Decoder, DecoderSpec
+from dhmlite.pose.solver import PoseSolver, mean_bone_lengths
+from dhmlite.render.diff import render_depth
+from dhmlite.render.viewbank import load_views
+from dhmlite.rig.kinematics import forward_kinematics, local_bind, quaternion_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +77,6 @@ def training_frame_ids(subject, config) -> list[str]:
     if not path.exists():
         raise InputError("no selection.json: run `curate select SUBJECT` first (or train with "
                          "--frames all / --frames random)", path)
-    from dhmlite.io.selection import read_selection
-
     ids = read_selection(path, [f.id for f in subject.frames])
     not_train = [i for i in ids if subject.frame(i).split != "train"]
     if not_train:
@@ -79,8 +86,6 @@ def training_frame_ids(subject, config) -> list[str]:
 
 def subject_bone_lengths(subject, hand) -> np.ndarray:
     """``(22,)`` mm: the mean bone lengths over the keypoints of all training frames."""
-    from dhmlite.pose.solver import mean_bone_lengths
-
     frames = subject.split("train")
     kp = np.stack([f.keypoints for f in frames])
     valid = np.stack([f.valid for f in frames])
@@ -138,8 +143,6 @@ class ViewBankSource:
 
     def __init__(self, subject, ids, quaternions, root, stride: int = 1, truth: bool = False,
                  cache_mb: float = 2048, forearm_cone: float = 0.0):
-        from dhmlite.render.viewbank import load_views
-
         self.subject, self.ids = subject, list(ids)
         self.q = torch.as_tensor(quaternions)
         self.root = torch.as_tensor(root)
@@ -164,8 +167,6 @@ class ViewBankSource:
             self.truth = self._load_truth()
 
     def _load_truth(self):
-        from dhmlite.io.meshes import load_mesh
-
         frames = [self.subject.frame(i) for i in self.ids]
         if not all(f.truth is not None and Path(f.truth).exists() for f in frames):
             return None
@@ -260,9 +261,6 @@ class DepthObjective:
 
     def __init__(self, hand, faces: torch.Tensor, config, terms=("depth", "penetration", "laplacian"),
                  vertex_error: bool = False):
-        from dhmlite.model import losses
-        from dhmlite.rig.kinematics import local_bind
-
         self.losses = losses
         self.faces = torch.as_tensor(faces, dtype=torch.int64)
         self.terms = tuple(terms)
@@ -291,16 +289,12 @@ class DepthObjective:
 
     def render(self, verts, batch):
         """``(B, N, H, W)`` depth of ``verts`` seen from the batch's cameras."""
-        from dhmlite.render.diff import render_depth
-
         T = batch.targets
         return render_depth(verts, self.faces.to(verts.device), T["K"], T["R"], T["t"], *T["size"])
 
     def joints(self, batch) -> torch.Tensor:
         """``(B, J, 3)`` posed joint positions of the batch's poses (no correctives move
         joints, so they carry no gradient to the decoder)."""
-        from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
-
         q = batch.quaternions
         G = forward_kinematics(quaternion_to_matrix(q), self._moved("bind", q), self.parents, batch.root,
                                bind_local=self._moved("bind_local", q))
@@ -367,10 +361,6 @@ def validation_ids(subject, n: int, train_ids) -> tuple[list[str], str]:
 
 def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> Setup:
     """Load a curated subject and build the decoder, sources and objectives for ``config``."""
-    from dhmlite.io import load_subject
-    from dhmlite.model.decoder import Decoder, DecoderSpec
-    from dhmlite.pose.solver import PoseSolver
-
     subject = load_subject(subject_folder)
     if not (subject.root / "views").is_dir():
         raise InputError("no view bank (views/): run `curate render SUBJECT` first", subject.root)

@@ -27,6 +27,7 @@ from torch import nn
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
+from dhmlite.model.options import CORRECTIVES, POSE_INPUTS
 from dhmlite.rig.hand import HandModel, tree_levels
 from dhmlite.rig.kinematics import (
     SKINNING,
@@ -36,9 +37,6 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skin,
 )
-
-CORRECTIVES = ("both", "identity", "none")
-POSE_INPUTS = ("absolute", "relative")
 
 
 @dataclass(frozen=True)

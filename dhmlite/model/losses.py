@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from dhmlite.cache import ContentCache
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
+from dhmlite.model.options import DEPTH_MASKS
 
 # --------------------------------------------------------------------------- wrist mask
 MORPHOLOGY_ENGINES = ("doubling", "maxpool", "kornia")
@@ -119,7 +120,6 @@ def wrist_mask(gt_mask: torch.Tensor, pred_mask: torch.Tensor, kernel: int = 13,
 # --------------------------------------------------------------------------- L_DM
 #: The pixels L_DM counts (``TrainConfig.depth_mask``): the union of the rendered and the
 #: (wrist-masked) ground-truth silhouettes, or their intersection.
-DEPTH_MASKS = ("union", "intersection")
 REDUCTIONS = ("pixels", "masked", "none")
 
 

@@ -30,9 +30,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dhmlite import __version__
 from dhmlite.errors import CheckpointError, InputError
 from dhmlite.io.atomic import atomic_path, write_json
 from dhmlite.io.files import read_json
+from dhmlite.io.hand_model import save_hand_model
+from dhmlite.model.config import TrainConfig, save_config
 from dhmlite.model.decoder import Decoder
 from dhmlite.rig.hand import HandModel
 
@@ -44,8 +47,6 @@ CHECKPOINTS = ("best", "last")
 
 def code_version() -> dict:
     """``{"dhmlite": __version__, "git_commit": sha or None, "git_dirty": bool or None}``."""
-    from dhmlite import __version__
-
     out = {"dhmlite": __version__, "git_commit": None, "git_dirty": None}
     here = Path(__file__).resolve().parent
     try:
@@ -193,9 +194,6 @@ def load_run(run: str | os.PathLike, which: str = "best") -> Decoder:
 def create_run_folder(folder: str | os.PathLike, *, config: dict, subject: str, decoder: Decoder,
                       extra: dict | None = None) -> dict:
     """Write ``run.json``, ``config.toml``, ``bone_lengths.npy`` and ``template/`` (atomically)."""
-    from dhmlite.io.hand_model import save_hand_model
-    from dhmlite.model.config import TrainConfig, save_config
-
     folder = Path(folder)
     (folder / "checkpoints").mkdir(parents=True, exist_ok=True)
     version = code_version()

@@ -32,16 +32,22 @@ import numpy as np
 import torch
 
 from dhmlite.errors import CheckpointError, InputError
+from dhmlite.io import load_subject
+from dhmlite.io.atomic import atomic_open, atomic_path
+from dhmlite.model import data
 from dhmlite.model.config import GivenSettings, TrainConfig
+from dhmlite.model.data import DepthObjective, ViewBankSource, frame_poses
 from dhmlite.model.decoder import Decoder, lbs_baseline
 from dhmlite.model.refine import PoseRefinement, RefinedDecoder, skinned_joints
 from dhmlite.model.run import (
     create_run_folder,
     load_checkpoint,
+    load_run,
     read_run_json,
     save_checkpoint,
     update_run_json,
 )
+from dhmlite.pose.solver import PoseSolver
 
 log = logging.getLogger(__name__)
 
@@ -223,11 +229,6 @@ def compare_runs(subject: str | os.PathLike, runs: dict, *, stride: int = 1, fra
         median and max over frames of the per-frame mean, "n_frames"}}``. Each decoder's
         poses are solved from the keypoints with its own template, as at inference.
     """
-    from dhmlite.io import load_subject
-    from dhmlite.model.data import DepthObjective, ViewBankSource, frame_poses
-    from dhmlite.model.run import load_run
-    from dhmlite.pose.solver import PoseSolver
-
     subj = load_subject(subject)
     ids = list(frames) if frames is not None else [f.id for f in subj.split("test")]
     if not ids:
@@ -282,8 +283,6 @@ class StepLog:
         if keep_below_epoch is not None and path.exists():
             with open(path, newline="", encoding="utf-8") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["epoch"]) < keep_below_epoch]
-        from dhmlite.io.atomic import atomic_open
-
         with atomic_open(path, "w", newline="", encoding="utf-8") as f:
             w = csv.DictWriter(f, self.names, extrasaction="ignore")
             w.writeheader()
@@ -300,8 +299,6 @@ class StepLog:
 
 
 def write_val_csv(path: Path, history: list[dict]) -> None:
-    from dhmlite.io.atomic import atomic_open
-
     names = list(dict.fromkeys(k for row in history for k in row))
     with atomic_open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, names)
@@ -319,8 +316,6 @@ def plot_curve(path: Path, history: list[dict], key: str, baselines: dict[str, f
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from dhmlite.io.atomic import atomic_path
 
     ep = [r["epoch"] for r in history if key in r]
     fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
@@ -570,8 +565,6 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
         given: the settings a command line gave (:func:`~dhmlite.model.config.given_settings`),
             applied over ``config`` (or, with ``resume``, over the run's).
     """
-    from dhmlite.model import data
-
     subject = Path(subject)
     out = Path(out) if out is not None else Path("runs") / subject.resolve().name
     ckpt = None

@@ -107,7 +107,7 @@ from torch import nn
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
-from dhmlite.rig.kinematics import matrix_to_quaternion, quat_outer_to_matrix
+from dhmlite.rig.kinematics import forward_kinematics, matrix_to_quaternion, quat_outer_to_matrix
 
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
@@ -895,8 +895,6 @@ def bone_direction_errors(pose: Pose, hand, reference_joints, bone_lengths=None)
         ``(B, 21)`` angle between each FK bone (joints 1..21 to their parents, in
         JOINT_NAMES order) and the same bone of ``reference_joints``.
     """
-    from dhmlite.rig.kinematics import forward_kinematics
-
     h = hand if bone_lengths is None else hand.with_bone_lengths(np.asarray(torch.as_tensor(bone_lengths).cpu(), dtype=np.float64))
     R = pose.rotations
     bind = torch.as_tensor(h.bind, dtype=R.dtype, device=R.device)

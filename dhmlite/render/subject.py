@@ -22,6 +22,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from dhmlite.errors import InputError
+from dhmlite.io import load_mesh, load_subject
+from dhmlite.io.selection import read_selection
 from dhmlite.render.cameras import Framing, hand_cameras
 from dhmlite.render.raycast import raycast_depth
 from dhmlite.render.viewbank import ViewBank, save_views
@@ -68,8 +70,6 @@ def render_views(verts, faces, keypoints, frame_id: str, settings: RenderSetting
 def frames_to_render(subject, frames_file: str | os.PathLike | None = None,
                      with_test: bool = True) -> list[str]:
     """The frame ids ``curate render`` renders (see the module docstring), in subject order."""
-    from dhmlite.io.selection import read_selection
-
     ids = [f.id for f in subject.frames]
     path = Path(frames_file) if frames_file is not None else subject.root / "selection.json"
     if frames_file is not None or path.exists():
@@ -96,8 +96,6 @@ def render_subject(folder: str | os.PathLike, settings: RenderSettings = RenderS
                    progress: bool = True) -> dict:
     """Write ``views/<id>.npz`` for the frames of the subject in ``folder``; returns a summary."""
     from tqdm import tqdm
-
-    from dhmlite.io import load_mesh, load_subject
 
     t0 = time.perf_counter()
     subject = load_subject(folder)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dhmlite.errors import InputError
 from dhmlite.rig.hand import tree_levels
 
 
@@ -237,8 +238,6 @@ def skin(verts, weights, transforms, method: str = "lbs") -> torch.Tensor:
     try:
         fn = SKINNING[method]
     except KeyError:
-        from dhmlite.errors import InputError
-
         raise InputError(f"unknown skinning method {method!r} (use 'lbs' or 'dqs')", "skinning") from None
     return fn(verts, weights, transforms)
 

@@ -34,6 +34,10 @@ from torch import nn
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.io.atomic import atomic_open, atomic_path
+from dhmlite.io.meshes import save_mesh
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+from dhmlite.rig.kinematics import forward_kinematics, matrix_to_quaternion, quaternion_to_matrix
+from dhmlite.runtime.fast import random_quaternions
 
 GRAPHS = ("fast", "decoder")
 FORMATS = ("onnx", "torchscript", "obj", "ply", "gltf")
@@ -67,8 +71,6 @@ class _DecoderGraph(nn.Module):
 
 
 def _example_inputs(decoder, batch: int, seed: int = 0):
-    from dhmlite.runtime.fast import random_quaternions
-
     gen = torch.Generator().manual_seed(seed)
     q = random_quaternions(batch, decoder.n_joints, 0.8, gen).to(decoder.template.dtype)
     root = decoder.bind[0, :3, 3].expand(batch, 3) + torch.randn(batch, 3, generator=gen) * 20
@@ -242,8 +244,6 @@ def export_posed_meshes(verts, faces, folder: str | os.PathLike, fmt: str = "ply
                         names=None) -> list[str]:
     """Write ``verts (T, V, 3)`` mm as ``folder/<name>.<fmt>`` (``fmt``: ``ply`` or ``obj``),
     one file per pose (``names``: T strings, default ``000000``...). Returns the paths."""
-    from dhmlite.io.meshes import save_mesh
-
     if fmt not in ("ply", "obj"):
         raise InputError(f"expected 'ply' or 'obj', got {fmt!r}", "format")
     verts = verts.detach().cpu().numpy() if torch.is_tensor(verts) else np.asarray(verts)
@@ -286,8 +286,6 @@ def top_influences(weights: np.ndarray, k: int = 4) -> tuple[np.ndarray, np.ndar
 
 def _rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """``(..., 3, 3)`` rotations -> ``(..., 4)`` quaternions (x, y, z, w), w >= 0."""
-    from dhmlite.rig.kinematics import matrix_to_quaternion
-
     q = matrix_to_quaternion(torch.as_tensor(R, dtype=torch.float64)).numpy()  # w, x, y, z
     return np.concatenate([q[..., 1:], q[..., :1]], -1)
 
@@ -489,10 +487,6 @@ def export_gltf(hand, path: str | os.PathLike, **kwargs) -> dict:
 
 def example_keypoints(decoder) -> torch.Tensor:
     """A few plausible keypoint frames for the decoder's skeleton (for tracing/checking)."""
-    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
-    from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
-    from dhmlite.runtime.fast import random_quaternions
-
     q = random_quaternions(64, decoder.n_joints, 0.4, torch.Generator().manual_seed(3))
     G = forward_kinematics(quaternion_to_matrix(q), decoder.bind, decoder.parents)
     return G[:, list(KEYPOINT_TO_JOINT), :3, 3].float()

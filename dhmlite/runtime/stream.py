@@ -13,6 +13,17 @@ import numpy as np
 import torch
 
 from dhmlite.errors import InputError
+from dhmlite.io import load_keypoints
+from dhmlite.io.files import load_npy, load_npz, read_json
+from dhmlite.io.units import UNIT_SCALE, keypoints_to_mm
+from dhmlite.model.decoder import lbs_baseline
+from dhmlite.model.run import load_run
+from dhmlite.pose.solver import (
+    HANDEDNESS_MARGIN,
+    bone_lengths_of,
+    keypoints_to_joints,
+    mirror_points,
+)
 from dhmlite.rig.hand import KEYPOINT_NAMES, N_KEYPOINTS
 from dhmlite.runtime import STREAM_FORMATS
 
@@ -32,8 +43,6 @@ def load_model(spec: str | Path):
     subject's mean bone lengths over its training keypoints where a subject folder with
     keypoints is given (as training does, :func:`~dhmlite.model.data.subject_bone_lengths`),
     else with the template's own; a warning says so."""
-    from dhmlite.model.decoder import lbs_baseline
-
     p = Path(spec)
     if not p.exists():
         raise InputError("not found (expected a run folder, a checkpoint .pt or a hand_model folder)", p)
@@ -60,8 +69,6 @@ def load_model(spec: str | Path):
         log.warning("%s: no trained model (a subject folder without training keypoints): decoding its template "
                     "posed by skinning alone, no correctives, with the template's bone lengths", p)  # fmt: skip
         return lbs_baseline(hand).eval()
-    from dhmlite.model.run import load_run
-
     return load_run(p).eval()
 
 
@@ -80,8 +87,6 @@ def _frames_from_array(arr, where) -> tuple[np.ndarray, np.ndarray]:
 def _frame_from_json(obj, where) -> tuple[np.ndarray, np.ndarray, str | None]:
     """One frame from a parsed JSON value: a list of 21 triples (``null`` for a missing
     keypoint) or ``{"keypoints": [...], "valid": [...], "units": "mm"|"cm"|"m"}``."""
-    from dhmlite.io.units import UNIT_SCALE
-
     units = None
     valid = None
     if isinstance(obj, dict):
@@ -133,10 +138,6 @@ def read_frames(path: str | Path, units: str | None = None) -> tuple[np.ndarray,
     (:func:`~dhmlite.io.units.keypoints_to_mm`: m/cm converted with a warning, frames that
     disagree refused).
     """
-    from dhmlite.io import load_keypoints
-    from dhmlite.io.files import load_npy, load_npz, read_json
-    from dhmlite.io.units import UNIT_SCALE, keypoints_to_mm
-
     path = Path(path)
     if not path.exists():
         raise InputError("keypoint file not found", path)
@@ -228,8 +229,6 @@ MAX_SIZE_RATIO = 2.0
 def size_ratio(fast, kp: np.ndarray) -> np.ndarray:
     """``(T,)`` the summed bone lengths of each frame of ``kp (T, 21, 3)`` mm (joints as the
     pose solver places them) over the decoder's (``fast.bone_lengths``)."""
-    from dhmlite.pose.solver import bone_lengths_of, keypoints_to_joints
-
     with torch.inference_mode():
         joints = keypoints_to_joints(torch.as_tensor(kp, dtype=torch.float64), fast.pose_solver())
         return (bone_lengths_of(joints).sum(-1) / fast.bone_lengths.double().cpu().sum()).numpy()
@@ -259,8 +258,6 @@ def check_side_of_frames(fast, kp: np.ndarray, valid: np.ndarray, side: str = "r
     of :meth:`~dhmlite.pose.solver.PoseSolver.handedness`) is the other hand than ``side``.
     A few such frames among many of the right side are left to :func:`decode_frames`,
     which reports them one by one."""
-    from dhmlite.pose.solver import HANDEDNESS_MARGIN, mirror_points
-
     good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i]) is None]
     if not good:
         return

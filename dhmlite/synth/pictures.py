@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from dhmlite.io import load_hand_model, load_mesh, load_subject
+from dhmlite.io.atomic import atomic_path
+
 
 def look_rotation(direction, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """``(3, 3)`` camera-to-world rotation looking along ``direction`` (OpenCV: x right,
@@ -79,8 +82,6 @@ SIDE = ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 def _save(fig, path, dpi=80):
     from pathlib import Path
 
-    from dhmlite.io.atomic import atomic_path
-
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight", pad_inches=0.05)
@@ -118,8 +119,6 @@ def scan_grid_figure(subject_folder, path, n: int = 12, cols: int = 6) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dhmlite.io import load_mesh, load_subject
-
     folder = Path(subject_folder)
     subject = load_subject(folder)
     stats = json.loads((folder / "truth" / "scans.json").read_text())
@@ -154,8 +153,6 @@ def pose_library_figure(subject_folder, path, cols: int = 7) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dhmlite.io import load_mesh, load_subject
-
     folder = Path(subject_folder)
     subject = load_subject(folder)
     z = np.load(folder / "truth" / "poses.npz")
@@ -188,8 +185,6 @@ def write_figures(subject_folder, out_dir) -> list:
     """The three README pictures of a studio folder: ``studio_template.png``,
     ``studio_scans.png``, ``studio_poses.png`` under ``out_dir``."""
     from pathlib import Path
-
-    from dhmlite.io import load_hand_model
 
     out = Path(out_dir)
     paths = [out / "studio_template.png", out / "studio_scans.png", out / "studio_poses.png"]

@@ -19,8 +19,10 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from dhmlite.io import load_hand_model, load_mesh
 from dhmlite.synth import sdf
-from dhmlite.synth.config import ScanConfig
+from dhmlite.synth.config import ScanConfig, load_config
+from dhmlite.synth.subject import vertex_normals
 from dhmlite.synth.volume import Volume, marching_cubes, sample_narrow_band
 
 
@@ -186,8 +188,6 @@ def spoil(verts, faces, rng: np.random.Generator, cfg: ScanConfig, forearm_axis,
     """Spoil a clean scan; returns ``(verts, faces, stats)``. ``stats`` records every draw:
     ``noise_mm``, ``hole_fraction`` (area removed), ``fragments``, ``spikes``,
     ``duplicate_faces``, ``degenerate_faces``."""
-    from dhmlite.synth.subject import vertex_normals
-
     normals = vertex_normals(verts, faces)
     # holes: remove the least visible surface, up to a drawn fraction of the area
     A = adjacency(len(verts), faces)
@@ -285,9 +285,6 @@ def truth_with_forearm(subject: str | Path, frame_id: str):
     """``(verts, faces)`` the studio scan's surface before spoiling: the true posed mesh
     joined to the forearm that ``truth/scans.json`` records, remeshed as the studio does."""
     import torch
-
-    from dhmlite.io import load_hand_model, load_mesh
-    from dhmlite.synth.config import load_config
 
     root = Path(subject)
     st = json.loads((root / "truth" / "scans.json").read_text())[frame_id]

@@ -30,11 +30,13 @@ import torch
 
 from dhmlite.errors import InputError
 from dhmlite.io import save_hand_model, save_manifest, save_mesh, save_npz, write_json, write_pts
+from dhmlite.io.atomic import atomic_path
 from dhmlite.io.meshes import load_mesh
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT, PARENTS
 from dhmlite.rig.kinematics import forward_kinematics
 from dhmlite.synth import poses as P
 from dhmlite.synth.config import StudioConfig
+from dhmlite.synth.scans import make_scan
 from dhmlite.synth.subject import TrueSubject, make_subject
 from dhmlite.synth.template import FINGER_RADII, THUMB_RADII, build_template
 
@@ -194,8 +196,6 @@ def pose_truth(subject: TrueSubject, ps: PoseSet):
 
 def _scan_job(args):
     """Worker: one frame's truth mesh and raw scan, written atomically. Returns ``(id, stats)``."""
-    from dhmlite.synth.scans import make_scan
-
     fid, verts, faces, wrist, seed, stage, index, scan_cfg, truth_path, scan_path, nthreads = args
     save_mesh(truth_path, verts.astype(np.float32), faces)
     if not scan_cfg.enabled:
@@ -282,8 +282,6 @@ def make_studio(out: str | os.PathLike, cfg: StudioConfig, progress: bool = True
 
 
 def _save_npy(path: Path, arr) -> None:
-    from dhmlite.io.atomic import atomic_path
-
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.save(f, arr)
 

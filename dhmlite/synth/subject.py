@@ -17,8 +17,10 @@ import torch
 
 from dhmlite.rig.hand import DIGITS, N_JOINTS, PARENTS, HandModel
 from dhmlite.rig.kinematics import dqs, forward_kinematics, skinning_transforms
+from dhmlite.rig.skeleton import frame_child
 from dhmlite.synth.config import SubjectConfig
 from dhmlite.synth.poses import FINGERS, flexion_angles
+from dhmlite.synth.template import joint_radii
 
 DIGIT_NAMES = ("thumb",) + FINGERS
 #: joints whose flexion drives knuckle and crease effects
@@ -37,8 +39,6 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def segment_offsets(verts: np.ndarray, joints: np.ndarray, parents) -> np.ndarray:
     """``(V, J, 3)``: each vertex minus its closest point on the bone from joint ``j`` to
     its first child (zeros for tips)."""
-    from dhmlite.rig.skeleton import frame_child
-
     child = frame_child(parents)
     a = joints
     b = np.where((child >= 0)[:, None], joints[np.maximum(child, 0)], joints)
@@ -101,8 +101,6 @@ class TrueSubject:
 
 def _bend_fields(rest, bind, cfg: SubjectConfig) -> np.ndarray:
     """``(V, K, 3)`` offsets at 90 degrees of flexion of each joint in :data:`BENDING`."""
-    from dhmlite.synth.template import joint_radii
-
     K = len(BENDING)
     radius = joint_radii()
     out = np.zeros((len(rest), K, 3))

@@ -14,6 +14,7 @@ import numpy as np
 
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import DIGITS, JOINT_NAMES, PARENTS, HandModel
+from dhmlite.rig.skinning import compute_weights
 from dhmlite.synth import sdf
 from dhmlite.synth.config import TemplateConfig
 from dhmlite.synth.skeleton import template_bind, template_joints
@@ -176,8 +177,6 @@ def _cache_dir() -> Path:
 def build_template(cfg: TemplateConfig | None = None, cache: bool = True) -> HandModel:
     """The studio's template :class:`HandModel` (deterministic from ``cfg``; cached under
     ``$DHMLITE_CACHE`` or ``~/.cache/dhmlite``)."""
-    from dhmlite.rig.skinning import compute_weights
-
     cfg = cfg or TemplateConfig()
     if cfg.target_verts < 500:
         raise InputError(f"target_verts must be >= 500, got {cfg.target_verts}", "template")

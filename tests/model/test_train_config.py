@@ -37,13 +37,16 @@ def test_defaults_are_the_paper():
 
 def test_model_choices_are_the_implementing_modules_own():
     """Every choice the config accepts is one the decoder or the depth loss accepts (they
-    are the same tuples, not copies)."""
+    are the same tuples, not copies), and the skinning names are the rig's methods."""
+    from dhmlite.model import decoder, losses
     from dhmlite.model.config import CHOICES
-    from dhmlite.model.decoder import CORRECTIVES, POSE_INPUTS, DecoderSpec
-    from dhmlite.model.losses import DEPTH_MASKS, DepthLossSettings
+    from dhmlite.model.decoder import DecoderSpec
+    from dhmlite.model.losses import DepthLossSettings
+    from dhmlite.rig.kinematics import SKINNING
 
-    assert CHOICES["correctives"] is CORRECTIVES and CHOICES["pose_input"] is POSE_INPUTS
-    assert CHOICES["depth_mask"] is DEPTH_MASKS
+    assert CHOICES["correctives"] is decoder.CORRECTIVES and CHOICES["pose_input"] is decoder.POSE_INPUTS
+    assert CHOICES["depth_mask"] is losses.DEPTH_MASKS
+    assert set(CHOICES["skinning"]) == set(SKINNING)
     for name in ("correctives", "skinning", "pose_input"):
         for value in CHOICES[name]:
             DecoderSpec(**{name: value})

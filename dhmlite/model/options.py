@@ -1,0 +1,12 @@
+"""The model's named choices, in one light module: the decoder, the depth loss and the
+training config (whose ``--help`` must not import torch) all read them from here."""
+
+#: Which correctives the decoder adds to the template (:class:`dhmlite.model.decoder.DecoderSpec`).
+CORRECTIVES = ("both", "identity", "none")
+#: What the pose corrective reads: the canonical quaternions as they are (the paper), or
+#: relative to the rest pose (zero at rest).
+POSE_INPUTS = ("absolute", "relative")
+#: Skinning methods: the keys of :data:`dhmlite.rig.kinematics.SKINNING`.
+SKINNING_METHODS = ("lbs", "dqs")
+#: Which pixels the depth loss compares (:class:`dhmlite.model.losses.DepthLossSettings`).
+DEPTH_MASKS = ("union", "intersection")
