@@ -16,4 +16,4 @@ __version__ = "0.2.0"
 __all__ = ["DhmliteError", "HandModel", "InputError", "__version__"]
 
 install_aliases()
-__getattr__, __dir__ = lazy_exports(globals(), {"HandModel": "dhmlite.rig.hand"})
+__getattr__, __dir__ = lazy_exports(globals(), {"dhmlite.rig.hand": ("HandModel",)})

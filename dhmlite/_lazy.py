@@ -17,17 +17,18 @@ import types
 import warnings
 
 
-def lazy_exports(namespace: dict, exports: dict[str, str], deprecated: dict[str, str] | None = None):
+def lazy_exports(namespace: dict, exports: dict[str, tuple[str, ...]], deprecated: dict[str, str] | None = None):
     """``(__getattr__, __dir__)`` for a package whose names live in its modules.
 
     Args:
         namespace: the package's ``globals()``; a name is cached there once loaded.
-        exports: public name -> the module that defines it.
+        exports: module -> the public names it defines.
         deprecated: name -> its new module, for names that moved out of this package:
             they still resolve, with a :class:`DeprecationWarning` naming the new home.
     """
     package = namespace["__name__"]
     deprecated = deprecated or {}
+    exports = {name: module for module, names in exports.items() for name in names}
 
     def __getattr__(name: str):
         if name in exports:

@@ -5,11 +5,8 @@ truth-based metrics of studio subjects, figures, and the paper's experiments (a)
 from dhmlite._lazy import lazy_exports
 
 _EXPORTS = {
-    "EvalSettings": "dhmlite.evaluate.protocol",
-    "Evaluation": "dhmlite.evaluate.protocol",
-    "evaluate_run": "dhmlite.evaluate.protocol",
-    "ExperimentSettings": "dhmlite.evaluate.experiments",
-    "run_experiments": "dhmlite.evaluate.experiments",
-}
-__all__ = sorted(_EXPORTS)
+    "dhmlite.evaluate.experiments": ("ExperimentSettings", "run_experiments"),
+    "dhmlite.evaluate.protocol": ("EvalSettings", "Evaluation", "evaluate_run"),
+}  # fmt: skip
+__all__ = sorted(n for names in _EXPORTS.values() for n in names)
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -5,14 +5,7 @@ lengths normalised to the subject (the paper's closed-form solve, :class:`PoseSo
 from dhmlite._lazy import lazy_exports
 
 _EXPORTS = {
-    "Pose": "dhmlite.pose.solver",
-    "PoseSolver": "dhmlite.pose.solver",
-    "flexion_angles": "dhmlite.pose.solver",
-    "keypoints_to_joints": "dhmlite.pose.solver",
-    "keypoints_to_pose": "dhmlite.pose.solver",
-    "mean_bone_lengths": "dhmlite.pose.solver",
-    "mirror_points": "dhmlite.pose.solver",
-    "normalize_bone_lengths": "dhmlite.pose.solver",
-}
-__all__ = sorted(_EXPORTS)
+    "dhmlite.pose.solver": ("Pose", "PoseSolver", "flexion_angles", "keypoints_to_joints", "keypoints_to_pose", "mean_bone_lengths", "mirror_points", "normalize_bone_lengths"),
+}  # fmt: skip
+__all__ = sorted(n for names in _EXPORTS.values() for n in names)
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -10,24 +10,10 @@ differentiable depth with silhouette gradients (for the training loss).
 from dhmlite._lazy import lazy_exports
 
 _EXPORTS = {
-    "Cameras": "dhmlite.render.cameras",
-    "DepthRender": "dhmlite.render.diff",
-    "DiffRenderSettings": "dhmlite.render.diff",
-    "FIXED_VIEWS": "dhmlite.render.cameras",
-    "Framing": "dhmlite.render.cameras",
-    "ViewBank": "dhmlite.render.viewbank",
-    "camera_rays": "dhmlite.render.raycast",
-    "fixed_directions": "dhmlite.render.cameras",
-    "frame_cameras": "dhmlite.render.cameras",
-    "hand_axes": "dhmlite.render.cameras",
-    "hand_cameras": "dhmlite.render.cameras",
-    "load_views": "dhmlite.render.viewbank",
-    "look_at": "dhmlite.render.cameras",
-    "raycast_depth": "dhmlite.render.raycast",
-    "render": "dhmlite.render.diff",
-    "render_depth": "dhmlite.render.diff",
-    "save_views": "dhmlite.render.viewbank",
-    "sphere_directions": "dhmlite.render.cameras",
-}
-__all__ = sorted(_EXPORTS)
+    "dhmlite.render.cameras": ("Cameras", "FIXED_VIEWS", "Framing", "fixed_directions", "frame_cameras", "hand_axes", "hand_cameras", "look_at", "sphere_directions"),
+    "dhmlite.render.diff": ("DepthRender", "DiffRenderSettings", "render", "render_depth"),
+    "dhmlite.render.raycast": ("camera_rays", "raycast_depth"),
+    "dhmlite.render.viewbank": ("ViewBank", "load_views", "save_views"),
+}  # fmt: skip
+__all__ = sorted(n for names in _EXPORTS.values() for n in names)
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -10,27 +10,10 @@ and skinning (LBS, DQS), bind frames from joint positions, and skinning weights.
 from dhmlite._lazy import lazy_exports
 
 _EXPORTS = {
-    "DIGITS": "dhmlite.rig.hand",
-    "HandModel": "dhmlite.rig.hand",
-    "JOINT_NAMES": "dhmlite.rig.hand",
-    "KEYPOINT_NAMES": "dhmlite.rig.hand",
-    "KEYPOINT_TO_JOINT": "dhmlite.rig.hand",
-    "N_JOINTS": "dhmlite.rig.hand",
-    "N_KEYPOINTS": "dhmlite.rig.hand",
-    "PARENTS": "dhmlite.rig.hand",
-    "tree_levels": "dhmlite.rig.hand",
-    "canonical_quaternion": "dhmlite.rig.kinematics",
-    "dqs": "dhmlite.rig.kinematics",
-    "forward_kinematics": "dhmlite.rig.kinematics",
-    "lbs": "dhmlite.rig.kinematics",
-    "matrix_to_quaternion": "dhmlite.rig.kinematics",
-    "pose_mesh": "dhmlite.rig.kinematics",
-    "quaternion_to_matrix": "dhmlite.rig.kinematics",
-    "skin": "dhmlite.rig.kinematics",
-    "skinning_transforms": "dhmlite.rig.kinematics",
-    "bind_frames": "dhmlite.rig.skeleton",
-    "frame_child": "dhmlite.rig.skeleton",
-    "compute_weights": "dhmlite.rig.skinning",
-}
-__all__ = sorted(_EXPORTS)
+    "dhmlite.rig.hand": ("DIGITS", "HandModel", "JOINT_NAMES", "KEYPOINT_NAMES", "KEYPOINT_TO_JOINT", "N_JOINTS", "N_KEYPOINTS", "PARENTS", "tree_levels"),
+    "dhmlite.rig.kinematics": ("canonical_quaternion", "dqs", "forward_kinematics", "lbs", "matrix_to_quaternion", "pose_mesh", "quaternion_to_matrix", "skin", "skinning_transforms"),
+    "dhmlite.rig.skeleton": ("bind_frames", "frame_child"),
+    "dhmlite.rig.skinning": ("compute_weights",),
+}  # fmt: skip
+__all__ = sorted(n for names in _EXPORTS.values() for n in names)
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -10,11 +10,8 @@ PRECISIONS = ("fp32", "bf16", "int8", "int8w")
 STREAM_FORMATS = ("f32", "jsonl")
 
 _EXPORTS = {
-    "FastDecoder": "dhmlite.runtime.fast",
-    "StreamDecoder": "dhmlite.runtime.stream",
-    "decode_frames": "dhmlite.runtime.stream",
-    "load_model": "dhmlite.runtime.stream",
-    "read_frames": "dhmlite.runtime.stream",
-}
-__all__ = ["PRECISIONS", "STREAM_FORMATS", *sorted(_EXPORTS)]
+    "dhmlite.runtime.fast": ("FastDecoder",),
+    "dhmlite.runtime.stream": ("StreamDecoder", "decode_frames", "load_model", "read_frames"),
+}  # fmt: skip
+__all__ = ["PRECISIONS", "STREAM_FORMATS", *sorted(n for names in _EXPORTS.values() for n in names)]
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -46,6 +46,7 @@ from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 from dhmlite.rig.kinematics import quat_outer_to_matrix
+from dhmlite.rig.skeleton import bind_frames, frame_child
 from dhmlite.runtime import PRECISIONS
 
 #: Run :meth:`FastDecoder.from_keypoints`'s pose solve as a TorchScript graph
@@ -606,19 +607,10 @@ def stand_in_hand(target_verts: int = 12553, seed: int = 0) -> HandModel:
         for k, j in enumerate(chain):
             pos[j] = p
             p = p + direction * (40.0 if d == 0 and k == 0 else 30.0 - 4 * k) + rng.normal(0, 0.5, 3)
-    child = {j: c for c, j in reversed(list(enumerate(PARENTS))) if j >= 0}
-    child[0] = 10
-    bind = np.tile(np.eye(4), (J, 1, 1))
-    for j in range(J):
-        if j in child:
-            x = -(pos[child[j]] - pos[j])
-            x /= np.linalg.norm(x)
-            y = np.cross(x, [0.0, 0.0, 1.0])
-            y /= np.linalg.norm(y)
-            bind[j, :3, :3] = np.stack([x, y, np.cross(x, y)], 1)
-        else:
-            bind[j, :3, :3] = bind[parents[j], :3, :3]
-        bind[j, :3, 3] = pos[j]
+    child = frame_child(parents)
+    palmar = np.cross(pos - pos[np.maximum(child, 0)], [0.0, 0.0, 1.0])  # in the skeleton's plane
+    palmar[child < 0] = (1.0, 0.0, 0.0)  # tips take their parent's frame
+    bind = bind_frames(pos, parents, palmar)
     bones = [(parents[j], j) for j in range(1, J)]
     sides = 24
     rings = max(2, round(target_verts / (len(bones) * sides)))

@@ -9,13 +9,11 @@ Public entry points: :func:`make_studio`, :func:`load_config`, :func:`build_temp
 from dhmlite._lazy import lazy_exports
 
 _EXPORTS = {
-    "StudioConfig": "dhmlite.synth.config",
-    "build_template": "dhmlite.synth.template",
-    "compute_weights": "dhmlite.rig.skinning",
-    "lbs_gap": "dhmlite.synth.gap",
-    "load_config": "dhmlite.synth.config",
-    "load_truth": "dhmlite.synth.studio",
-    "make_studio": "dhmlite.synth.studio",
-}
-__all__ = sorted(_EXPORTS)
+    "dhmlite.rig.skinning": ("compute_weights",),
+    "dhmlite.synth.config": ("StudioConfig", "load_config"),
+    "dhmlite.synth.gap": ("lbs_gap",),
+    "dhmlite.synth.studio": ("load_truth", "make_studio"),
+    "dhmlite.synth.template": ("build_template",),
+}  # fmt: skip
+__all__ = sorted(n for names in _EXPORTS.values() for n in names)
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)
