@@ -26,6 +26,7 @@ CHOICES = {
     "skinning": ("lbs", "dqs"),
     "pose_input": ("absolute", "relative"),
     "refine_pose": ("none", "root", "full"),
+    "wrist_cut": ("none", "template", "joint"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
 
@@ -67,6 +68,12 @@ class TrainConfig:
     wrist_mask: bool = _f(True, "mask the forearm out of the ground-truth depth (morphological opening)")
     wrist_kernel: int = _f(13, "side of the wrist mask's opening in view-bank pixels (the paper: 13 at "
                            "256x256); divided by stride (and kept odd) on subsampled maps")
+    wrist_cut: str = _f("none", "leave the forearm out of L_DM by geometry (beyond the paper): the prediction's "
+                        "and the ground truth's pixels beyond the wrist plane (normal: the posed wrist joint's "
+                        "axis toward the forearm) are dropped, so stretching down the forearm earns nothing. "
+                        "'template': the plane through the template's farthest vertex along that axis (where "
+                        "the mesh ends); 'joint': through the wrist joint; 'none': off (the paper)")
+    wrist_cut_offset: float = _f(0.0, "mm, moves the wrist_cut plane along the forearm axis (> 0: toward the elbow)")
     w_depth: float = _f(1.0, "weight of L_DM")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")

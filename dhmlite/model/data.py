@@ -249,6 +249,19 @@ def wrist_kernel(kernel: int, stride: int) -> int:
     return max(1, 2 * round((kernel / stride - 1) / 2) + 1)
 
 
+def wrist_cut_distance(hand, where: str, offset: float = 0.0) -> float:
+    """mm along the wrist joint's x-axis (toward the forearm) from the wrist joint to the
+    wrist cut's plane: ``"joint"`` 0, ``"template"`` the farthest rest vertex of ``hand``
+    along that axis (where the mesh ends); plus ``offset``."""
+    if where == "joint":
+        return float(offset)
+    if where != "template":
+        raise InputError(f"expected 'template' or 'joint', got {where!r}", "wrist_cut")
+    bind = np.asarray(hand.bind, dtype=np.float64)
+    side = (np.asarray(hand.verts, dtype=np.float64) - bind[0, :3, 3]) @ bind[0, :3, 0]
+    return float(side.max() + offset)
+
+
 class DepthObjective:
     """Per-item loss terms of predicted meshes against a :class:`ViewBankSource` batch.
 
@@ -276,6 +289,9 @@ class DepthObjective:
         self.bind = torch.as_tensor(hand.bind)
         self.bind_local = local_bind(self.bind, hand.parents)
         self.parents = np.asarray(hand.parents)
+        self.wrist_cut = None  # mm along the wrist joint's +x (toward the forearm) of the cut plane
+        if getattr(config, "wrist_cut", "none") != "none":
+            self.wrist_cut = wrist_cut_distance(hand, config.wrist_cut, config.wrist_cut_offset)
         self.spheres = None
         if "penetration" in self.terms:
             self.spheres = losses.penetration_spheres(hand.joint_positions, hand.verts, hand.parents,
@@ -296,21 +312,43 @@ class DepthObjective:
         T = batch.targets
         return render_depth(verts, self.faces.to(verts.device), T["K"], T["R"], T["t"], *T["size"])
 
-    def joints(self, batch) -> torch.Tensor:
-        """``(B, J, 3)`` posed joint positions of the batch's poses (no correctives move
-        joints, so they carry no gradient to the decoder)."""
+    def transforms(self, batch) -> torch.Tensor:
+        """``(B, J, 4, 4)`` posed joint-to-world transforms of the batch's poses."""
         from dhmlite.rig.kinematics import forward_kinematics, quaternion_to_matrix
 
         q = batch.quaternions
-        G = forward_kinematics(quaternion_to_matrix(q), self._moved("bind", q), self.parents, batch.root,
-                               bind_local=self._moved("bind_local", q))
-        return G[..., :3, 3]
+        return forward_kinematics(quaternion_to_matrix(q), self._moved("bind", q), self.parents, batch.root,
+                                  bind_local=self._moved("bind_local", q))
+
+    def joints(self, batch) -> torch.Tensor:
+        """``(B, J, 3)`` posed joint positions of the batch's poses (no correctives move
+        joints, so they carry no gradient to the decoder)."""
+        return self.transforms(batch)[..., :3, 3]
+
+    def wrist_plane(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The wrist cut's plane of each item: ``point (B, 3)`` mm and unit ``normal (B, 3)``
+        (the posed wrist joint's x-axis, toward the forearm; TrainConfig.wrist_cut)."""
+        G = self.transforms(batch).detach()
+        normal = G[:, 0, :3, 0]
+        return G[:, 0, :3, 3] + self.wrist_cut * normal, normal
+
+    def excluded(self, pred_depth, batch) -> torch.Tensor | None:
+        """``(B, N, H, W)`` bool: the pixels of the prediction or of the ground truth beyond
+        the wrist plane (None without a wrist cut)."""
+        if self.wrist_cut is None:
+            return None
+        T = batch.targets
+        point, normal = self.wrist_plane(batch)
+        cams = (T["K"], T["R"], T["t"], point, normal)
+        return (self.losses.beyond_plane(pred_depth.detach(), *cams)
+                | self.losses.beyond_plane(T["depth"], *cams))
 
     def __call__(self, verts: torch.Tensor, batch: Batch) -> dict[str, torch.Tensor]:
         T = batch.targets
         out = {}
         if "depth" in self.terms:
-            out["depth"] = self.losses.depth_loss(self.render(verts, batch), T["depth"], self.depth_settings)
+            pred = self.render(verts, batch)
+            out["depth"] = self.losses.depth_loss(pred, T["depth"], self.depth_settings, self.excluded(pred, batch))
         if "penetration" in self.terms:
             out["penetration"] = self.losses.penetration_loss(
                 self.joints(batch).to(verts.dtype), verts, self._moved("spheres", verts), reduction="none")

@@ -7,7 +7,12 @@ Plain functions on batched tensors; dtype and device follow the inputs.
   no counterpart for and that form blobs at least ``kernel x kernel`` wide (the forearm
   and the wrist of a scan), found by a morphological opening of ``GT \\ (GT & pred)``.
 - :func:`depth_loss`: smooth-L1 between rendered and (wrist-masked) ground-truth depth over
-  the pixels where either is foreground (the paper), or only where both are (DeepHandMesh).
+  the pixels where either is foreground (the paper), or only where both are (DeepHandMesh);
+  optionally less the pixels of an ``exclude`` mask.
+- :func:`beyond_plane` (beyond the paper): the pixels of depth maps whose 3D point lies
+  beyond a plane, e.g. the wrist plane: leaving out of L_DM the prediction's and the
+  ground truth's pixels beyond it removes the forearm by geometry, so that a mesh that
+  stretches down the forearm earns nothing for it.
 - :func:`penetration_loss`: DeepHandMesh's, rigid (spheres along non-adjacent bones) and
   non-rigid (fingertip bones against the skin of the palm and thumb base).
 - :func:`laplacian_loss`: DeepHandMesh's uniform Laplacian ``|L x|^2`` with a sparse ``L``.
@@ -160,8 +165,44 @@ def masked_ground_truth(pred_depth: torch.Tensor, gt_depth: torch.Tensor, kernel
     return gt_depth.masked_fill(drop, 0)
 
 
+def beyond_plane(depth: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                 point: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+    """The foreground pixels of depth maps whose 3D point lies beyond a plane.
+
+    Pixel ``[v, u]`` of depth ``d`` is the camera point ``d K^-1 (u, v, 1)`` (camera-space
+    z, OpenCV convention), the world point ``x = R^T (d K^-1 (u, v, 1) - t)``; it is beyond
+    the plane when ``(x - point) . normal > 0``. No gradient (a mask).
+
+    Args:
+        depth: ``(B, N, H, W)`` mm, 0 = background (never beyond).
+        K, R: ``(B, N, 3, 3)``; t: ``(B, N, 3)`` mm, the maps' cameras (world to camera).
+        point: ``(B, 3)`` mm, a point of each item's plane; normal: ``(B, 3)`` its unit
+            normal, pointing to the side that is left out.
+
+    Returns:
+        ``(B, N, H, W)`` bool.
+    """
+    B, N, H, W = check_shape(depth, ("B", "N", "H", "W"), "depth").values()
+    check_shape(K, (B, N, 3, 3), "K")
+    check_shape(R, (B, N, 3, 3), "R")
+    check_shape(t, (B, N, 3), "t")
+    check_shape(point, (B, 3), "point")
+    check_shape(normal, (B, 3), "normal")
+    with torch.no_grad():
+        dt = torch.float64
+        n_cam = torch.einsum("bnij,bj->bni", R.to(dt), normal.to(dt))  # the normal in camera space
+        c = torch.einsum("bnji,bnj->bni", torch.linalg.inv(K.to(dt)), n_cam)  # (u, v, 1) . c = ray . n_cam
+        const = (t.to(dt) * n_cam).sum(-1) + (point.to(dt) * normal.to(dt)).sum(-1)[:, None]  # (B, N)
+        u = torch.arange(W, dtype=dt, device=depth.device)
+        v = torch.arange(H, dtype=dt, device=depth.device)
+        ray = c[..., 0, None, None] * u + c[..., 1, None, None] * v[:, None] + c[..., 2, None, None]
+        side = depth.to(dt) * ray - const[..., None, None]  # (x - point) . normal
+        return (side > 0) & (depth != 0)
+
+
 def depth_loss(pred_depth: torch.Tensor, gt_depth: torch.Tensor,
-               settings: DepthLossSettings = DepthLossSettings()) -> torch.Tensor:
+               settings: DepthLossSettings = DepthLossSettings(),
+               exclude: torch.Tensor | None = None) -> torch.Tensor:
     """L_DM: smooth-L1 between rendered and ground-truth depth maps.
 
     Args:
@@ -170,6 +211,10 @@ def depth_loss(pred_depth: torch.Tensor, gt_depth: torch.Tensor,
             they carry the silhouette gradients).
         gt_depth: ``(B, N, H, W)`` mm, 0 = background (the view bank's).
         settings: :class:`DepthLossSettings`.
+        exclude: optional ``(B, N, H, W)`` bool, pixels left out of the loss altogether
+            (e.g. :func:`beyond_plane` of the prediction or of the ground truth, the
+            wrist cut); the ground truth is background there before the wrist mask is
+            found. None: none (the paper).
 
     Returns:
         A scalar (``(B,)`` for ``reduction="none"``), mm-scale.
@@ -177,10 +222,17 @@ def depth_loss(pred_depth: torch.Tensor, gt_depth: torch.Tensor,
     check_shape(pred_depth, ("B", "N", "H", "W"), "pred_depth")
     check_shape(gt_depth, tuple(pred_depth.shape), "gt_depth")
     gt = gt_depth.to(pred_depth.dtype)
+    if exclude is not None:
+        check_shape(exclude, tuple(pred_depth.shape), "exclude")
+        if exclude.dtype != torch.bool:
+            raise InputError(f"expected a bool mask, got {exclude.dtype}", "exclude")
+        gt = gt.masked_fill(exclude, 0)
     if settings.wrist:
         gt = masked_ground_truth(pred_depth, gt, settings.kernel, settings.engine)
     pred_fg, gt_fg = pred_depth.detach() != 0, gt != 0
     mask = (pred_fg | gt_fg) if settings.mask == "either" else (pred_fg & gt_fg)
+    if exclude is not None:
+        mask = mask & ~exclude
     per_pixel = F.smooth_l1_loss(pred_depth, gt, reduction="none", beta=settings.beta) * mask
     if settings.reduction == "none":
         return per_pixel.flatten(1).mean(1)

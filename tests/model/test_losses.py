@@ -10,6 +10,7 @@ from dhmlite.errors import InputError
 from dhmlite.model.losses import (
     DepthLossSettings,
     PenetrationSpheres,
+    beyond_plane,
     binary_opening,
     depth_loss,
     laplacian_loss,
@@ -119,6 +120,107 @@ def test_depth_loss_ignores_the_masked_forearm_and_gets_gradients():
     assert (pred.grad[..., 30:, :] == 0).all() and (pred.grad[..., 5:30, 10:38] > 0).all()
     unmasked = depth_loss(pred, gt, DepthLossSettings(wrist=False, reduction="masked"))
     assert unmasked > 100
+
+
+# ------------------------------------------------------------------ wrist cut (beyond_plane, exclude)
+def _random_cameras(B, N, seed):
+    g = np.random.default_rng(seed)
+    K = np.zeros((B, N, 3, 3))
+    K[..., 0, 0], K[..., 1, 1] = g.uniform(200, 400, (B, N)), g.uniform(200, 400, (B, N))
+    K[..., 0, 1] = g.uniform(-5, 5, (B, N))  # a skew, so that no term of K^-1 is left out
+    K[..., 0, 2], K[..., 1, 2], K[..., 2, 2] = g.uniform(2, 6, (B, N)), g.uniform(1, 4, (B, N)), 1.0
+    R = np.linalg.qr(g.normal(size=(B, N, 3, 3)))[0]
+    t = g.normal(0, 50, (B, N, 3))
+    return K, R, t
+
+
+def test_beyond_plane_matches_a_slow_per_pixel_loop():
+    B, N, H, W = 2, 3, 5, 7
+    g = np.random.default_rng(3)
+    K, R, t = _random_cameras(B, N, 4)
+    depth = g.uniform(300, 700, (B, N, H, W)) * (g.random((B, N, H, W)) > 0.2)
+    point = g.normal(0, 100, (B, 3))
+    normal = g.normal(size=(B, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    want = np.zeros((B, N, H, W), bool)
+    sides = []
+    for b in range(B):
+        for n in range(N):
+            for v in range(H):
+                for u in range(W):
+                    d = depth[b, n, v, u]
+                    if d == 0:
+                        continue
+                    x_cam = d * np.linalg.solve(K[b, n], [u, v, 1.0])
+                    x = R[b, n].T @ (x_cam - t[b, n])
+                    side = (x - point[b]) @ normal[b]
+                    sides.append(side)
+                    want[b, n, v, u] = side > 0
+    assert 0.05 < want.mean() < 0.95 and min(abs(s) for s in sides) > 1e-6  # both sides, none on the plane
+    T = torch.as_tensor
+    got = beyond_plane(T(depth), T(K), T(R), T(t), T(point), T(normal))
+    assert got.dtype == torch.bool
+    np.testing.assert_array_equal(got.numpy(), want)
+    got32 = beyond_plane(*(T(x).float() for x in (depth, K, R, t, point, normal)))
+    assert (got32.numpy() != want).sum() <= 1  # float32 inputs: at most a pixel on the edge
+
+
+def test_beyond_plane_closed_form_fronto_parallel():
+    # camera at the origin looking down +z, fx = fy = 100, centre (2, 2): pixel u sees
+    # x = d (u - 2) / 100; a wall at d = 500 mm, the plane x = 7 (normal +x): beyond from u = 4 on
+    K = torch.tensor([[100.0, 0, 2], [0, 100.0, 2], [0, 0, 1]]).expand(1, 1, 3, 3)
+    R, t = torch.eye(3).expand(1, 1, 3, 3), torch.zeros(1, 1, 3)
+    depth = torch.full((1, 1, 5, 6), 500.0)
+    depth[..., 0, 5] = 0  # background is never beyond
+    got = beyond_plane(depth, K, R, t, torch.tensor([[7.0, 0, 0]]), torch.tensor([[1.0, 0, 0]]))
+    want = torch.zeros(1, 1, 5, 6, dtype=torch.bool)
+    want[..., 4:] = True  # x = 10, 15 mm
+    want[..., 0, 5] = False
+    assert torch.equal(got, want)
+    flipped = beyond_plane(depth, K, R, t, torch.tensor([[7.0, 0, 0]]), torch.tensor([[-1.0, 0, 0]]))
+    assert torch.equal(flipped, ~want & (depth != 0))
+
+
+def test_depth_loss_exclude_drops_pixels_of_both_and_their_gradients():
+    gt = torch.zeros(1, 1, 40, 40, dtype=torch.float64)
+    gt[..., 5:25, 10:30] = 450.0
+    gt[..., 25:40, 14:26] = 470.0  # forearm, beyond the "plane" at row 25
+    pred = torch.zeros_like(gt)
+    pred[..., 5:25, 10:30] = 451.0
+    pred[..., 25:40, 14:26] = 470.0  # the prediction stretched down the forearm, matching it
+    exclude = torch.zeros_like(gt, dtype=torch.bool)
+    exclude[..., 25:, :] = True
+    pred.requires_grad_(True)
+    s = DepthLossSettings(reduction="masked")
+    loss = depth_loss(pred, gt, s, exclude)
+    assert torch.isclose(loss, torch.tensor(0.5, dtype=torch.float64))  # only the hand's 1 mm counts
+    loss.backward()
+    assert (pred.grad[..., 25:, :] == 0).all() and (pred.grad[..., 5:25, 10:30] > 0).all()
+    # without the cut the stretched prediction is rewarded: its forearm pixels lower the mean
+    assert depth_loss(pred, gt, s) < loss
+    # a prediction without the forearm costs the same as the stretched one with the cut
+    short = pred.detach().clone()
+    short[..., 25:, :] = 0
+    assert torch.isclose(depth_loss(short, gt, s, exclude), loss)
+    with pytest.raises(InputError, match="exclude"):
+        depth_loss(pred, gt, s, exclude.float())
+
+
+def test_wrist_cut_distance_and_objective_plane():
+    from types import SimpleNamespace
+
+    from dhmlite.model.data import wrist_cut_distance
+
+    bind = np.tile(np.eye(4), (2, 1, 1))
+    bind[0, :3, :3] = [[0, 0, 1], [1, 0, 0], [0, 1, 0]]  # the wrist's x-axis is world +y
+    bind[0, :3, 3] = [1, 2, 3]
+    verts = np.array([[1, 2 + 9.5, 3], [1, 2 - 50, 3], [4, 2 + 3, 0]])
+    hand = SimpleNamespace(bind=bind, verts=verts)
+    assert wrist_cut_distance(hand, "template") == pytest.approx(9.5)
+    assert wrist_cut_distance(hand, "template", 2.0) == pytest.approx(11.5)
+    assert wrist_cut_distance(hand, "joint", -1.0) == pytest.approx(-1.0)
+    with pytest.raises(InputError, match="wrist_cut"):
+        wrist_cut_distance(hand, "elbow")
 
 
 def test_depth_loss_checks_shapes():
