@@ -1,12 +1,12 @@
 """Accuracy ladder on a studio subject: how close the decoder gets to the truth, rung by rung.
 
     python bench/ladder.py capacity SUBJECT [--steps 600] [--lr 1e-3] [--json FILE]
-    python bench/ladder.py measure SUBJECT RUN [RUN ...] [--json FILE]
+    python bench/ladder.py measure SUBJECT RUN [RUN ...] [--which best|last] [--json FILE]
 
 ``capacity``: the decoder (the training template, ``train --quick``'s settings) fitted
 directly to the true meshes of the selected training frames, posed at their true poses,
 with a 3D loss (mean vertex distance, full batch, Adam): what the decoder can learn at
-all. ``measure``: the same metrics for trained runs (their ``best`` checkpoints).
+all. ``measure``: the same metrics for trained runs (their ``best`` or ``last`` checkpoints).
 
 Every figure is on the test frames, beside LBS of the run's template:
 
@@ -141,6 +141,7 @@ def main(argv=None) -> int:
     m = sub.add_parser("measure")
     m.add_argument("subject")
     m.add_argument("runs", nargs="+")
+    m.add_argument("--which", default="best", choices=("best", "last"), help="the runs' checkpoint")
     m.add_argument("--json")
     a = p.parse_args(argv)
     torch.manual_seed(0)
@@ -152,7 +153,7 @@ def main(argv=None) -> int:
         from dhmlite.model.run import load_run
 
         for r in a.runs:
-            rows[r] = ladder_metrics(a.subject, load_run(r))
+            rows[f"{r} ({a.which})"] = ladder_metrics(a.subject, load_run(r, a.which))
     print(table(rows))
     if a.json:
         with open(a.json, "w") as f:
