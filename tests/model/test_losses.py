@@ -439,3 +439,27 @@ def test_penetration_loss_is_zero_at_the_rest_pose_of_an_overlapping_hand():
     got = penetration_loss(torch.tensor(bent)[None], torch.tensor(verts)[None], sp.to(dtype=torch.float64),
                            non_rigid_weight=0)  # fmt: skip
     assert want > 0.01 and got.item() == pytest.approx(want, rel=1e-9)
+
+
+def test_objective_wrist_plane_is_the_posed_wrists_x_axis():
+    """The objective's plane: through the posed wrist joint moved ``wrist_cut_offset`` along
+    the posed wrist's x-axis (toward the forearm), computed here from the quaternion by hand."""
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.data import Batch, DepthObjective, wrist_cut_distance
+    from dhmlite.rig.kinematics import quaternion_to_matrix
+    from tests.model.test_decoder import random_quats, toy_hand
+
+    hand = toy_hand()
+    faces = torch.as_tensor(hand.faces)
+    q = random_quats(3)
+    root = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [-5.0, 4.0, 10.0]], dtype=torch.float64)
+    batch = Batch(torch.arange(3), q, root)
+    for where, offset in (("joint", 5.0), ("template", -2.0)):
+        cfg = TrainConfig(wrist_cut=where, wrist_cut_offset=offset)
+        obj = DepthObjective(hand, faces, cfg, terms=("depth",))
+        point, normal = obj.wrist_plane(batch)
+        axis = np.einsum("ij,bjk->bik", hand.bind[0, :3, :3], quaternion_to_matrix(q[:, 0]).numpy())[:, :, 0]
+        dist = wrist_cut_distance(hand, where, offset)
+        np.testing.assert_allclose(normal.numpy(), axis, atol=1e-12)
+        np.testing.assert_allclose(point.numpy(), root.numpy() + dist * axis, atol=1e-9)
+    assert DepthObjective(hand, faces, TrainConfig(), terms=("depth",)).wrist_cut is None  # the paper: off
