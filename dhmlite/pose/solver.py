@@ -53,7 +53,11 @@ The algorithm, per frame (all of it batched; no loop over joints or samples):
    parent's plane is kept. Between ``bend_range[0]`` and ``bend_range[1]`` degrees (default 20, 35) the
    two blend smoothly (smoothstep), so a finger that slowly straightens never flips; the
    three-point normal is signed to agree with the digit's base plane (so hyperextension is a
-   negative flexion, not a flipped frame) and is faded out when it is perpendicular to it.
+   negative flexion, not a flipped frame). Where it turns through the perpendicular of the
+   base plane (flexion and hyperextension look alike there, and the sign changes) it hands
+   over to the parent's plane between 80 and 88 degrees (:data:`PERPENDICULAR_RANGE`,
+   smoothstep), so the frame passes through the parent's instead of turning inside out
+   (it flipped by 180 degrees there before: tests/pose/test_continuity.py).
 3. **Calibration to the template.** The same construction run on the template's own bind
    positions gives frames ``A_rest``; the constant ``C = A_rest^T bind_rot`` carries them
    onto the template's bind frames. So the template's bind keypoints give identity
@@ -124,6 +128,10 @@ HANDEDNESS_MARGIN = 0.5
 #: A template palm flatter than this (third singular value of its centred points over the
 #: first) shows no handedness: :meth:`PoseSolver.handedness` is 0 and nothing is refused.
 FLAT_PALM = 0.03
+#: Cosines of the angles (88 and 80 degrees) between a middle/distal joint's three-point
+#: normal and its digit's base normal between which the three-point plane hands over to the
+#: parent's (where the two are perpendicular, flexion and hyperextension look alike).
+PERPENDICULAR_RANGE = (0.0349, 0.1736)
 W_, T0, T1, T2 = _J["b_r_wrist"], _J["b_r_thumb0"], _J["b_r_thumb1"], _J["b_r_thumb2"]
 I1, M1, R1, P1 = _J["b_r_index1"], _J["b_r_middle1"], _J["b_r_ring1"], _J["b_r_pinky1"]
 
@@ -260,6 +268,32 @@ def horn_outer(N: torch.Tensor, powers: tuple[int, ...], shift: torch.Tensor | N
     return P.view(N.shape)
 
 
+def _smoothstep(t: torch.Tensor) -> torch.Tensor:
+    t = t.clamp(0, 1)
+    return t * t * torch.add(t, -1.5).mul_(-2)
+
+
+def _hinge_normal(parent: torch.Tensor, base: torch.Tensor, c: torch.Tensor, cos: torch.Tensor,
+                  cos_range: tuple[float, float]) -> torch.Tensor:  # fmt: skip
+    """The plane normal of a middle/distal joint (unit, ``(..., 3)``): its parent's unit
+    normal ``parent``, turned towards the joint's unit three-point normal ``c`` by the
+    weight ``smoothstep(bend) * smoothstep(|c . base|)``, ``c`` signed like the digit's base
+    normal ``base`` (so hyperextension is a negative flexion, not a flipped frame).
+
+    The first factor passes from 0 to 1 as the bend (``cos (..., 1)`` its cosine) passes
+    through ``cos_range``; the second as the angle between ``c`` and ``base`` passes from
+    88 to 80 degrees (:data:`PERPENDICULAR_RANGE`), so a three-point plane that turns
+    through the perpendicular of the base plane, where flexion and hyperextension cannot
+    be told apart and the sign of ``c . base`` changes, hands over to the parent's plane
+    instead of flipping."""
+    proj = (c * base).sum(-1, keepdim=True)
+    lo, hi = cos_range
+    bend = _smoothstep((cos - lo) * (-1.0 / max(lo - hi, 1e-9)))
+    p_lo, p_hi = PERPENDICULAR_RANGE
+    side = _smoothstep((proj.abs() - p_lo) * (1.0 / (p_hi - p_lo)))
+    return _unit(torch.lerp(parent, torch.sign(proj) * c, bend * side), 1e-12)
+
+
 def digit_frames(
     bones: torch.Tensor,
     second: torch.Tensor,
@@ -289,19 +323,13 @@ def digit_frames(
     if fallback is not None:  # fade in the bind flexion axis where the base plane degenerates
         fade = (1 - (nb * nb).sum(-1, keepdim=True) * (1 / 0.09)).clamp_min(0)
         nb = torch.addcmul(nb, fade.square() * fallback_weight, fallback)
+    nb = _unit(nb, 1e-12)
     # middle/distal: the normal of the centred (parent, joint, child) points, in closed
-    # form the cross product of the two bones; |n3| = sin(bend)
-    n = torch.cat([nb[:, :, None], torch.cross(up, uc, dim=-1)], 2)  # (B, 5, 3, 3)
-    n = n * torch.rsqrt((n * n).sum(-1, keepdim=True).clamp_min(1e-24))
-    lo, hi = cos_range
-    k = 1.0 / max(lo - hi, 1e-9)
-    t = torch.add((up * uc).sum(-1, keepdim=True), -lo).mul_(-k).clamp_(0, 1)  # (B, 5, 2, 1)
-    w = t * t * torch.add(t, -1.5).mul_(-2)  # smoothstep
-    nb = n[:, :, 0]
-    # sign the three-point normals like the base plane, fade them where perpendicular
-    cn = (n[:, :, 1:] * nb[:, :, None]).sum(-1, keepdim=True) * n[:, :, 1:]
-    n_mid = torch.lerp(nb, cn[:, :, 0], w[:, :, 0])
-    n_dist = torch.lerp(n_mid, cn[:, :, 1], w[:, :, 1])
+    # form the cross product of the two bones, and the cosines of the bends
+    c = _unit(torch.cross(up, uc, dim=-1), 1e-12)
+    cos = (up * uc).sum(-1, keepdim=True)  # (B, 5, 2, 1)
+    n_mid = _hinge_normal(nb, nb, c[:, :, 0], cos[:, :, 0], cos_range)
+    n_dist = _hinge_normal(n_mid, nb, c[:, :, 1], cos[:, :, 1], cos_range)
     return _frame(-u, torch.stack([nb, n_mid, n_dist], 2))
 
 
@@ -580,8 +608,6 @@ class PoseSolver(nn.Module):
         buf("ancestors_full", anc_full)  # (22, 22), the root's column 0
         self.horn_power = horn_power(dtype)
         self.fallback_scale = 1.0 / 0.09
-        lo, hi = self.cos_range
-        self.bend_k = 1.0 / max(lo - hi, 1e-9)
 
     # ---------------------------------------------------------------- pieces
     def palm_rotation(self, keypoints: torch.Tensor) -> torch.Tensor:
@@ -722,13 +748,10 @@ class PoseSolver(nn.Module):
         fade = (_dot(nb, nb) * -self.fallback_scale).add(1).clamp_min(0)
         nb = torch.addcmul(nb, fade.square(), fallback.view(B, 5, 3), value=self.fallback_weight)
         nb = nb / torch.linalg.vector_norm(nb, dim=-1, keepdim=True).clamp_min(1e-12)
-        k = self.bend_k
-        t = (_dot(x[:, :10], x[:, 5:]) * -k).add(self.cos_range[0] * k).clamp(0, 1)
-        w0, w1 = (t * t * (t * -2).add(3)).view(B, 2, 5, 1).unbind(1)  # smoothstep
+        cos = _dot(x[:, :10], x[:, 5:]).view(B, 2, 5, 1)  # bends of the middle, then the distal joints
         n3 = n3.view(B, 2, 5, 3)
-        c0, c1 = (_dot(n3, nb[:, None]) * n3).unbind(1)  # signed like nb
-        n_mid = torch.lerp(nb, c0, w0)
-        n = torch.stack([nb, n_mid, torch.lerp(n_mid, c1, w1)], 1).view(B, 15, 3)
+        n_mid = _hinge_normal(nb, nb, n3[:, 0], cos[:, 0], self.cos_range)
+        n = torch.stack([nb, n_mid, _hinge_normal(n_mid, nb, n3[:, 1], cos[:, 1], self.cos_range)], 1).view(B, 15, 3)
         z = torch.addcmul(n, _dot(n, x), x, value=-1)
         z = z / torch.linalg.vector_norm(z, dim=-1, keepdim=True).clamp_min(1e-12)
         A_T = torch.stack([x, torch.cross(z, x, dim=-1), z], -2)  # (B, 15, 3, 3) frames, transposed
