@@ -67,6 +67,7 @@ from dhmlite.render.raycast import raycast_depth
 from dhmlite.render.viewbank import load_views
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT
 from dhmlite.rig.kinematics import matrix_to_quaternion
+from dhmlite.runtime.fast import FastDecoder
 
 log = logging.getLogger(__name__)
 
@@ -118,8 +119,8 @@ METRIC_KEYS: dict[str, str] = {
     "pose_region_fraction": "the fraction of vertices of all test frames in that region",
     "depth_loss_reduction_pct": "100 (1 - test_depth_loss / baseline_lbs_depth_loss)",
     "vertex_error_reduction_pct": "100 (1 - test_vertex_error_mm_mean / baseline_lbs_vertex_error_mm_mean)",
-    "decode_ms_median": "median wall time of one decode (batch 1, poses -> mesh, no autograd, this "
-                        "machine's CPU/GPU), ms",
+    "decode_ms_median": "median wall time of one decode on the runtime a user deploys "
+                        "(dhmlite.runtime.FastDecoder, fp32, batch 1, poses -> mesh, this machine), ms",
     "decode_ms_p90": "90th percentile of the same, ms",
     "baseline_lbs_decode_ms_median": "median decode time of the LBS baseline, ms",
     "pose_solve_ms_median": "median time of the pose solver (21 keypoints -> 22 rotations, batch 1), ms",
@@ -361,8 +362,10 @@ def error_summary(err: np.ndarray) -> dict:
 # ------------------------------------------------------------------ timing
 def decode_times(decoder, quaternions, root, n: int = 64, warmup: int = 5) -> np.ndarray:
     """``(n,)`` ms, wall time of single decodes (batch 1, no autograd) of the first ``n``
-    poses (cycled), after ``warmup`` untimed ones."""
-    dev, dt = decoder.template.device, decoder.template.dtype
+    poses (cycled), after ``warmup`` untimed ones. ``decoder``: any module called as
+    ``decoder(quaternions (1, J, 4), root (1, 3))`` (evaluate times the fast runtime)."""
+    ref = next(iter(decoder.buffers()))
+    dev, dt = ref.device, torch.float32
     q, r = quaternions.to(dev, dt), root.to(dev, dt)
     m = len(q)
     out = np.empty(n)
@@ -533,8 +536,9 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
         bar.set_description("evaluate: timing")
         times = times_b = solve = None
         if settings.timing_frames:
-            times = decode_times(decoder, q, root, settings.timing_frames, settings.warmup)
-            times_b = decode_times(base, q, root, settings.timing_frames, settings.warmup)
+            times = decode_times(FastDecoder.from_decoder(decoder), q, root, settings.timing_frames, settings.warmup)
+            times_b = decode_times(FastDecoder.from_decoder(base), q, root, settings.timing_frames,
+                                   settings.warmup)  # fmt: skip
             solver32 = PoseSolver(r.hand)
             solve = pose_solve_times(solver32, np.stack([f.keypoints for f in frames]), r.bone_lengths,
                                      settings.timing_frames, settings.warmup)
