@@ -36,9 +36,11 @@ same from the hot loops), with the float32
 figures beside it (``batch1_fp32_ms_median``, ...), then the rest (``by_threads``,
 errors).
 Timings on a shared machine are noisy: compare ratios measured in the same run. On an
-oversubscribed machine run it as ``OMP_WAIT_POLICY=PASSIVE python bench/decode.py``: with
-torch's default (spinning) OpenMP workers a 2-thread batch-1 decode measured 166 ms against
-7 ms passive at a load of 14 on 2 cores (the spinning worker steals the main thread's core).
+oversubscribed machine spinning OpenMP workers steal the main thread's core (a 2-thread
+batch-1 decode measured 166 ms spinning against 7 ms passive at a load of 14 on 2 cores),
+so the benchmark, like the ``dhmlite`` command, sets ``OMP_WAIT_POLICY=PASSIVE`` unless
+the environment says otherwise (``OMP_WAIT_POLICY=ACTIVE python bench/decode.py`` for
+torch's default).
 """
 
 from __future__ import annotations
@@ -51,8 +53,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+# as dhmlite.cli does: effective only before torch is first imported; the environment wins
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 MAX_ERR_MM = 0.05  # issue 9: reduced precision only where the vertices move less than this
 
