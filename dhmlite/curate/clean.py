@@ -11,10 +11,18 @@ The steps, in order (each counted in the report):
 1. units: a scan whose extent says metres or centimetres is refused (dhmlite works in mm);
 2. duplicate vertices merged, duplicate faces and degenerate (zero-area) faces removed
    (pymeshlab);
-3. spikes and outlier vertices: Open3D's statistical outlier removal on the vertices (a
-   vertex whose mean distance to its ``sor_neighbors`` nearest vertices is more than
-   ``sor_std_ratio`` standard deviations above the scan's average), sparing vertices on
-   a hole's rim (their neighbours lie on one side only); their faces go;
+3. spikes: a vertex is judged by its distance to the plane fitted to its neighbours
+   (its 1-ring), against the scan's own noise (``spike_sigmas`` robust standard
+   deviations of that distance over the scan, at least ``spike_min_mm``) and against the
+   ring's size (more than ``spike_ratio`` of it, so that a coarse, curved region is not a
+   spike) and the ring's own thickness (three times its neighbours' RMS distance to that
+   plane, so that a vertex on a crease is not one). A spike vertex (the largest such distance among its neighbours) is moved back
+   onto its neighbours' plane, never deleted: deleting it would delete its whole fan of
+   triangles, large ones in a sparsely sampled region, and leave a hole too big to fill.
+   Three passes (a spike's neighbours are judged again once it is back). Optionally
+   (``sor_std_ratio`` > 0, off by default) Open3D's statistical outlier removal deletes
+   vertices far from their ``sor_neighbors`` nearest ones, sparing a hole's rim and any
+   vertex of a triangle larger than four times the median (sparse, not an outlier);
 4. non-manifold edges (faces removed) and vertices (split) repaired (pymeshlab);
 5. floating fragments: connected components whose bounding-box diagonal is below
    ``fragment_fraction`` of the largest one's (the hand and forearm are one component of
@@ -24,6 +32,9 @@ The steps, in order (each counted in the report):
    with refined, non-self-intersecting patches (pymeshlab ``meshing_close_holes``); larger
    openings (the forearm's cut, big occlusions) are left and reported;
 7. optional Taubin smoothing and quadric decimation to ``target_faces``.
+
+The report's ``area_removed_mm2`` gives the surface each step removed (``duplicates``,
+``outliers``, ``nonmanifold``, ``fragments``); the spikes' repair removes none.
 """
 
 from __future__ import annotations
@@ -51,10 +62,17 @@ class CleanSettings:
     """Settings of :func:`clean_mesh` (lengths in mm; defaults in brackets).
 
     Attributes:
+        spike_sigmas: a vertex farther from its neighbours' plane than this many robust
+            standard deviations of that distance (the scan's noise) is a spike; 0 turns
+            the repair off [4.0].
+        spike_min_mm: ... and farther than this [1.0 mm].
+        spike_ratio: ... and farther than this fraction of its ring's radius (the RMS
+            distance of its neighbours to their centroid) [0.3].
         sor_neighbors: neighbours of Open3D's statistical outlier removal [16].
-        sor_std_ratio: its threshold, in standard deviations; 0 turns the step off [3.0].
-            It suits dense, evenly sampled scans; on a coarse, unevenly sampled mesh (an
-            artist's model) it takes vertices of sparse regions for outliers.
+        sor_std_ratio: its threshold, in standard deviations; 0 turns the step off [0].
+            It suits dense, evenly sampled scans only: on an unevenly sampled one it takes
+            the vertices of sparse regions for outliers (vertices of large triangles are
+            spared, but their neighbours are not).
         fragment_fraction: components whose bounding-box diagonal is below this fraction of
             the largest component's are fragments [0.25].
         min_hand_diagonal: a scan whose largest component's diagonal is below this holds no
@@ -64,8 +82,11 @@ class CleanSettings:
         target_faces: quadric decimation target, 0 to keep the resolution [0].
     """
 
+    spike_sigmas: float = 4.0
+    spike_min_mm: float = 1.0
+    spike_ratio: float = 0.3
     sor_neighbors: int = 16
-    sor_std_ratio: float = 3.0
+    sor_std_ratio: float = 0.0
     fragment_fraction: float = 0.25
     min_hand_diagonal: float = 60.0
     max_hole_perimeter: float = 80.0
@@ -174,6 +195,57 @@ def _boundary_vertices(faces, n_verts) -> np.ndarray:
     return out
 
 
+
+def _ring_planes(verts, faces):
+    """The plane fitted to each vertex's 1-ring: ``(centroid (V, 3), normal (V, 3),
+    radius (V,) RMS distance of the neighbours to the centroid, thickness (V,) RMS distance
+    of the neighbours to their plane, valid (V,) bool, (a, b) the directed edges)``;
+    ``valid`` is False where the ring has fewer than 3 vertices or is (nearly) a line."""
+    V = len(verts)
+    e = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    a, b = np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]])  # a's neighbour b
+    k = np.bincount(a, minlength=V).astype(np.float64)
+    s1 = np.zeros((V, 3))
+    np.add.at(s1, a, verts[b])
+    s2 = np.zeros((V, 3, 3))
+    np.add.at(s2, a, verts[b][:, :, None] * verts[b][:, None, :])
+    kk = np.maximum(k, 1.0)
+    c = s1 / kk[:, None]
+    cov = s2 / kk[:, None, None] - c[:, :, None] * c[:, None, :]
+    w, U = np.linalg.eigh(cov)  # ascending: U[..., 0] is the normal
+    w = np.maximum(w, 0.0)
+    valid = (k >= 3) & (w[:, 1] > 0.05 * w[:, 2])
+    return c, U[:, :, 0], np.sqrt(w.sum(1)), np.sqrt(w[:, 0]), valid, (a, b)
+
+
+def repair_spikes(verts, faces, sigmas: float = 4.0, min_mm: float = 1.0, ratio: float = 0.3,
+                  passes: int = 3) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Move spike vertices back to the centroid of their neighbours (see the module
+    docstring, step 3). ``verts (V, 3)`` mm, ``faces (F, 3)``. Returns ``(verts (V, 3), moved (V,)
+    bool)``; no vertex or face is removed."""
+    verts = np.array(verts, np.float64)
+    moved = np.zeros(len(verts), bool)
+    for _ in range(passes):
+        c, n, r, thick, valid, (a, b) = _ring_planes(verts, faces)
+        off = ((verts - c) * n).sum(1)  # signed distance to the ring's plane
+        d = np.abs(off)
+        if not valid.any():
+            break
+        sigma = float(np.median(d[valid])) / 0.6745  # robust sigma of |N(0, s)|
+        limit = max(sigmas * sigma, min_mm)
+        top = np.zeros(len(verts))
+        np.maximum.at(top, a, d[b])
+        # a vertex on a crease (a cap's rim) is off its ring's plane as its ring is: not a spike
+        spike = valid & (d > limit) & (d > ratio * r) & (d > 3.0 * thick) & (d >= top)
+        if not spike.any():
+            break
+        # back to the ring's centroid: the fitted plane's tilt is noisy on a small ring,
+        # its centroid is not (a curved ring's sags by r^2 / 2R: 1 mm for 7 mm on a wrist)
+        verts[spike] = c[spike]
+        moved |= spike
+    return verts, moved
+
+
 def _count_bad_faces(verts, faces):
     """``(duplicates, degenerates)``: faces repeating another's vertex set, and faces with a
     repeated index or (near) zero area."""
@@ -227,15 +299,25 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
     rep = {"verts_in": len(verts), "faces_in": len(faces), "area_in_mm2": float(face_areas(verts, faces).sum())}
 
     # 2. duplicate vertices/faces, degenerate faces
+    removed = {}  # surface removed per reason, mm^2
     rep["duplicate_faces_removed"], rep["degenerate_faces_removed"] = _count_bad_faces(verts, faces)
+    a0 = rep["area_in_mm2"]
     ms = _meshset(verts, faces)
     ms.meshing_remove_duplicate_vertices()
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
     verts, faces = _arrays(ms)
+    removed["duplicates"] = a0 - float(face_areas(verts, faces).sum())
 
-    # 3. spikes and outliers: statistical outlier removal on the vertices
+    # 3. spikes: moved back to their neighbours' centroid (no face removed)
+    rep["spike_verts_moved"] = 0
+    if s.spike_sigmas > 0:
+        a0 = float(face_areas(verts, faces).sum())
+        verts, moved = repair_spikes(verts, faces, s.spike_sigmas, s.spike_min_mm, s.spike_ratio)
+        rep["spike_verts_moved"] = int(moved.sum())
+        rep["spike_area_flattened_mm2"] = a0 - float(face_areas(verts, faces).sum())
+    # optional statistical outlier removal (dense, even scans only)
     outlier = np.zeros(len(verts), bool)
     if s.sor_std_ratio > 0:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(verts))
@@ -245,13 +327,19 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
         # a vertex on a hole's rim has neighbours on one side only, so its mean distance
         # is larger: the filter would eat the rims away; spikes stand inside the surface
         outlier[_boundary_vertices(faces, len(verts))] = False
+        # a vertex of a large triangle is sparse, not an outlier: never delete its fan
+        area = face_areas(verts, faces)
+        outlier[faces[area > 4.0 * np.median(area)].ravel()] = False
     rep["outlier_verts_removed"] = int(outlier.sum())
-    faces = faces[~outlier[faces].any(1)]
+    gone = outlier[faces].any(1)
+    removed["outliers"] = float(face_areas(verts, faces)[gone].sum())
+    faces = faces[~gone]
     if len(faces) == 0:
         raise InputError("nothing is left after outlier removal (not a surface scan?)", where)
     verts, faces = _compact(verts, faces)
 
     # 4. non-manifold edges and vertices
+    a0 = float(face_areas(verts, faces).sum())
     ms = _meshset(verts, faces)
     f0 = ms.current_mesh().face_number()
     ms.meshing_repair_non_manifold_edges(method="Remove Faces")
@@ -261,6 +349,7 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
     rep["nonmanifold_verts_split"] = ms.current_mesh().vertex_number() - v0
     ms.meshing_remove_unreferenced_vertices()
     verts, faces = _arrays(ms)
+    removed["nonmanifold"] = a0 - float(face_areas(verts, faces).sum())
 
     # 5. fragments
     labels, diag = component_diagonals(verts, faces)
@@ -275,7 +364,8 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
     rep["components_in"] = len(diag)
     rep["fragments_removed"] = int(small.sum())
     rep["fragment_faces_removed"] = int(small[labels].sum())
-    rep["fragment_area_removed_mm2"] = float(face_areas(verts, faces)[small[labels]].sum())
+    rep["fragment_area_removed_mm2"] = removed["fragments"] = float(face_areas(verts, faces)[small[labels]].sum())
+    rep["area_removed_mm2"] = {k: max(v, 0.0) for k, v in removed.items()}
     faces = faces[~small[labels]]
     verts, faces = _compact(verts, faces)
     rep["components_kept"] = int((~small).sum())
@@ -284,6 +374,7 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
     loops, per = boundary_loops(verts, faces)
     fill = per <= s.max_hole_perimeter
     rep["holes_in"] = len(loops)
+    rep["largest_hole_in_mm"] = float(per.max()) if len(per) else 0.0
     rep["holes_filled"] = 0
     rep["hole_area_filled_mm2"] = 0.0
     if fill.any():
@@ -309,10 +400,12 @@ def clean_mesh(verts, faces, settings: CleanSettings | None = None, where: str =
         still = np.zeros(len(v2), bool)
         if loops2:
             still[np.concatenate(loops2)] = True
-        rep["holes_filled"] = int(sum(not still[lp].any() for lp, f in zip(loops, fill, strict=True) if f))
-        rep["hole_area_filled_mm2"] = new_area
-        verts, faces = v2, f2
-        loops, per = loops2, per2
+        grown = len(per2) and per2.max() > (per.max() + 1e-6)
+        if not grown:  # a patch that leaves a larger opening than it closed is not kept
+            rep["holes_filled"] = int(sum(not still[lp].any() for lp, f in zip(loops, fill, strict=True) if f))
+            rep["hole_area_filled_mm2"] = new_area
+            verts, faces = v2, f2
+            loops, per = loops2, per2
     rep["holes_left"] = len(loops)
     rep["largest_hole_left_mm"] = float(per.max()) if len(per) else 0.0
 
@@ -358,10 +451,13 @@ def _job(task):
 
 
 def _totals(entries: dict, cleaned: int, skipped: int, failed: dict) -> dict:
-    keys = ("fragments_removed", "outlier_verts_removed", "duplicate_faces_removed",
+    keys = ("fragments_removed", "spike_verts_moved", "outlier_verts_removed", "duplicate_faces_removed",
             "degenerate_faces_removed", "nonmanifold_faces_removed", "holes_filled",
             "hole_area_filled_mm2", "holes_left")  # fmt: skip
     t = {k: sum(e.get(k, 0) for e in entries.values()) for k in keys}
+    reasons = sorted({r for e in entries.values() for r in e.get("area_removed_mm2", {})})
+    t["area_removed_mm2"] = {r: sum(e.get("area_removed_mm2", {}).get(r, 0.0) for e in entries.values())
+                             for r in reasons}  # fmt: skip
     t.update(cleaned=cleaned, skipped=skipped, failed=len(failed), scans=len(entries))
     return t
 

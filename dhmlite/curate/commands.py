@@ -43,8 +43,8 @@ def _register_clean(csub, formatter):
         "                                  SUBJECT/clean_report.json\n"
         "  curate clean SCAN... --out DIR  loose scan files -> DIR/<name>.ply, DIR/clean_report.json\n\n"
         "Per scan: duplicate and degenerate faces, floating fragments (components far smaller\n"
-        "than the hand, hand and forearm kept), spikes and outlier vertices (Open3D statistical\n"
-        "outlier removal), non-manifold edges and vertices; small holes filled; optional\n"
+        "than the hand, hand and forearm kept), spikes (moved back onto their neighbours'\n"
+        "plane, never deleted), non-manifold edges and vertices; small holes filled; optional\n"
         "Taubin smoothing and quadric decimation. Scans must be in millimetres (a scan in\n"
         "metres or centimetres is refused). Scans already cleaned are skipped unless --force.",
         formatter_class=formatter,
@@ -82,8 +82,10 @@ def run_clean(args) -> int:
     t = report["totals"]
     print(f"cleaned {t['cleaned']} scan(s), skipped {t['skipped']} already clean; removed "
           f"{t['fragments_removed']} fragments, {t['outlier_verts_removed']} outlier vertices, "
-          f"{t['duplicate_faces_removed'] + t['degenerate_faces_removed']} bad faces; filled "
-          f"{t['holes_filled']} holes ({t['hole_area_filled_mm2']:.0f} mm^2); report: {report['path']}")  # fmt: skip
+          f"{t['duplicate_faces_removed'] + t['degenerate_faces_removed']} bad faces "
+          f"({sum(t['area_removed_mm2'].values()):.0f} mm^2 in all); moved {t['spike_verts_moved']} spike "
+          f"vertices back; filled {t['holes_filled']} holes ({t['hole_area_filled_mm2']:.0f} mm^2); "
+          f"report: {report['path']}")  # fmt: skip
     return 0
 
 

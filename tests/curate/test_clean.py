@@ -38,7 +38,10 @@ def test_counts_match_the_planted_defects(spoiled, cleaned):
     assert rep["fragments_removed"] == spoiled.n_fragments
     assert rep["duplicate_faces_removed"] == spoiled.n_duplicate
     assert rep["degenerate_faces_removed"] == spoiled.n_degenerate
-    assert rep["outlier_verts_removed"] >= len(spoiled.spike_verts)
+    # spikes are moved back to their neighbours, not deleted (no fan of faces goes with them)
+    assert rep["spike_verts_moved"] >= len(spoiled.spike_verts)
+    assert rep["outlier_verts_removed"] == 0
+    assert rep["area_removed_mm2"]["outliers"] == 0.0
     assert rep["components_kept"] == 1
     assert rep["holes_left"] == 0
 
@@ -61,7 +64,7 @@ def test_holes_are_filled_watertight(spoiled, cleaned):
     m = trimesh.Trimesh(v, f, process=True)
     assert m.is_watertight
     assert len(m.split(only_watertight=False)) == 1
-    # filled: the planted holes plus the spike tips' 1-rings, on a rough surface
+    # filled: the planted holes, on a rough surface (spike tips are moved, leaving no hole)
     assert 0.8 * spoiled.hole_area < rep["hole_area_filled_mm2"] < 3.0 * spoiled.hole_area
     assert rep["holes_filled"] >= 2
 
