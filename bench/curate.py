@@ -2,6 +2,7 @@
 cleaning's speed and quality on a studio subject.
 
     python bench/curate.py SUBJECT [--frames 12] [--repeats 3] [--library 1070]
+    python bench/curate.py --real-only [--seeds 0 1 2]
 
 SUBJECT: a studio subject folder (`dhmlite synth OUT --quick` makes one). Selection: a
 library of ``--library`` grasp poses from the studio's generator (dhmlite.synth.poses),
@@ -9,7 +10,11 @@ posed by forward kinematics on SUBJECT's template, keypoints with 2 mm noise, po
 the keypoints (PoseSolver), then 24 selected (fps and ransac), median wall time of
 ``--repeats``. Cleaning: ``--frames`` raw scans of SUBJECT cleaned into a temporary folder
 (one process), each compared with its true surface including the forearm (rebuilt with the
-studio's code, see dhmlite.surface) before and after cleaning. Prints tables, then
+studio's code, see dhmlite.surface) before and after cleaning. Real meshes (unless
+``--skip-real``; alone with ``--real-only``): the artist-made hands of
+../shared/data/real/templates spoiled as real scanners do (dhmlite.curate.spoil: a sparse
+cap beside dense surface, grazing-angle noise, spikes, fragments, shells, holes) with each
+of ``--seeds``, cleaned and measured against the unspoiled mesh. Prints tables, then
 one JSON line. The machine may be shared: the load average is printed with the results.
 """
 
@@ -102,15 +107,64 @@ def bench_clean(subject: Path, n_frames: int) -> dict:
                                                           "hole_area_planted_mm2", "hole_area_filled_mm2")}}  # fmt: skip
 
 
+def bench_clean_real(seeds) -> list[dict]:
+    """Rows of the real-mesh bench: per mesh and seed, the figures of
+    :func:`dhmlite.curate.spoil.measure_clean` and the cleaning time."""
+    import warnings
+
+    from dhmlite.curate.clean import clean_mesh
+    from dhmlite.curate.spoil import REAL_HANDS, load_real_hand, measure_clean, spoil_real
+    from dhmlite.io.realdata import real_data_dir
+
+    root = real_data_dir(Path(__file__).resolve().parents[1])
+    rows = []
+    for name in REAL_HANDS:
+        path = root / "templates" / name if root else None
+        if path is None or not path.exists():
+            print(f"real mesh {name} not found: skipped")
+            continue
+        v, f = load_real_hand(path)
+        for seed in seeds:
+            sp = spoil_real(v, f, seed=seed)
+            t = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                cv, cf, rep = clean_mesh(sp.verts, sp.faces)
+            rows.append({"mesh": name, "seed": seed, "seconds": time.perf_counter() - t,
+                         "spikes_moved": rep["spike_verts_moved"], **measure_clean(cv, cf, sp)})  # fmt: skip
+    return rows
+
+
+def print_real(rows) -> None:
+    print("\nclean: real meshes spoiled (dhmlite.curate.spoil) vs the unspoiled mesh; must: mean <= 0.3, "
+          "within 2 mm >= 0.99, verts within 3 mm >= 0.999, hole after <= before")
+    print(f"{'mesh':30s}{'seed':>5s}{'mean mm':>9s}{'<=2mm':>8s}{'cap<=2':>8s}{'v<=3mm':>9s}{'v max':>7s}"
+          f"{'hole in':>8s}{'out':>6s}{'s':>6s}")
+    for r in rows:
+        print(f"{r['mesh']:30s}{r['seed']:5d}{r['mean']:9.3f}{r['truth_within_2mm']:8.4f}{r['cap_within_2mm']:8.4f}"
+              f"{r['verts_within_3mm']:9.5f}{r['vert_max']:7.1f}{r['largest_hole_before_mm']:8.1f}"
+              f"{r['largest_hole_after_mm']:6.1f}{r['seconds']:6.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("subject", type=Path)
+    ap.add_argument("subject", type=Path, nargs="?")
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--library", type=int, default=1070)
     ap.add_argument("--skip-clean", action="store_true")
+    ap.add_argument("--skip-real", action="store_true", help="no real-mesh cleaning rows")
+    ap.add_argument("--real-only", action="store_true", help="only the real-mesh cleaning rows")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="real-mesh spoiling seeds")
     args = ap.parse_args()
     torch.set_num_threads(min(2, os.cpu_count() or 1))
+    if args.real_only:
+        rows = bench_clean_real(args.seeds)
+        print_real(rows)
+        print(json.dumps({"clean_real": rows, "load_average": os.getloadavg()}))
+        return
+    if args.subject is None:
+        ap.error("SUBJECT is needed unless --real-only")
     sel = bench_select(args.subject, args.library, args.repeats)
     print(f"select 24 of {sel['library']} (keypoints -> poses {sel['pose_s']:.3f} s, median of {args.repeats})")
     print(f"{'':10s}{'wall s':>9s}{'cpu s':>9s}{'mean mm':>10s}{'max mm':>10s}{'rom cov':>9s}")
@@ -133,6 +187,9 @@ def main() -> None:
               f"{s['hole_area_filled_mm2']:.0f} mm^2 (planted holes {s['hole_area_planted_mm2']:.0f} mm^2)")
         print(f"  seconds per scan (one process): median {med['seconds']:.2f}")
         out["clean"] = cl
+    if not args.skip_real:
+        out["clean_real"] = bench_clean_real(args.seeds)
+        print_real(out["clean_real"])
     out["load_average"] = os.getloadavg()
     print(f"load average {out['load_average']}")
     print(json.dumps(out))
