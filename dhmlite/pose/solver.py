@@ -110,6 +110,7 @@ from torch import nn
 
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
+from dhmlite.pose.fit import FitModel, FitSettings, fill_missing, fit_pose
 from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
 from dhmlite.rig.kinematics import forward_kinematics, matrix_to_quaternion, quat_outer_to_matrix
 
@@ -120,6 +121,8 @@ __all__ = [
 ]  # fmt: skip
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
+#: How :class:`PoseSolver` solves: the paper's closed form, or the fit on top of it (dhmlite.pose.fit).
+METHODS = ("closed", "fit")
 #: Where :class:`PoseSolver` puts the wrist: the rigid palm's least-squares fit, or the wrist keypoint.
 ROOT_MODES = ("palm", "wrist")
 #: Keypoints whose palm handedness (+1: the template's, -1: its mirror image) is below
@@ -435,16 +438,35 @@ class PoseSolver(nn.Module):
         root: where the wrist goes (step 5 of the module text): ``"palm"`` (default), the
             least-squares fit of the rigid palm to its six keypoints; ``"wrist"``, the wrist
             keypoint itself.
+        method: ``"closed"`` (default, the paper's construction above, the reference) or
+            ``"fit"``: least squares of the forward-kinematic keypoints against the observed
+            ones with the hand's anatomical degrees of freedom and joint limits as soft
+            terms, started from the closed form (:mod:`dhmlite.pose.fit`). The fit poses
+            the template with ``bone_lengths`` (the template's own when None) and returns
+            its forward-kinematic joints and root.
+        fit: :class:`dhmlite.pose.fit.FitSettings` of the fit (defaults documented there).
 
-    Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right") -> Pose``;
-    keypoints of the other hand than ``side`` raise :class:`InputError` (:meth:`check_side`).
+    Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right",
+    valid=None) -> Pose``; keypoints of the other hand than ``side`` raise
+    :class:`InputError` (:meth:`check_side`). ``valid (B, 21)`` bool (optional): keypoints
+    to use; missing ones (False, and with ``method="fit"`` any non-finite row) are filled
+    for the closed form (:func:`dhmlite.pose.fit.fill_missing`) and left out of the fit. A
+    frame needs 4 valid keypoints. Without ``valid``, the closed form refuses non-finite
+    keypoints.
     ``solver.to(device)`` moves it; inputs of another dtype/device are served by a
     converted copy of the buffers (cached; convert the solver to avoid the copy).
     """
 
     def __init__(self, hand, bend_range: tuple[float, float] = (20.0, 35.0),
-                 fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32, root: str = "palm"):  # fmt: skip
+                 fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32, root: str = "palm",
+                 method: str = "closed", fit: FitSettings | None = None):  # fmt: skip
         super().__init__()
+        if method not in METHODS:
+            raise InputError(f"expected one of {METHODS}, got {method!r}", "method")
+        if fit is not None and not isinstance(fit, FitSettings):
+            raise InputError(f"expected a dhmlite.pose.fit.FitSettings, got {type(fit).__name__}", "fit")
+        self.method = method
+        self.fit_settings = fit or FitSettings()
         if root not in ROOT_MODES:
             raise InputError(f"expected one of {ROOT_MODES}, got {root!r}", "root")
         self.root_mode = root
@@ -608,6 +630,15 @@ class PoseSolver(nn.Module):
         buf("ancestors_full", anc_full)  # (22, 22), the root's column 0
         self.horn_power = horn_power(dtype)
         self.fallback_scale = 1.0 / 0.09
+        # ---- the fitted solve (dhmlite.pose.fit) and the filling of missing keypoints
+        self._fit_names = []
+        for name, value in FitModel(hand, self.fit_settings).arrays().items():
+            buf(name, value)
+            self._fit_names.append(name)
+
+    def fit_buffers(self) -> dict:
+        """``{name: tensor}``: the buffers :mod:`dhmlite.pose.fit` takes."""
+        return {n: getattr(self, n) for n in self._fit_names}
 
     # ---------------------------------------------------------------- pieces
     def palm_rotation(self, keypoints: torch.Tensor) -> torch.Tensor:
@@ -693,14 +724,22 @@ class PoseSolver(nn.Module):
         return joints[:, :1] + self.ancestors @ (d * bone_lengths[..., 1:, None])
 
     # ---------------------------------------------------------------- forward
-    def forward(self, keypoints, bone_lengths=None, side: str = "right") -> Pose:
+    def forward(self, keypoints, bone_lengths=None, side: str = "right", valid=None) -> Pose:
         ref = self.linear
         if not torch.is_tensor(keypoints):
             keypoints = torch.as_tensor(np.asarray(keypoints), dtype=ref.dtype, device=ref.device)
         if keypoints.dim() == 2:
             keypoints = keypoints[None]
         check_shape(keypoints, ("B", N_KEYPOINTS, 3), "keypoints")
-        if not torch.isfinite(keypoints).all():
+        if valid is not None:
+            valid = torch.as_tensor(np.asarray(valid) if not torch.is_tensor(valid) else valid, device=keypoints.device)
+            if valid.dim() == 1:
+                valid = valid[None]
+            check_shape(valid, (keypoints.shape[0], N_KEYPOINTS), "valid")
+            if valid.dtype != torch.bool:
+                raise InputError(f"expected a bool mask, got {valid.dtype}", "valid")
+        tracing = torch.jit.is_tracing()
+        if valid is None and self.method == "closed" and not tracing and not torch.isfinite(keypoints).all():
             check_finite(keypoints, "keypoints")
         if side not in ("right", "left"):
             raise InputError(f"expected 'right' or 'left', got {side!r}", "side")
@@ -709,20 +748,47 @@ class PoseSolver(nn.Module):
             if not keypoints.is_floating_point():
                 keypoints = keypoints.to(ref.dtype)
             solver = _converted(self, keypoints.dtype, keypoints.device)
-        if not torch.jit.is_tracing():
-            solver.check_side(keypoints.detach(), side)
-        if side == "left":
-            keypoints = mirror_points(keypoints)
         if bone_lengths is not None:
             bone_lengths = torch.as_tensor(bone_lengths, dtype=keypoints.dtype, device=keypoints.device)
             check_shape(bone_lengths, ("...", N_JOINTS), "bone_lengths")
+            if self.method == "fit" and bone_lengths.dim() != 1:
+                raise InputError(f"the fit poses one skeleton: expected (22,), got {tuple(bone_lengths.shape)}",
+                                 "bone_lengths")  # fmt: skip
+        if self.method == "fit" or valid is not None:
+            finite = torch.isfinite(keypoints).all(-1)
+            valid = finite if valid is None else valid & finite
+            if not tracing and bool((valid.sum(1) < 4).any()):
+                bad = torch.nonzero(valid.sum(1) < 4)[:, 0].tolist()
+                raise InputError(f"frame(s) {bad[:5]} have fewer than 4 valid keypoints (need 4 to place the hand)",
+                                 "valid")  # fmt: skip
+        mirrored = side == "left"
+        if mirrored:
+            keypoints = mirror_points(keypoints)
         if (keypoints.requires_grad and torch.is_grad_enabled()) or torch.is_inference_mode_enabled():
-            return solver._solve(keypoints, bone_lengths, side == "left")  # (a caller in inference mode
-            # gets inference tensors, as it asked for: no copies out of it)
+            return solver._solve_any(keypoints, bone_lengths, mirrored, valid, side, tracing)  # (a caller in
+            # inference mode gets inference tensors, as it asked for: no copies out of it)
         with torch.inference_mode():  # no autograd bookkeeping; outputs cloned out of it
-            pose = solver._solve(keypoints, bone_lengths, side == "left")
+            pose = solver._solve_any(keypoints, bone_lengths, mirrored, valid, side, tracing)
         return Pose(pose.rotations.clone(), pose.quaternions.clone(), pose.root.clone(), pose.joints.clone(),
                     pose.mirrored)  # fmt: skip
+
+    def _solve_any(self, keypoints: torch.Tensor, bone_lengths, mirrored: bool, valid, side: str,
+                   tracing: bool) -> Pose:  # fmt: skip
+        """``keypoints`` (right-hand space) -> Pose by ``self.method``, missing keypoints
+        (``valid`` False, or None: all valid) filled first; the side checked unless tracing."""
+        lengths = self.fit_lengths if bone_lengths is None or bone_lengths.dim() != 1 else bone_lengths
+        if valid is not None:
+            keypoints = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
+        if not tracing:
+            self.check_side(mirror_points(keypoints.detach()) if mirrored else keypoints.detach(), side)
+        pose = self._solve(keypoints, bone_lengths, mirrored)
+        if self.method == "closed":
+            return pose
+        if valid is None:
+            valid = torch.ones(keypoints.shape[:2], dtype=torch.bool, device=keypoints.device)
+        R, G = fit_pose(self.fit_buffers(), pose.rotations, pose.root, keypoints, valid, lengths, self.fit_settings)
+        joints = G[..., :3, 3]
+        return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, mirrored)
 
     def _solve(self, keypoints: torch.Tensor, bone_lengths, mirrored: bool) -> Pose:
         """The fused path: the same construction as :meth:`_solve_reference` (palm fit,
