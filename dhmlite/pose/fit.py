@@ -14,13 +14,14 @@ Objective, ``0.5 |r|^2`` with ``r`` the concatenation of (all dimensionless):
 
 - **keypoints** ``(B, 21, 3)``: ``(FK(t, R)_k - keypoint_k) / keypoint_sigma``, zero rows
   where a keypoint is missing (``valid`` False, or a non-finite row);
-- **anatomy** ``(B, 16, 5)``, per joint, weighted per joint class
+- **anatomy** ``(B, 16, 6)``, per joint, weighted per joint class
   (:func:`joint_terms`; flexion ``f = atan2(d_y, -d_x)`` and abduction ``a = asin(d_z)``
   of the child bone ``d = R (-x)``, positive towards the palm / towards +z as in
   :mod:`dhmlite.synth.poses`):
 
-  * *hinge* (PIPs, DIPs, the thumb's IP): ``R[0, 2], R[1, 2]`` over ``hinge_sigma``, the
-    tilt of the flexion axis z (zero iff R turns about z only);
+  * *hinge* (PIPs, DIPs, the thumb's IP): ``R e_z - e_z`` over ``hinge_sigma``, how far
+    R moves the flexion axis z (zero iff R turns about z only; its third component tells a
+    half turn about the bone, which moves no keypoint, from no turn);
   * *twist* (finger MCPs, the thumb's MCP): ``(R[2, 1] - R[1, 2]) / 2`` over
     ``twist_sigma`` (``sin(angle) n_x``: zero iff the rotation's axis is normal to the
     bone, a swing: flexion and abduction without axial twist); the thumb's CMC has 3 DoF
@@ -42,13 +43,16 @@ the tests hand to ``scipy.optimize.least_squares``.
 **Missing keypoints** (:func:`fill_missing`): the closed form needs all 21, so missing
 ones are first filled: by the template's rest keypoints (the subject's bone lengths) moved
 rigidly onto the valid ones (weighted Kabsch, the palm's six keypoints weighted 1, the
-others far less: :func:`_fill_weights`), then, digit by digit from base to tip, a missing distal joint or tip by
-continuing its digit's last bend (``u3 = 2 (u1 . u2) u2 - u1``: the parent bone turned by
-the angle between the two bones before it, in their plane). The fit then leaves them out:
+others far less: :func:`_fill_weights`); then, level by level from base to tip, a missing
+middle or distal joint whose child is valid on the circle its two bone lengths allow
+between parent and child, on the side its parent bone points to, and a missing joint without
+a valid child, or tip, by continuing its digit's last bend (``u3 = 2 (u1 . u2) u2 -
+u1``: the parent bone turned by the angle between the two bones before it, in their plane). The fit then leaves them out:
 what the other keypoints determine (a missing MCP or wrist rides on the palm, a missing
 PIP sits where its known bone lengths and the hinges put it) is fitted; what nothing
-observes (a missing tip's DIP) stays at the closed form of the filled points, the
-continued bend.
+observes stays at the closed form of the filled points: a missing tip's DIP (the continued
+bend), and a missing thumb MCP's place around the chord from the CMC to the IP (the CMC's
+twist, held only by its weak term).
 """
 
 from __future__ import annotations
@@ -117,7 +121,7 @@ class FitSettings:
         cmc_twist_sigma: the same for the thumb's CMC, whose twist follows opposition: a
             weak pull [0.3].
         limit_sigma: radians beyond a joint limit counted as one sigma [0.02].
-        prior_sigma: radians of departure from the closed form counted as one sigma [0.5].
+        prior_sigma: radians of departure from the closed form counted as one sigma [1.0].
         damping: the Levenberg-Marquardt factor on ``diag(H)`` [1e-3].
     """
 
@@ -127,7 +131,7 @@ class FitSettings:
     twist_sigma: float = 0.05
     cmc_twist_sigma: float = 0.3
     limit_sigma: float = 0.02
-    prior_sigma: float = 0.5
+    prior_sigma: float = 1.0
     damping: float = 1e-3
 
     def __post_init__(self):
@@ -140,10 +144,10 @@ class FitSettings:
 
 
 def _joint_weights(s: FitSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``weights (16, 5)``: the anatomy rows' weights per free joint (hinge x, hinge y,
-    twist, flexion limit, abduction limit); ``lo, hi (16, 2)`` radians, the limits of
+    """``weights (16, 6)``: the anatomy rows' weights per free joint (hinge x, y, z, twist,
+    flexion limit, abduction limit); ``lo, hi (16, 2)`` radians, the limits of
     flexion and abduction (+-inf where none)."""
-    w = np.zeros((len(FREE_JOINTS), 5))
+    w = np.zeros((len(FREE_JOINTS), 6))
     lo = np.full((len(FREE_JOINTS), 2), -np.inf)
     hi = np.full((len(FREE_JOINTS), 2), np.inf)
     for i, j in enumerate(FREE_JOINTS):
@@ -151,14 +155,14 @@ def _joint_weights(s: FitSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if cls is None:  # the wrist: global, free
             continue
         if cls in _HINGE:
-            w[i, :2] = 1.0 / s.hinge_sigma
+            w[i, :3] = 1.0 / s.hinge_sigma
         if cls in _SWING:
-            w[i, 2] = 1.0 / s.twist_sigma
+            w[i, 3] = 1.0 / s.twist_sigma
         if cls == "thumb_cmc":
-            w[i, 2] = 1.0 / s.cmc_twist_sigma
+            w[i, 3] = 1.0 / s.cmc_twist_sigma
         for k, lim in enumerate(LIMITS_DEG[cls]):
             if lim is not None:
-                w[i, 3 + k] = 1.0 / s.limit_sigma
+                w[i, 4 + k] = 1.0 / s.limit_sigma
                 lo[i, k], hi[i, k] = np.deg2rad(lim[0]), np.deg2rad(lim[1])
     return w, lo, hi
 
@@ -173,18 +177,18 @@ def joint_terms(R: torch.Tensor, weights: torch.Tensor, lo: torch.Tensor, hi: to
 
     Args:
         R: ``(B, 16, 3, 3)`` local rotations of :data:`FREE_JOINTS`.
-        weights: ``(16, 5)`` per-row weights (hinge x, hinge y, twist, flexion limit,
+        weights: ``(16, 6)`` per-row weights (hinge x, y, z, twist, flexion limit,
             abduction limit); lo, hi: ``(16, 2)`` radians, flexion and abduction limits.
         E: optional ``(3, 3, 3)`` the cross-product matrices of the unit axes (dtype of R).
 
     Returns:
-        ``r (B, 16, 5)`` and ``dr (B, 16, 5, 3)``, the derivative with respect to the right
+        ``r (B, 16, 6)`` and ``dr (B, 16, 6, 3)``, the derivative with respect to the right
         increment ``d`` of each joint (``R exp(d)``, d at 0).
     """
     if E is None:
         E = _E.to(R)
     RE = R.unsqueeze(2) @ E  # (B, 16, 3 axes, 3, 3): dR/dd_i = R [e_i]_x
-    hinge, d_hinge = R[..., :2, 2], RE[..., :2, 2]  # (B, 16, 2), (B, 16, 3i, 2)
+    hinge, d_hinge = R[..., :, 2] - E[0, :, 1], RE[..., :, 2]  # R e_z - e_z (E[0] e_y = e_x x e_y = e_z)
     twist = 0.5 * (R[..., 2, 1] - R[..., 1, 2])
     d_twist = 0.5 * (RE[..., 2, 1] - RE[..., 1, 2])  # (B, 16, 3i)
     d, dd = -R[..., :, 0], -RE[..., :, 0]  # child bone (B, 16, 3), (B, 16, 3i, 3)
@@ -200,7 +204,7 @@ def joint_terms(R: torch.Tensor, weights: torch.Tensor, lo: torch.Tensor, hi: to
     active = ((over > 0) | (under > 0)).to(R.dtype)
     d_ang = torch.stack([d_flex, d_abd], -1) * active.unsqueeze(2)  # (B, 16, 3i, 2)
     r = torch.cat([hinge, twist[..., None], lim], -1) * weights
-    dr = torch.cat([d_hinge, d_twist[..., None], d_ang], -1) * weights.unsqueeze(1)  # (B, 16, 3i, 5)
+    dr = torch.cat([d_hinge, d_twist[..., None], d_ang], -1) * weights.unsqueeze(1)  # (B, 16, 3i, 6)
     return r, dr.transpose(-1, -2)
 
 
@@ -212,7 +216,7 @@ class FitModel:
     parent's frame (root: 0), ``bind_rot_local (22, 3, 3)``, ``world_dirs (22, 3)`` unit
     bind bone directions in the world, ``bind_root (3,)``, ``ancestors (22, 22)`` (bone k on
     the path root -> j), ``desc (21, 16)`` (keypoint k at or below free joint f),
-    ``weights (16, 5)``, ``lo, hi (16, 2)``.
+    ``weights (16, 6)``, ``lo, hi (16, 2)``.
     """
 
     def __init__(self, hand, settings: FitSettings):
@@ -306,7 +310,7 @@ def fit_residuals(buf: dict, R0f: torch.Tensor, x: torch.Tensor, keypoints: torc
         lengths: ``(22,)`` mm bone lengths.
 
     Returns:
-        ``(B, 63 + 80 + 48)`` residuals: keypoints, anatomy, prior.
+        ``(B, 63 + 96 + 48)`` residuals: keypoints, anatomy, prior.
     """
     B = x.shape[0]
     t, w = x[:, :3], x[:, 3:].reshape(B, len(FREE_JOINTS), 3)
@@ -361,7 +365,7 @@ def fit_pose(buf: dict, R0: torch.Tensor, root0: torch.Tensor, keypoints: torch.
         H = J.transpose(1, 2) @ J
         g = (J.transpose(1, 2) @ r_kp.reshape(B, -1, 1))[..., 0]
         r_j, dr_j = joint_terms(Rf, buf["fit_weights"], buf["fit_lo"], buf["fit_hi"], E)
-        Jj = dr_j @ Jr  # (B, 16, 5, 3)
+        Jj = dr_j @ Jr  # (B, 16, 6, 3)
         Hj = Jj.transpose(-1, -2) @ Jj + prior * eye3
         gj = (Jj.transpose(-1, -2) @ r_j[..., None])[..., 0] + prior * w
         Hbd = torch.einsum("bfij,fg->bfigj", Hj, eyeF).reshape(B, 3 * F, 3 * F)
@@ -388,9 +392,10 @@ def _kabsch_weighted(src: torch.Tensor, dst: torch.Tensor, weight: torch.Tensor)
     return Q, (cd - cs @ Q.transpose(1, 2))[:, 0]
 
 
-def _continuations() -> np.ndarray:
-    """``(10, 4)``: for the five distal joints, then the five tips, the keypoint to fill and
-    the keypoints of its parent, grandparent and great-grandparent joints (a joint without a
+def _chains() -> np.ndarray:
+    """``(10, 5)``: for the middle joints of the five digits (PIPs, the thumb's MCP), then
+    their distal joints (DIPs, the thumb's IP), the keypoint to fill and the keypoints of
+    its child, parent, grandparent and great-grandparent joints (a joint without a
     keypoint, ``b_r_thumb0``, stands in by its parent, the wrist)."""
     kp_of = {j: k for k, j in enumerate(KEYPOINT_TO_JOINT)}
 
@@ -399,16 +404,21 @@ def _continuations() -> np.ndarray:
         return j if j in kp_of else PARENTS[j]
 
     rows = []
-    for lv in (-2, -1):
+    for lv in (-3, -2):
         for d in ("thumb", *_FINGERS):
             j = DIGITS[d][lv]
             p = up(j)
             g = up(p)
-            rows.append([kp_of[j], kp_of[p], kp_of[g], kp_of[up(g)]])
+            rows.append([kp_of[j], kp_of[DIGITS[d][lv + 1]], kp_of[p], kp_of[g], kp_of[up(g)]])
     return np.asarray(rows)
 
 
-_CONTINUE = _continuations()
+_CHAINS = _chains()
+_TIPS_KP = np.array([KEYPOINT_TO_JOINT.index(DIGITS[d][-1]) for d in ("thumb", *_FINGERS)])
+
+
+def _unit(x: torch.Tensor) -> torch.Tensor:
+    return x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(1e-9)
 
 
 def fill_missing(buf: dict, keypoints: torch.Tensor, valid: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
@@ -422,13 +432,25 @@ def fill_missing(buf: dict, keypoints: torch.Tensor, valid: torch.Tensor, length
     guess = rest @ Q.transpose(1, 2) + t[:, None]
     kp = torch.where(valid[..., None], kp, guess)
     L = lengths[_KP_T.to(kp.device)]  # each keypoint's bone length (to its parent)
-    for rows in (_CONTINUE[:5], _CONTINUE[5:]):  # distal joints, then tips
-        k, p, g, gg = (torch.as_tensor(rows[:, c], device=kp.device) for c in range(4))
-        u1 = kp[:, g] - kp[:, gg]
-        u2 = kp[:, p] - kp[:, g]
-        u1 = u1 / torch.linalg.vector_norm(u1, dim=-1, keepdim=True).clamp_min(1e-9)
-        u2 = u2 / torch.linalg.vector_norm(u2, dim=-1, keepdim=True).clamp_min(1e-9)
-        u3 = 2 * (u1 * u2).sum(-1, keepdim=True) * u2 - u1
-        cont = kp[:, p] + u3 * L[k, None]
-        kp = kp.index_copy(1, k, torch.where(valid[:, k, None], kp[:, k], cont))
-    return kp
+    tips = torch.as_tensor(_TIPS_KP, device=kp.device)
+    for rows in (_CHAINS[:5], _CHAINS[5:]):  # middle joints, then distal joints
+        k, c, p, g, gg = (torch.as_tensor(rows[:, i], device=kp.device) for i in range(5))
+        # between a parent and a valid child: on the circle of the two bone lengths, on the
+        # side the parent bone points to (a bent joint's knuckle lies out of the chord)
+        u1, u2 = _unit(kp[:, g] - kp[:, gg]), _unit(kp[:, p] - kp[:, g])
+        d = kp[:, c] - kp[:, p]
+        D = torch.linalg.vector_norm(d, dim=-1, keepdim=True).clamp_min(1e-9)
+        e = d / D
+        l1, l2 = L[k, None], L[c, None]
+        a = ((l1 * l1 - l2 * l2 + D * D) / (2 * D)).clamp(-l1, l1)
+        v = _unit(u2 - (u2 * e).sum(-1, keepdim=True) * e)
+        between = kp[:, p] + a * e + (l1 * l1 - a * a).clamp_min(0).sqrt() * v
+        # no valid child: continue the digit's last bend (the parent bone turned by the
+        # angle between the two bones before it, in their plane)
+        cont = kp[:, p] + (2 * (u1 * u2).sum(-1, keepdim=True) * u2 - u1) * l1
+        fill = torch.where(valid[:, c, None], between, cont)
+        kp = kp.index_copy(1, k, torch.where(valid[:, k, None], kp[:, k], fill))
+    k, p, g, gg = tips, *(torch.as_tensor(_CHAINS[5:, i], device=kp.device) for i in (0, 2, 3))
+    u1, u2 = _unit(kp[:, g] - kp[:, gg]), _unit(kp[:, p] - kp[:, g])
+    cont = kp[:, p] + (2 * (u1 * u2).sum(-1, keepdim=True) * u2 - u1) * L[k, None]
+    return kp.index_copy(1, k, torch.where(valid[:, k, None], kp[:, k], cont))

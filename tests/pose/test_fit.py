@@ -1,0 +1,242 @@
+"""PoseSolver(method="fit") (dhmlite.pose.fit): the optimum against scipy's
+least_squares on the same objective, recovery of a known anatomical pose from its exact
+keypoints, dropped and NaN keypoints, the exponential map's helpers, input errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from dhmlite.errors import InputError
+from dhmlite.pose.fit import FREE_JOINTS, FitSettings, fill_missing, fit_residuals
+from dhmlite.pose.solver import PoseSolver
+from dhmlite.rig.hand import KEYPOINT_NAMES, KEYPOINT_TO_JOINT
+from dhmlite.rig.kinematics import axis_angle_right_jacobian, axis_angle_to_matrix
+from dhmlite.synth.poses import LIMITS, N_ANGLES, angles_to_rotations
+from tests.pose.test_solver import make_hand, pose_keypoints, rotation_angle
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return make_hand()
+
+
+def anatomical_pose(n: int, seed: int = 0, root_scale: float = 100.0):
+    """``R (n, 22, 3, 3)``, ``root (n, 3)``: joint angles drawn inside 80% of the studio's
+    limits (MCP swings without twist, hinges, the thumb's CMC without twist), a random
+    wrist rotation; the zero of every anatomical term of the fit."""
+    rng = np.random.default_rng(seed)
+    mid, half = LIMITS.mean(1), 0.4 * (LIMITS[:, 1] - LIMITS[:, 0])
+    angles = mid + rng.uniform(-1, 1, size=(n, N_ANGLES)) * half
+    R = angles_to_rotations(angles, thumb_twist=0.0).numpy()
+    R[:, 0] = Rotation.random(n, random_state=seed).as_matrix()
+    return R, rng.normal(size=(n, 3)) * root_scale
+
+
+def test_exact_keypoints_of_an_anatomical_pose_give_that_pose(hand):
+    """Every term but the prior is zero at the true pose. With a negligible prior the fit
+    returns it; with the default prior (1 rad) it stays a little on the closed form's side
+    where the closed form is off: the MCPs' and the thumb's twist (the closed form puts
+    abduction before flexion, the pose is a twist-free swing), by far less than the closed
+    form."""
+    R, root = anatomical_pose(16)
+    kp, joints = pose_keypoints(hand, R, root)
+    pose = PoseSolver(hand, dtype=F64, method="fit", fit=FitSettings(prior_sigma=100.0))(kp)
+    err = rotation_angle(pose.rotations, torch.as_tensor(R))
+    assert err.max() < 1e-3, f"max rotation error {err.max():.3g} deg at joint {int(err.max(0).values.argmax())}"
+    assert (pose.joints - joints).norm(dim=-1).max() < 1e-4
+    assert (pose.root - torch.as_tensor(root)).norm(dim=-1).max() < 1e-4
+    default = rotation_angle(PoseSolver(hand, dtype=F64, method="fit")(kp).rotations, torch.as_tensor(R))
+    closed = rotation_angle(PoseSolver(hand, dtype=F64)(kp).rotations, torch.as_tensor(R))
+    assert closed.max() > 5.0 and default.max() < 0.25 * closed.max(), (float(default.max()), float(closed.max()))
+
+
+def test_fit_reaches_scipy_least_squares_optimum(hand):
+    """The fit's LM (analytic Jacobians, 30 steps) and scipy's trust-region reflective
+    solver (finite differences) on :func:`fit_residuals`, the same objective, from the same
+    closed-form start, reach the same optimum: noisy keypoints, one of them left out."""
+    R, root = anatomical_pose(3, seed=4)
+    kp, _ = pose_keypoints(hand, R, root)
+    kp = kp + torch.as_tensor(np.random.default_rng(2).normal(size=kp.shape)) * 2.0
+    valid = torch.ones(3, 21, dtype=torch.bool)
+    valid[1, KEYPOINT_NAMES.index("b_r_index2")] = False
+    settings = FitSettings(iterations=30)
+    solver = PoseSolver(hand, dtype=F64, method="fit", fit=settings)
+    fitted = solver(kp, valid=valid)
+    closed = PoseSolver(hand, dtype=F64)(kp, valid=valid)  # the fit's start: the filled closed form
+    buf, L = solver.fit_buffers(), solver.fit_lengths
+    free = list(FREE_JOINTS)
+    for b in range(3):
+        R0f = closed.rotations[b:b + 1, free]
+
+        def fun(x, b=b, R0f=R0f):
+            x = torch.as_tensor(x)[None]
+            return fit_residuals(buf, R0f, x, kp[b:b + 1], valid[b:b + 1], L, settings)[0].numpy()
+
+        x0 = np.concatenate([closed.root[b].numpy(), np.zeros(3 * len(free))])
+        ref = least_squares(fun, x0, method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        t, w = torch.as_tensor(ref.x[:3]), torch.as_tensor(ref.x[3:]).view(-1, 3)
+        R_ref = R0f[0] @ axis_angle_to_matrix(w)
+        x_fit = np.concatenate([fitted.root[b].numpy(), np.zeros(3 * len(free))])
+        w_fit = Rotation.from_matrix((R0f[0].transpose(-1, -2) @ fitted.rotations[b, free]).numpy()).as_rotvec()
+        x_fit[3:] = w_fit.reshape(-1)
+        assert 0.5 * (fun(x_fit) ** 2).sum() == pytest.approx(ref.cost, rel=1e-6)
+        err = rotation_angle(fitted.rotations[b, free], R_ref)
+        assert err.max() < 1e-3, f"frame {b}: {err.max():.3g} deg from scipy's optimum at joint {free[int(err.argmax())]}"
+        assert (fitted.root[b] - t).norm() < 1e-4
+
+
+def test_fit_improves_on_noisy_keypoints(hand):
+    """2 mm noise per axis: the fitted joints are closer to the true ones than the
+    keypoints are, and closer than the closed form's."""
+    R, root = anatomical_pose(64, seed=7)
+    kp, joints = pose_keypoints(hand, R, root)
+    noisy = kp + torch.as_tensor(np.random.default_rng(3).normal(size=kp.shape)) * 2.0
+    fit = PoseSolver(hand, dtype=F64, method="fit")(noisy)
+    closed = PoseSolver(hand, dtype=F64)(noisy)
+    kp_joints = joints[:, list(KEYPOINT_TO_JOINT)]
+    e_fit = (fit.joints[:, list(KEYPOINT_TO_JOINT)] - kp_joints).norm(dim=-1).mean()
+    e_closed = (closed.joints[:, list(KEYPOINT_TO_JOINT)] - kp_joints).norm(dim=-1).mean()
+    e_input = (noisy - kp_joints).norm(dim=-1).mean()
+    assert e_fit < 0.8 * e_input and e_fit < e_closed, (float(e_fit), float(e_closed), float(e_input))
+
+
+@pytest.mark.parametrize("names", [("b_r_index2",), ("b_r_wrist", "b_r_middle1", "b_r_ring3"),
+                                   ("b_r_thumb1", "b_r_pinky2", "b_r_index1")])  # fmt: skip
+def test_dropped_keypoints_are_fitted_from_the_others(hand, names):
+    """Exact keypoints with some left out (as a mask, and as NaN rows): where the others
+    determine the pose (a missing wrist, MCP or thumb CMC rides on the palm, a missing PIP
+    between its MCP and DIP), the fit recovers it. (Not so a missing thumb MCP or IP: the
+    thumb's chain, 3 + 2 + 1 degrees of freedom, is then held by the weak CMC-twist term
+    and the prior too.)"""
+    R, root = anatomical_pose(8, seed=11)
+    kp, joints = pose_keypoints(hand, R, root)
+    valid = torch.ones(8, 21, dtype=torch.bool)
+    for n in names:
+        valid[:, KEYPOINT_NAMES.index(n)] = False
+    solver = PoseSolver(hand, dtype=F64, method="fit", fit=FitSettings(iterations=10))
+    pose = solver(kp, valid=valid)
+    nan = kp.clone()
+    nan[~valid] = float("nan")
+    pose_nan = solver(nan)
+    assert torch.equal(pose.rotations, pose_nan.rotations)
+    err = (pose.joints - joints).norm(dim=-1)
+    assert err.max() < 0.1, f"{err.max():.3g} mm at joint {int(err.max(0).values.argmax())}"
+
+
+def test_dropped_tip_keeps_a_continued_bend(hand):
+    """A missing fingertip: nothing observes its DIP; the fill continues the digit's bend
+    (the DIP bent like the PIP), which lands the tip nearer than a straight DIP would, even
+    on these poses whose DIP and PIP angles are drawn independently; everything else is fitted as with the tip."""
+    R, root = anatomical_pose(32, seed=5)
+    kp, joints = pose_keypoints(hand, R, root)
+    valid = torch.ones(32, 21, dtype=torch.bool)
+    k = KEYPOINT_NAMES.index("b_r_middle_null")
+    tip, dip = KEYPOINT_TO_JOINT[k], KEYPOINT_TO_JOINT[k] - 1
+    valid[:, k] = False
+    pose = PoseSolver(hand, dtype=F64, method="fit")(kp, valid=valid)
+    assert torch.isfinite(pose.rotations).all()
+    others = [j for j in range(22) if j != tip]
+    assert (pose.joints[:, others] - joints[:, others]).norm(dim=-1).max() < 0.1
+    straight = torch.as_tensor(R).clone()
+    straight[:, dip] = torch.eye(3, dtype=F64)
+    _, straight_joints = pose_keypoints(hand, straight.numpy(), root)
+    e_fit = (pose.joints[:, tip] - joints[:, tip]).norm(dim=-1).mean()
+    e_straight = (straight_joints[:, tip] - joints[:, tip]).norm(dim=-1).mean()
+    assert e_fit < e_straight, (float(e_fit), float(e_straight))
+
+
+def test_fill_keeps_valid_rows_and_places_missing_ones(hand):
+    """Valid rows untouched; a missing MCP where the rigid palm puts it (exact keypoints:
+    within the digits' tiny weight in the palm fit); a missing PIP between its MCP and DIP
+    at both bone lengths, on the knuckle's (dorsal) side of the chord."""
+    R, root = anatomical_pose(8, seed=2)
+    kp, _ = pose_keypoints(hand, R, root)
+    solver = PoseSolver(hand, dtype=F64)
+    mcp, pip, dip = (KEYPOINT_NAMES.index(n) for n in ("b_r_pinky1", "b_r_ring2", "b_r_ring3"))
+    ring1 = KEYPOINT_NAMES.index("b_r_ring1")
+    valid = torch.ones(8, 21, dtype=torch.bool)
+    valid[:, [mcp, pip]] = False
+    L = solver.fit_lengths
+    filled = fill_missing(solver.fit_buffers(), kp.masked_fill(~valid[..., None], float("nan")), valid, L)
+    assert torch.equal(filled[valid], kp[valid])
+    assert (filled[:, mcp] - kp[:, mcp]).norm(dim=-1).max() < 0.1
+    j_pip, j_dip = KEYPOINT_TO_JOINT[pip], KEYPOINT_TO_JOINT[dip]
+    assert torch.allclose((filled[:, pip] - kp[:, ring1]).norm(dim=-1), L[j_pip].expand(8))
+    assert torch.allclose((filled[:, dip] - filled[:, pip]).norm(dim=-1), L[j_dip].expand(8))
+    e = kp[:, dip] - kp[:, ring1]
+    e = e / e.norm(dim=-1, keepdim=True)
+
+    def off(x):
+        d = x - kp[:, ring1]
+        return d - (d * e).sum(-1, keepdim=True) * e
+
+    assert ((off(filled[:, pip]) * off(kp[:, pip])).sum(-1) > 0).all()
+
+
+def test_closed_form_with_a_mask_fills_and_without_refuses_nan(hand):
+    R, root = anatomical_pose(2, seed=3)
+    kp, _ = pose_keypoints(hand, R, root)
+    bad = kp.clone()
+    bad[0, 3] = float("nan")
+    with pytest.raises(InputError, match="keypoints"):
+        PoseSolver(hand, dtype=F64)(bad)
+    valid = torch.isfinite(bad).all(-1)
+    pose = PoseSolver(hand, dtype=F64)(bad, valid=valid)
+    assert torch.isfinite(pose.rotations).all()
+
+
+def test_left_hand_fit_is_the_mirrored_right(hand):
+    from dhmlite.pose.solver import mirror_points
+
+    R, root = anatomical_pose(4, seed=8)
+    kp, _ = pose_keypoints(hand, R, root)
+    noisy = kp + torch.as_tensor(np.random.default_rng(0).normal(size=kp.shape))
+    solver = PoseSolver(hand, dtype=F64, method="fit")
+    right, left = solver(noisy), solver(mirror_points(noisy), side="left")
+    assert left.mirrored and torch.allclose(left.rotations, right.rotations, atol=1e-9)
+
+
+def test_input_errors(hand):
+    with pytest.raises(InputError, match="method"):
+        PoseSolver(hand, method="newton")
+    with pytest.raises(InputError, match="fit.iterations"):
+        FitSettings(iterations=-1)
+    with pytest.raises(InputError, match="fit.hinge_sigma"):
+        FitSettings(hinge_sigma=0.0)
+    solver = PoseSolver(hand, dtype=F64, method="fit")
+    kp = torch.as_tensor(hand.joint_positions[list(KEYPOINT_TO_JOINT)])[None]
+    with pytest.raises(InputError, match="valid"):
+        solver(kp, valid=torch.ones(1, 20, dtype=torch.bool))
+    with pytest.raises(InputError, match="valid"):
+        solver(kp, valid=torch.ones(1, 21))  # not a bool mask
+    few = torch.zeros(1, 21, dtype=torch.bool)
+    few[0, :3] = True
+    with pytest.raises(InputError, match="fewer than 4"):
+        solver(kp, valid=few)
+    with pytest.raises(InputError, match="bone_lengths"):
+        solver(kp, torch.ones(2, 22) * 20)
+
+
+def test_exponential_map_helpers():
+    """``axis_angle_to_matrix`` against scipy; its right Jacobian against finite
+    differences: exp(v + e dv) = exp(v) exp(e J_r dv) to first order."""
+    rng = np.random.default_rng(0)
+    v = torch.as_tensor(rng.normal(size=(32, 3)) * 1.2)
+    v[0] = 0
+    v[1] = 1e-6
+    R = axis_angle_to_matrix(v)
+    assert torch.allclose(R, torch.as_tensor(Rotation.from_rotvec(v.numpy()).as_matrix()), atol=1e-12)
+    Jr = axis_angle_right_jacobian(v)
+    dv = torch.as_tensor(rng.normal(size=(32, 3)))
+    eps = 1e-6
+    lhs = axis_angle_to_matrix(v + eps * dv)
+    rhs = R @ axis_angle_to_matrix(eps * (Jr @ dv[..., None])[..., 0])
+    assert (lhs - rhs).abs().max() < 1e-10
+    # and without the Jacobian the difference is first order (the check can fail)
+    assert (lhs - R @ axis_angle_to_matrix(eps * dv)).abs().max() > 1e-8
