@@ -4,7 +4,9 @@
 
 Timing: one frame and 1000 frames batched (float32, CPU), median of ``--repeats`` calls
 per thread count, for the full ``Pose`` (rotations, quaternions, joints; the fused path)
-and for the step-by-step reference it is tested against (SVD palm fit); wall time, and for one thread also the thread's CPU time (what a call
+and for the step-by-step reference it is tested against (SVD palm fit); the fitted solve
+(``PoseSolver(method="fit")``, its default 5 steps) and the closed form beside it at one
+frame and 64; wall time, and for one thread also the thread's CPU time (what a call
 costs when the shared machine does not preempt it). On a busy machine two intra-op
 threads oversubscribe the cores; prefer ``torch.set_num_threads(1)`` there.
 
@@ -19,6 +21,11 @@ Accuracy (if the folders exist):
   studio template (or the synth module's template when no studio is given): finite
   orthonormal rotations, the largest rotation change of any joint between consecutive
   frames (Leap), bone-direction reproduction error vs the input bones.
+- ``--studio DIR`` also: the true hand (``truth/rest.ply`` on the template with the true
+  bone lengths, as :mod:`dhmlite.synth.gap` poses it) posed by the poses solved from the
+  test frames' keypoints (bone lengths: the mean over the training frames' keypoints, as a
+  run's), against the true meshes: mean vertex error, mm, closed form and fit, with all
+  keypoints and with 3 of 21 dropped at random per frame (seed 0; the same for both).
 
 The machine may be shared: figures are medians; the JSON line at the end has them all.
 """
@@ -173,6 +180,66 @@ def timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
     return out
 
 
+def fit_timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
+    """Median wall (and 1-thread CPU) ms of the closed form and the fit at batch 1 and 64."""
+    solvers = {"closed": PoseSolver(hand), "fit": PoseSolver(hand, method="fit")}
+    rest = torch.as_tensor(hand.joint_positions[list(KEYPOINT_TO_JOINT)], dtype=torch.float32)
+    L = torch.as_tensor(hand.bone_lengths(), dtype=torch.float32)
+    gen = torch.Generator().manual_seed(0)
+    out = {}
+    for nt in threads:
+        torch.set_num_threads(nt)
+        for B in (1, 64):
+            kp = rest + torch.randn(B, 21, 3, generator=gen) * 2
+            for what, s in solvers.items():
+                for _ in range(10):
+                    s(kp, L)
+                n = repeats if B == 1 else max(20, repeats // 4)
+                ts, cs = [], []
+                for _ in range(n):
+                    t0, c0 = time.perf_counter(), time.thread_time()
+                    s(kp, L)
+                    ts.append(time.perf_counter() - t0)
+                    cs.append(time.thread_time() - c0)
+                out[f"{what}_B{B}_threads{nt}_ms"] = statistics.median(ts) * 1e3
+                if nt == 1:
+                    out[f"{what}_B{B}_threads{nt}_cpu_ms"] = statistics.median(cs) * 1e3
+    return out
+
+
+def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0) -> dict:
+    """The true hand posed by the solved poses of the test frames vs the true meshes (mean
+    vertex error, mm): closed form and fit, all keypoints and ``drop`` of 21 dropped."""
+    from dhmlite.io import load_hand_model, load_mesh, load_subject
+    from dhmlite.rig.kinematics import pose_mesh
+    from dhmlite.synth.gap import _posed
+
+    hand = load_hand_model(folder / "hand_model")
+    subject = load_subject(folder)
+    train, test = subject.split("train"), subject.split("test")
+    L = mean_bone_lengths(torch.as_tensor(np.stack([f.keypoints for f in train])), hand,
+                          valid=np.stack([f.valid for f in train]))  # fmt: skip
+    _, t, R_true, root_true, rest_true = _posed(folder, [f.id for f in test])
+    truth = np.stack([load_mesh(f.truth)[0] for f in test])
+    rest = torch.as_tensor(rest_true)
+    kp = torch.as_tensor(np.stack([f.keypoints for f in test]))
+    rng = np.random.default_rng(seed)
+    valid = np.ones((len(test), 21), bool)
+    for b in range(len(test)):
+        valid[b, rng.choice(21, drop, replace=False)] = False
+    valid = torch.as_tensor(valid)
+
+    def err(R, root):
+        return float(np.linalg.norm(pose_mesh(t, R, root, verts=rest).numpy() - truth, axis=-1).mean())
+
+    out = {"frames": len(test), "dropped": drop, "true_poses": err(R_true, root_true)}
+    for method in ("closed", "fit"):
+        s = PoseSolver(hand, dtype=torch.float64, method=method)
+        full, dropped = s(kp, L), s(kp, L, valid=valid)
+        out[method] = {"full": err(full.rotations, full.root), "dropped": err(dropped.rotations, dropped.root)}
+    return out
+
+
 def _reference(solver: PoseSolver, kp: torch.Tensor):
     """The step-by-step construction the fused solver is tested against (SVD palm fit)."""
     with torch.inference_mode():
@@ -202,6 +269,15 @@ def main(argv=None) -> int:
             cpu = t.get(k.replace("_ms", "_cpu_ms"))
             print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f} {'' if cpu is None else f'{cpu:9.3f}'}")
         print(f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+        result["fit_timing"] = t = fit_timing(hand, args.repeats, args.threads)
+        print("\nclosed form vs fit (median ms, float32, CPU, bone lengths given)")
+        print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'wall ms':>9s} {'cpu ms':>9s}")
+        for k, v in t.items():
+            if k.endswith("_cpu_ms"):
+                continue
+            what, b, th, _ = k.split("_")
+            cpu = t.get(k.replace("_ms", "_cpu_ms"))
+            print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f} {'' if cpu is None else f'{cpu:9.3f}'}")
     if args.studio is not None:
         result["studio"] = s = studio_accuracy(args.studio, tuple(args.bend_range))
         print(f"\nstudio truth ({s['frames']} frames)           mean   median    p95     max  (degrees)")
@@ -213,6 +289,13 @@ def main(argv=None) -> int:
                 print(f"{name:10s} {key:24s} {m['mean']:7.3f} {m['median']:7.3f} {m['p95']:7.3f} {m['max']:7.3f}")
             print(f"{name:10s} rotation err per digit  " + "  ".join(
                 f"{d} {v:.2f}" for d, v in s[name]["rotation_err_deg_per_digit"].items()))  # fmt: skip
+    if args.studio is not None and (args.studio / "truth" / "rest.ply").exists():
+        result["vertex_error"] = v = studio_vertex_error(args.studio)
+        print(f"\ntrue hand at the solved poses vs its true meshes ({v['frames']} test frames), mean mm")
+        print(f"at the true poses: {v['true_poses']:.3f}")
+        print(f"{'method':8s} {'all 21':>8s} {'3 dropped':>10s} {'ratio':>6s}")
+        for m in ("closed", "fit"):
+            print(f"{m:8s} {v[m]['full']:8.3f} {v[m]['dropped']:10.3f} {v[m]['dropped'] / v[m]['full']:6.3f}")
     if args.real is not None and (args.real / "keypoints").is_dir():
         result["real"] = r = real_accuracy(args.real, hand)
         print("\nreal keypoints                        frames  finite  ortho_err  bone_digits_mean  bone_palm_mean  max_step")
