@@ -188,6 +188,25 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ], -1).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
 
 
+def axis_angle_to_matrix(v: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` axis-angle vectors (radians, the axis scaled by the angle) -> ``(..., 3, 3)``
+    rotations, by Rodrigues' formula ``I + a K + b K^2`` (``K`` the cross-product matrix,
+    ``a = sin t / t``, ``b = (1 - cos t) / t^2``), with the Taylor series below
+    ``t = 1e-4`` so that the value and its derivatives are exact and finite at 0 (where the
+    derivative is ``K``: the exponential map)."""
+    t2 = (v * v).sum(-1)[..., None, None]
+    small = t2 < 1e-8
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    t = t2s.sqrt()
+    a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)
+    b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
+    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(K)
+    return eye + a * K + b * (K @ K)
+
+
 def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of ``(..., 4)`` quaternions (w, x, y, z)."""
     aw, ax, ay, az = a.unbind(-1)

@@ -1,0 +1,15 @@
+"""Articulated registration: the rigged template's pose fitted to a scan (beyond the paper).
+
+- :func:`register_scan`, :class:`RegisterSettings`, :class:`Registration`,
+  :class:`RegistrationError`, :class:`ArticulatedModel` (articulated.py)
+- :func:`register_frames` (frames.py): the frames of a subject, from their solved poses
+"""
+
+from dhmlite._lazy import lazy_exports
+
+_EXPORTS = {
+    "dhmlite.register.articulated": ("ArticulatedModel", "RegisterSettings", "Registration", "RegistrationError", "register_scan", "scan_from_mesh", "vertex_normals"),
+    "dhmlite.register.frames": ("FrameRegistrations", "register_frames"),
+}  # fmt: skip
+__all__ = sorted(n for names in _EXPORTS.values() for n in names)
+__getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -1,0 +1,524 @@
+"""Articulated registration of the rigged template to one scan (beyond the paper).
+
+The pose of a frame (its 22 local rotations and the wrist's position, as the pose solver
+gives them from keypoints) is refined against the frame's cleaned scan by
+Levenberg-Marquardt on point-to-plane distances in both directions:
+
+- **scan -> model**: each scan point ``p`` against its closest point ``c`` on the posed
+  mesh (Open3D's ``RaycastingScene``; ``c`` kept as barycentric coordinates of its
+  triangle, so it moves with the pose), residual ``n_c . (p - c)`` with ``n_c`` the
+  triangle's normal;
+- **model -> scan**: each posed vertex ``v`` against its closest scan point ``s``
+  (``scipy.spatial.cKDTree``), residual ``n_s . (v - s)`` with ``n_s`` the scan's normal.
+
+Unknowns ``x (P,)``: an axis-angle increment per free joint, in the joint's own frame
+(``R_j = R0_j exp(d_j)``, ``d_j`` radians), then the root's translation ``(3,)`` mm.
+Free joints are those whose rotation moves some skin, less ``RegisterSettings.fixed``
+(``b_r_thumb0`` by default: the solver and the studio keep it at I). Correspondences,
+their robust weights (Geman-McClure, a distance cut, a normal check) and the forearm cut
+are recomputed at each outer iteration; between, a few damped Gauss-Newton steps
+minimise the fixed quadratic problem
+
+    E(x) = mean_s w_s r_s^2 + mean_m w_m r_m^2 + prior_rotation |d|^2 + prior_root |t|^2
+
+whose last two terms pull weakly toward the initial pose (``x = 0``). The Jacobian is
+``torch.func.jacfwd`` of the posed vertices (one forward-mode pass per unknown, batched).
+
+The forearm is left out: scan points and posed vertices beyond the plane through the
+posed wrist joint (moved by ``wrist_offset`` mm) whose normal is the wrist frame's +x axis
+(toward the forearm, docs/contracts.md) take no part.
+
+A registration that cannot be trusted raises :class:`RegistrationError`: an empty scan,
+no scan point on the hand's side of the wrist plane, or a final fit (the mean distance of
+the two directions, each point's distance capped at ``max_distance``) above
+``max_fit_mm`` or too few points within ``inlier_mm`` of the other surface (another
+pose's scan, a scan of something else).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import torch
+
+from dhmlite.checks import check_finite, check_shape
+from dhmlite.errors import InputError
+from dhmlite.rig.hand import tree_levels
+from dhmlite.rig.kinematics import (
+    axis_angle_to_matrix,
+    forward_kinematics,
+    lbs,
+    local_bind,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    skinning_transforms,
+)
+
+log = logging.getLogger(__name__)
+
+
+class RegistrationError(InputError):
+    """A scan the template could not be registered to (empty, or fitting no nearby pose)."""
+
+
+@dataclass(frozen=True)
+class RegisterSettings:
+    """Settings of :func:`register_scan` (defaults: chosen on the quick studio's training
+    frames, see docs/accuracy.md).
+
+    Attributes:
+        iterations: outer iterations (correspondences recomputed at each).
+        inner: damped Gauss-Newton steps per outer iteration.
+        tol: stop when an outer iteration moves no unknown by more than this (radians or mm).
+        prior_rotation: mm^2 per rad^2, the pull of each joint's increment toward 0.
+        prior_root: mm^2 per mm^2, the pull of the root's translation toward 0.
+        sigma: mm, the Geman-McClure scale at the end: weight ``(s^2 / (s^2 + r^2))^2``.
+        sigma_start: mm, the scale at the first outer iteration; it shrinks geometrically
+            to ``sigma`` over the first half of the iterations (far pairs count early on,
+            when the start is far; they are outliers at the end).
+        max_distance: mm, pairs farther apart (Euclidean) are dropped.
+        normal_cos: pairs whose normals make a larger angle than ``acos(normal_cos)`` are dropped.
+        wrist_offset: mm along the wrist's +x (toward the elbow) of the forearm cut.
+        max_points: scan points used (a fixed random subset when the scan has more).
+        damping: the initial Levenberg-Marquardt damping (times the diagonal).
+        max_fit_mm: a final fit above this raises :class:`RegistrationError`.
+        inlier_mm, min_inliers: the fraction of points (both directions) within
+            ``inlier_mm`` of the other surface must reach ``min_inliers``.
+        fixed: joints whose rotation stays as initialised.
+        seed: of the scan's subset.
+    """
+
+    iterations: int = 12
+    inner: int = 3
+    tol: float = 1e-4
+    prior_rotation: float = 1.0
+    prior_root: float = 1e-3
+    sigma: float = 2.0
+    sigma_start: float = 8.0
+    max_distance: float = 10.0
+    normal_cos: float = 0.3
+    wrist_offset: float = 0.0
+    max_points: int = 6000
+    damping: float = 1e-3
+    max_fit_mm: float = 2.5
+    inlier_mm: float = 3.0
+    min_inliers: float = 0.75
+    fixed: tuple[str, ...] = ("b_r_thumb0",)
+    seed: int = 0
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("iterations", "inner", "max_points") and (not isinstance(v, int) or v < 1):
+                raise InputError(f"expected an integer >= 1, got {v!r}", f.name)
+            if f.name in ("tol", "prior_rotation", "prior_root", "damping") and not v >= 0:
+                raise InputError(f"expected a number >= 0, got {v!r}", f.name)
+            if f.name in ("sigma", "sigma_start", "max_distance", "max_fit_mm", "inlier_mm") and not v > 0:
+                raise InputError(f"expected a number > 0 (mm), got {v!r}", f.name)
+        if not -1 <= self.normal_cos <= 1:
+            raise InputError(f"expected a cosine in [-1, 1], got {self.normal_cos!r}", "normal_cos")
+        if not 0 <= self.min_inliers <= 1:
+            raise InputError(f"expected a fraction in [0, 1], got {self.min_inliers!r}", "min_inliers")
+
+
+@dataclass
+class Registration:
+    """What :func:`register_scan` returns (float64 tensors).
+
+    Attributes:
+        quaternions: ``(22, 4)`` local rotations (w, x, y, z), w >= 0, of the template.
+        root: ``(3,)`` mm, the wrist's world position.
+        joints: ``(22, 3)`` mm, posed joint positions.
+        verts: ``(V, 3)`` mm, the posed mesh.
+        residuals: per outer iteration, the robust energy ``E`` (mm^2) at its start, then
+            the final one (``iterations + 1`` values at most).
+        fit_mm: the final mean of the two directed mean distances (capped at ``max_distance``).
+        inliers: the final fraction of points within ``inlier_mm`` of the other surface.
+        status: ``"converged"`` (steps below ``tol``) or ``"max_iterations"``.
+        iterations: outer iterations run.
+        rotation_deg: ``(22,)`` how far each joint turned from the initial pose, degrees.
+        translation_mm: how far the root moved, mm.
+    """
+
+    quaternions: torch.Tensor
+    root: torch.Tensor
+    joints: torch.Tensor
+    verts: torch.Tensor
+    residuals: list[float]
+    fit_mm: float
+    inliers: float
+    status: str
+    iterations: int
+    rotation_deg: torch.Tensor = field(repr=False, default=None)
+    translation_mm: float = 0.0
+
+    def summary(self) -> dict:
+        """A JSON-able digest (no tensors but the pose)."""
+        return {"status": self.status, "iterations": self.iterations, "fit_mm": self.fit_mm,
+                "inliers": self.inliers, "residuals": self.residuals,
+                "rotation_deg_max": float(self.rotation_deg.max()), "translation_mm": self.translation_mm}  # fmt: skip
+
+
+# ------------------------------------------------------------------ the posed template
+class ArticulatedModel:
+    """The template posed by ``x``: buffers of a :class:`dhmlite.rig.HandModel` (float64),
+    the free joints, and the posing function with its Jacobian.
+
+    Args:
+        hand: the rigged template.
+        rest_offsets: optional ``(V, 3)`` mm added to the rest vertices before skinning
+            (a decoder's identity corrective).
+        fixed: names of joints whose rotation is not an unknown.
+    """
+
+    def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",)):
+        d = torch.float64
+        self.hand = hand
+        self.rest = torch.as_tensor(np.asarray(hand.verts), dtype=d)
+        if rest_offsets is not None:
+            off = torch.as_tensor(np.asarray(rest_offsets), dtype=d)
+            check_shape(off, (hand.n_verts, 3), "rest_offsets")
+            check_finite(off, "rest_offsets")
+            self.rest = self.rest + off
+        self.faces = np.asarray(hand.faces, dtype=np.int64)
+        self.weights = torch.as_tensor(np.asarray(hand.weights), dtype=d)
+        self.bind = torch.as_tensor(np.asarray(hand.bind), dtype=d)
+        self.bind_inv = torch.linalg.inv(self.bind)
+        self.parents = np.asarray(hand.parents)
+        self.bind_local = local_bind(self.bind, self.parents)
+        self.levels = [torch.as_tensor(lv) for lv in tree_levels(self.parents)]
+        unknown = [n for n in fixed if n not in hand.joint_names]
+        if unknown:
+            raise InputError(f"no joint named {unknown[0]!r} (fixed joints)", "fixed")
+        moves = self._moves_skin()
+        self.free = np.flatnonzero(moves & ~np.isin(hand.joint_names, list(fixed)))
+        self.n_params = 3 * len(self.free) + 3
+
+    def _moves_skin(self) -> np.ndarray:
+        """``(J,)`` bool: joints whose rotation moves some vertex (weight on it or below it)."""
+        below = np.eye(len(self.parents), dtype=bool)  # below[a, j]: j is a or a descendant of a
+        for lv in reversed(tree_levels(self.parents)[1:]):  # leaves first, up the tree
+            np.logical_or.at(below, self.parents[lv], below[lv])
+        carried = (self.weights.numpy() > 0).any(0)
+        return (below & carried[None]).any(1)
+
+    def rotations(self, R0: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``(J, 3, 3)``: ``R0 (J, 3, 3)`` with each free joint turned by its increment."""
+        d = x[: 3 * len(self.free)].view(-1, 3)
+        return R0.index_copy(0, torch.as_tensor(self.free), R0[self.free] @ axis_angle_to_matrix(d))
+
+    def transforms(self, R0, root0, x) -> torch.Tensor:
+        """``(J, 4, 4)`` posed joint-to-world transforms."""
+        R = self.rotations(R0, x)
+        return forward_kinematics(R[None], self.bind, self.parents, (root0 + x[-3:])[None],
+                                  bind_local=self.bind_local, levels=self.levels)[0]  # fmt: skip
+
+    def verts(self, R0, root0, x) -> torch.Tensor:
+        """``(V, 3)`` posed vertices, mm."""
+        G = self.transforms(R0, root0, x)
+        return lbs(self.rest, self.weights, skinning_transforms(G[None], self.bind, self.bind_inv))[0]
+
+    def skinning(self, R0, root0, x) -> torch.Tensor:
+        """``(J, 3, 4)`` the skinning transforms' top rows (rest point -> posed point)."""
+        G = self.transforms(R0, root0, x)
+        return skinning_transforms(G[None], self.bind, self.bind_inv)[0, :, :3]
+
+    def jacobian(self, R0, root0, x) -> tuple[torch.Tensor, torch.Tensor]:
+        """``verts (V, 3)`` and their Jacobian ``(V, 3, P)`` with respect to ``x (P,)``.
+
+        LBS is linear in the skinning transforms, so only those are differentiated
+        (``torch.func.jacfwd``, 22 x 12 outputs); the vertices' Jacobian is then one
+        product: ``dv/dx = sum_j w_vj (dA_j/dx) [rest_v; 1]``."""
+        A, dA = torch.func.jacfwd(lambda y: (lambda a: (a, a))(self.skinning(R0, root0, y)), has_aux=True)(x)[::-1]
+        rest_h = torch.cat([self.rest, torch.ones_like(self.rest[:, :1])], 1)  # (V, 4)
+        T = torch.einsum("vj,jrcp->vrcp", self.weights, dA)  # (V, 3, 4, P)
+        Jv = torch.einsum("vrcp,vc->vrp", T, rest_h)
+        v = torch.einsum("vj,jrc,vc->vr", self.weights, A, rest_h)
+        return v, Jv
+
+
+# ------------------------------------------------------------------ geometry helpers
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(V, 3)`` unit normals: the area-weighted mean of the adjacent faces' normals
+    (0 for a vertex on no face)."""
+    v = np.asarray(verts, np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def scan_from_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
+    """A scan mesh as ``points (N, 3)`` mm and unit ``normals (N, 3)``: its vertices that
+    lie on a face, with :func:`vertex_normals`."""
+    v = np.asarray(verts, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    n = vertex_normals(v, f)
+    return v[used], n[used]
+
+
+def beyond_wrist(points: np.ndarray, G: np.ndarray, offset: float) -> np.ndarray:
+    """``(N,)`` bool: ``points (N, 3)`` beyond the plane through the posed wrist joint
+    (``G (J, 4, 4)``'s joint 0) moved ``offset`` mm along its +x axis (toward the forearm)."""
+    x = G[0, :3, 0]
+    return (points - G[0, :3, 3]) @ x > offset
+
+
+def _geman_mcclure(r: np.ndarray, sigma: float) -> np.ndarray:
+    s2 = sigma * sigma
+    return (s2 / (s2 + r * r)) ** 2
+
+
+@dataclass
+class Correspondences:
+    """Pairs of one outer iteration, fixed while the Gauss-Newton steps run.
+
+    ``scan_*``: scan points ``points (S, 3)`` against barycentric points ``bary (S, 3)`` of
+    the posed triangles ``tri (S, 3)`` (vertex indices), with the triangles' normals
+    ``normals (S, 3)`` and weights ``weights (S,)``. ``model_*``: posed vertices ``verts
+    (M,)`` (indices) against scan points ``points (M, 3)`` with the scan's normals and
+    weights. Weights include ``1 / count`` of their direction (each direction a mean).
+    """
+
+    scan_points: torch.Tensor
+    scan_tri: torch.Tensor
+    scan_bary: torch.Tensor
+    scan_normals: torch.Tensor
+    scan_weights: torch.Tensor
+    model_verts: torch.Tensor
+    model_points: torch.Tensor
+    model_normals: torch.Tensor
+    model_weights: torch.Tensor
+
+
+def residuals(verts: torch.Tensor, corr: Correspondences) -> torch.Tensor:
+    """``(S + M,)`` weighted point-to-plane residuals ``sqrt(w) n . (a - b)`` of posed
+    ``verts (V, 3)`` (differentiable in ``verts``), scan -> model then model -> scan."""
+    c = (verts[corr.scan_tri] * corr.scan_bary[..., None]).sum(1)
+    r_s = ((corr.scan_points - c) * corr.scan_normals).sum(-1) * corr.scan_weights.sqrt()
+    r_m = ((verts[corr.model_verts] - corr.model_points) * corr.model_normals).sum(-1) * corr.model_weights.sqrt()
+    return torch.cat([r_s, r_m])
+
+
+def prior_scale(model: ArticulatedModel, settings: RegisterSettings) -> torch.Tensor:
+    """``(P,)`` square roots of the prior's weights (rotations then the root)."""
+    s = torch.full((model.n_params,), float(np.sqrt(settings.prior_rotation)), dtype=torch.float64)
+    s[-3:] = float(np.sqrt(settings.prior_root))
+    return s
+
+
+def residual_vector(model, R0, root0, x, corr, settings) -> torch.Tensor:
+    """The whole least-squares residual of the fixed problem: :func:`residuals` then the
+    prior's ``sqrt(lambda) x``; ``E(x)`` is its squared norm."""
+    return torch.cat([residuals(model.verts(R0, root0, x), corr), prior_scale(model, settings) * x])
+
+
+def gauss_newton_step(Jr: torch.Tensor, r: torch.Tensor, x: torch.Tensor, prior: torch.Tensor,
+                      damping: float) -> torch.Tensor:
+    """The Levenberg-Marquardt step ``dx (P,)`` of ``|r + Jr dx|^2 + |prior (x + dx)|^2``
+    with damping ``damping * diag(H)``: ``(H + damping diag H) dx = -g``, ``H = Jr^T Jr +
+    diag(prior^2)``, ``g = Jr^T r + prior^2 x``. ``Jr (R, P)``, ``r (R,)``."""
+    p2 = prior * prior
+    H = Jr.T @ Jr + torch.diag(p2)
+    g = Jr.T @ r + p2 * x
+    Hd = H + damping * torch.diag(H.diagonal().clamp_min(1e-12))
+    return -torch.linalg.solve(Hd, g)
+
+
+def solve_fixed(model, R0, root0, x, corr, settings, steps: int, damping: float):
+    """``steps`` Levenberg-Marquardt steps on the fixed problem from ``x``; returns ``(x,
+    damping, E)``. A step that does not lower ``E`` is refused and the damping raised."""
+    prior = prior_scale(model, settings)
+    E = float(residual_vector(model, R0, root0, x, corr, settings).square().sum())
+    for _ in range(steps):
+        v, Jv = model.jacobian(R0, root0, x)
+        r = residuals(v, corr)
+        Jr = _residual_jacobian(Jv, corr)
+        for _ in range(8):
+            dx = gauss_newton_step(Jr, r, x, prior, damping)
+            x_new = x + dx
+            E_new = float(residual_vector(model, R0, root0, x_new, corr, settings).square().sum())
+            if E_new <= E:
+                x, E, damping = x_new, E_new, max(damping / 3, 1e-9)
+                break
+            damping *= 10
+        else:
+            break
+    return x, damping, E
+
+
+def _residual_jacobian(Jv: torch.Tensor, corr: Correspondences) -> torch.Tensor:
+    """``(S + M, P)`` Jacobian of :func:`residuals` from the vertices' ``Jv (V, 3, P)``."""
+    Jc = (Jv[corr.scan_tri] * corr.scan_bary[..., None, None]).sum(1)  # (S, 3, P)
+    J_s = -(Jc * corr.scan_normals[..., None]).sum(1) * corr.scan_weights.sqrt()[:, None]
+    J_m = (Jv[corr.model_verts] * corr.model_normals[..., None]).sum(1) * corr.model_weights.sqrt()[:, None]
+    return torch.cat([J_s, J_m])
+
+
+# ------------------------------------------------------------------ correspondences
+class _Scan:
+    """The scan's points, normals and k-d tree (built once)."""
+
+    def __init__(self, points, normals, settings: RegisterSettings):
+        from scipy.spatial import cKDTree
+
+        self.points = np.asarray(points, np.float64)
+        self.normals = np.asarray(normals, np.float64)
+        self.tree = cKDTree(self.points)
+        n = len(self.points)
+        if n > settings.max_points:
+            rng = np.random.default_rng(settings.seed)
+            self.subset = np.sort(rng.choice(n, settings.max_points, replace=False))
+        else:
+            self.subset = np.arange(n)
+
+
+def _closest_on_mesh(verts: np.ndarray, faces: np.ndarray, points: np.ndarray):
+    """Closest points of ``points (N, 3)`` on the mesh: ``(tri (N,) face index, bary (N,
+    3), point (N, 3), distance (N,))``, by Open3D's ``RaycastingScene``."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    ans = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+    tri = ans["primitive_ids"].numpy().astype(np.int64)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
+    closest = (verts[faces[tri]] * bary[..., None]).sum(1)
+    return tri, bary, closest, np.linalg.norm(points - closest, axis=1)
+
+
+def sigma_at(settings: RegisterSettings, iteration: int) -> float:
+    """The Geman-McClure scale (mm) of outer iteration ``iteration`` (1-based)."""
+    half = max(1, settings.iterations // 2)
+    k = min(iteration - 1, half) / half
+    return float(settings.sigma_start ** (1 - k) * settings.sigma ** k)
+
+
+def correspondences(verts: np.ndarray, G: np.ndarray, faces: np.ndarray, scan: _Scan,
+                    settings: RegisterSettings, sigma: float | None = None) -> tuple[Correspondences, dict]:
+    """The pairs and weights at the posed ``verts (V, 3)`` with transforms ``G (J, 4, 4)``
+    (Geman-McClure scale ``sigma``, default ``settings.sigma``), and the fit's measures
+    (``fit_mm``, ``inliers``, counts)."""
+    sigma = settings.sigma if sigma is None else sigma
+    d = torch.float64
+    hand_side = ~beyond_wrist(scan.points, G, settings.wrist_offset)
+    idx = scan.subset[hand_side[scan.subset]]
+    if len(idx) == 0:
+        raise RegistrationError("no scan point on the hand's side of the wrist plane (a scan of the forearm "
+                                "only, or a pose far from the scan)", "scan")  # fmt: skip
+    p, ps_n = scan.points[idx], scan.normals[idx]
+    face_n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-12)
+    tri, bary, closest, dist_s = _closest_on_mesh(verts, faces, p)
+    n_c = face_n[tri]
+    r_s = ((p - closest) * n_c).sum(1)
+    keep_s = (dist_s < settings.max_distance) & ((ps_n * n_c).sum(1) > settings.normal_cos)
+    w_s = _geman_mcclure(r_s, sigma) * keep_s / max(int(keep_s.sum()), 1)
+    # model -> scan: the posed vertices on the hand's side against the scan (hand side)
+    v_keep = np.flatnonzero(~beyond_wrist(verts, G, settings.wrist_offset))
+    dist_m, nn = scan.tree.query(verts[v_keep])
+    vn = vertex_normals(verts, faces)[v_keep]
+    target, t_n = scan.points[nn], scan.normals[nn]
+    r_m = ((verts[v_keep] - target) * t_n).sum(1)
+    keep_m = (dist_m < settings.max_distance) & ((vn * t_n).sum(1) > settings.normal_cos) & hand_side[nn]
+    w_m = _geman_mcclure(r_m, sigma) * keep_m / max(int(keep_m.sum()), 1)
+    cap = settings.max_distance
+    fit = 0.5 * (np.minimum(dist_s, cap).mean() + np.minimum(dist_m, cap).mean())
+    inl = float(np.mean(np.concatenate([dist_s, dist_m]) <= settings.inlier_mm))
+    corr = Correspondences(
+        torch.as_tensor(p, dtype=d), torch.as_tensor(faces[tri]), torch.as_tensor(bary, dtype=d),
+        torch.as_tensor(n_c, dtype=d), torch.as_tensor(w_s, dtype=d),
+        torch.as_tensor(v_keep), torch.as_tensor(target, dtype=d), torch.as_tensor(t_n, dtype=d),
+        torch.as_tensor(w_m, dtype=d))  # fmt: skip
+    return corr, {"fit_mm": float(fit), "inliers": inl, "scan_pairs": int(keep_s.sum()),
+                  "model_pairs": int(keep_m.sum())}  # fmt: skip
+
+
+# ------------------------------------------------------------------ the registration
+def _initial_rotations(quaternions, n_joints: int) -> torch.Tensor:
+    q = torch.as_tensor(np.asarray(quaternions) if not torch.is_tensor(quaternions) else quaternions)
+    check_shape(q, (n_joints, 4), "quaternions")
+    check_finite(q, "quaternions")
+    return quaternion_to_matrix(q.detach().to(torch.float64))
+
+
+def register_scan(hand, quaternions, root, points, normals, settings: RegisterSettings | None = None,
+                  rest_offsets=None, model: ArticulatedModel | None = None, where: str = "scan") -> Registration:
+    """Fit the pose of ``hand`` to a scan (the module docstring).
+
+    Args:
+        hand: the rigged template (:class:`dhmlite.rig.HandModel`), mm.
+        quaternions: ``(22, 4)`` initial local rotations (w, x, y, z).
+        root: ``(3,)`` mm, the initial wrist position.
+        points: ``(N, 3)`` mm, the cleaned scan's points (forearm and all).
+        normals: ``(N, 3)`` unit outward normals of the scan at ``points``.
+        settings: :class:`RegisterSettings`.
+        rest_offsets: optional ``(V, 3)`` mm added to the rest vertices.
+        model: a prebuilt :class:`ArticulatedModel` of ``hand`` (frames of one template).
+        where: the scan's name in errors and logs.
+
+    Returns:
+        :class:`Registration`.
+
+    Raises:
+        RegistrationError: an empty scan, no point on the hand's side, or a final fit that
+            says the scan shows another pose (``max_fit_mm``, ``min_inliers``).
+    """
+    settings = settings or RegisterSettings()
+    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed)
+    points = np.asarray(points.detach().cpu() if torch.is_tensor(points) else points, np.float64)
+    normals = np.asarray(normals.detach().cpu() if torch.is_tensor(normals) else normals, np.float64)
+    if points.ndim != 2 or len(points) == 0:
+        raise RegistrationError(f"the scan is empty (points of shape {points.shape})", where)
+    check_shape(points, ("N", 3), "points")
+    check_shape(normals, (len(points), 3), "normals")
+    check_finite(points, "points")
+    check_finite(normals, "normals")
+    R0 = _initial_rotations(quaternions, hand.n_joints)
+    root0 = torch.as_tensor(np.asarray(root.detach().cpu() if torch.is_tensor(root) else root), dtype=torch.float64)
+    check_shape(root0, (3,), "root")
+    check_finite(root0, "root")
+    scan = _Scan(points, normals, settings)
+    x = torch.zeros(model.n_params, dtype=torch.float64)
+    damping = settings.damping
+    energies: list[float] = []
+    status, it = "max_iterations", 0
+    try:
+        for it in range(1, settings.iterations + 1):
+            with torch.no_grad():
+                G = model.transforms(R0, root0, x).numpy()
+                v = model.verts(R0, root0, x).numpy()
+            corr, _ = correspondences(v, G, model.faces, scan, settings, sigma_at(settings, it))
+            energies.append(float(residual_vector(model, R0, root0, x, corr, settings).square().sum()))
+            x_new, damping, _ = solve_fixed(model, R0, root0, x, corr, settings, settings.inner, damping)
+            step = float((x_new - x).abs().max())
+            x = x_new
+            if step < settings.tol and sigma_at(settings, it) == settings.sigma:
+                status = "converged"
+                break
+        with torch.no_grad():
+            G = model.transforms(R0, root0, x)
+            v = model.verts(R0, root0, x)
+        corr, fit = correspondences(v.numpy(), G.numpy(), model.faces, scan, settings)
+    except RegistrationError as e:
+        raise RegistrationError(e.detail, where) from None
+    energies.append(float(residual_vector(model, R0, root0, x, corr, settings).square().sum()))
+    if fit["fit_mm"] > settings.max_fit_mm or fit["inliers"] < settings.min_inliers:
+        raise RegistrationError(
+            f"the registered template does not fit the scan (mean distance {fit['fit_mm']:.2f} mm, limit "
+            f"{settings.max_fit_mm:g}; {100 * fit['inliers']:.0f}% of points within {settings.inlier_mm:g} mm, "
+            f"at least {100 * settings.min_inliers:.0f}% needed): another pose, or not this hand", where)
+    R = model.rotations(R0, x)
+    d = x[: 3 * len(model.free)].view(-1, 3)
+    turned = torch.zeros(hand.n_joints, dtype=torch.float64)
+    turned[model.free] = torch.rad2deg(torch.linalg.vector_norm(d, dim=-1))
+    return Registration(matrix_to_quaternion(R), G[0, :3, 3].clone(), G[:, :3, 3].clone(), v, energies,
+                        fit["fit_mm"], fit["inliers"], status, it, turned, float(x[-3:].norm()))  # fmt: skip
