@@ -71,6 +71,8 @@ class RegisterSettings:
     Attributes:
         iterations: outer iterations (correspondences recomputed at each).
         inner: damped Gauss-Newton steps per outer iteration.
+        rigid_iterations: the first outer iterations move the hand rigidly (the wrist's
+            rotation and the root) before every joint is free.
         tol: stop when an outer iteration moves no unknown by more than this (radians or mm).
         prior_rotation: mm^2 per rad^2, the pull of each joint's increment toward 0.
         prior_root: mm^2 per mm^2, the pull of the root's translation toward 0.
@@ -83,6 +85,8 @@ class RegisterSettings:
         wrist_offset: mm along the wrist's +x (toward the elbow) of the forearm cut.
         max_points: scan points used (a fixed random subset when the scan has more).
         damping: the initial Levenberg-Marquardt damping (times the diagonal).
+        max_step: radians, the largest change of one rotation component in one step
+            (larger steps are scaled down: the correspondences hold for small turns).
         max_fit_mm: a final fit above this raises :class:`RegistrationError`.
         inlier_mm, min_inliers: the fraction of points (both directions) within
             ``inlier_mm`` of the other surface must reach ``min_inliers``.
@@ -92,6 +96,7 @@ class RegisterSettings:
 
     iterations: int = 12
     inner: int = 3
+    rigid_iterations: int = 2
     tol: float = 1e-4
     prior_rotation: float = 1.0
     prior_root: float = 1e-3
@@ -102,6 +107,7 @@ class RegisterSettings:
     wrist_offset: float = 0.0
     max_points: int = 6000
     damping: float = 1e-3
+    max_step: float = 0.1
     max_fit_mm: float = 2.5
     inlier_mm: float = 3.0
     min_inliers: float = 0.75
@@ -111,11 +117,13 @@ class RegisterSettings:
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "rigid_iterations" and (not isinstance(v, int) or v < 0):
+                raise InputError(f"expected an integer >= 0, got {v!r}", f.name)
             if f.name in ("iterations", "inner", "max_points") and (not isinstance(v, int) or v < 1):
                 raise InputError(f"expected an integer >= 1, got {v!r}", f.name)
             if f.name in ("tol", "prior_rotation", "prior_root", "damping") and not v >= 0:
                 raise InputError(f"expected a number >= 0, got {v!r}", f.name)
-            if f.name in ("sigma", "sigma_start", "max_distance", "max_fit_mm", "inlier_mm") and not v > 0:
+            if f.name in ("sigma", "sigma_start", "max_distance", "max_step", "max_fit_mm", "inlier_mm") and not v > 0:
                 raise InputError(f"expected a number > 0 (mm), got {v!r}", f.name)
         if not -1 <= self.normal_cos <= 1:
             raise InputError(f"expected a cosine in [-1, 1], got {self.normal_cos!r}", "normal_cos")
@@ -195,6 +203,11 @@ class ArticulatedModel:
         moves = self._moves_skin()
         self.free = np.flatnonzero(moves & ~np.isin(hand.joint_names, list(fixed)))
         self.n_params = 3 * len(self.free) + 3
+        #: the unknowns of a rigid move: the root joint's rotation (when free) and translation
+        root = int(np.flatnonzero(self.parents < 0)[0])
+        k = np.flatnonzero(self.free == root)
+        self.rigid = np.concatenate([3 * k[0] + np.arange(3) if len(k) else np.zeros(0, np.int64),
+                                     self.n_params - 3 + np.arange(3)])  # fmt: skip
 
     def _moves_skin(self) -> np.ndarray:
         """``(J,)`` bool: joints whose rotation moves some vertex (weight on it or below it)."""
@@ -332,18 +345,24 @@ def gauss_newton_step(Jr: torch.Tensor, r: torch.Tensor, x: torch.Tensor, prior:
     return -torch.linalg.solve(Hd, g)
 
 
-def solve_fixed(model, R0, root0, x, corr, settings, steps: int, damping: float):
+def solve_fixed(model, R0, root0, x, corr, settings, steps: int, damping: float, active=None):
     """``steps`` Levenberg-Marquardt steps on the fixed problem from ``x``; returns ``(x,
-    damping, E)``. A step that does not lower ``E`` is refused and the damping raised."""
+    damping, E)``. A step that does not lower ``E`` is refused and the damping raised.
+    ``active``: optional indices of the unknowns that may move (the others stay)."""
     prior = prior_scale(model, settings)
+    act = torch.arange(model.n_params) if active is None else torch.as_tensor(active)
+    rot = act < model.n_params - 3
     E = float(residual_vector(model, R0, root0, x, corr, settings).square().sum())
     for _ in range(steps):
         v, Jv = model.jacobian(R0, root0, x)
         r = residuals(v, corr)
-        Jr = _residual_jacobian(Jv, corr)
+        Jr = _residual_jacobian(Jv, corr)[:, act]
         for _ in range(8):
-            dx = gauss_newton_step(Jr, r, x, prior, damping)
-            x_new = x + dx
+            dx_a = gauss_newton_step(Jr, r, x[act], prior[act], damping)
+            big = float(dx_a[rot].abs().max()) if bool(rot.any()) else 0.0
+            if big > settings.max_step:  # a trust region: the linearisation holds for small turns
+                dx_a = dx_a * (settings.max_step / big)
+            x_new = x.index_add(0, act, dx_a)
             E_new = float(residual_vector(model, R0, root0, x_new, corr, settings).square().sum())
             if E_new <= E:
                 x, E, damping = x_new, E_new, max(damping / 3, 1e-9)
@@ -498,10 +517,12 @@ def register_scan(hand, quaternions, root, points, normals, settings: RegisterSe
                 v = model.verts(R0, root0, x).numpy()
             corr, _ = correspondences(v, G, model.faces, scan, settings, sigma_at(settings, it))
             energies.append(float(residual_vector(model, R0, root0, x, corr, settings).square().sum()))
-            x_new, damping, _ = solve_fixed(model, R0, root0, x, corr, settings, settings.inner, damping)
+            rigid = it <= settings.rigid_iterations
+            x_new, damping, _ = solve_fixed(model, R0, root0, x, corr, settings, settings.inner, damping,
+                                            model.rigid if rigid else None)  # fmt: skip
             step = float((x_new - x).abs().max())
             x = x_new
-            if step < settings.tol and sigma_at(settings, it) == settings.sigma:
+            if step < settings.tol and not rigid and sigma_at(settings, it) == settings.sigma:
                 status = "converged"
                 break
         with torch.no_grad():

@@ -1,0 +1,247 @@
+"""Articulated registration (dhmlite.register) against independent references: the
+template's own posed surface as the scan (the pose is known), finite differences of the
+residuals, scipy's least-squares solver on the same fixed problem, and the scans that
+must be refused."""
+
+from __future__ import annotations
+
+import logging
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from dhmlite.errors import InputError
+from dhmlite.io.meshes import save_mesh
+from dhmlite.register import (
+    ArticulatedModel,
+    RegisterSettings,
+    RegistrationError,
+    register_frames,
+    register_scan,
+    scan_from_mesh,
+)
+from dhmlite.register.articulated import (
+    _residual_jacobian,
+    _Scan,
+    beyond_wrist,
+    correspondences,
+    residual_vector,
+    residuals,
+    solve_fixed,
+)
+from dhmlite.rig.kinematics import axis_angle_to_matrix, matrix_to_quaternion, quaternion_to_matrix
+from dhmlite.synth import build_template
+from dhmlite.synth.template import TemplateConfig
+
+D = torch.float64
+#: joints that registration leaves as they are: b_r_thumb0 (fixed) and the tips (no skin)
+FIXED = [1, 5, 9, 13, 17, 21]
+EXACT = RegisterSettings(prior_rotation=0.0, prior_root=0.0, iterations=20)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    """The studio's template at a coarse grid (2.5k vertices, cached after its first
+    build): a real hand's shape, whose phalanges are not cylinders (a twist shows)."""
+    return build_template(TemplateConfig(grid_mm=1.6, target_verts=2500))
+
+
+@pytest.fixture(scope="module")
+def model(hand):
+    return ArticulatedModel(hand)
+
+
+def flexed(seed: int, flex=(0.1, 0.6)) -> torch.Tensor:
+    """``(22, 3, 3)`` a hand-like pose: every joint flexed about its z axis (toward the
+    palm), a little spread and twist, the wrist turned."""
+    rng = np.random.default_rng(seed)
+    rv = rng.normal(0, 0.05, (22, 3))
+    rv[:, 2] = -rng.uniform(*flex, 22)
+    rv[0] = (0.3, -0.2, 0.5)
+    rv[FIXED] = 0
+    return axis_angle_to_matrix(torch.as_tensor(rv))
+
+
+def posed(model, R, root):
+    x = torch.zeros(model.n_params, dtype=D)
+    return model.verts(R, root, x).numpy(), model.transforms(R, root, x)
+
+
+def perturbed(R, seed: int, scale: float = 0.06) -> torch.Tensor:
+    noise = np.random.default_rng(seed).normal(0, scale, (22, 3))
+    noise[FIXED] = 0
+    return R @ axis_angle_to_matrix(torch.as_tensor(noise))
+
+
+def angles_deg(A, B) -> np.ndarray:
+    cos = ((A.transpose(-1, -2) @ B).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return np.rad2deg(np.arccos(np.clip(cos.numpy(), -1, 1)))
+
+
+def test_axis_angle_to_matrix_matches_scipy():
+    from scipy.spatial.transform import Rotation
+
+    v = np.random.default_rng(0).normal(0, 1.0, (50, 3))
+    v[0] = 0
+    v[1] = (1e-6, -2e-6, 0.5e-6)  # the series branch
+    got = axis_angle_to_matrix(torch.as_tensor(v)).numpy()
+    np.testing.assert_allclose(got, Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
+    # at 0 the derivative is the cross-product matrix: d R / d v_x = [[0,0,0],[0,0,-1],[0,1,0]]
+    J = torch.autograd.functional.jacobian(axis_angle_to_matrix, torch.zeros(3, dtype=D))
+    np.testing.assert_allclose(J[..., 0].numpy(), [[0, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-15)
+    assert torch.autograd.gradcheck(axis_angle_to_matrix, torch.tensor([[0.3, -0.2, 0.1], [1e-5, 0, 0]],
+                                                                       dtype=D, requires_grad=True))
+
+
+def test_free_joints_move_skin(hand, model):
+    names = [hand.joint_names[j] for j in model.free]
+    assert "b_r_thumb0" not in names and not any(n.endswith("_null") for n in names)
+    assert len(model.free) == 16 and model.n_params == 51
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_a_known_pose_from_a_perturbed_start(hand, model, seed):
+    """The scan is the template itself, posed by known rotations: registration from a
+    perturbed start (about 6 degrees a joint, 2.4 mm at the root) finds them again."""
+    R, root = flexed(seed), torch.tensor([5.0, -3.0, 2.0], dtype=D)
+    v, G = posed(model, R, root)
+    points, normals = scan_from_mesh(v, hand.faces)
+    start = perturbed(R, 10 + seed)
+    start_root = root + torch.tensor([2.0, 1.0, -1.0], dtype=D)
+    assert angles_deg(start, R).max() > 5  # a start that is wrong
+    reg = register_scan(hand, matrix_to_quaternion(start), start_root, points, normals, EXACT)
+    assert reg.status == "converged"
+    assert angles_deg(quaternion_to_matrix(reg.quaternions), R).max() < 1e-3
+    assert (reg.joints - G[:, :3, 3]).norm(dim=-1).max() < 1e-4
+    assert (reg.root - root).norm() < 1e-4
+    assert reg.fit_mm < 1e-3 and reg.inliers == 1.0
+    assert reg.residuals[-1] < 1e-9 < reg.residuals[0]
+
+
+def test_the_forearm_is_left_out(hand, model):
+    """A forearm beyond the wrist plane (points of a tube along the wrist's +x axis) does
+    not pull the registration: the known pose is still recovered."""
+    R, root = flexed(2), torch.zeros(3, dtype=D)
+    v, G = posed(model, R, root)
+    points, normals = scan_from_mesh(v, hand.faces)
+    x, y, z = (G[0, :3, k].numpy() for k in range(3))
+    s, th = np.meshgrid(np.linspace(0.5, 80, 60), np.linspace(0, 2 * np.pi, 48, endpoint=False))
+    radial = np.cos(th.ravel())[:, None] * y + np.sin(th.ravel())[:, None] * z
+    arm = G[0, :3, 3].numpy() + s.ravel()[:, None] * x + 25 * radial
+    assert beyond_wrist(arm, G.numpy(), 0.0).all()
+    start = matrix_to_quaternion(perturbed(R, 3, 0.03))
+    scan = np.concatenate([points, arm]), np.concatenate([normals, radial])
+    reg = register_scan(hand, start, root, *scan, EXACT)
+    assert angles_deg(quaternion_to_matrix(reg.quaternions), R).max() < 1e-3
+
+
+def _fixed_problem(hand, model, settings):
+    R, root = flexed(4), torch.zeros(3, dtype=D)
+    v, G = posed(model, R, root)
+    points, normals = scan_from_mesh(v, hand.faces)
+    start = perturbed(R, 5, scale=0.03)
+    x = torch.zeros(model.n_params, dtype=D)
+    with torch.no_grad():
+        v0, G0 = model.verts(start, root, x).numpy(), model.transforms(start, root, x).numpy()
+    corr, _ = correspondences(v0, G0, model.faces, _Scan(points, normals, settings), settings, sigma=4.0)
+    return start, root, corr
+
+
+def test_residual_jacobian_matches_finite_differences(hand, model):
+    settings = RegisterSettings()
+    R0, root0, corr = _fixed_problem(hand, model, settings)
+    x = torch.as_tensor(np.random.default_rng(6).normal(0, 0.05, model.n_params))
+    v, Jv = model.jacobian(R0, root0, x)
+    np.testing.assert_allclose(v.numpy(), model.verts(R0, root0, x).numpy(), atol=1e-10)
+    Jr = _residual_jacobian(Jv, corr)
+    eps = 1e-6
+    for k in range(model.n_params):  # every column: the reference is cheap
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
+        scale = max(float(fd.abs().max()), 1e-3)
+        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * scale, f"column {k}"
+    assert float(Jr.abs().max()) > 1e-3  # the residuals do depend on the pose
+
+
+def test_gauss_newton_matches_scipy_least_squares(hand, model):
+    """On one fixed problem (correspondences and weights held), the damped Gauss-Newton
+    steps reach the minimum that scipy's trust-region solver finds."""
+    from scipy.optimize import least_squares
+
+    settings = RegisterSettings(prior_rotation=0.05, prior_root=0.01)
+    R0, root0, corr = _fixed_problem(hand, model, settings)
+    x0 = torch.zeros(model.n_params, dtype=D)
+
+    def fun(x):
+        return residual_vector(model, R0, root0, torch.as_tensor(x), corr, settings).numpy()
+
+    def jac(x):
+        xt = torch.as_tensor(x)
+        _, Jv = model.jacobian(R0, root0, xt)
+        prior = np.full(model.n_params, np.sqrt(settings.prior_rotation))
+        prior[-3:] = np.sqrt(settings.prior_root)
+        return np.concatenate([_residual_jacobian(Jv, corr).numpy(), np.diag(prior)])
+
+    ref = least_squares(fun, x0.numpy(), jac=jac, method="trf", xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    x, _, E = solve_fixed(model, R0, root0, x0, corr, settings, steps=30, damping=1e-3)
+    assert abs(E - 2 * ref.cost) < 1e-9 * max(1.0, E)
+    np.testing.assert_allclose(x.numpy(), ref.x, atol=1e-6)
+    assert float(np.abs(ref.x).max()) > 1e-2  # the minimum is away from the start
+
+
+def test_an_empty_scan_is_refused(hand):
+    q = matrix_to_quaternion(flexed(0))
+    with pytest.raises(RegistrationError, match="empty"):
+        register_scan(hand, q, torch.zeros(3, dtype=D), np.zeros((0, 3)), np.zeros((0, 3)), where="s.ply")
+
+
+def test_a_scan_of_the_forearm_only_is_refused(hand, model):
+    R, root = flexed(0), torch.zeros(3, dtype=D)
+    _, G = posed(model, R, root)
+    x = G[0, :3, 0].numpy()
+    arm = G[0, :3, 3].numpy() + np.linspace(5, 80, 200)[:, None] * x
+    with pytest.raises(RegistrationError, match="hand's side"):
+        register_scan(hand, matrix_to_quaternion(R), root, arm, np.tile(G[0, :3, 1].numpy(), (200, 1)))
+
+
+def test_a_scan_of_another_pose_is_refused(hand, model):
+    """A fist's scan registered from an open hand's pose: no nearby pose fits, and the
+    registration says so instead of returning a pose."""
+    fist, root = flexed(7, flex=(1.0, 1.3)), torch.zeros(3, dtype=D)
+    v, _ = posed(model, fist, root)
+    points, normals = scan_from_mesh(v, hand.faces)
+    open_hand = flexed(8, flex=(0.0, 0.05))
+    with pytest.raises(RegistrationError, match="does not fit the scan"):
+        register_scan(hand, matrix_to_quaternion(open_hand), root, points, normals)
+
+
+def test_settings_are_checked(hand):
+    with pytest.raises(InputError, match="sigma"):
+        RegisterSettings(sigma=0)
+    with pytest.raises(InputError, match="iterations"):
+        RegisterSettings(iterations=0)
+    with pytest.raises(InputError, match="fixed"):
+        ArticulatedModel(hand, fixed=("b_r_nothing",))
+
+
+def test_register_frames_skips_a_wrong_scan_loudly(hand, model, tmp_path, caplog):
+    """Frames of a subject: the right scan registers, a wrong one keeps its initial pose,
+    is marked skipped and logged with its reason."""
+    R, root = flexed(0), torch.zeros(3, dtype=D)
+    fist = flexed(7, flex=(1.0, 1.3))
+    (tmp_path / "scans" / "clean").mkdir(parents=True)
+    save_mesh(tmp_path / "scans" / "clean" / "a.ply", posed(model, R, root)[0], hand.faces)
+    save_mesh(tmp_path / "scans" / "clean" / "b.ply", posed(model, fist, root)[0], hand.faces)
+    subject = SimpleNamespace(root=tmp_path)
+    start = matrix_to_quaternion(torch.stack([perturbed(R, 1, 0.03), R]))
+    with caplog.at_level(logging.WARNING, logger="dhmlite.register.frames"):
+        out = register_frames(subject, ["a", "b"], hand, start, torch.zeros(2, 3, dtype=D), EXACT)
+    assert out.status[0] == "converged" and out.status[1] == "skipped" and out.skipped == ["b"]
+    assert angles_deg(quaternion_to_matrix(out.quaternions[0]), R).max() < 1e-2
+    torch.testing.assert_close(out.quaternions[1], start[1])
+    assert "skipping b" in caplog.text and "does not fit" in out.reports["b"]["error"]
+    with pytest.raises(InputError, match="curate clean"):
+        register_frames(subject, ["c"], hand, start[:1], torch.zeros(1, 3, dtype=D))
