@@ -31,6 +31,7 @@ CHOICES = {
     "pose_input": POSE_INPUTS,
     "refine_pose": ("none", "root", "full"),
     "wrist_cut": ("none", "template", "joint"),
+    "pose_init": ("keypoints", "scan"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
 
@@ -92,6 +93,11 @@ class TrainConfig:
                              "slide along the skin, so without it nothing keeps the vertices in their places "
                              "on it. 0 = off, the paper")
     # ------------------------------------------------------------- pose refinement
+    pose_init: str = _f("keypoints", "the training frames' poses: 'keypoints' (solved from the keypoints, the "
+                        "paper) or 'scan' (beyond the paper: those poses registered to each frame's cleaned scan "
+                        "once before training, dhmlite.register, cached in RUN/poses/; a frame whose scan does "
+                        "not fit keeps its keypoint pose, with a warning). Validation and test frames keep "
+                        "their keypoint poses")
     refine_pose: str = _f("none", "learn a per-frame correction of each training pose with the decoder "
                           "(dhmlite/model/refine.py): 'none' (the paper), 'root' (wrist position), or "
                           "'full' (and every joint's rotation); test frames are never refined")

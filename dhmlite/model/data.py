@@ -25,11 +25,13 @@ import torch
 
 from dhmlite.errors import InputError
 from dhmlite.io import load_subject
+from dhmlite.io.atomic import save_npz, write_json
 from dhmlite.io.meshes import load_mesh
 from dhmlite.io.selection import read_selection
 from dhmlite.model import losses
 from dhmlite.model.decoder import Decoder, DecoderSpec
 from dhmlite.pose.solver import PoseSolver, mean_bone_lengths
+from dhmlite.register import register_frames
 from dhmlite.render.diff import render_depth
 from dhmlite.render.viewbank import load_views
 from dhmlite.rig.kinematics import forward_kinematics, local_bind, quaternion_to_matrix
@@ -105,6 +107,43 @@ def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, 
     bl = None if bone_lengths is None else torch.as_tensor(np.asarray(bone_lengths), dtype=torch.float64)
     pose = solver(kp, bl)
     return pose.quaternions, pose.root
+
+
+#: where a run keeps its registered training poses (TrainConfig.pose_init = "scan")
+REGISTERED_POSES = Path("poses") / "registered.npz"
+
+
+def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None = None,
+                     quiet: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The poses of frames ``ids`` registered to their cleaned scans
+    (:func:`dhmlite.register.register_frames`) from ``quaternions (N, 22, 4)``, ``root (N,
+    3)`` (their keypoint poses) on ``hand`` (the decoder's template); float64.
+
+    ``cache``: an ``.npz`` file (``RUN/poses/registered.npz``) read instead when it holds
+    the same frames and the same initial poses (to 1e-9), written otherwise, with the
+    per-frame reports beside it (``.json``). A frame whose scan does not fit keeps its
+    keypoint pose and is logged (``register_frames``)."""
+    q0 = torch.as_tensor(quaternions, dtype=torch.float64)
+    r0 = torch.as_tensor(root, dtype=torch.float64)
+    if cache is not None and Path(cache).exists():
+        with np.load(cache) as z:
+            same = (list(z["ids"]) == list(ids) and z["initial_quaternions"].shape == tuple(q0.shape)
+                    and np.allclose(z["initial_quaternions"], q0.numpy(), atol=1e-9, rtol=0)
+                    and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0))  # fmt: skip
+            if same:
+                log.info("%s: registered training poses read from %s", subject.root, cache)
+                return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
+        log.warning("%s: holds other frames or initial poses: registering again", cache)
+    reg = register_frames(subject, ids, hand, q0, r0, progress=not quiet)
+    if reg.skipped:
+        log.warning("%s: %d of %d training frame(s) keep their keypoint poses (their scans did not fit): %s",
+                    subject.root, len(reg.skipped), len(ids), ", ".join(reg.skipped))  # fmt: skip
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        save_npz(cache, ids=np.array(ids), initial_quaternions=q0.numpy(), initial_root=r0.numpy(),
+                 quaternions=reg.quaternions.numpy(), root=reg.root.numpy(), status=np.array(reg.status))  # fmt: skip
+        write_json(Path(cache).with_suffix(".json"), reg.reports)
+    return reg.quaternions, reg.root
 
 
 # ------------------------------------------------------------------ the view bank
@@ -397,8 +436,9 @@ def validation_ids(subject, n: int, train_ids) -> tuple[list[str], str]:
     return ids, source
 
 
-def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> Setup:
-    """Load a curated subject and build the decoder, sources and objectives for ``config``."""
+def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run: str | os.PathLike | None = None) -> Setup:
+    """Load a curated subject and build the decoder, sources and objectives for ``config``
+    (``run``: the run folder, where ``pose_init = "scan"`` caches its registered poses)."""
     subject = load_subject(subject_folder)
     if not (subject.root / "views").is_dir():
         raise InputError("no view bank (views/): run `curate render SUBJECT` first", subject.root)
@@ -411,6 +451,9 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
     q, root = frame_poses(subject, ids, solver, bl)
+    if getattr(config, "pose_init", "keypoints") == "scan":
+        q, root = registered_poses(subject, ids, template, q, root,
+                                   None if run is None else Path(run) / REGISTERED_POSES, quiet)  # fmt: skip
     source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone)
     objective = DepthObjective(template, decoder.faces, config)
     val_ids, val_from = validation_ids(subject, config.val_frames, ids)
@@ -430,5 +473,6 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False) -> S
         val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
                                        vertex_error=val_source.truth is not None)
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,
+             "pose_init": getattr(config, "pose_init", "keypoints"),
              "image_size": list(source.size), "stride": config.stride}  # fmt: skip
     return Setup(decoder, source, objective, val_source, val_objective, ids, val_ids, bl, notes)

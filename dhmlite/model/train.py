@@ -583,7 +583,7 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
     dist = init_distributed(config.device)
     if dist.main and resume and config != saved:
         update_run_json(out, config=config.to_dict())  # an extended run says so for the next --resume
-    setup = data.prepare(subject, config, quiet=quiet or not dist.main)
+    setup = data.prepare(subject, config, quiet=quiet or not dist.main, run=out)
     decoder = setup.decoder
     if dist.main and not resume:
         create_run_folder(out, config=config.to_dict(), subject=str(subject.resolve()), decoder=decoder,

@@ -162,7 +162,7 @@ def resumed(tmp_path, monkeypatch):
 
     seen = {}
 
-    def stop(subject, config, quiet=False):
+    def stop(subject, config, quiet=False, run=None):
         seen["config"] = config
         raise InputError("stopped before the data", subject)
 
