@@ -244,11 +244,16 @@ class ArticulatedModel:
         LBS is linear in the skinning transforms, so only those are differentiated
         (``torch.func.jacfwd``, 22 x 12 outputs); the vertices' Jacobian is then one
         product: ``dv/dx = sum_j w_vj (dA_j/dx) [rest_v; 1]``."""
-        A, dA = torch.func.jacfwd(lambda y: (lambda a: (a, a))(self.skinning(R0, root0, y)), has_aux=True)(x)[::-1]
+        def skin(y):
+            A = self.skinning(R0, root0, y)
+            return A, A
+
+        dA, A = torch.func.jacfwd(skin, has_aux=True)(x)  # (J, 3, 4, P), (J, 3, 4)
+        V, J, P = len(self.rest), len(A), len(x)
         rest_h = torch.cat([self.rest, torch.ones_like(self.rest[:, :1])], 1)  # (V, 4)
-        T = torch.einsum("vj,jrcp->vrcp", self.weights, dA)  # (V, 3, 4, P)
-        Jv = torch.einsum("vrcp,vc->vrp", T, rest_h)
-        v = torch.einsum("vj,jrc,vc->vr", self.weights, A, rest_h)
+        WR = (self.weights[:, :, None] * rest_h[:, None, :]).reshape(V, J * 4)  # w_vj [rest_v; 1]
+        Jv = (WR @ dA.permute(0, 2, 1, 3).reshape(J * 4, 3 * P)).view(V, 3, P)
+        v = WR @ A.permute(0, 2, 1).reshape(J * 4, 3)
         return v, Jv
 
 
