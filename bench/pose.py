@@ -246,6 +246,18 @@ def _reference(solver: PoseSolver, kp: torch.Tensor):
         return solver._solve_reference(kp, None, False)
 
 
+def print_timing(t: dict, title: str) -> None:
+    """One row per ``<what>_b<frames>_threads<n>_ms`` key, with its ``_cpu_ms`` beside it."""
+    print(title)
+    print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'wall ms':>9s} {'cpu ms':>9s}")
+    for k, v in t.items():
+        if k.endswith("_cpu_ms"):
+            continue
+        what, b, th, _ = k.split("_")
+        cpu = t.get(k.replace("_ms", "_cpu_ms"))
+        print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f} {'' if cpu is None else f'{cpu:9.3f}'}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     root = Path(__file__).resolve().parents[1]
@@ -260,24 +272,10 @@ def main(argv=None) -> int:
     hand = template_hand(args.studio)
     if not args.skip_timing:
         result["timing"] = t = timing(hand, args.repeats, args.threads)
-        print("timing (median ms, float32, CPU; shared machine)")
-        print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'wall ms':>9s} {'cpu ms':>9s}")
-        for k, v in t.items():
-            if k.endswith("_cpu_ms"):
-                continue
-            what, b, th, _ = k.split("_")
-            cpu = t.get(k.replace("_ms", "_cpu_ms"))
-            print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f} {'' if cpu is None else f'{cpu:9.3f}'}")
+        print_timing(t, "timing (median ms, float32, CPU; shared machine)")
         print(f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
         result["fit_timing"] = t = fit_timing(hand, args.repeats, args.threads)
-        print("\nclosed form vs fit (median ms, float32, CPU, bone lengths given)")
-        print(f"{'what':10s} {'frames':>6s} {'threads':>7s} {'wall ms':>9s} {'cpu ms':>9s}")
-        for k, v in t.items():
-            if k.endswith("_cpu_ms"):
-                continue
-            what, b, th, _ = k.split("_")
-            cpu = t.get(k.replace("_ms", "_cpu_ms"))
-            print(f"{what:10s} {b[1:]:>6s} {th[7:]:>7s} {v:9.3f} {'' if cpu is None else f'{cpu:9.3f}'}")
+        print_timing(t, "\nclosed form vs fit (median ms, float32, CPU, bone lengths given)")
     if args.studio is not None:
         result["studio"] = s = studio_accuracy(args.studio, tuple(args.bend_range))
         print(f"\nstudio truth ({s['frames']} frames)           mean   median    p95     max  (degrees)")

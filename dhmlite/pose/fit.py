@@ -70,12 +70,14 @@ from dhmlite.rig.hand import (
     N_JOINTS,
     N_KEYPOINTS,
     PARENTS,
+    ancestors,
     tree_levels,
 )
 from dhmlite.rig.kinematics import (
     axis_angle_right_jacobian,
     axis_angle_to_matrix,
     forward_kinematics,
+    kabsch_rotation,
 )
 
 __all__ = ["FitSettings", "FREE_JOINTS", "LIMITS_DEG", "fill_missing", "fit_pose", "fit_residuals",
@@ -234,13 +236,7 @@ class FitModel:
         wd[1:] = pos[1:] - pos[par[1:]]
         self.world_dirs = wd / np.maximum(np.linalg.norm(wd, axis=1, keepdims=True), 1e-12)
         self.bind_root = pos[0]
-        anc = np.zeros((N_JOINTS, N_JOINTS))
-        for j in range(N_JOINTS):
-            k = j
-            while par[k] >= 0:
-                anc[j, k] = 1.0
-                k = par[k]
-        self.ancestors = anc
+        self.ancestors = ancestors(par)
         desc = np.zeros((N_KEYPOINTS, len(FREE_JOINTS)))
         for k, j in enumerate(KEYPOINT_TO_JOINT):
             a = j
@@ -382,8 +378,6 @@ def fit_pose(buf: dict, R0: torch.Tensor, root0: torch.Tensor, keypoints: torch.
 def _kabsch_weighted(src: torch.Tensor, dst: torch.Tensor, weight: torch.Tensor):
     """Rigid ``(Q (B, 3, 3), t (B, 3))`` minimising ``sum_i w_i |Q src_i + t - dst_i|^2``;
     ``src (21, 3)``, ``dst (B, 21, 3)``, ``weight (B, 21)`` >= 0."""
-    from dhmlite.pose.solver import kabsch_rotation
-
     wn = weight / weight.sum(1, keepdim=True)
     cs = (wn[..., None] * src).sum(1, keepdim=True)  # (B, 1, 3)
     cd = (wn[..., None] * dst).sum(1, keepdim=True)

@@ -111,8 +111,21 @@ from torch import nn
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.pose.fit import FitModel, FitSettings, fill_missing, fit_pose
-from dhmlite.rig.hand import DIGITS, JOINT_NAMES, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS
-from dhmlite.rig.kinematics import forward_kinematics, matrix_to_quaternion, quat_outer_to_matrix
+from dhmlite.rig.hand import (
+    DIGITS,
+    JOINT_NAMES,
+    KEYPOINT_TO_JOINT,
+    N_JOINTS,
+    N_KEYPOINTS,
+    PARENTS,
+    ancestors,
+)
+from dhmlite.rig.kinematics import (
+    forward_kinematics,
+    kabsch_rotation,
+    matrix_to_quaternion,
+    quat_outer_to_matrix,
+)
 
 __all__ = [
     "Pose", "PoseSolver", "keypoints_to_pose", "keypoints_to_joints", "mean_bone_lengths",
@@ -185,18 +198,6 @@ def _frame(x: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     z = z * torch.rsqrt((z * z).sum(-1, keepdim=True).clamp_min(1e-24))
     y = torch.cross(z, x, dim=-1)
     return torch.stack([x, y, z], -1)
-
-
-def kabsch_rotation(H: torch.Tensor) -> torch.Tensor:
-    """The rotation ``Q (..., 3, 3)`` maximising ``tr(Q H)`` for ``H (..., 3, 3) = sum_i b_i
-    x_i^T`` (both point sets centred): Q maps the b_i onto the x_i, det Q = +1 (Kabsch's SVD
-    solution; the reference for :func:`horn_outer`'s palm fit in the fused solve)."""
-    U, _, Vh = torch.linalg.svd(H)
-    V = Vh.transpose(-1, -2)
-    d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
-    d = torch.where(d == 0, torch.ones_like(d), d)
-    V = torch.cat([V[..., :2], V[..., 2:] * d[..., None, None]], -1)
-    return V @ U.transpose(-1, -2)
 
 
 def _horn_map() -> np.ndarray:
@@ -377,22 +378,8 @@ def mirror_points(points: torch.Tensor, axis: int = 0) -> torch.Tensor:
     return points * sign
 
 
-def _ancestors(parents) -> np.ndarray:
-    """``(J, J)``: ``A[j, k] = 1`` when bone k (k's link to its parent) lies on the path from
-    the root to j (k = j included, the root excluded)."""
-    parents = np.asarray(parents)
-    J = len(parents)
-    A = np.zeros((J, J))
-    for j in range(J):
-        k = j
-        while parents[k] >= 0:
-            A[j, k] = 1.0
-            k = parents[k]
-    return A
-
-
 _PARENTS_T = torch.as_tensor(PARENTS[1:])  # parents of joints 1..21
-_ANCESTORS = torch.as_tensor(_ancestors(PARENTS)[:, 1:])  # (22, 21)
+_ANCESTORS = torch.as_tensor(ancestors(PARENTS)[:, 1:])  # (22, 21)
 
 
 def bone_lengths_of(joints: torch.Tensor) -> torch.Tensor:
@@ -548,7 +535,7 @@ class PoseSolver(nn.Module):
         buf("local_rot_T", np.swapaxes(local[:, :3, :3], -1, -2))
         buf("tip_local_rot", local[list(_TIPS), :3, :3])
         buf("eye", np.eye(3)[None, None])
-        buf("ancestors", _ancestors(PARENTS)[:, 1:])
+        buf("ancestors", ancestors(PARENTS)[:, 1:])
         buf("kp_index", np.where(kp_of >= 0, kp_of, wrist_kp), torch.long)
         buf("perm", np.argsort(order), torch.long)
         buf("parents_ext", np.asarray(PARENTS) + 1, torch.long)  # into [I, G_0..G_21]
@@ -626,7 +613,7 @@ class PoseSolver(nn.Module):
         buf("thumb0_place", thumb0_place)  # joints += |T1 - W| thumb0_place Q offset
         buf("thumb0_bones", bone_diff @ thumb0_place)  # the same for the bones
         anc_full = np.zeros((N_JOINTS, N_JOINTS))
-        anc_full[:, 1:] = _ancestors(PARENTS)[:, 1:]
+        anc_full[:, 1:] = ancestors(PARENTS)[:, 1:]
         buf("ancestors_full", anc_full)  # (22, 22), the root's column 0
         self.horn_power = horn_power(dtype)
         self.fallback_scale = 1.0 / 0.09

@@ -10,8 +10,8 @@ and skinning (LBS, DQS), bind frames from joint positions, and skinning weights.
 from dhmlite._lazy import lazy_exports
 
 _EXPORTS = {
-    "dhmlite.rig.hand": ("DIGITS", "HandModel", "JOINT_NAMES", "KEYPOINT_NAMES", "KEYPOINT_TO_JOINT", "N_JOINTS", "N_KEYPOINTS", "PARENTS", "tree_levels"),
-    "dhmlite.rig.kinematics": ("axis_angle_to_matrix", "canonical_quaternion", "dqs", "forward_kinematics", "lbs", "matrix_to_quaternion", "pose_mesh", "quaternion_to_matrix", "skin", "skinning_transforms"),
+    "dhmlite.rig.hand": ("DIGITS", "ancestors", "HandModel", "JOINT_NAMES", "KEYPOINT_NAMES", "KEYPOINT_TO_JOINT", "N_JOINTS", "N_KEYPOINTS", "PARENTS", "tree_levels"),
+    "dhmlite.rig.kinematics": ("axis_angle_to_matrix", "kabsch_rotation", "canonical_quaternion", "dqs", "forward_kinematics", "lbs", "matrix_to_quaternion", "pose_mesh", "quaternion_to_matrix", "skin", "skinning_transforms"),
     "dhmlite.rig.skeleton": ("bind_frames", "frame_child"),
     "dhmlite.rig.skinning": ("compute_weights",),
 }  # fmt: skip

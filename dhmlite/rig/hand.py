@@ -97,6 +97,20 @@ def _check_rotations(R: np.ndarray, names, tol: float, where: str) -> None:
                          f"{det[bad[0]]:.3g})", where)  # fmt: skip
 
 
+def ancestors(parents) -> np.ndarray:
+    """``(J, J)``: ``A[j, k] = 1`` when bone k (k's link to its parent) lies on the path from
+    the root to j (k = j included, the root excluded)."""
+    parents = np.asarray(parents)
+    J = len(parents)
+    A = np.zeros((J, J))
+    for j in range(J):
+        k = j
+        while parents[k] >= 0:
+            A[j, k] = 1.0
+            k = parents[k]
+    return A
+
+
 @dataclass
 class HandModel:
     """A rigged template hand.

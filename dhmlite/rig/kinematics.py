@@ -312,3 +312,15 @@ def axis_angle_right_jacobian(v: torch.Tensor) -> torch.Tensor:
     K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
     eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(K)
     return eye - b * K + c * (K @ K)
+
+
+def kabsch_rotation(H: torch.Tensor) -> torch.Tensor:
+    """The rotation ``Q (..., 3, 3)`` maximising ``tr(Q H)`` for ``H (..., 3, 3) = sum_i b_i
+    x_i^T`` (both point sets centred): Q maps the b_i onto the x_i, det Q = +1 (Kabsch's SVD
+    solution; the reference for :func:`dhmlite.pose.solver.horn_outer`'s palm fit)."""
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(-1, -2)
+    d = torch.sign(torch.linalg.det(V @ U.transpose(-1, -2)))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    V = torch.cat([V[..., :2], V[..., 2:] * d[..., None, None]], -1)
+    return V @ U.transpose(-1, -2)

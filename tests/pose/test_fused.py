@@ -17,9 +17,8 @@ from dhmlite.pose.solver import (
     bone_lengths_of,
     horn_outer,
     horn_power,
-    kabsch_rotation,
 )
-from dhmlite.rig.kinematics import quaternion_to_matrix
+from dhmlite.rig.kinematics import kabsch_rotation, quaternion_to_matrix
 from tests.pose.test_solver import contract_bind, skeleton_joints  # noqa: F401  (the test hand)
 
 
