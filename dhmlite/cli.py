@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "dhmlite.model.commands",  # train
     "dhmlite.evaluate.commands",  # evaluate, experiments
     "dhmlite.runtime.commands",  # decode, export
+    "dhmlite.view.commands",  # view
     "dhmlite.demo",  # demo
 )
 
