@@ -15,7 +15,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dhmlite"
 #: Stages that must never import the synthetic studio.
-NO_SYNTH = ("rig", "io", "pose", "render", "curate", "model", "runtime")
+NO_SYNTH = ("rig", "io", "pose", "render", "curate", "model", "runtime", "view")
 
 
 def module_name(path: Path) -> str:

@@ -86,9 +86,15 @@ def wait_for_client(server, timeout: float = 60.0):
     raise TimeoutError(f"no browser connected to the viewer within {timeout:g} s")
 
 
-def render(client, size: tuple[int, int] = (640, 480), timeout: float = 60.0) -> np.ndarray:
-    """``(H, W, 3)`` uint8: what ``client`` shows now, rendered at ``size`` (width, height)."""
-    return client.get_render(size[1], size[0], transport_format="jpeg", timeout=timeout)
+def render(client, size: tuple[int, int] = (640, 480), camera=None, fov: float = 0.7,
+           timeout: float = 60.0) -> np.ndarray:
+    """``(H, W, 3)`` uint8: the scene as ``client``'s page renders it now, at ``size``
+    (width, height; at most the browser window's). ``camera``: ``(wxyz, position)``
+    (:meth:`~dhmlite.view.scene.HandScene.camera_pose`) with a vertical field of view
+    ``fov`` rad; None: the page's own camera (which moves smoothly for
+    :data:`CAMERA_SETTLE_S` after a change)."""
+    kw = {} if camera is None else {"wxyz": camera[0], "position": camera[1], "fov": fov}
+    return client.get_render(size[1], size[0], transport_format="jpeg", timeout=timeout, **kw)
 
 
 def covered_share(image: np.ndarray, background: np.ndarray | None = None, tol: int = 30) -> float:

@@ -51,7 +51,7 @@ def run_view(args) -> int:
         frames = (verts, kp, names)
         if args.frame is not None and not 0 <= args.frame < len(verts):
             raise InputError(f"expected a frame in 0..{len(verts) - 1}, got {args.frame}", "--frame")
-    scene = HandScene(fast, host=args.host, port=args.port, side=args.side)
+    scene = HandScene(fast, host=args.host, port=args.port, side=args.side, opacity=args.opacity)
     url = f"http://{'127.0.0.1' if args.host in ('0.0.0.0', '::') else args.host}:{scene.server.get_port()}/"
     try:
         slider = scene.add_player(*frames, fps=args.fps) if frames is not None else None
@@ -59,11 +59,9 @@ def run_view(args) -> int:
             if slider is not None and args.frame:
                 slider.value = args.frame
             size = tuple(args.size)
-            with browser.HeadlessBrowser(url, size) as _:
+            with browser.HeadlessBrowser(url, (size[0] + 400, size[1] + 100)):  # room for the panel
                 client = browser.wait_for_client(scene.server)
-                scene.aim(client)
-                time.sleep(browser.CAMERA_SETTLE_S)  # the page moves its camera smoothly
-                img = browser.render(client, size)
+                img = browser.render(client, size, scene.camera_pose(aspect=size[0] / size[1]))
             out = browser.save_png(img, args.screenshot)
             print(f"wrote {out} ({size[0]}x{size[1]}, {browser.covered_share(img):.1%} of the pixels the hand's)")
             return 0
@@ -110,6 +108,8 @@ def register(sub, formatter):
     p.add_argument("--fps", type=float, default=30.0, help="play rate of a keypoint file")
     p.add_argument("--side", choices=("right", "left"), default="right", help="as for `dhmlite decode`")
     p.add_argument("--units", choices=("mm", "cm", "m"), default=None, help="as for `dhmlite decode`")
+    p.add_argument("--opacity", type=float, default=1.0,
+                   help="the mesh's opacity at start (below 1 the skeleton shows through; a slider in the page)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--screenshot", default=None, metavar="OUT.png", help="render one frame headless and exit")
     p.add_argument("--frame", type=int, default=None, help="--screenshot: the frame of --keypoints (default 0)")

@@ -50,12 +50,14 @@ class HandScene:
     """
 
     def __init__(self, fast, host: str = "127.0.0.1", port: int = 8080, side: str = "right",
-                 title: str = "dhmlite view", err=None):
+                 title: str = "dhmlite view", opacity: float = 1.0, err=None):
         import viser
 
         self.err = err  # None: sys.stderr at the time of the report
         self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
         self.server.scene.set_up_direction("+y")
+        self.server.scene.add_light_hemisphere("/light", sky_color=(255, 255, 255), ground_color=(120, 110, 100),
+                                               intensity=1.2)  # fmt: skip
         faces = fast.faces.cpu().numpy()
         if side == "left":
             faces = faces[:, ::-1].copy()  # mirrored meshes keep their outside out
@@ -64,17 +66,20 @@ class HandScene:
             rest[:, 0] *= -1
         self.n_verts = fast.n_verts
         self.bones = skeleton_segments()
-        self.mesh = self.server.scene.add_mesh_simple("/hand/mesh", rest * MM, faces, color=SKIN,
-                                                      side="double")  # fmt: skip
+        self.mesh = self.server.scene.add_mesh_simple("/hand/mesh", rest * MM, faces, color=SKIN, side="double",
+                                                      opacity=None if opacity >= 1 else opacity)  # fmt: skip
         self.skeleton = self.server.scene.add_line_segments(
             "/hand/skeleton", np.zeros((len(self.bones), 2, 3), np.float32), BONE, thickness=0.0012)
         self.joints = self.server.scene.add_point_cloud(
-            "/hand/joints", np.zeros((21, 3), np.float32), BONE, point_size=0.0025, point_shape="circle",
+            "/hand/joints", np.zeros((21, 3), np.float32), BONE, point_size=0.0018, point_shape="circle",
             precision="float32")
         self.skeleton.visible = self.joints.visible = False
         gui = self.server.gui
         self.show_mesh = gui.add_checkbox("mesh", True)
         self.show_skeleton = gui.add_checkbox("skeleton (keypoints)", True)
+        self.opacity = gui.add_slider("mesh opacity", 0.1, 1.0, 0.05, float(min(max(opacity, 0.1), 1.0)))
+        self.opacity.on_update(lambda _: setattr(self.mesh, "opacity",
+                                                 None if self.opacity.value >= 1 else self.opacity.value))
         self.show_mesh.on_update(lambda _: setattr(self.mesh, "visible", self.show_mesh.value))
         self.show_skeleton.on_update(lambda _: self._skeleton_visible())
         self.info = gui.add_markdown("waiting for frames")
@@ -94,6 +99,27 @@ class HandScene:
         extent = float(np.ptp(v, axis=0).max())
         client.camera.look_at = center
         client.camera.position = center + self.view_direction * 1.6 * extent
+
+    def camera_pose(self, fov: float = 0.7, aspect: float = 4 / 3, margin: float = 1.15):
+        """``(wxyz (4,), position (3,))``: a camera (OpenCV axes: x right, y down, z forward,
+        as viser's ``get_render`` takes it) on the palm side of the current mesh
+        (:attr:`view_direction`), looking at its box centre with world +y up, far enough
+        that the mesh's bounding sphere times ``margin`` fits a vertical field of view of
+        ``fov`` rad at ``aspect`` (width / height)."""
+        from viser.transforms import SO3
+
+        v = np.asarray(self.mesh.vertices, dtype=np.float64)
+        center = 0.5 * (v.min(0) + v.max(0))
+        radius = margin * float(np.linalg.norm(v - center, axis=1).max())
+        half = min(fov / 2, np.arctan(np.tan(fov / 2) * aspect))
+        position = center + self.view_direction * radius / np.sin(half)
+        z = center - position
+        z /= np.linalg.norm(z)
+        up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.95 else np.array([0.0, 0.0, 1.0])
+        x = np.cross(z, up)
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z], axis=1)
+        return SO3.from_matrix(R).wxyz, position
 
     @property
     def view_direction(self) -> np.ndarray:

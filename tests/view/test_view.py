@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -116,13 +115,12 @@ def test_page_shows_the_hand_and_steps(template):
         url = f"http://127.0.0.1:{scene.server.get_port()}/"
         with browser.HeadlessBrowser(url, (640, 480)):
             client = browser.wait_for_client(scene.server, 60)
-            scene.aim(client)
-            time.sleep(browser.CAMERA_SETTLE_S)  # the page moves its camera smoothly
-            first = browser.render(client, (320, 240))
+            camera = scene.camera_pose()  # fixed: the same view of both frames
+            first = browser.render(client, (320, 240), camera)
             share = browser.covered_share(first)
             assert 0.02 < share < 0.8, share
             slider.value = 4
-            second = browser.render(client, (320, 240))
+            second = browser.render(client, (320, 240), camera)
             changed = float((np.abs(first.astype(int) - second.astype(int)).sum(-1) > 30).mean())
             assert changed > 0.005, changed
             assert 0.02 < browser.covered_share(second) < 0.8
