@@ -126,3 +126,36 @@ def test_page_shows_the_hand_and_steps(template):
             assert 0.02 < browser.covered_share(second) < 0.8
     finally:
         scene.stop()
+
+
+def test_command_refuses_a_frame_beyond_the_file(template, tmp_path, capsys):
+    from dhmlite.cli import main
+
+    folder, _, kp = template
+    np.save(tmp_path / "kp.npy", kp)
+    rc = main(["view", str(folder), "--keypoints", str(tmp_path / "kp.npy"), "--screenshot",
+               str(tmp_path / "x.png"), "--frame", "6"])  # fmt: skip
+    assert rc == 2 and "--frame: expected a frame in 0..5, got 6" in capsys.readouterr().err
+
+
+@chromium
+def test_command_screenshot(template, tmp_path):
+    """``dhmlite view PATH --keypoints FILE --screenshot OUT.png --frame N`` writes the
+    render of frame N: the hand on it, and another frame's differs."""
+    import matplotlib.image
+
+    from dhmlite.cli import main
+
+    folder, _, kp = template
+    np.save(tmp_path / "kp.npy", kp)
+    images = []
+    for frame in (0, 4):
+        out = tmp_path / f"f{frame}.png"
+        rc = main(["view", str(folder), "--keypoints", str(tmp_path / "kp.npy"), "--port", str(free_port()),
+                   "--screenshot", str(out), "--frame", str(frame), "--size", "320", "240"])  # fmt: skip
+        assert rc == 0 and out.exists()
+        img = (matplotlib.image.imread(out)[..., :3] * 255).astype(np.uint8)
+        assert img.shape == (240, 320, 3)
+        assert 0.02 < browser.covered_share(img) < 0.8
+        images.append(img.astype(int))
+    assert (np.abs(images[0] - images[1]).sum(-1) > 30).mean() > 0.005
