@@ -126,12 +126,12 @@ def test_moved_modules_still_resolve_with_a_warning():
 
 
 def test_help_imports_no_heavy_library():
-    """`dhmlite --help` builds every command's parser without importing torch, Open3D or
+    """`dhmlite --help` builds every command's parser without importing torch, Open3D, viser or
     trimesh (what made it take seconds); the command's stage loads when it runs."""
     import subprocess
     import sys
 
     code = ("import sys; from dhmlite.cli import build_parser; build_parser(); "
-            "print(sorted(m for m in ('torch', 'open3d', 'trimesh', 'kornia', 'pymeshlab') if m in sys.modules))")  # fmt: skip
+            "print(sorted(m for m in ('torch', 'open3d', 'trimesh', 'kornia', 'pymeshlab', 'viser') if m in sys.modules))")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", f"building the parsers imported {out.strip()}"

@@ -9,6 +9,7 @@ updates the scene (the play loop or the stream loop); GUI callbacks only set the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import threading
@@ -54,7 +55,8 @@ class HandScene:
         import viser
 
         self.err = err  # None: sys.stderr at the time of the report
-        self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
+        with contextlib.redirect_stdout(sys.stderr):  # viser's banner: stdout is the command's
+            self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
         self.server.scene.set_up_direction("+y")
         self.server.scene.add_light_hemisphere("/light", sky_color=(255, 255, 255), ground_color=(120, 110, 100),
                                                intensity=1.2)  # fmt: skip
@@ -157,7 +159,8 @@ class HandScene:
 
     def stop(self) -> None:
         self._stopped.set()
-        self.server.stop()
+        with contextlib.redirect_stdout(sys.stderr):
+            self.server.stop()
 
     # ------------------------------------------------------------------ a keypoint file
     def add_player(self, verts: np.ndarray, keypoints: np.ndarray, names: list[str], fps: float = 30.0):
