@@ -26,6 +26,7 @@ def run_view(args) -> int:
     import torch
 
     from dhmlite.errors import InputError
+    from dhmlite.model.decoder import lbs_baseline
     from dhmlite.runtime.fast import FastDecoder
     from dhmlite.runtime.stream import StreamDecoder, decode_frames, load_model, read_frames
     from dhmlite.view import browser
@@ -39,8 +40,12 @@ def run_view(args) -> int:
         from pathlib import Path
 
         args.keypoints = str(Path(args.subject) / "keypoints")  # its frames, in name order
-    fast = FastDecoder.from_decoder(load_model(args.path))
-    frames = None
+    decoder = load_model(args.path)
+    fast = FastDecoder.from_decoder(decoder)
+    baseline = None  # a trained model: the template by skinning alone beside it, toggled
+    if decoder.spec.correctives != "none":
+        baseline = FastDecoder.from_decoder(lbs_baseline(decoder))
+    frames = lbs = None
     if args.keypoints and args.keypoints != "-":
         kp, valid, names = read_frames(args.keypoints, args.units)
 
@@ -48,13 +53,15 @@ def run_view(args) -> int:
             print(f"{PROG}: frame {i} ({names[i]}): {msg}", file=sys.stderr, flush=True)
 
         verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error, where=args.keypoints)
+        lbs = None if baseline is None else decode_frames(baseline, kp, valid, side=args.side)
         frames = (verts, kp, names)
         if args.frame is not None and not 0 <= args.frame < len(verts):
             raise InputError(f"expected a frame in 0..{len(verts) - 1}, got {args.frame}", "--frame")
-    scene = HandScene(fast, host=args.host, port=args.port, side=args.side, opacity=args.opacity)
+    scene = HandScene(fast, host=args.host, port=args.port, side=args.side, opacity=args.opacity,
+                      baseline=baseline)  # fmt: skip
     url = f"http://{'127.0.0.1' if args.host in ('0.0.0.0', '::') else args.host}:{scene.server.get_port()}/"
     try:
-        slider = scene.add_player(*frames, fps=args.fps) if frames is not None else None
+        slider = scene.add_player(*frames, fps=args.fps, lbs=lbs) if frames is not None else None
         if args.screenshot:
             if slider is not None and args.frame:
                 slider.value = args.frame
@@ -86,13 +93,15 @@ def register(sub, formatter):
             "fast decoder, with its skeleton (the keypoints, bones as in the rig), served on\n"
             "127.0.0.1 only unless --host says otherwise.\n\n"
             "PATH: a run folder written by `train`, a checkpoint .pt, or a hand_model/ or subject\n"
-            "folder (then the template posed by skinning alone, as `dhmlite decode` does).\n\n"
+            "folder (then the template posed by skinning alone, as `dhmlite decode` does). A trained\n"
+            "model's page can overlay the template by skinning alone (LBS, no correctives), toggled.\n\n"
             "--keypoints FILE: decode every frame (formats as for `dhmlite decode`), then a frame\n"
             "slider and play/pause at --fps. --keypoints -: live, one JSON frame per line on stdin\n"
             "(the stream of `dhmlite decode --keypoints -`); a bad line is reported on stderr and\n"
             "in the page and the viewer keeps going. No --keypoints: the rest pose.\n\n"
             "--screenshot OUT.png [--frame N]: open the page in headless Chromium, render frame N\n"
-            "there (viser's client.get_render), write OUT.png and exit.\n\n"
+            "there (viser's client.get_render), write OUT.png and exit. In the page, the screenshot\n"
+            "button downloads a PNG of the current view.\n\n"
             "example:  producer | dhmlite view RUN --keypoints -"
         ),
         formatter_class=formatter,

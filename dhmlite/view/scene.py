@@ -23,6 +23,7 @@ from dhmlite.rig.hand import KEYPOINT_TO_JOINT, PARENTS
 MM = 1e-3
 SKIN = (226, 180, 150)
 BONE = (40, 90, 200)
+LBS = (60, 170, 90)
 
 
 def skeleton_segments() -> np.ndarray:
@@ -51,7 +52,7 @@ class HandScene:
     """
 
     def __init__(self, fast, host: str = "127.0.0.1", port: int = 8080, side: str = "right",
-                 title: str = "dhmlite view", opacity: float = 1.0, err=None):
+                 title: str = "dhmlite view", opacity: float = 1.0, baseline=None, err=None):
         import viser
 
         self.err = err  # None: sys.stderr at the time of the report
@@ -70,6 +71,11 @@ class HandScene:
         self.bones = skeleton_segments()
         self.mesh = self.server.scene.add_mesh_simple("/hand/mesh", rest * MM, faces, color=SKIN, side="double",
                                                       opacity=None if opacity >= 1 else opacity)  # fmt: skip
+        self.baseline = baseline  # a FastDecoder without correctives, or None
+        self.lbs_mesh = self.show_lbs = None
+        if baseline is not None:
+            self.lbs_mesh = self.server.scene.add_mesh_simple("/hand/lbs", rest * MM, faces, color=LBS,
+                                                              opacity=0.45, side="double", visible=False)
         self.skeleton = self.server.scene.add_line_segments(
             "/hand/skeleton", np.zeros((len(self.bones), 2, 3), np.float32), BONE, thickness=0.0012)
         self.joints = self.server.scene.add_point_cloud(
@@ -79,11 +85,16 @@ class HandScene:
         gui = self.server.gui
         self.show_mesh = gui.add_checkbox("mesh", True)
         self.show_skeleton = gui.add_checkbox("skeleton (keypoints)", True)
+        if baseline is not None:
+            self.show_lbs = gui.add_checkbox("LBS of the template (no correctives)", False)
+            self.show_lbs.on_update(lambda _: setattr(self.lbs_mesh, "visible", self.show_lbs.value))
         self.opacity = gui.add_slider("mesh opacity", 0.1, 1.0, 0.05, float(min(max(opacity, 0.1), 1.0)))
         self.opacity.on_update(lambda _: setattr(self.mesh, "opacity",
                                                  None if self.opacity.value >= 1 else self.opacity.value))
         self.show_mesh.on_update(lambda _: setattr(self.mesh, "visible", self.show_mesh.value))
         self.show_skeleton.on_update(lambda _: self._skeleton_visible())
+        self.snap = gui.add_button("screenshot (PNG)")
+        self.snap.on_click(lambda event: self._send_screenshot(event.client))
         self.info = gui.add_markdown("waiting for frames")
         self.last_error = gui.add_markdown("")
         self.updates = 0
@@ -131,10 +142,14 @@ class HandScene:
         return n if n[2] >= 0 else -n
 
     # ------------------------------------------------------------------ frames
-    def show(self, verts: np.ndarray, keypoints: np.ndarray | None = None, label: str = "") -> None:
-        """Pose the scene: ``verts (V, 3)`` mm, ``keypoints (21, 3)`` mm or None."""
+    def show(self, verts: np.ndarray, keypoints: np.ndarray | None = None, label: str = "",
+             lbs: np.ndarray | None = None) -> None:
+        """Pose the scene: ``verts (V, 3)`` mm, ``keypoints (21, 3)`` mm or None, and ``lbs
+        (V, 3)`` mm, the template by skinning alone (shown where a baseline was given)."""
         with self.server.atomic():
             self.mesh.vertices = np.asarray(verts, dtype=np.float32) * MM
+            if lbs is not None and self.lbs_mesh is not None:
+                self.lbs_mesh.vertices = np.asarray(lbs, dtype=np.float32) * MM
             if keypoints is not None:
                 kp = np.asarray(keypoints, dtype=np.float32) * MM
                 self.skeleton.points = kp[self.bones]
@@ -153,6 +168,21 @@ class HandScene:
         print(f"{prog}: frame {frame}: {message}", file=self.err or sys.stderr, flush=True)
         self.last_error.content = f"**frame {frame}: skipped** ({len(self.errors)} bad so far): {message}"
 
+    def _send_screenshot(self, client) -> None:
+        """Render ``client``'s view at its canvas size and send it to that browser as a PNG
+        download."""
+        import io
+
+        import matplotlib.image
+
+        if client is None:
+            return
+        h, w = client.camera.image_height or 720, client.camera.image_width or 960
+        img = client.get_render(h, w, transport_format="png", timeout=30)
+        buf = io.BytesIO()
+        matplotlib.image.imsave(buf, np.ascontiguousarray(img), format="png")
+        client.send_file_download(f"dhmlite_view_{self.updates:06d}.png", buf.getvalue())
+
     def _skeleton_visible(self) -> None:
         on = self.show_skeleton.value and self._has_keypoints
         self.skeleton.visible = self.joints.visible = on
@@ -163,10 +193,12 @@ class HandScene:
             self.server.stop()
 
     # ------------------------------------------------------------------ a keypoint file
-    def add_player(self, verts: np.ndarray, keypoints: np.ndarray, names: list[str], fps: float = 30.0):
+    def add_player(self, verts: np.ndarray, keypoints: np.ndarray, names: list[str], fps: float = 30.0,
+                   lbs: np.ndarray | None = None):
         """A frame slider and play/pause over decoded frames ``verts (T, V, 3)`` mm (NaN rows:
-        bad frames, reported when shown) and their ``keypoints (T, 21, 3)`` mm; shows frame 0.
-        Returns the slider (set ``.value`` to step)."""
+        bad frames, reported when shown), their ``keypoints (T, 21, 3)`` mm and optionally
+        ``lbs (T, V, 3)`` mm, the baseline's; shows frame 0. Returns the slider (set
+        ``.value`` to step)."""
         T = len(verts)
         gui = self.server.gui
         slider = gui.add_slider("frame", 0, max(T - 1, 0), 1, 0, disabled=T < 2)
@@ -179,7 +211,8 @@ class HandScene:
             i = int(i)
             if good[i]:
                 self.show(verts[i], keypoints[i], f"frame **{i}** / {T - 1} ({names[i]})"
-                          + (f"; {self.errors_of_file} bad frame(s) in the file" if self.errors_of_file else ""))
+                          + (f"; {self.errors_of_file} bad frame(s) in the file" if self.errors_of_file else ""),
+                          None if lbs is None else lbs[i])  # fmt: skip
             else:
                 self.info.content = f"frame **{i}** / {T - 1} ({names[i]}): bad frame, not decoded"
 
@@ -221,9 +254,15 @@ def feed_lines(stream, scene: HandScene, lines, prog: str = "dhmlite view") -> i
             scene.report(n, msg, prog)
         else:
             kp = _frame_from_json(json.loads(line), "frame")[0]  # it parsed: its keypoints, mm, as given
+            lbs = None
+            if scene.show_lbs is not None and scene.show_lbs.value:  # decoded only while shown
+                import torch
+
+                lbs = scene.baseline.from_keypoints(torch.as_tensor(kp[None], dtype=torch.float32),
+                                                    side=stream.side)[0].numpy()  # fmt: skip
             shown += 1
             dt = time.perf_counter() - t0
             scene.show(v, kp, f"live: frame **{n}**, {shown} shown, {len(scene.errors)} bad, "
-                       f"{shown / dt if dt > 0 else 0:.0f} frames/s")
+                       f"{shown / dt if dt > 0 else 0:.0f} frames/s", lbs)
         n += 1
     return shown

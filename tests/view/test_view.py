@@ -79,6 +79,30 @@ def test_feed_lines_reports_a_bad_line_and_goes_on(scene, template, capsys):
                        atol=1e-5)  # fmt: skip
 
 
+def test_the_lbs_overlay_is_the_baseline_decode(template):
+    """A trained model (correctives of a few mm): the page's LBS overlay, decoded while it
+    is shown, is the template by skinning alone, and differs from the model's mesh."""
+    from tests.runtime.conftest import make_decoder
+
+    _, base_fast, kp = template
+    dec = make_decoder(base_fast.hand())
+    fast, baseline = FastDecoder.from_decoder(dec), FastDecoder.from_decoder(lbs_baseline(dec))
+    scene = HandScene(fast, port=free_port(), baseline=baseline)
+    try:
+        lines = [json.dumps(k.tolist()) for k in kp[:3]]
+        feed_lines(StreamDecoder(fast, "jsonl"), scene, lines)
+        assert not scene.lbs_mesh.visible  # off by default, not decoded
+        scene.show_lbs.value = True
+        assert scene.lbs_mesh.visible
+        assert feed_lines(StreamDecoder(fast, "jsonl"), scene, lines) == 3
+        want = baseline.from_keypoints(torch.as_tensor(kp[2:3], dtype=torch.float32))[0].numpy()
+        assert np.abs(scene.lbs_mesh.vertices - want * 1e-3).max() < 1e-5
+        gap = np.linalg.norm(scene.lbs_mesh.vertices - scene.mesh.vertices, axis=1).max() * 1e3
+        assert gap > 0.5, gap  # mm: the correctives
+    finally:
+        scene.stop()
+
+
 def test_live_real_capture(scene, template, capsys):
     """30 frames of a real capture on the stream, a bad line in the middle: 30 updates."""
     from dhmlite.io.realdata import load_real_keypoints, real_data_dir
@@ -124,6 +148,10 @@ def test_page_shows_the_hand_and_steps(template):
             changed = float((np.abs(first.astype(int) - second.astype(int)).sum(-1) > 30).mean())
             assert changed > 0.005, changed
             assert 0.02 < browser.covered_share(second) < 0.8
+            sent = {}  # the page's screenshot button: a PNG download to that browser
+            client.send_file_download = lambda name, data, **kw: sent.update(name=name, data=data)
+            scene._send_screenshot(client)
+            assert sent["name"].endswith(".png") and sent["data"][:8] == b"\x89PNG\r\n\x1a\n"
     finally:
         scene.stop()
 
