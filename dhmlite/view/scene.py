@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import sys
 import threading
 import time
@@ -41,6 +42,15 @@ def skeleton_segments() -> np.ndarray:
     return np.asarray(pairs, dtype=np.int64)
 
 
+def _drop_preconnects(record: logging.LogRecord) -> bool:
+    """A logging filter: drop websockets' "opening handshake failed" for a connection closed
+    before it sent a request (a browser's speculative preconnect; harmless), keep the rest."""
+    exc = record.exc_info[1] if record.exc_info else None
+    cause = getattr(exc, "__cause__", None)
+    return not (record.getMessage() == "opening handshake failed" and cause is not None
+                and "connection closed while reading HTTP request line" in str(cause))
+
+
 class HandScene:
     """A viser server showing one hand.
 
@@ -56,6 +66,10 @@ class HandScene:
         import viser
 
         self.err = err  # None: sys.stderr at the time of the report
+        logging.getLogger("websockets").setLevel(logging.WARNING)  # not a line per connection
+        server_log = logging.getLogger("websockets.server")
+        if _drop_preconnects not in server_log.filters:
+            server_log.addFilter(_drop_preconnects)
         with contextlib.redirect_stdout(sys.stderr):  # viser's banner: stdout is the command's
             self.server = viser.ViserServer(host=host, port=port, label=title, verbose=False)
         self.server.scene.set_up_direction("+y")
