@@ -361,9 +361,9 @@ class StreamDecoder:
             return None, "the decoded mesh holds NaN (degenerate keypoints?)", fid
         return v, None, fid
 
-    def run(self, lines, out, err) -> int:
-        """Decode every line of ``lines`` to ``out`` (binary for ``f32``, text for
-        ``jsonl``); errors to ``err``. Returns the number of bad frames."""
+    def decode_lines(self, lines):
+        """Yield ``(n, line, verts or None, error or None, id)`` for every non-blank line of
+        ``lines`` (str or bytes), numbered from 0; no line's error stops the loop."""
         n = 0
         for line in lines:
             if isinstance(line, bytes):
@@ -374,6 +374,13 @@ class StreamDecoder:
                 v, msg, fid = self.decode_line(line, n)
             except Exception as e:  # nothing crashes the loop
                 v, msg, fid = None, f"internal error: {type(e).__name__}: {e}", None
+            yield n, line, v, msg, fid
+            n += 1
+
+    def run(self, lines, out, err) -> int:
+        """Decode every line of ``lines`` to ``out`` (binary for ``f32``, text for
+        ``jsonl``); errors to ``err``. Returns the number of bad frames."""
+        for n, _, v, msg, fid in self.decode_lines(lines):
             if msg is not None:
                 self.errors += 1
                 print(f"dhmlite decode: frame {n}: {msg}", file=err, flush=True)
@@ -389,7 +396,6 @@ class StreamDecoder:
                     rec["verts"] = np.round(v.astype(np.float64), self.decimals).tolist()
                 out.write(json.dumps(rec, separators=(",", ":")) + "\n")
             out.flush()
-            n += 1
             self.frames += 1
         return self.errors
 

@@ -253,17 +253,9 @@ def feed_lines(stream, scene: HandScene, lines, prog: str = "dhmlite view") -> i
     Returns the number of frames shown."""
     from dhmlite.runtime.stream import _frame_from_json
 
-    n = shown = 0
+    shown = 0
     t0 = time.perf_counter()
-    for line in lines:
-        if isinstance(line, bytes):
-            line = line.decode("utf-8", errors="replace")
-        if not line.strip():
-            continue
-        try:
-            v, msg, _ = stream.decode_line(line, n)
-        except Exception as e:  # nothing crashes the loop
-            v, msg = None, f"internal error: {type(e).__name__}: {e}"
+    for n, line, v, msg, _ in stream.decode_lines(lines):
         if msg is not None:
             scene.report(n, msg, prog)
         else:
@@ -278,5 +270,4 @@ def feed_lines(stream, scene: HandScene, lines, prog: str = "dhmlite view") -> i
             dt = time.perf_counter() - t0
             scene.show(v, kp, f"live: frame **{n}**, {shown} shown, {len(scene.errors)} bad, "
                        f"{shown / dt if dt > 0 else 0:.0f} frames/s", lbs)
-        n += 1
     return shown
