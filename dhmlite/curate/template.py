@@ -62,9 +62,12 @@ class TemplateSettings:
         max_influences: skinning weights per vertex [4].
         thumb_pad: how far the thumb's flexion side turns from palmar towards the fingers,
             degrees [33, the studio's template: (0.55, 0, -0.835)].
-        clean: settings of the cleaning step [no statistical outlier removal: a rest scan
-            is cleaned once and looked at, and on a coarse artist's mesh the filter takes
-            sparse regions for outliers]; holes of any size are closed afterwards.
+        clean: settings of the cleaning step [no statistical outlier removal and no spike
+            repair: a rest scan is cleaned once and looked at (`curate clean` it first where
+            it has spikes), and on a coarse artist's mesh the outlier filter takes sparse
+            regions for outliers and the spike repair takes fingertips for spikes (on the
+            godot hand the remesh then strayed 6.8 mm from the artist's surface)]; holes of
+            any size are closed afterwards.
     """
 
     target_verts: int = 12500
@@ -72,7 +75,7 @@ class TemplateSettings:
     thumb0_fraction: float = 0.5
     max_influences: int = 4
     thumb_pad: float = 33.4
-    clean: CleanSettings = field(default_factory=lambda: CleanSettings(sor_std_ratio=0.0))
+    clean: CleanSettings = field(default_factory=lambda: CleanSettings(sor_std_ratio=0.0, spike_sigmas=0.0))
 
 
 def skeleton_from_keypoints(keypoints, thumb0_fraction: float = 0.5) -> np.ndarray:
@@ -190,8 +193,11 @@ def remesh_to_count(verts, faces, target_verts: int, tries: int = 3):
     best = None
     for _ in range(tries):
         ms = _meshset(v0, f0)
-        ms.meshing_isotropic_explicit_remeshing(iterations=8, targetlen=pymeshlab.PureValue(L),
-                                                featuredeg=180, checksurfdist=False)  # fmt: skip
+        # selectedonly given: pymeshlab keeps a filter parameter's value from an earlier call
+        # in the process (after the cleaning bench's selected-only remesh this one remeshed
+        # part of the hand: 6,106 vertices instead of 12,500)
+        ms.meshing_isotropic_explicit_remeshing(iterations=8, targetlen=pymeshlab.PureValue(L), featuredeg=180,
+                                                checksurfdist=False, selectedonly=False)  # fmt: skip
         v, f = _arrays(ms)
         if best is None or abs(len(v) - target_verts) < abs(len(best[0]) - target_verts):
             best = (v, f)

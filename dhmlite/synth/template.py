@@ -157,7 +157,8 @@ def remesh(verts, faces, target_verts: int, iterations: int = 8):
     def run(edge):
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(verts, faces))
-        ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge))
+        ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge),
+                                                selectedonly=False)  # pymeshlab keeps earlier calls' values
         ms.meshing_remove_connected_component_by_diameter(mincomponentdiag=pymeshlab.PercentageValue(50))
         m = ms.current_mesh()
         return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
