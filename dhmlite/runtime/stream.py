@@ -15,7 +15,7 @@ import torch
 from dhmlite.errors import InputError
 from dhmlite.io import load_keypoints
 from dhmlite.io.files import load_npy, load_npz, read_json
-from dhmlite.io.units import UNIT_SCALE, keypoints_to_mm
+from dhmlite.io.units import UNIT_SCALE, guess_keypoint_units, keypoints_to_mm, palm_length
 from dhmlite.model.decoder import lbs_baseline
 from dhmlite.model.run import load_run
 from dhmlite.pose.solver import (
@@ -330,40 +330,42 @@ class StreamDecoder:
 
     def decode_line(self, line: str, n: int):
         """``(verts (V, 3) float32 or None, error message or None, id)`` for one line."""
+        return self._decode(line)[:3]
+
+    def _decode(self, line: str):
+        """:meth:`decode_line`'s triple and the line's keypoints ``(21, 3)`` mm (None where
+        the line holds none)."""
         try:
             obj = json.loads(line)
         except json.JSONDecodeError as e:
-            return None, f"not valid JSON ({e.msg} at column {e.colno})", None
+            return None, f"not valid JSON ({e.msg} at column {e.colno})", None, None
         fid = obj.get("id") if isinstance(obj, dict) else None
         try:
             kp, valid, _ = _frame_from_json(obj, "frame")
         except InputError as e:
-            return None, e.detail, fid
-        err = frame_error(kp, valid)
+            return None, e.detail, fid, None
+        v, err = None, frame_error(kp, valid)
         if err is None:
-            from dhmlite.io.units import guess_keypoint_units, palm_length
-
             units = guess_keypoint_units(kp)[0]
             if not (isinstance(obj, dict) and obj.get("units")) and units != "mm":
                 err = (f"looks like {units}, not mm (wrist to middle MCP {palm_length(kp)[0]:.3g}); "
                        "give \"units\" in the frame")  # fmt: skip
             else:
                 err = size_error(float(size_ratio(self.fast, kp[None])[0]))
-        if err is not None:
-            return None, err, fid
-        try:
-            v = self.fast.from_keypoints(torch.as_tensor(kp[None], dtype=torch.float32), out=self.buffer,
-                                         side=self.side)  # fmt: skip
-        except InputError as e:
-            return None, e.detail, fid
-        v = v[0].numpy()
-        if not np.isfinite(v).all():
-            return None, "the decoded mesh holds NaN (degenerate keypoints?)", fid
-        return v, None, fid
+        if err is None:
+            try:
+                v = self.fast.from_keypoints(torch.as_tensor(kp[None], dtype=torch.float32), out=self.buffer,
+                                             side=self.side)[0].numpy()  # fmt: skip
+            except InputError as e:
+                err = e.detail
+        if v is not None and not np.isfinite(v).all():
+            v, err = None, "the decoded mesh holds NaN (degenerate keypoints?)"
+        return (None if err else v), err, fid, kp
 
     def decode_lines(self, lines):
-        """Yield ``(n, line, verts or None, error or None, id)`` for every non-blank line of
-        ``lines`` (str or bytes), numbered from 0; no line's error stops the loop."""
+        """Yield ``(n, keypoints (21, 3) mm or None, verts or None, error or None, id)`` for
+        every non-blank line of ``lines`` (str or bytes), numbered from 0; no line's error
+        stops the loop."""
         n = 0
         for line in lines:
             if isinstance(line, bytes):
@@ -371,10 +373,10 @@ class StreamDecoder:
             if not line.strip():
                 continue
             try:
-                v, msg, fid = self.decode_line(line, n)
+                v, msg, fid, kp = self._decode(line)
             except Exception as e:  # nothing crashes the loop
-                v, msg, fid = None, f"internal error: {type(e).__name__}: {e}", None
-            yield n, line, v, msg, fid
+                v, msg, fid, kp = None, f"internal error: {type(e).__name__}: {e}", None, None
+            yield n, kp, v, msg, fid
             n += 1
 
     def run(self, lines, out, err) -> int:

@@ -10,7 +10,6 @@ updates the scene (the play loop or the stream loop); GUI callbacks only set the
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import sys
 import threading
@@ -251,15 +250,12 @@ def feed_lines(stream, scene: HandScene, lines, prog: str = "dhmlite view") -> i
     ``dhmlite decode --keypoints -``) and show it in ``scene``; a bad line is reported
     (:meth:`HandScene.report`) and skipped, and the loop goes on. Blank lines are skipped.
     Returns the number of frames shown."""
-    from dhmlite.runtime.stream import _frame_from_json
-
     shown = 0
     t0 = time.perf_counter()
-    for n, line, v, msg, _ in stream.decode_lines(lines):
+    for n, kp, v, msg, _ in stream.decode_lines(lines):
         if msg is not None:
             scene.report(n, msg, prog)
         else:
-            kp = _frame_from_json(json.loads(line), "frame")[0]  # it parsed: its keypoints, mm, as given
             lbs = None
             if scene.show_lbs is not None and scene.show_lbs.value:  # decoded only while shown
                 import torch
