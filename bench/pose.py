@@ -165,19 +165,25 @@ def timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
             kp = rest + torch.randn(B, 21, 3, generator=gen) * 3
             for what, fn in (("pose", lambda kp=kp: solver(kp)),
                              ("reference", lambda kp=kp: _reference(solver, kp))):  # fmt: skip
-                for _ in range(10):
-                    fn()
-                n = repeats if B == 1 else max(20, repeats // 10)
-                ts, cs = [], []
-                for _ in range(n):
-                    t0, c0 = time.perf_counter(), time.thread_time()
-                    fn()
-                    ts.append(time.perf_counter() - t0)
-                    cs.append(time.thread_time() - c0)
-                out[f"{what}_B{B}_threads{nt}_ms"] = statistics.median(ts) * 1e3
-                if nt == 1:  # CPU time of this thread: what the call costs when not preempted
-                    out[f"{what}_B{B}_threads{nt}_cpu_ms"] = statistics.median(cs) * 1e3
+                _time_into(out, f"{what}_B{B}_threads{nt}", fn, repeats if B == 1 else max(20, repeats // 10), nt)
     return out
+
+
+def _time_into(out: dict, key: str, fn, n: int, threads: int) -> None:
+    """``out[key + "_ms"]``: median wall ms of ``n`` calls of ``fn`` after 10 untimed ones;
+    at one thread also ``key + "_cpu_ms"``, this thread's CPU time (what the call costs
+    when not preempted)."""
+    for _ in range(10):
+        fn()
+    ts, cs = [], []
+    for _ in range(n):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        fn()
+        ts.append(time.perf_counter() - t0)
+        cs.append(time.thread_time() - c0)
+    out[f"{key}_ms"] = statistics.median(ts) * 1e3
+    if threads == 1:
+        out[f"{key}_cpu_ms"] = statistics.median(cs) * 1e3
 
 
 def fit_timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
@@ -192,18 +198,8 @@ def fit_timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
         for B in (1, 64):
             kp = rest + torch.randn(B, 21, 3, generator=gen) * 2
             for what, s in solvers.items():
-                for _ in range(10):
-                    s(kp, L)
-                n = repeats if B == 1 else max(20, repeats // 4)
-                ts, cs = [], []
-                for _ in range(n):
-                    t0, c0 = time.perf_counter(), time.thread_time()
-                    s(kp, L)
-                    ts.append(time.perf_counter() - t0)
-                    cs.append(time.thread_time() - c0)
-                out[f"{what}_B{B}_threads{nt}_ms"] = statistics.median(ts) * 1e3
-                if nt == 1:
-                    out[f"{what}_B{B}_threads{nt}_cpu_ms"] = statistics.median(cs) * 1e3
+                _time_into(out, f"{what}_B{B}_threads{nt}", lambda s=s, kp=kp: s(kp, L),
+                           repeats if B == 1 else max(20, repeats // 4), nt)  # fmt: skip
     return out
 
 
