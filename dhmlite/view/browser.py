@@ -8,8 +8,10 @@ named by ``$DHMLITE_CHROMIUM``; WebGL runs on SwiftShader (software), so no GPU 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -56,9 +58,12 @@ class HeadlessBrowser:
         self.proc = subprocess.Popen(
             [exe, *CHROMIUM_FLAGS, f"--user-data-dir={self._profile.name}",
              f"--window-size={size[0]},{size[1]}", url],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
 
     def close(self) -> None:
+        """Stop Chromium and all its helper processes (its own process group: the renderers
+        outlive the main process for a moment and still write to the profile), then remove
+        the profile."""
         if self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -66,7 +71,16 @@ class HeadlessBrowser:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        self._profile.cleanup()
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        for attempt in range(20):  # the killed helpers are gone within moments
+            try:
+                self._profile.cleanup()
+                return
+            except OSError:
+                if attempt == 19:
+                    raise
+                time.sleep(0.1)
 
     def __enter__(self):
         return self
