@@ -17,7 +17,7 @@ from pathlib import Path
 from dhmlite.errors import InputError
 from dhmlite.io.atomic import atomic_open
 from dhmlite.io.files import parse_toml, read_text
-from dhmlite.model.options import CORRECTIVES, DEPTH_MASKS, POSE_INPUTS, SKINNING_METHODS
+from dhmlite.model.options import CORRECTIVES, DEPTH_MASKS, OFFSETS, POSE_INPUTS, SKELETONS, SKINNING_METHODS
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -29,6 +29,8 @@ CHOICES = {
     "correctives": CORRECTIVES,
     "skinning": SKINNING_METHODS,
     "pose_input": POSE_INPUTS,
+    "offsets": OFFSETS,
+    "skeleton": SKELETONS,
     "refine_pose": ("none", "root", "full"),
     "wrist_cut": ("none", "template", "joint"),
     "pose_init": ("keypoints", "scan"),
@@ -56,6 +58,10 @@ class TrainConfig:
     stride: int = _f(1, "use every stride-th pixel of the view bank's depth maps (1 = full size)")
     val_frames: int = _f(0, "validation frames to use, evenly spaced (0 = all): the subject's 'val' split, "
                          "else its unselected training frames with a view bank; never a test frame")
+    skeleton: str = _f("mean", "the template's rest joints: 'mean' (the paper: the bind skeleton re-proportioned to "
+                       "the mean bone lengths of the training frames' keypoints, which noise makes too long) "
+                       "or 'fit' (beyond the paper: the subject's skeleton fitted to those keypoints, pose and "
+                       "skeleton alternated, the palm's layout included; dhmlite.pose.skeleton)")
     # ------------------------------------------------------------- model
     correctives: str = _f("both", "'both' (identity + pose), 'identity' only, or 'none' (LBS only)")
     skinning: str = _f("lbs", "skinning method: 'lbs' or 'dqs'")
@@ -67,6 +73,10 @@ class TrainConfig:
                          "pose's, the wrist's rotation left out, and the corrective zero at the rest pose)")
     pose_scale: float = _f(1.0, "factor on the pose MLP's input (1 = the paper): joint rotations move the "
                            "quaternions by tenths, so at 1 the pose-dependent part of its hidden units is small")
+    offsets: str = _f("free", "how the correctives move a vertex: 'free' (any direction, the paper) or 'normal' "
+                      "(beyond the paper: along the template's rest vertex normal only, one number a vertex; "
+                      "no depth map sees a vertex slide along the skin, so free offsets drift where "
+                      "nothing holds them)")
     # ------------------------------------------------------------- loss
     depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper) or "
                          "'intersection' (DeepHandMesh's)")

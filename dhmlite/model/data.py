@@ -30,6 +30,7 @@ from dhmlite.io.meshes import load_mesh
 from dhmlite.io.selection import read_selection
 from dhmlite.model import losses
 from dhmlite.model.decoder import Decoder, DecoderSpec
+from dhmlite.pose.skeleton import fit_skeleton
 from dhmlite.pose.solver import PoseSolver, mean_bone_lengths
 from dhmlite.register import register_frames
 from dhmlite.render.diff import render_depth
@@ -92,6 +93,27 @@ def subject_bone_lengths(subject, hand) -> np.ndarray:
     kp = np.stack([f.keypoints for f in frames])
     valid = np.stack([f.valid for f in frames])
     return mean_bone_lengths(torch.as_tensor(kp, dtype=torch.float64), hand, valid=valid).numpy()
+
+
+def subject_template(subject, skeleton: str = "mean"):
+    """The decoder's template for ``subject`` and notes for run.json: the subject's hand
+    model with its rest joints from the training frames' keypoints, ``skeleton`` =
+    ``"mean"`` (the paper: re-proportioned to their mean bone lengths) or ``"fit"``
+    (:func:`dhmlite.pose.skeleton.fit_skeleton`)."""
+    if skeleton == "mean":
+        bl = subject_bone_lengths(subject, subject.hand)
+        return subject.hand.with_bone_lengths(bl), {"skeleton": "mean"}
+    frames = subject.split("train")
+    kp = np.stack([f.keypoints for f in frames])
+    valid = np.stack([f.valid for f in frames])
+    template, report = fit_skeleton(kp, subject.hand, valid)
+    moved = np.linalg.norm(template.joint_positions - subject.hand.with_bone_lengths(
+        subject_bone_lengths(subject, subject.hand)).joint_positions, axis=1)
+    log.info("%s: skeleton fitted to %d training frames' keypoints (RMS residual %.2f mm; the joints "
+             "moved %.2f mm on average from the mean bone lengths')", subject.root, len(frames),
+             report["rms_mm"][-1], moved.mean())
+    return template, {"skeleton": "fit", "skeleton_rms_mm": report["rms_mm"],
+                      "skeleton_moved_mm": float(moved.mean())}
 
 
 def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -443,11 +465,12 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     if not (subject.root / "views").is_dir():
         raise InputError("no view bank (views/): run `curate render SUBJECT` first", subject.root)
     ids = training_frame_ids(subject, config)
-    bl = subject_bone_lengths(subject, subject.hand)
-    template = subject.hand.with_bone_lengths(bl)
+    template, skeleton_notes = subject_template(subject, getattr(config, "skeleton", "mean"))
+    bl = template.bone_lengths()
     spec = DecoderSpec(correctives=config.correctives, skinning=config.skinning, code_dim=config.code_dim,
                        hidden=config.hidden, seed=config.seed, init_scale=config.init_scale,
-                       pose_input=config.pose_input, pose_scale=config.pose_scale)
+                       pose_input=config.pose_input, pose_scale=config.pose_scale,
+                       offsets=getattr(config, "offsets", "free"))
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
     q, root = frame_poses(subject, ids, solver, bl)
@@ -474,5 +497,5 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
                                        vertex_error=val_source.truth is not None)
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,
              "pose_init": getattr(config, "pose_init", "keypoints"),
-             "image_size": list(source.size), "stride": config.stride}  # fmt: skip
+             "image_size": list(source.size), "stride": config.stride, **skeleton_notes}  # fmt: skip
     return Setup(decoder, source, objective, val_source, val_objective, ids, val_ids, bl, notes)

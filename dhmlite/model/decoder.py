@@ -27,7 +27,7 @@ from torch import nn
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
-from dhmlite.model.options import CORRECTIVES, POSE_INPUTS
+from dhmlite.model.options import CORRECTIVES, OFFSETS, POSE_INPUTS
 from dhmlite.rig.hand import HandModel, tree_levels
 from dhmlite.rig.kinematics import (
     SKINNING,
@@ -63,6 +63,13 @@ class DecoderSpec:
         pose_scale: factor on the pose MLP's input (1 = the paper). Joint rotations move
             the quaternions by tenths; a larger factor lets the pose-dependent part of the
             hidden units reach millimetres within a short training.
+        offsets: how the correctives move a vertex. ``"free"`` (the paper): any
+            direction, 3 outputs a vertex. ``"normal"`` (beyond the paper): along the
+            template's rest vertex normal only, 1 output a vertex (a displacement map, as
+            scan-fitted body models add to SMPL). Depth maps see a vertex move across the
+            skin, never along it: free offsets let vertices slide where nothing holds
+            them; normal offsets cannot, so where vertices sit on the skin stays the
+            template's (and the skeleton's) business.
     """
 
     correctives: str = "both"
@@ -73,6 +80,7 @@ class DecoderSpec:
     init_scale: float = 1e-3
     pose_input: str = "absolute"
     pose_scale: float = 1.0
+    offsets: str = "free"
 
     def __post_init__(self):
         if self.correctives not in CORRECTIVES:
@@ -81,6 +89,8 @@ class DecoderSpec:
             raise InputError(f"expected one of {tuple(SKINNING)}, got {self.skinning!r}", "skinning")
         if self.pose_input not in POSE_INPUTS:
             raise InputError(f"expected one of {POSE_INPUTS}, got {self.pose_input!r}", "pose_input")
+        if self.offsets not in OFFSETS:
+            raise InputError(f"expected one of {OFFSETS}, got {self.offsets!r}", "offsets")
         if not float(self.pose_scale) > 0:
             raise InputError(f"expected a number > 0, got {self.pose_scale!r}", "pose_scale")
         for name in ("code_dim", "hidden"):
@@ -92,6 +102,16 @@ class DecoderSpec:
 
 
 # ------------------------------------------------------------------ pure functions
+def vertex_normals(verts, faces) -> np.ndarray:
+    """``(V, 3)`` unit area-weighted vertex normals of a mesh (NumPy, float64)."""
+    v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, f[:, k], n)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
 def pose_vector(quaternions: torch.Tensor) -> torch.Tensor:
     """``(B, J, 4)`` quaternions (w, x, y, z; any norm, any sign) -> ``(B, 4 J)`` the
     pose vector: unit quaternions canonicalised to w >= 0, flattened (88 for 22 joints)."""
@@ -190,9 +210,13 @@ class Decoder(nn.Module):
 
         gen = torch.Generator().manual_seed(int(spec.seed))
         self.register_buffer("alpha", torch.randn(spec.code_dim, generator=gen).to(dt))
-        self.identity_mlp = (_mlp(spec.code_dim, spec.hidden, 3 * V, spec.init_scale, gen)
+        per_vertex = 1 if spec.offsets == "normal" else 3
+        # the template's rest normals (offsets="normal"): derived from the template, not saved
+        self.register_buffer("normals", torch.as_tensor(vertex_normals(hand.verts, hand.faces), dtype=dt)
+                             if spec.offsets == "normal" else None, persistent=False)  # fmt: skip
+        self.identity_mlp = (_mlp(spec.code_dim, spec.hidden, per_vertex * V, spec.init_scale, gen)
                              if spec.correctives in ("both", "identity") else None)
-        self.pose_mlp = (_mlp(4 * J, spec.hidden, 3 * V, spec.init_scale, gen)
+        self.pose_mlp = (_mlp(4 * J, spec.hidden, per_vertex * V, spec.init_scale, gen)
                          if spec.correctives == "both" else None)
         self._id_cache: tuple | None = None
         self.to(dt)
@@ -216,11 +240,17 @@ class Decoder(nn.Module):
         if self.identity_mlp is None:
             return None
         if torch.is_grad_enabled() or torch.jit.is_tracing():
-            return self.identity_mlp(self.alpha).view(self.n_verts, 3)
+            return self._offsets(self.identity_mlp(self.alpha))
         key = tuple((p._version, p.data_ptr(), p.dtype, p.device) for p in self.identity_mlp.parameters())
         if self._id_cache is None or self._id_cache[0] != key:
-            self._id_cache = (key, self.identity_mlp(self.alpha).view(self.n_verts, 3))
+            self._id_cache = (key, self._offsets(self.identity_mlp(self.alpha)))
         return self._id_cache[1]
+
+    def _offsets(self, out: torch.Tensor) -> torch.Tensor:
+        """An MLP's output ``(V * k,)`` as ``(V, 3)`` offsets (``k`` = 3, or 1 along the normals)."""
+        if self.normals is None:
+            return out.view(self.n_verts, 3)
+        return out.view(self.n_verts, 1) * self.normals
 
     def pose_layers(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """The pose corrective as one MLP on the plain pose vector :func:`pose_vector`:
@@ -235,6 +265,9 @@ class Decoder(nn.Module):
             return None
         first, last = self.pose_mlp[0], self.pose_mlp[2]
         w1, b1, w2, b2 = first.weight, first.bias, last.weight, last.bias
+        if self.normals is not None:  # one output a vertex, along its normal: as 3 outputs
+            w2 = (self.normals[:, :, None] * w2[:, None, :]).reshape(3 * self.n_verts, -1)
+            b2 = (self.normals * b2[:, None]).reshape(-1)
         if self.spec.pose_scale != 1.0:
             w1 = w1 * self.spec.pose_scale
         if self.spec.pose_input == "relative":
@@ -287,7 +320,7 @@ class Decoder(nn.Module):
         s = self.spec
         return (f"verts={self.n_verts}, joints={self.n_joints}, correctives={s.correctives!r}, "
                 f"skinning={s.skinning!r}, code_dim={s.code_dim}, hidden={s.hidden}, "
-                f"pose_input={s.pose_input!r}, pose_scale={s.pose_scale}")
+                f"pose_input={s.pose_input!r}, pose_scale={s.pose_scale}, offsets={s.offsets!r}")
 
     # -------------------------------------------------------------- (de)serialisation
     def describe(self) -> dict:

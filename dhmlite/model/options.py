@@ -10,3 +10,9 @@ POSE_INPUTS = ("absolute", "relative")
 SKINNING_METHODS = ("lbs", "dqs")
 #: Which pixels the depth loss compares (:class:`dhmlite.model.losses.DepthLossSettings`).
 DEPTH_MASKS = ("union", "intersection")
+#: How the correctives move a vertex: along any direction (the paper) or along the
+#: template's rest vertex normal only (:class:`dhmlite.model.decoder.DecoderSpec`).
+OFFSETS = ("free", "normal")
+#: Where the template's rest joints come from: the paper's mean bone lengths, or the
+#: subject's skeleton fitted to its keypoints (:func:`dhmlite.pose.skeleton.fit_skeleton`).
+SKELETONS = ("mean", "fit")

@@ -251,9 +251,19 @@ class HandModel:
             d = p[level] - p[par]
             n = np.linalg.norm(d, axis=1, keepdims=True)
             new[level] = new[par] + d / np.maximum(n, 1e-12) * lengths[level, None]
+        return self.with_joint_positions(new)
+
+    def with_joint_positions(self, positions) -> HandModel:
+        """This template with its joints moved to ``positions (J, 3)`` mm at rest (a
+        personalised skeleton, e.g. :func:`dhmlite.pose.skeleton.fit_skeleton`'s). The joint
+        frames keep their orientation; the mesh follows by skinning with the joints'
+        translations (``v + sum_j w_vj d_j``), as :meth:`with_bone_lengths`."""
+        new = np.asarray(positions, dtype=np.float64)
+        check_shape(new, (self.n_joints, 3), "positions")
+        check_finite(new, "positions")
         out = self.copy()
         out.bind[:, :3, 3] = new
-        out.verts = self.verts + self.weights @ (new - p)
+        out.verts = self.verts + self.weights @ (new - self.joint_positions)
         return out
 
     def tensors(self, dtype=None, device=None) -> dict:

@@ -1,0 +1,134 @@
+"""The subject's skeleton from its keypoints: where the joints sit in the rest pose.
+
+The paper normalises the template's bone lengths to the subject's mean bone lengths over
+its keypoint frames. Two things are lost that way:
+
+- **The mean of a noisy length is too long.** With keypoints off by ``sigma`` mm per
+  coordinate, ``E |x_c - x_p|^2 = L^2 + 6 sigma^2``: on a 20 mm phalanx and 2 mm noise,
+  the mean length is about 0.6 mm long, and a finger of four such bones ends 2 mm beyond
+  its tip.
+- **A length is not a place.** The metacarpal heads (the MCP joints) and the thumb's base
+  sit where the subject's palm puts them: a wider palm moves them sideways, which bone
+  lengths along the template's directions cannot say.
+
+:func:`fit_skeleton` alternates the pose and the skeleton, the way a motion-capture
+calibration fits a subject's skeleton to its markers: every frame's pose is solved
+(:class:`~dhmlite.pose.solver.PoseSolver`, ``method="fit"`` by default, whose hinges and
+joint limits leave a joint far fewer degrees of freedom than its keypoint has); then each
+observed bone ``x_j - x_parent`` is carried into its parent's rest frame by the parent's
+solved world rotation and averaged over the frames. A bone from the wrist (the five digit
+bases, the thumb's) keeps the whole averaged vector: the palm's layout. Any other bone keeps
+its bind direction and takes the least-squares length along its solved direction,
+``mean_i (x_j - x_p)_i . u_i``: a projection, not a norm, so noise across the bone does not
+lengthen it. The palm layout is then rotated back onto the template's (Kabsch about the
+wrist), so the skeleton cannot turn as a whole, and the wrist stays where it is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dhmlite.checks import check_finite, check_shape
+from dhmlite.errors import InputError
+from dhmlite.pose.solver import PoseSolver, keypoints_to_joints, mean_bone_lengths
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS, tree_levels
+from dhmlite.rig.kinematics import forward_kinematics, kabsch_rotation
+
+#: the joint skeleton fits are started from (and at least this many frames are needed)
+MIN_FRAMES = 5
+
+
+def fit_skeleton(keypoints, hand, valid=None, iterations: int = 4, method: str = "fit"):
+    """The template ``hand`` with its rest joints moved to the subject's skeleton, fitted to
+    ``keypoints (N, 21, 3)`` mm of ``N >= 5`` frames of one right hand (the module text).
+
+    ``valid (N, 21)`` bool, optional: a bone counts in a frame only where both of its
+    keypoints are valid. ``iterations``: pose / skeleton alternations (the first starts from
+    ``hand.with_bone_lengths(mean_bone_lengths(...))``, the paper's normalisation).
+    ``method``: the pose solve each iteration uses (``"fit"`` or ``"closed"``).
+
+    Returns ``(HandModel, report)``: the template with the fitted joints (its
+    ``bone_lengths()`` the subject's lengths), and ``{"iterations", "rms_mm"}``, the
+    keypoints' RMS residual against the posed skeleton at each iteration.
+    """
+    kp = torch.as_tensor(np.asarray(keypoints), dtype=torch.float64)
+    check_shape(kp, ("N", N_KEYPOINTS, 3), "keypoints")
+    if len(kp) < MIN_FRAMES:
+        raise InputError(f"need at least {MIN_FRAMES} frames to fit a skeleton, got {len(kp)}", "keypoints")
+    if valid is None:
+        check_finite(kp, "keypoints")
+        v = torch.ones(kp.shape[:2], dtype=torch.bool)
+    else:
+        v = torch.as_tensor(np.asarray(valid), dtype=torch.bool) & torch.isfinite(kp).all(-1)
+        check_shape(v, (len(kp), N_KEYPOINTS), "valid")
+    if int(iterations) < 1:
+        raise InputError(f"expected an integer >= 1, got {iterations!r}", "iterations")
+    par = np.asarray(PARENTS)
+    levels = tree_levels(par)
+    kp_filled = torch.where(v[..., None], kp, torch.zeros_like(kp))
+    current = hand.with_bone_lengths(mean_bone_lengths(kp_filled, hand, valid=v.numpy()).numpy())
+    base = hand.joint_positions
+    direction = np.zeros_like(base)  # each bone's bind direction (the template's)
+    direction[1:] = base[1:] - base[par[1:]]
+    direction[1:] /= np.maximum(np.linalg.norm(direction[1:], axis=1, keepdims=True), 1e-12)
+    rms = []
+    for _ in range(int(iterations)):
+        solver = PoseSolver(current, dtype=torch.float64, method=method)
+        pose = solver(torch.where(v[..., None], kp, torch.full_like(kp, float("nan"))) if method == "fit" else kp,
+                      valid=v)
+        G = forward_kinematics(pose.rotations, torch.as_tensor(current.bind), PARENTS, pose.root)
+        obs = keypoints_to_joints(torch.where(v[..., None], kp, pose.joints[:, list(KEYPOINT_TO_JOINT)]), current)
+        jv = _joint_valid(v)
+        rms.append(float(torch.sqrt(((G[:, :, :3, 3] - obs)[jv] ** 2).sum(-1).mean())))
+        palm, lengths = {}, {}
+        for j in range(1, N_JOINTS):
+            q = int(par[j])
+            ok = (jv[:, j] & jv[:, q]).numpy()
+            if ok.sum() < MIN_FRAMES:  # too few observations: the bone as it is
+                continue
+            d = (obs[ok, j] - obs[ok, q]).numpy()  # (n, 3) world
+            rest = np.einsum("ab,ncb,nc->na", hand.bind[q, :3, :3], G[ok, q, :3, :3].numpy(), d)
+            if q == 0:
+                palm[j] = rest.mean(0)  # in the wrist's rest frame
+            else:
+                lengths[j] = max(float((rest @ direction[j]).mean()), 1e-3)
+        current = hand.with_joint_positions(_assemble(current.joint_positions, base, direction, palm, lengths, levels))
+    return current, {"iterations": int(iterations), "rms_mm": rms}
+
+
+def _joint_valid(v: torch.Tensor) -> torch.Tensor:
+    """``(N, 22)``: which joints are observed (``b_r_thumb0`` where the wrist and the
+    thumb's CMC keypoints both are, as :class:`PoseSolver` places it from them)."""
+    out = torch.zeros(len(v), N_JOINTS, dtype=torch.bool)
+    for k, j in enumerate(KEYPOINT_TO_JOINT):
+        out[:, j] = v[:, k]
+    for j in range(N_JOINTS):
+        if j not in KEYPOINT_TO_JOINT:  # b_r_thumb0: from the wrist and its child, the CMC
+            child = [c for c in range(N_JOINTS) if PARENTS[c] == j]
+            out[:, j] = out[:, 0] & out[:, child].all(-1)
+    return out
+
+
+def _assemble(current, base, direction, palm, lengths, levels) -> np.ndarray:
+    """Rest joints from the fitted bones: ``palm {j: (3,)}`` the wrist's children's offsets,
+    rotated about the wrist onto the template's ``base`` layout (Kabsch: the skeleton does
+    not turn as a whole), ``lengths {j: mm}`` the other bones along their bind
+    ``direction``; a bone in neither keeps its ``current`` offset."""
+    par = np.asarray(PARENTS)
+    kids = [j for j in range(N_JOINTS) if par[j] == 0]
+    a = np.stack([palm.get(j, current[j] - current[0]) for j in kids])
+    b = base[kids] - base[0]
+    Q = kabsch_rotation(torch.as_tensor(a.T @ b)).numpy()  # maps a onto b
+    new = current.copy()
+    new[0] = base[0]
+    for level in levels[1:]:
+        for j in level:
+            q = par[j]
+            if q == 0:
+                new[j] = new[0] + Q @ a[kids.index(j)]
+            elif j in lengths:
+                new[j] = new[q] + direction[j] * lengths[j]
+            else:
+                new[j] = new[q] + (current[j] - current[q])
+    return new
