@@ -92,6 +92,13 @@ class TrainConfig:
     w_depth: float = _f(1.0, "weight of L_DM")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
+    w_scan: float = _f(0.0, "weight of L_S (beyond the paper): the mean squared point-to-plane distance, mm^2, of "
+                       "scan_points points of each training frame's cleaned scan (scans/clean/<id>.ply) to the "
+                       "predicted mesh, those beyond the wrist plane (wrist_cut's, else the wrist joint's) and "
+                       "those farther than scan_max_mm left out. The depth maps' first-hit raycast of a rough "
+                       "scan is biased toward the camera; the scan's points are not. 0 = off, the paper")
+    scan_points: int = _f(2000, "points sampled (evenly by area, fixed seed) on each training frame's cleaned scan for L_S")
+    scan_max_mm: float = _f(5.0, "L_S leaves out scan points farther than this from the predicted mesh, mm")
     w_pose_offset: float = _f(0.0, "weight of a prior on the pose corrective (beyond the paper): its mean "
                               "squared offset, mm^2. With 24 poses the pose MLP can learn each training "
                               "frame's residual by heart (pose error, scan noise) instead of what poses "
@@ -134,14 +141,14 @@ class TrainConfig:
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
             raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}", where)
         minimum = {"n_random": 1, "repeats": 1, "batch_size": 1, "views": 1, "stride": 1,
-                   "val_frames": 0, "refine_warmup": 0, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
+                   "val_frames": 0, "refine_warmup": 0, "scan_points": 1, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
                    "checkpoint_every": 1}  # fmt: skip
         for name, lo in minimum.items():
             if getattr(self, name) < lo:
                 raise InputError(f"{name}: expected an integer >= {lo}, got {getattr(self, name)!r}", where)
         if not 0 <= self.forearm_cone < 90:
             raise InputError(f"forearm_cone: expected degrees in [0, 90), got {self.forearm_cone!r}", where)
-        for name in ("lr", "init_scale", "pose_scale", "refine_lr_root", "refine_lr_rotation"):
+        for name in ("lr", "init_scale", "pose_scale", "refine_lr_root", "refine_lr_rotation", "scan_max_mm"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
         if self.refine_warmup and self.refine_pose == "none":

@@ -36,6 +36,7 @@ from dhmlite.register import register_frames
 from dhmlite.render.diff import render_depth
 from dhmlite.render.viewbank import load_views
 from dhmlite.rig.kinematics import forward_kinematics, local_bind, quaternion_to_matrix
+from dhmlite.surface import sample_surface
 
 log = logging.getLogger(__name__)
 
@@ -200,10 +201,13 @@ class ViewBankSource:
             covers the wrist's cut end, where the wrist mask cannot remove it (ground
             truth and prediction overlap), and pulls the wrist's vertices down the arm.
             0 keeps every view (the paper).
+        scan_points: how many points to sample on each frame's cleaned scan
+            (``scans/clean/<id>.ply``, evenly by area, seed 0) as ``targets["scan"]
+            (B, P, 3)`` mm, for the scan term (0: none).
     """
 
     def __init__(self, subject, ids, quaternions, root, stride: int = 1, truth: bool = False,
-                 cache_mb: float = 2048, forearm_cone: float = 0.0):
+                 cache_mb: float = 2048, forearm_cone: float = 0.0, scan_points: int = 0):
         self.subject, self.ids = subject, list(ids)
         self.q = torch.as_tensor(quaternions)
         self.root = torch.as_tensor(root)
@@ -226,6 +230,20 @@ class ViewBankSource:
         self.truth = None
         if truth:
             self.truth = self._load_truth()
+        self.scan = self._load_scans(int(scan_points)) if scan_points else None
+
+    def _load_scans(self, n: int) -> torch.Tensor:
+        paths = [self.subject.root / "scans" / "clean" / f"{i}.ply" for i in self.ids]
+        missing = [p for p in paths if not p.exists()]
+        if missing:
+            raise InputError(f"no cleaned scan for {len(missing)} of {len(paths)} training frame(s) (first: "
+                             f"{missing[0].name}), which the scan term needs: run `curate clean "
+                             f"{self.subject.root}`, or train with w_scan = 0", missing[0].parent)  # fmt: skip
+        pts = []
+        for p in paths:
+            v, f = load_mesh(p)
+            pts.append(sample_surface(v, f, n, seed=0)[0])
+        return torch.as_tensor(np.stack(pts), dtype=torch.float32)
 
     def _load_truth(self):
         frames = [self.subject.frame(i) for i in self.ids]
@@ -301,6 +319,8 @@ class ViewBankSource:
                    "t": torch.as_tensor(t).to(device, dtype), "size": (H, W)}  # fmt: skip
         if self.truth is not None:
             targets["truth"] = self.truth[f].to(device, dtype)
+        if self.scan is not None:
+            targets["scan"] = self.scan[f].to(device, dtype)
         return Batch(f, self.q[f].to(device, dtype), self.root[f].to(device, dtype), targets)
 
 
@@ -343,14 +363,18 @@ class DepthObjective:
             wrist=config.wrist_mask, kernel=wrist_kernel(config.wrist_kernel, config.stride), reduction="none")
         self.vertex_error = vertex_error
         self.names = self.terms + (("vertex_mm",) if vertex_error else ())
-        w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian}
+        w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian,
+             "scan": getattr(config, "w_scan", 0.0)}
         self.weights = {k: w[k] for k in self.terms}
+        self.scan_max_mm = float(getattr(config, "scan_max_mm", 5.0))
         self.bind = torch.as_tensor(hand.bind)
         self.bind_local = local_bind(self.bind, hand.parents)
         self.parents = np.asarray(hand.parents)
         self.wrist_cut = None  # mm along the wrist joint's +x (toward the forearm) of the cut plane
         if getattr(config, "wrist_cut", "none") != "none":
             self.wrist_cut = wrist_cut_distance(hand, config.wrist_cut, config.wrist_cut_offset)
+        # the scan term always leaves the forearm out: the wrist cut's plane, else the joint's
+        self.scan_cut = self.wrist_cut if self.wrist_cut is not None else 0.0
         self.spheres = None
         if "penetration" in self.terms:
             self.spheres = losses.penetration_spheres(hand.joint_positions, hand.verts, hand.parents,
@@ -380,12 +404,14 @@ class DepthObjective:
         joints, so they carry no gradient to the decoder)."""
         return self.transforms(batch)[..., :3, 3]
 
-    def wrist_plane(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    def wrist_plane(self, batch, distance: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The wrist cut's plane of each item: ``point (B, 3)`` mm and unit ``normal (B, 3)``
-        (the posed wrist joint's x-axis, toward the forearm; TrainConfig.wrist_cut)."""
+        (the posed wrist joint's x-axis, toward the forearm; TrainConfig.wrist_cut), at
+        ``distance`` mm from the joint along it (default: the wrist cut's)."""
         G = self.transforms(batch).detach()
         normal = G[:, 0, :3, 0]
-        return G[:, 0, :3, 3] + self.wrist_cut * normal, normal
+        d = self.wrist_cut if distance is None else distance
+        return G[:, 0, :3, 3] + d * normal, normal
 
     def excluded(self, pred_depth, batch) -> torch.Tensor | None:
         """``(B, N, H, W)`` bool: the pixels of the prediction or of the ground truth beyond
@@ -409,6 +435,11 @@ class DepthObjective:
                 self.joints(batch).to(verts.dtype), verts, self._moved("spheres", verts), reduction="none")
         if "laplacian" in self.terms:
             out["laplacian"] = self.losses.laplacian_loss(verts, self.faces.to(verts.device), reduction="none")
+        if "scan" in self.terms:
+            point, normal = self.wrist_plane(batch, self.scan_cut)
+            x = T["scan"]
+            keep = ((x - point[:, None].to(x.dtype)) * normal[:, None].to(x.dtype)).sum(-1) < 0
+            out["scan"] = self.losses.scan_loss(verts, self.faces, x, keep, self.scan_max_mm, reduction="none")
         if self.vertex_error and "truth" in T:
             out["vertex_mm"] = (verts - T["truth"]).norm(dim=-1).mean(-1)
         return out
@@ -477,8 +508,11 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     if getattr(config, "pose_init", "keypoints") == "scan":
         q, root = registered_poses(subject, ids, template, q, root,
                                    None if run is None else Path(run) / REGISTERED_POSES, quiet)  # fmt: skip
-    source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone)
-    objective = DepthObjective(template, decoder.faces, config)
+    w_scan = getattr(config, "w_scan", 0.0)
+    source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone,
+                            scan_points=config.scan_points if w_scan > 0 else 0)
+    terms = ("depth", "penetration", "laplacian") + (("scan",) if w_scan > 0 else ())
+    objective = DepthObjective(template, decoder.faces, config, terms=terms)
     val_ids, val_from = validation_ids(subject, config.val_frames, ids)
     val_source = val_objective = None
     if val_from == VAL_SPLIT:

@@ -17,6 +17,10 @@ Plain functions on batched tensors; dtype and device follow the inputs.
 - :func:`penetration_loss`: DeepHandMesh's, rigid (spheres along non-adjacent bones) and
   non-rigid (fingertip bones against the skin of the palm and thumb base).
 - :func:`laplacian_loss`: DeepHandMesh's uniform Laplacian ``|L x|^2`` with a sparse ``L``.
+- :func:`scan_loss` (beyond the paper): the squared point-to-plane distance of points of
+  the cleaned scan to the predicted mesh, a 3D term beside L_DM. A first-hit raycast of a
+  rough surface is biased toward the camera, so L_DM alone rewards a fatter hand; the
+  scan's own points, whose noise is symmetric about the skin, are not.
 """
 
 from __future__ import annotations
@@ -481,3 +485,60 @@ def laplacian_loss(verts: torch.Tensor, laplacian: torch.Tensor, reduction: str 
     if reduction != "mean":
         raise InputError(f"expected 'mean' or 'none', got {reduction!r}", "reduction")
     return per_vertex.mean()
+
+
+# --------------------------------------------------------------------------- scan term
+def closest_on_mesh(points: np.ndarray, verts: np.ndarray, faces: np.ndarray):
+    """For ``points (P, 3)``, the closest point of the mesh ``(verts, faces)`` (Open3D's
+    RaycastingScene): ``(face (P,) int64, barycentrics (P, 3), distance (P,))``, with the
+    closest point ``sum_k b_k verts[faces[face, k]]``."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(verts, np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, np.uint32)))  # fmt: skip
+    q = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    face = q["primitive_ids"].numpy().astype(np.int64)
+    uv = q["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+    dist = np.linalg.norm(q["points"].numpy() - np.asarray(points, np.float32), axis=1)
+    return face, bary, dist.astype(np.float64)
+
+
+def scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, keep: torch.Tensor | None = None,
+              max_mm: float = 5.0, reduction: str = "mean") -> torch.Tensor:
+    """Point-to-plane distance of scan ``points (B, P, 3)`` to the meshes ``verts (B, V, 3)``
+    (``faces (F, 3)``), mm^2: ``r = n . (x - p)`` with ``p`` the point's closest point on
+    the mesh (found without gradient, then written as its triangle's barycentric
+    combination of the vertices, so the gradient reaches them) and ``n`` that triangle's
+    unit normal (held). Points farther than ``max_mm`` from the mesh (a fragment, a spike,
+    the far forearm, a hole's other side), or not in ``keep (B, P)``, are left out.
+
+    Returns ``(B,)`` mean ``r^2`` over the points used (0 where none is), or its mean over
+    the batch (``reduction="mean"``).
+    """
+    check_shape(verts, ("B", "V", 3), "verts")
+    check_shape(points, (verts.shape[0], "P", 3), "points")
+    f = faces.to(verts.device)
+    out = []
+    for b in range(verts.shape[0]):
+        v = verts[b]
+        x = points[b]
+        face, bary, dist = closest_on_mesh(x.detach().cpu().double().numpy(), v.detach().cpu().double().numpy(),
+                                           f.cpu().numpy())  # fmt: skip
+        use = torch.as_tensor(dist <= max_mm, device=v.device)
+        if keep is not None:
+            use = use & keep[b]
+        if not bool(use.any()):
+            out.append(v.sum() * 0.0)
+            continue
+        tri = f[torch.as_tensor(face, device=v.device)[use]]  # (p, 3)
+        w = torch.as_tensor(bary, dtype=v.dtype, device=v.device)[use]
+        corners = v[tri]  # (p, 3, 3)
+        p = (w[..., None] * corners).sum(1)
+        n = torch.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1).detach()
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        r = ((x[use] - p) * n).sum(-1)
+        out.append((r * r).mean())
+    per_item = torch.stack(out)
+    return per_item.mean() if reduction == "mean" else per_item

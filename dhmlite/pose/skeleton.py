@@ -16,8 +16,9 @@ calibration fits a subject's skeleton to its markers: every frame's pose is solv
 (:class:`~dhmlite.pose.solver.PoseSolver`, ``method="fit"`` by default, whose hinges and
 joint limits leave a joint far fewer degrees of freedom than its keypoint has); then each
 observed bone ``x_j - x_parent`` is carried into its parent's rest frame by the parent's
-solved world rotation and averaged over the frames. A bone from the wrist (the five digit
-bases, the thumb's) keeps the whole averaged vector: the palm's layout. Any other bone keeps
+solved world rotation and averaged over the frames. A palm point (the four finger bases and
+the thumb's CMC, measured from the wrist: ``b_r_thumb0`` has no keypoint and never turns, so
+it moves no keypoint) keeps the whole averaged vector: the palm's layout. Any other bone keeps
 its bind direction and takes the least-squares length along its solved direction,
 ``mean_i (x_j - x_p)_i . u_i``: a projection, not a norm, so noise across the bone does not
 lengthen it. The palm layout is then rotated back onto the template's (Kabsch about the
@@ -69,6 +70,9 @@ def fit_skeleton(keypoints, hand, valid=None, iterations: int = 4, method: str =
     kp_filled = torch.where(v[..., None], kp, torch.zeros_like(kp))
     current = hand.with_bone_lengths(mean_bone_lengths(kp_filled, hand, valid=v.numpy()).numpy())
     base = hand.joint_positions
+    # joints without a keypoint (b_r_thumb0): never rotated by the solve, so where they sit
+    # moves no keypoint; they keep their place beside the wrist
+    placed = {j for j in range(N_JOINTS) if j not in KEYPOINT_TO_JOINT}
     direction = np.zeros_like(base)  # each bone's bind direction (the template's)
     direction[1:] = base[1:] - base[par[1:]]
     direction[1:] /= np.maximum(np.linalg.norm(direction[1:], axis=1, keepdims=True), 1e-12)
@@ -84,13 +88,17 @@ def fit_skeleton(keypoints, hand, valid=None, iterations: int = 4, method: str =
         palm, lengths = {}, {}
         for j in range(1, N_JOINTS):
             q = int(par[j])
+            if j in placed:
+                continue
+            # a palm point's place is measured from the wrist, in the wrist's rest frame
+            q = 0 if (q == 0 or q in placed) else q
             ok = (jv[:, j] & jv[:, q]).numpy()
             if ok.sum() < MIN_FRAMES:  # too few observations: the bone as it is
                 continue
             d = (obs[ok, j] - obs[ok, q]).numpy()  # (n, 3) world
             rest = np.einsum("ab,ncb,nc->na", hand.bind[q, :3, :3], G[ok, q, :3, :3].numpy(), d)
             if q == 0:
-                palm[j] = rest.mean(0)  # in the wrist's rest frame
+                palm[j] = rest.mean(0)  # from the wrist, in its rest frame
             else:
                 lengths[j] = max(float((rest @ direction[j]).mean()), 1e-3)
         current = hand.with_joint_positions(_assemble(current.joint_positions, base, direction, palm, lengths, levels))
@@ -111,24 +119,28 @@ def _joint_valid(v: torch.Tensor) -> torch.Tensor:
 
 
 def _assemble(current, base, direction, palm, lengths, levels) -> np.ndarray:
-    """Rest joints from the fitted bones: ``palm {j: (3,)}`` the wrist's children's offsets,
+    """Rest joints from the fitted bones: ``palm {j: (3,)}`` the palm points' offsets from
+    the wrist (its children, and a joint whose parent has no keypoint: the thumb's CMC),
     rotated about the wrist onto the template's ``base`` layout (Kabsch: the skeleton does
     not turn as a whole), ``lengths {j: mm}`` the other bones along their bind
-    ``direction``; a bone in neither keeps its ``current`` offset."""
+    ``direction``; a bone in neither keeps its ``current`` offset (a joint without a
+    keypoint, turned with the palm)."""
     par = np.asarray(PARENTS)
-    kids = [j for j in range(N_JOINTS) if par[j] == 0]
-    a = np.stack([palm.get(j, current[j] - current[0]) for j in kids])
-    b = base[kids] - base[0]
+    points = sorted(palm)
+    a = np.stack([palm[j] for j in points])
+    b = base[points] - base[0]
     Q = kabsch_rotation(torch.as_tensor(a.T @ b)).numpy()  # maps a onto b
     new = current.copy()
     new[0] = base[0]
     for level in levels[1:]:
         for j in level:
             q = par[j]
-            if q == 0:
-                new[j] = new[0] + Q @ a[kids.index(j)]
+            if j in palm:
+                new[j] = new[0] + Q @ palm[j]
             elif j in lengths:
                 new[j] = new[q] + direction[j] * lengths[j]
+            elif q == 0:
+                new[j] = new[0] + Q @ (current[j] - current[0])
             else:
                 new[j] = new[q] + (current[j] - current[q])
     return new

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from dhmlite.errors import InputError
 from dhmlite.model.decoder import Decoder, DecoderSpec, lbs_baseline
@@ -305,3 +306,44 @@ def test_bad_input_names_the_argument(hand):
         DecoderSpec(pose_input="quaternion")
     with pytest.raises(InputError, match="pose_scale"):
         DecoderSpec(pose_scale=0.0)
+
+
+def test_normal_offsets_move_vertices_along_the_template_normals_only(hand):
+    """offsets="normal": both correctives are one number a vertex times the template's rest
+    normal (area-weighted, from trimesh's face normals and areas), the folded pose
+    layers give the same corrective, and the fast runtime decodes it as the decoder."""
+    from dhmlite.runtime.fast import FastDecoder
+
+    spec = DecoderSpec(offsets="normal", pose_input="relative", init_scale=0.05)
+    dec = Decoder(hand, spec, dtype=torch.float64)
+    mesh = trimesh.Trimesh(hand.verts, hand.faces, process=False)
+    ref = np.zeros_like(hand.verts)  # area-weighted: a loop over trimesh's faces
+    for f, normal, area in zip(hand.faces, mesh.face_normals, mesh.area_faces, strict=True):
+        ref[f] += area * normal
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    assert np.allclose(dec.normals.numpy(), ref, atol=1e-6)
+    q = random_quats(3, seed=5)
+    n = dec.normals
+    for off in (dec.identity_corrective(), dec.pose_corrective(q)):
+        along = (off * n).sum(-1, keepdim=True)
+        assert off.abs().max() > 1e-3
+        assert torch.allclose(off, along * n, atol=1e-12)  # nothing across the normal
+    rest = np.tile([1.0, 0.0, 0.0, 0.0], 22)
+    got = dec.pose_corrective(q).detach().numpy()
+    for b in range(3):  # the relative input's definition, one number a vertex, times the normal
+        qn = q[b].numpy() / np.linalg.norm(q[b].numpy(), axis=1, keepdims=True)
+        x = np.where(qn[:, :1] < 0, -qn, qn).reshape(-1) - rest
+        x[:4] = 0.0
+        amount = _np_mlp(dec.pose_mlp, x) - _np_mlp(dec.pose_mlp, np.zeros(88))
+        np.testing.assert_allclose(got[b], amount[:, None] * ref, atol=1e-6)
+    rest_q = torch.zeros(1, 22, 4, dtype=torch.float64)
+    rest_q[..., 0] = 1
+    assert dec.pose_corrective(rest_q).abs().max() < 1e-12
+    fast = FastDecoder.from_decoder(dec)
+    root = torch.randn(3, 3, dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.allclose(fast(q.float(), root.float()).double(), dec(q, root), atol=1e-3)
+        assert not torch.allclose(dec(q, root), lbs_baseline(dec)(q, root), atol=1e-3)
+    state = Decoder.from_state(dec.describe(), dec.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(state(q, root), dec(q, root))

@@ -8,6 +8,8 @@ import trimesh
 
 from dhmlite.errors import InputError
 from dhmlite.model.losses import (
+    closest_on_mesh,
+    scan_loss,
     DepthLossSettings,
     PenetrationSpheres,
     beyond_plane,
@@ -484,3 +486,57 @@ def test_objective_wrist_plane_is_the_posed_wrists_x_axis():
         np.testing.assert_allclose(normal.numpy(), axis, atol=1e-12)
         np.testing.assert_allclose(point.numpy(), root.numpy() + dist * axis, atol=1e-9)
     assert DepthObjective(hand, faces, TrainConfig(), terms=("depth",)).wrist_cut is None  # the paper: off
+
+
+def _grid(n: int = 6, size: float = 10.0):
+    """A flat square mesh in z = 0, ``n x n`` vertices over ``size`` mm."""
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n), indexing="ij")
+    verts = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return verts, faces
+
+
+def test_closest_on_mesh_barycentrics_rebuild_the_closest_point():
+    """Open3D's closest points, as barycentrics: their combination is the closest point,
+    at the distance given; on a plane it is the point's foot."""
+    verts, faces = _grid()
+    pts = np.random.default_rng(0).uniform([1, 1, -3], [9, 9, 3], (50, 3))
+    face, bary, dist = closest_on_mesh(pts, verts, faces)
+    p = (bary[:, :, None] * verts[faces[face]]).sum(1)
+    np.testing.assert_allclose(p[:, :2], pts[:, :2], atol=1e-4)
+    np.testing.assert_allclose(p[:, 2], 0.0, atol=1e-5)
+    np.testing.assert_allclose(dist, np.abs(pts[:, 2]), atol=1e-4)
+    assert (bary >= -1e-6).all() and np.allclose(bary.sum(1), 1.0)
+
+
+def test_scan_loss_closed_form_limits_and_gradient():
+    """Points at heights h over a plane: the loss is mean(h^2) over the points within
+    max_mm and in keep; its gradient matches finite differences (float64)."""
+    verts, faces = _grid()
+    rng = np.random.default_rng(1)
+    h = np.r_[rng.uniform(-2, 2, 30), 8.0, -9.0]  # the last two beyond max_mm
+    pts = np.c_[rng.uniform(1, 9, (32, 2)), h]
+    V = torch.tensor(verts[None], dtype=torch.float64, requires_grad=True)
+    F = torch.as_tensor(faces)
+    X = torch.as_tensor(pts[None])
+    loss = scan_loss(V, F, X, max_mm=5.0)
+    assert abs(float(loss.detach()) - float(np.mean(h[:30] ** 2))) < 1e-5
+    keep = torch.ones(1, 32, dtype=torch.bool)
+    keep[0, :10] = False
+    assert abs(float(scan_loss(V, F, X, keep, max_mm=5.0).detach()) - float(np.mean(h[10:30] ** 2))) < 1e-5
+    none = scan_loss(V, F, X, torch.zeros_like(keep), reduction="none")
+    assert none.shape == (1,) and float(none.detach()) == 0.0
+    # the gradient against central differences of the same objective
+    V2 = torch.tensor(verts[None] + rng.normal(0, 0.05, (1, len(verts), 3)), dtype=torch.float64, requires_grad=True)
+    loss = scan_loss(V2, F, X, max_mm=5.0)
+    (grad,) = torch.autograd.grad(loss, V2)
+    eps = 1e-6
+    for v in (8, 14, 15, 21, 27):  # along the plane's normal (the term holds the normals)
+        up, down = V2.detach().clone(), V2.detach().clone()
+        up[0, v, 2] += eps
+        down[0, v, 2] -= eps
+        fd = (float(scan_loss(up, F, X)) - float(scan_loss(down, F, X))) / (2 * eps)
+        assert abs(fd - float(grad[0, v, 2])) < 1e-4 * max(1.0, abs(fd)), (v, fd, float(grad[0, v, 2]))
+    assert grad[0, :, 2].abs().max() > 1e-3
