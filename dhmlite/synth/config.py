@@ -167,6 +167,15 @@ def load_config(path: str | os.PathLike | None = None, quick: bool = False,
     return cfg
 
 
+def config_from_dict(values: dict, where: str = "studio config") -> StudioConfig:
+    """The :class:`StudioConfig` that :meth:`StudioConfig.to_dict` gave ``values`` (e.g. the
+    ``"config"`` a studio stores in ``truth/subject.json``), checked; its digest is the
+    original's."""
+    cfg = StudioConfig()
+    _merge(cfg, values, where)
+    return validate_config(cfg)
+
+
 def validate_config(cfg: StudioConfig) -> StudioConfig:
     """Raise :class:`InputError` for settings out of range."""
     def need(ok, msg):
