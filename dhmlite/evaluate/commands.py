@@ -6,13 +6,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dhmlite.pose import POSE_METHODS
+
 EVALUATE = """\
 Evaluate a trained run on its subject's test frames, the paper's protocol: every test
 frame (the rest -> pose -> rest sequences), posed from its keypoints by the run's pose
-solver (as a user's decode), rendered at the 4 fixed views of the view bank (top,
-bottom, left, right) and scored by L_DM, the training loss; the same for the template
-posed by LBS alone (no correctives, the same poses). Where the subject has true meshes
-(the studio's truth/meshes), the vertex error in mm too; with the true poses as well
+solver (as a user's decode: the closed form, or with --pose-solve fit the fitted solve,
+as decode --pose-solve fit), rendered at the 4 fixed views of the view bank (top, bottom,
+left, right) and scored by L_DM, the training loss; the same for the template posed by
+LBS alone (no correctives, the same poses). Where the subject has true meshes (the
+studio's truth/meshes), the vertex error in mm too; with the true poses as well
 (truth/poses.npz), the vertex error and the symmetric surface-to-surface distance of
 both meshes decoded at the true poses.
 
@@ -65,6 +68,10 @@ def register(sub, formatter):
     p.add_argument("--no-figures", action="store_true", help="metrics and report only")
     p.add_argument("--surface-points", type=int, default=5000,
                    help="points sampled on each surface for the surface distance at the true poses (0: skip)")
+    p.add_argument("--pose-solve", choices=POSE_METHODS, default="closed",
+                   help="how the test frames' keypoints are solved to poses: closed (the paper's closed form, "
+                        "as decode does by default) or fit (least squares with joint limits on top of it, "
+                        "decode --pose-solve fit)")
     p.set_defaults(func=run_evaluate)
 
     q = sub.add_parser("experiments", help="the paper's comparisons (a)-(f) as one table",
@@ -90,7 +97,7 @@ def run_evaluate(args) -> int:
 
     settings = EvalSettings(stride=args.stride, batch_size=args.batch_size, timing_frames=args.timing_frames,
                             device=args.device, which=args.checkpoint, figures=not args.no_figures,
-                            surface_points=args.surface_points)
+                            surface_points=args.surface_points, pose_solve=args.pose_solve)
     ev = evaluate_run(args.run, args.subject, args.out, settings, quiet=getattr(args, "quiet", False))
     print(f"{ev.report}: {ev.summary()}")
     return 0

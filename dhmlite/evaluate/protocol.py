@@ -123,7 +123,8 @@ METRIC_KEYS: dict[str, str] = {
                         "(dhmlite.runtime.FastDecoder, fp32, batch 1, poses -> mesh, this machine), ms",
     "decode_ms_p90": "90th percentile of the same, ms",
     "baseline_lbs_decode_ms_median": "median decode time of the LBS baseline, ms",
-    "pose_solve_ms_median": "median time of the pose solver (21 keypoints -> 22 rotations, batch 1), ms",
+    "pose_solve_ms_median": "median time of the pose solver (21 keypoints -> 22 rotations, batch 1; the method "
+                            "of settings.pose_solve), ms",
     "best_frames": "ids of the 4 frames with the lowest model L_DM (green in the figures)",
     "worst_frames": "ids of the 4 frames with the highest model L_DM (red in the figures)",
     "run": "the run folder", "checkpoint": "the checkpoint evaluated", "epoch": "its epoch",
@@ -153,6 +154,9 @@ class EvalSettings:
         surface_points: points sampled on each surface for the surface distance at the
             true poses (fixed seeds; the standard error of a frame's mean is well under
             0.05 mm at 5000). 0: not measured.
+        pose_solve: how the test frames' keypoints are solved to poses, the
+            :class:`~dhmlite.pose.solver.PoseSolver` method: ``"closed"`` (the paper's
+            closed form, default) or ``"fit"`` (least squares with joint limits on top).
     """
 
     stride: int = 1
@@ -165,8 +169,13 @@ class EvalSettings:
     figures: bool = True
     antialias: bool = True
     surface_points: int = 5000
+    pose_solve: str = "closed"
 
     def __post_init__(self):
+        from dhmlite.pose import POSE_METHODS
+
+        if self.pose_solve not in POSE_METHODS:
+            raise InputError(f"expected one of {POSE_METHODS}, got {self.pose_solve!r}", "pose_solve")
         for name, lo in (("stride", 1), ("batch_size", 1), ("n_marked", 1), ("timing_frames", 0),
                          ("warmup", 0), ("surface_points", 0)):
             v = getattr(self, name)
@@ -188,7 +197,7 @@ def test_frames(subject) -> list:
     return frames
 
 
-def test_poses(frames, hand, bone_lengths, solver=None) -> tuple[torch.Tensor, torch.Tensor]:
+def test_poses(frames, hand, bone_lengths, solver=None, method: str = "closed") -> tuple[torch.Tensor, torch.Tensor]:
     """Poses of ``frames`` from their keypoints, as a user's decode solves them.
 
     Args:
@@ -196,11 +205,12 @@ def test_poses(frames, hand, bone_lengths, solver=None) -> tuple[torch.Tensor, t
         hand: the decoder's template (``run.hand``); its bind frames define the rotations.
         bone_lengths: ``(22,)`` mm, the run's (``run.bone_lengths``).
         solver: optional prebuilt :class:`dhmlite.pose.solver.PoseSolver` of ``hand``.
+        method: the solver's method where ``solver`` is None (``"closed"`` or ``"fit"``).
 
     Returns:
         ``quaternions (N, 22, 4)`` float64 (w, x, y, z) and ``root (N, 3)`` float64 mm.
     """
-    solver = solver or PoseSolver(hand, dtype=torch.float64)
+    solver = solver or PoseSolver(hand, dtype=torch.float64, method=method)
     kp = torch.as_tensor(np.stack([f.keypoints for f in frames]), dtype=torch.float64)
     pose = solver(kp, torch.as_tensor(np.asarray(bone_lengths), dtype=torch.float64))
     return pose.quaternions, pose.root
@@ -491,7 +501,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     frames = test_frames(subj)
     ids, seqs = [f.id for f in frames], [f.sequence for f in frames]
     views = load_fixed_views(subj, ids, settings.stride)
-    q, root = test_poses(frames, r.hand, r.bone_lengths)
+    q, root = test_poses(frames, r.hand, r.bone_lengths, method=settings.pose_solve)
     N = len(ids)
     truth = load_truth_meshes(frames, decoder.n_verts)
     true_poses = None if truth is None else load_true_poses(subj, ids)
@@ -539,7 +549,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             times = decode_times(FastDecoder.from_decoder(decoder), q, root, settings.timing_frames, settings.warmup)
             times_b = decode_times(FastDecoder.from_decoder(base), q, root, settings.timing_frames,
                                    settings.warmup)  # fmt: skip
-            solver32 = PoseSolver(r.hand)
+            solver32 = PoseSolver(r.hand, method=settings.pose_solve)
             solve = pose_solve_times(solver32, np.stack([f.keypoints for f in frames]), r.bone_lengths,
                                      settings.timing_frames, settings.warmup)
     finally:
@@ -841,7 +851,9 @@ def write_report(path: Path, ev: Evaluation) -> None:
         f"Run `{m['run']}` (checkpoint `{Path(m['checkpoint']).name}`, epoch {m['epoch']}) on subject "
         f"`{m['subject']}`: {m['n_test_frames']} test frames, each scored at the {len(m['views'])} fixed views "
         f"({', '.join(m['views'])}) of {m['image_size'][0]}x{m['image_size'][1]} pixels. Poses come from the "
-        "frames' keypoints through the run's pose solver, as a user's decode gets them. L_DM is the "
+        "frames' keypoints through the run's pose solver (the "
+        + ("fitted solve" if m["settings"].get("pose_solve") == "fit" else "closed form")
+        + "), as a user's decode gets them. L_DM is the "
         "training loss (smooth-L1 depth difference over the union of silhouettes, forearm removed by "
         "the wrist mask, mean over all pixels).", "",
         "| | ours | LBS only | change |", "| --- | --- | --- | --- |",

@@ -110,6 +110,7 @@ from torch import nn
 
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
+from dhmlite.pose import POSE_METHODS
 from dhmlite.pose.fit import FitModel, FitSettings, fill_missing, fit_pose
 from dhmlite.rig.hand import (
     DIGITS,
@@ -135,7 +136,7 @@ __all__ = [
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 #: How :class:`PoseSolver` solves: the paper's closed form, or the fit on top of it (dhmlite.pose.fit).
-METHODS = ("closed", "fit")
+METHODS = POSE_METHODS
 #: Where :class:`PoseSolver` puts the wrist: the rigid palm's least-squares fit, or the wrist keypoint.
 ROOT_MODES = ("palm", "wrist")
 #: Keypoints whose palm handedness (+1: the template's, -1: its mirror image) is below

@@ -5,11 +5,20 @@ The stage is imported when a command runs, so ``--help`` stays fast.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
 
-from dhmlite.runtime import PRECISIONS, STREAM_FORMATS
+from dhmlite.pose import POSE_METHODS
+from dhmlite.runtime import (
+    FILTERS,
+    ONE_EURO_BETA,
+    ONE_EURO_D_CUTOFF,
+    ONE_EURO_MIN_CUTOFF,
+    PRECISIONS,
+    STREAM_FORMATS,
+)
 
 _MODEL_HELP = (
     "RUN: a run folder written by `train` (its best checkpoint), a checkpoint .pt, or a\n"
@@ -17,6 +26,37 @@ _MODEL_HELP = (
     "template posed by skinning alone (no correctives), with a subject folder's mean bone\n"
     "lengths over its training keypoints (as `train` computes them), else the template's."
 )
+
+
+class _Given(argparse.Action):
+    """Store the value and note that the flag was given (``args.given_flags``)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        namespace.given_flags = (getattr(namespace, "given_flags", None) or set()) | {option_string}
+
+
+def keypoint_filter(args):
+    """The filter ``decode --filter`` asks for (a fresh one), or None; ``--min-cutoff`` or
+    ``--beta`` without ``--filter one-euro`` is refused (a flag given is the user's)."""
+    from dhmlite.errors import InputError
+
+    if args.filter == "none":
+        given = sorted(getattr(args, "given_flags", None) or ())
+        if given:
+            raise InputError("only the One Euro filter takes it: add --filter one-euro", given[0])
+        return None
+    from dhmlite.runtime.filters import OneEuroFilter
+
+    try:
+        return OneEuroFilter(args.min_cutoff, args.beta, ONE_EURO_D_CUTOFF, args.fps)
+    except InputError as e:  # name the flag, not the parameter
+        raise InputError(e.detail, "--" + str(e.where).replace("_", "-")) from None
+
+
+def filter_summary(filt) -> dict | None:
+    return None if filt is None else {"name": "one-euro", "min_cutoff": filt.min_cutoff, "beta": filt.beta,
+                                      "d_cutoff": filt.d_cutoff, "fps": filt.fps}  # fmt: skip
 
 
 def run_decode(args) -> int:
@@ -29,20 +69,24 @@ def run_decode(args) -> int:
     from dhmlite.runtime.stream import (
         StreamDecoder,
         decode_frames,
+        filter_frames,
         load_model,
         read_frames,
         stream_out,
     )
 
+    filt = keypoint_filter(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     decoder = load_model(args.run)
-    fast = FastDecoder.from_decoder(decoder, args.precision)
+    fast = FastDecoder.from_decoder(decoder, args.precision, pose_solve=args.pose_solve)
     if str(args.keypoints) == "-":
-        stream = StreamDecoder(fast, args.stream_format, args.side)
+        stream = StreamDecoder(fast, args.stream_format, args.side, keypoint_filter=filt)
+        how = "" if filt is None else (f"; One Euro filter (min cutoff {filt.min_cutoff:g} Hz, beta {filt.beta:g}, "
+                                       f"{filt.fps:g} fps where a line has no \"t\")")  # fmt: skip
         print(f"dhmlite decode: streaming; {fast.n_verts} vertices per frame"
-              + (f" ({fast.n_verts * 12} bytes of float32)" if args.stream_format == "f32" else ""),
-              file=sys.stderr, flush=True)  # fmt: skip
+              + (f" ({fast.n_verts * 12} bytes of float32)" if args.stream_format == "f32" else "")
+              + f"; pose solve {fast.pose_solve}" + how, file=sys.stderr, flush=True)  # fmt: skip
         out = sys.stdout.buffer if args.stream_format == "f32" else sys.stdout
         try:
             stream.run(sys.stdin, out, sys.stderr)
@@ -57,6 +101,8 @@ def run_decode(args) -> int:
         print(f"dhmlite decode: frame {i} ({names[i]}): {msg}", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
+    if filt is not None:
+        kp = filter_frames(fast, kp, valid, filt, side=args.side)
     verts = decode_frames(fast, kp, valid, side=args.side, on_error=on_error, where=args.keypoints)
     dt = time.perf_counter() - t0
     if args.out == "-":
@@ -75,7 +121,8 @@ def run_decode(args) -> int:
         export_posed_meshes(verts[ok], faces, folder / "meshes", args.meshes, [names[i] for i in ok])
     summary = {"frames": len(verts), "decoded": len(verts) - len(bad), "bad": bad,
                "verts": fast.n_verts, "seconds": round(dt, 4),
-               "ms_per_frame": round(1e3 * dt / max(1, len(verts)), 4), "precision": args.precision}  # fmt: skip
+               "ms_per_frame": round(1e3 * dt / max(1, len(verts)), 4), "precision": args.precision,
+               "pose_solve": fast.pose_solve, "filter": filter_summary(filt)}  # fmt: skip
     write_json(folder / "decode.json", summary)
     print(f"decoded {summary['decoded']}/{summary['frames']} frames ({summary['ms_per_frame']} ms/frame) "
           f"-> {folder}/verts.npz" + (f", {folder}/meshes/*.{args.meshes}" if args.meshes else ""))
@@ -203,9 +250,21 @@ def register(sub, formatter):
             "Handedness: each frame's palm is compared with the template's; a left hand given as\n"
             "right (or the reverse) is a bad frame, and a file whose frames all are the other\n"
             "hand is refused with a message to pass --side.\n\n"
+            "Filtering (--filter one-euro): the keypoints of each good frame go through a One Euro\n"
+            "filter (Casiez et al., CHI 2012: a low-pass filter whose cutoff rises with speed, so\n"
+            "a still hand stops jittering and a fast one does not lag) before the pose solve, in\n"
+            "frame order, at --fps frames a second (streaming: at a line's \"t\", seconds, where it\n"
+            "has one). Bad frames do not feed it; the filter resumes from its state after them.\n"
+            "The defaults were tuned on the studio's validation sequences at 30 fps with 2 mm\n"
+            "keypoint noise (bench/filter.py); a noisier or faster source may want others.\n\n"
+            "Pose solve (--pose-solve): closed, the paper's closed form (fast, the default); fit,\n"
+            "least squares of the keypoints with the hand's joint limits on top of it (more\n"
+            "accurate on noisy keypoints, some 15 ms a frame instead of 0.2).\n\n"
             "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
             "OMP_WAIT_POLICY=PASSIVE: spinning OpenMP workers can make a frame 10-20x slower.\n\n"
-            "example:  producer | dhmlite decode RUN --keypoints - --stream-format jsonl"
+            "examples:\n"
+            "  producer | dhmlite decode RUN --keypoints - --stream-format jsonl\n"
+            "  dhmlite decode RUN -k - --filter one-euro < studio/keypoints/sequences/seq00_fist.jsonl"
         ),
         formatter_class=formatter,
     )
@@ -227,6 +286,22 @@ def register(sub, formatter):
                         "uint8 activations (fbgemm); int8w: int8 weights, bfloat16 activations "
                         "(torch._weight_int8pack_mm); see bench/decode.py for speed and error")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--filter", choices=FILTERS, default="none",
+                   help="smooth the keypoints over time before the pose solve: none, or one-euro "
+                        "(the One Euro filter; see above)")
+    p.add_argument("--min-cutoff", type=float, default=ONE_EURO_MIN_CUTOFF, metavar="HZ", action=_Given,
+                   help="One Euro: the cutoff frequency for a still hand, Hz; lower removes more jitter and lags "
+                        "more")
+    p.add_argument("--beta", type=float, default=ONE_EURO_BETA, metavar="X", action=_Given,
+                   help="One Euro: how fast the cutoff rises with the keypoints' speed, Hz per mm/s; higher lags "
+                        "less on fast motion and lets more jitter through (0: a fixed low-pass filter at "
+                        "--min-cutoff)")
+    p.add_argument("--fps", type=float, default=30.0,
+                   help="the keypoints' frame rate, frames per second: the filter's time step (streaming: where "
+                        "a line has no \"t\")")
+    p.add_argument("--pose-solve", choices=POSE_METHODS, default="closed",
+                   help="keypoints -> pose: closed (the paper's closed form) or fit (least squares "
+                        "with joint limits on top of it; slower, more accurate on noisy keypoints)")
     p.set_defaults(func=run_decode)
 
     e = sub.add_parser(

@@ -232,11 +232,12 @@ class FastDecoder(nn.Module):
     """
 
     def __init__(self, rest, w1t, b1, w2t, bind, weights, parents, faces, bone_lengths,
-                 precision: str = "fp32", joint_names=None):
+                 precision: str = "fp32", joint_names=None, pose_solve: str = "closed"):  # fmt: skip
         super().__init__()
         if precision not in PRECISIONS:
             raise InputError(f"expected one of {PRECISIONS}, got {precision!r}", "precision")
         self.precision = precision
+        self._pose_solve = "closed"
         parents = np.asarray(parents, dtype=np.int64)
         perm, self._plan = _level_plan(parents)
         self.n_joints = J = len(parents)
@@ -284,12 +285,16 @@ class FastDecoder(nn.Module):
         self._solver = None
         self._graphs: dict = {}
         self._trace_failed = False
+        self.pose_solve = pose_solve
 
     # ------------------------------------------------------------------ building
     @classmethod
     @torch.no_grad()
-    def from_decoder(cls, decoder, precision: str = "fp32") -> FastDecoder:
+    def from_decoder(cls, decoder, precision: str = "fp32", pose_solve: str = "closed") -> FastDecoder:
         """Bake a :class:`~dhmlite.model.decoder.Decoder` (LBS skinning only).
+
+        ``pose_solve``: how :meth:`from_keypoints` and :meth:`solve` solve poses
+        (:attr:`pose_solve`).
 
         ``precision``: ``"fp32"`` (exact up to float32 rounding), ``"bf16"`` (the pose
         corrective's last layer in bfloat16; it pays at large batches, with AMX) or
@@ -320,7 +325,7 @@ class FastDecoder(nn.Module):
             rest = rest + b2.view(-1, 3)
         fast = cls(rest.to(dt), w1t, b1, w2t, decoder.bind.detach().double(), decoder.weights.detach(),
                    decoder.parents.cpu().numpy(), decoder.faces, decoder.bone_lengths.detach(), precision,
-                   decoder.joint_names)
+                   decoder.joint_names, pose_solve)
         return fast.to(decoder.template.device).eval()
 
     # ------------------------------------------------------------------ workspaces
@@ -446,16 +451,34 @@ class FastDecoder(nn.Module):
         return blend_skin(_top_rows(A), self.weights_t, x).transpose(1, 2).contiguous()
 
     # ------------------------------------------------------------------ keypoints
+    @property
+    def pose_solve(self) -> str:
+        """How keypoints are solved to poses: ``"closed"`` (default; the paper's closed form,
+        traced: :meth:`solve_graph`) or ``"fit"`` (``PoseSolver(method="fit")``, least
+        squares of the keypoints with joint limits on top of it, eager: some 15 ms a frame
+        against 0.2 at batch 1 on 2 cores). Settable."""
+        return self._pose_solve
+
+    @pose_solve.setter
+    def pose_solve(self, method: str) -> None:
+        from dhmlite.pose import POSE_METHODS
+
+        if method not in POSE_METHODS:
+            raise InputError(f"expected one of {POSE_METHODS}, got {method!r}", "pose_solve")
+        if method != self._pose_solve:
+            self._solver = None
+        self._pose_solve = method
+
     def pose_solver(self):
-        """The :class:`dhmlite.pose.solver.PoseSolver` for this decoder's skeleton (built on
-        first use, kept on the decoder's device)."""
+        """The :class:`dhmlite.pose.solver.PoseSolver` for this decoder's skeleton, of method
+        :attr:`pose_solve` (built on first use, kept on the decoder's device)."""
         if self._solver is None:
             try:
                 from dhmlite.pose.solver import PoseSolver
             except ImportError:
                 raise InputError("the pose solver (dhmlite.pose.solver) is not available in this "
                                  "installation", "keypoints") from None
-            self._solver = PoseSolver(self.hand()).to(self.rest.device)
+            self._solver = PoseSolver(self.hand(), method=self.pose_solve).to(self.rest.device)
         return self._solver
 
     def solve(self, keypoints: torch.Tensor, side: str = "right"):
@@ -476,12 +499,13 @@ class FastDecoder(nn.Module):
         keypoints of the other hand than ``side`` raise :class:`InputError`
         (:meth:`dhmlite.pose.solver.PoseSolver.check_side`).
 
-        The pose solve runs as a traced graph (:meth:`solve_graph`) where it can: the same
-        ops as :meth:`solve`, without Python between them."""
+        The closed-form pose solve runs as a traced graph (:meth:`solve_graph`) where it
+        can: the same ops as :meth:`solve`, without Python between them; the fit
+        (:attr:`pose_solve` ``"fit"``) runs eagerly."""
         with torch.inference_mode():
             kp = self._keypoints(keypoints)
             graph = None
-            if side in ("right", "left") and bool(torch.isfinite(kp).all()):
+            if self.pose_solve == "closed" and side in ("right", "left") and bool(torch.isfinite(kp).all()):
                 graph = self.solve_graph(kp.shape[0])
             if graph is None:  # the eager solver; it names a bad side, a frame with NaN or of the other hand
                 pose = self.pose_solver()(kp, self.bone_lengths, side=side)

@@ -272,6 +272,31 @@ def check_side_of_frames(fast, kp: np.ndarray, valid: np.ndarray, side: str = "r
                          f"pass --side {other}", where)  # fmt: skip
 
 
+def filter_frames(fast, kp: np.ndarray, valid: np.ndarray, keypoint_filter, side: str = "right") -> np.ndarray:
+    """``kp (T, 21, 3)`` mm run through ``keypoint_filter`` (e.g. a
+    :class:`~dhmlite.runtime.filters.OneEuroFilter`, fresh: one frame per call, in order):
+    ``(T, 21, 3)``. Only the frames that can be decoded feed it (no :func:`frame_error`, the
+    template's size, the hand of ``side``: what :func:`decode_frames` would refuse one by
+    one); the others come back as they were, and only the filter's clock moves for them
+    (``keypoint_filter.skip()``), so one bad frame does not spoil its neighbours."""
+    T = len(kp)
+    good = np.array([frame_error(kp[i], valid[i]) is None for i in range(T)], dtype=bool)
+    idx = np.flatnonzero(good)
+    if len(idx):
+        ok = np.array([size_error(float(r)) is None for r in size_ratio(fast, kp[idx])])
+        k = torch.as_tensor(kp[idx], dtype=torch.float32)
+        with torch.inference_mode():
+            h = fast.pose_solver().handedness(mirror_points(k) if side == "left" else k)
+        good[idx] = ok & (h >= -HANDEDNESS_MARGIN).numpy()
+    out = np.array(kp, dtype=np.float64, copy=True)
+    for i in range(T):  # a recursion in time
+        if good[i]:
+            out[i] = keypoint_filter(kp[i])
+        else:
+            keypoint_filter.skip()
+    return out
+
+
 def decode_frames(fast, kp: np.ndarray, valid: np.ndarray, batch: int = 64, side: str = "right",
                   on_error=None, where=None) -> np.ndarray:
     """Decode ``kp (T, 21, 3)`` mm in batches: ``(T, V, 3)`` float32 mm, NaN rows for the
@@ -313,17 +338,24 @@ class StreamDecoder:
     """The streaming loop: one JSON frame per input line -> one output frame per line.
 
     Input lines: a list of 21 ``[x, y, z]`` (mm; ``null`` for a missing keypoint) or
-    ``{"keypoints": [...], "valid": [...], "units": "mm", "id": ...}``; blank lines are
-    skipped. Output per line: ``f32``: ``V * 3`` little-endian float32 (x, y, z per vertex,
-    mm; all NaN for a bad frame, so the output stays aligned with the input); ``jsonl``:
-    ``{"frame": n, "id": ..., "verts": [[x, y, z], ...]}`` or ``{"frame": n, "error": ...}``.
-    A bad line never stops the loop: its error goes to ``err`` (stderr).
+    ``{"keypoints": [...], "valid": [...], "units": "mm", "id": ..., "t": seconds}``; blank
+    lines are skipped. Output per line: ``f32``: ``V * 3`` little-endian float32 (x, y, z
+    per vertex, mm; all NaN for a bad frame, so the output stays aligned with the input);
+    ``jsonl``: ``{"frame": n, "id": ..., "verts": [[x, y, z], ...]}`` or ``{"frame": n,
+    "error": ...}``. A bad line never stops the loop: its error goes to ``err`` (stderr).
+
+    ``keypoint_filter``: e.g. a :class:`~dhmlite.runtime.filters.OneEuroFilter`, applied
+    to each good frame's keypoints before the pose solve, at the line's ``"t"`` where it
+    gives one (seconds, increasing), else at the filter's frame rate; a bad frame (not
+    JSON, missing or NaN keypoints, wrong units or size, the other hand) does not feed it,
+    only its clock moves (:meth:`~dhmlite.runtime.filters.OneEuroFilter.skip`).
     """
 
-    def __init__(self, fast, fmt: str = "f32", side: str = "right", decimals: int = 3):
+    def __init__(self, fast, fmt: str = "f32", side: str = "right", decimals: int = 3, keypoint_filter=None):
         if fmt not in STREAM_FORMATS:
             raise InputError(f"expected one of {STREAM_FORMATS}, got {fmt!r}", "--stream-format")
         self.fast, self.fmt, self.side, self.decimals = fast, fmt, side, decimals
+        self.keypoint_filter = keypoint_filter
         self.buffer = torch.empty(1, fast.n_verts, 3)
         self.nan = np.full((fast.n_verts, 3), np.nan, dtype="<f4").tobytes()
         self.frames = self.errors = 0
@@ -332,17 +364,31 @@ class StreamDecoder:
         """``(verts (V, 3) float32 or None, error message or None, id)`` for one line."""
         return self._decode(line)[:3]
 
+    def _skip(self, t=None) -> None:
+        """A bad frame: the filter's clock moves (where ``t`` is a time it can take)."""
+        if self.keypoint_filter is not None:
+            try:
+                self.keypoint_filter.skip(t)
+            except InputError:
+                pass
+
     def _decode(self, line: str):
-        """:meth:`decode_line`'s triple and the line's keypoints ``(21, 3)`` mm (None where
-        the line holds none)."""
+        """:meth:`decode_line`'s triple and the line's keypoints ``(21, 3)`` mm as parsed
+        (before any filter; None where the line holds none)."""
         try:
             obj = json.loads(line)
         except json.JSONDecodeError as e:
+            self._skip()
             return None, f"not valid JSON ({e.msg} at column {e.colno})", None, None
         fid = obj.get("id") if isinstance(obj, dict) else None
+        t = obj.get("t") if isinstance(obj, dict) else None
+        if t is not None and (isinstance(t, bool) or not isinstance(t, int | float)):
+            self._skip()
+            return None, f"'t' must be a time in seconds, got {t!r}"[:200], fid, None
         try:
             kp, valid, _ = _frame_from_json(obj, "frame")
         except InputError as e:
+            self._skip(t)
             return None, e.detail, fid, None
         v, err = None, frame_error(kp, valid)
         if err is None:
@@ -352,9 +398,19 @@ class StreamDecoder:
                        "give \"units\" in the frame")  # fmt: skip
             else:
                 err = size_error(float(size_ratio(self.fast, kp[None])[0]))
+        solve = kp
+        if self.keypoint_filter is not None:
+            if err is None:  # the other hand would not be decoded: it must not feed the filter
+                try:
+                    self.fast.pose_solver().check_side(torch.as_tensor(kp[None], dtype=torch.float32), self.side)
+                    solve = self.keypoint_filter(kp, t)
+                except InputError as e:
+                    err = e.detail
+            if err is not None:
+                self._skip(t)
         if err is None:
             try:
-                v = self.fast.from_keypoints(torch.as_tensor(kp[None], dtype=torch.float32), out=self.buffer,
+                v = self.fast.from_keypoints(torch.as_tensor(solve[None], dtype=torch.float32), out=self.buffer,
                                              side=self.side)[0].numpy()  # fmt: skip
             except InputError as e:
                 err = e.detail
@@ -364,8 +420,8 @@ class StreamDecoder:
 
     def decode_lines(self, lines):
         """Yield ``(n, keypoints (21, 3) mm or None, verts or None, error or None, id)`` for
-        every non-blank line of ``lines`` (str or bytes), numbered from 0; no line's error
-        stops the loop."""
+        every non-blank line of ``lines`` (str or bytes), numbered from 0; the keypoints as
+        the line gave them (before any filter); no line's error stops the loop."""
         n = 0
         for line in lines:
             if isinstance(line, bytes):

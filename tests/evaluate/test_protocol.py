@@ -284,3 +284,24 @@ def test_cli_and_bad_input(run, subject, tmp_path, capsys):
     (moved / "run.json").write_text(json.dumps(meta))
     assert main(["-q", "evaluate", str(moved)]) == 2
     assert "--subject" in capsys.readouterr().err
+
+
+def test_pose_solve_fit(run, subject, tmp_path):
+    """`evaluate --pose-solve fit` solves the test frames as `decode --pose-solve fit` does."""
+    from dhmlite.evaluate.protocol import EvalSettings, evaluate_run, test_poses
+    from dhmlite.io import load_subject
+    from dhmlite.model import PoseSolver, load_run
+
+    with pytest.raises(InputError, match="pose_solve"):
+        EvalSettings(pose_solve="exact")
+    dec = load_run(run)
+    test = load_subject(subject).split("test")
+    bl = dec.bone_lengths.double().numpy()
+    q, root = test_poses(test, dec.hand(), bl, method="fit")
+    kp = torch.as_tensor(np.stack([f.keypoints for f in test]), dtype=torch.float64)
+    want = PoseSolver(dec.hand(), dtype=torch.float64, method="fit")(kp, torch.as_tensor(bl))
+    assert torch.equal(q, want.quaternions) and torch.equal(root, want.root)
+    ev = evaluate_run(run, subject, tmp_path / "ev", EvalSettings(pose_solve="fit", figures=False, timing_frames=2,
+                                                                  warmup=0, surface_points=0), quiet=True)  # fmt: skip
+    assert ev.metrics["settings"]["pose_solve"] == "fit" and ev.metrics["pose_solve_ms_median"] > 0
+    assert "fitted solve" in (tmp_path / "ev" / "report.md").read_text()
