@@ -427,7 +427,8 @@ def _write_sequences(out: Path, cfg: StudioConfig, subject: TrueSubject, plan: P
     """Write the full-rate test and validation sequences into the studio folder ``out``:
     ``truth/sequences.npz`` and ``keypoints/sequences/`` (see :func:`write_sequences`).
     ``kept``: id -> ``(rotations (22, 3, 3), root (3,), joints (22, 3))`` of the studio's
-    kept frames; the re-derived frames with those ids must equal them bit for bit."""
+    kept frames; the re-derived frames with those ids must equal them (:func:`_mismatch`),
+    and their rows are written as ``kept`` has them."""
     fr, number = sequence_poses(cfg, subject, plan)
     joints = pose_joints(subject, fr.rotations, fr.root)
     rows = [i for i, fid in enumerate(fr.ids) if fid in kept]
