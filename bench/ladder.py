@@ -8,7 +8,9 @@ directly to the true meshes of the selected training frames, posed at their true
 with a 3D loss (mean vertex distance, full batch, Adam): what the decoder can learn at
 all. ``measure``: the same metrics for trained runs (their ``best`` or ``last`` checkpoints).
 
-Every figure is on the test frames, beside LBS of the run's template:
+Every figure is on the test frames, beside the paper's LBS baseline (as `dhmlite evaluate`:
+the subject's template re-proportioned to its keypoints' mean bone lengths, LBS, no
+correctives, its own solved poses):
 
 - ``vertex``: mean vertex error at the true poses (``truth/poses.npz``), mm;
 - ``normal`` / ``tangential``: the mean of the error's component along the truth's vertex
@@ -50,6 +52,7 @@ def ladder_metrics(subject_folder, decoder) -> dict:
         decode_all,
         load_true_poses,
         load_truth_meshes,
+        paper_template,
         test_frames,
         test_poses,
     )
@@ -62,10 +65,12 @@ def ladder_metrics(subject_folder, decoder) -> dict:
     frames = test_frames(subj)
     ids = [f.id for f in frames]
     decoder = decoder.eval()
-    base = lbs_baseline(decoder).eval()
+    base_hand = paper_template(subj)  # the paper's baseline, as `dhmlite evaluate` has it
+    base = lbs_baseline(base_hand).eval()
     truth = load_truth_meshes(frames, decoder.n_verts)
     q, root = load_true_poses(subj, ids)
     sq, sroot = test_poses(frames, decoder.hand(), decoder.bone_lengths.cpu().numpy())
+    bq, broot = test_poses(frames, base_hand, base_hand.bone_lengths())
     faces = decoder.faces.cpu().numpy()
     normals = vertex_normals(truth, faces)
     region = pose_effects(subj.root, ids, truth) > POSE_REGION_MM
@@ -79,7 +84,8 @@ def ladder_metrics(subject_folder, decoder) -> dict:
         d = at_true[name] - truth
         e = np.linalg.norm(d, axis=-1)
         dn = (d * normals).sum(-1)
-        solved = np.linalg.norm(decode_all(dec, sq, sroot) - truth, axis=-1)
+        solved = np.linalg.norm(decode_all(dec, *((sq, sroot) if name == "model" else (bq, broot))) - truth,
+                                axis=-1)
         out[name] = {
             "vertex": float(e.mean()), "normal": float(np.abs(dn).mean()),
             "tangential": float(np.linalg.norm(d - dn[..., None] * normals, axis=-1).mean()),

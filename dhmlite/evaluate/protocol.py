@@ -7,8 +7,11 @@ rendered from the frame's 4 fixed views of the view bank (top, bottom, left, rig
 ``views/<id>.npz``), and compared with the ground-truth depth by L_DM, the training loss
 (:func:`dhmlite.model.losses.depth_loss`: smooth-L1 over the pixels where either map is
 foreground, forearm removed by the wrist mask, mean over all pixels of a map). The same is
-done for the template posed by LBS alone (:func:`dhmlite.model.decoder.lbs_baseline`: no
-correctives, the same poses), which needs no training and shows what learning bought.
+done for the paper's baseline, the template posed by LBS alone (:func:`paper_baseline`: the
+subject's template re-proportioned to its keypoints' mean bone lengths, LBS, no
+correctives, its poses solved from the same keypoints by the same solver), which needs no
+training and shows what the whole method bought (the run's skeleton fit and skinning
+included, where it uses them).
 
 Where the subject has true meshes (``truth/meshes/<id>.ply``, the template's topology),
 the vertex error (Euclidean distance of each predicted vertex to its true position, mm)
@@ -56,7 +59,7 @@ from dhmlite.io import load_subject
 from dhmlite.io.atomic import atomic_open, atomic_path, write_json
 from dhmlite.io.meshes import load_mesh
 from dhmlite.model.config import TrainConfig
-from dhmlite.model.data import subsample_cameras, wrist_kernel
+from dhmlite.model.data import subject_template, subsample_cameras, wrist_kernel
 from dhmlite.model.decoder import lbs_baseline
 from dhmlite.model.losses import DepthLossSettings, depth_loss, masked_ground_truth
 from dhmlite.model.run import open_run
@@ -463,6 +466,12 @@ def marked_frames(per_frame: np.ndarray, n: int = 4) -> tuple[np.ndarray, np.nda
     return order[:n], order[::-1][:n]
 
 
+def paper_template(subject):
+    """The paper's LBS baseline's template for ``subject``: its hand model re-proportioned to
+    the mean bone lengths of its training frames' keypoints (``train --config paper``'s)."""
+    return subject_template(subject, "mean")[0]
+
+
 def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = None,
                  out: str | os.PathLike | None = None, settings: EvalSettings = EvalSettings(),
                  quiet: bool = False) -> Evaluation:
@@ -496,12 +505,14 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
     out = r.folder / "eval" if out is None else Path(out)
     device = torch.device(settings.device)
     decoder = r.decoder.to(device).eval()
-    base = lbs_baseline(decoder).eval()
+    base_hand = paper_template(subj)
+    base = lbs_baseline(base_hand).to(device).eval()
 
     frames = test_frames(subj)
     ids, seqs = [f.id for f in frames], [f.sequence for f in frames]
     views = load_fixed_views(subj, ids, settings.stride)
     q, root = test_poses(frames, r.hand, r.bone_lengths, method=settings.pose_solve)
+    qb, rootb = test_poses(frames, base_hand, base_hand.bone_lengths(), method=settings.pose_solve)
     N = len(ids)
     truth = load_truth_meshes(frames, decoder.n_verts)
     true_poses = None if truth is None else load_true_poses(subj, ids)
@@ -511,13 +522,13 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
         bar.set_description("evaluate: model depth")
         L = fixed_view_losses(decoder, q, root, views, settings.batch_size, bar, settings.antialias)
         bar.set_description("evaluate: LBS depth")
-        Lb = fixed_view_losses(base, q, root, views, settings.batch_size, bar, settings.antialias)
+        Lb = fixed_view_losses(base, qb, rootb, views, settings.batch_size, bar, settings.antialias)
         err = err_b = None
         if truth is not None:
             bar.set_description("evaluate: vertex error")
             err = vertex_errors(decode_all(decoder, q, root, settings.batch_size), truth).astype(np.float32)
             bar.update(1)
-            err_b = vertex_errors(decode_all(base, q, root, settings.batch_size), truth).astype(np.float32)
+            err_b = vertex_errors(decode_all(base, qb, rootb, settings.batch_size), truth).astype(np.float32)
             bar.update(1)
         true_err, region_err, region, surf, surf_s = {}, {}, None, None, None
         if true_poses is not None:
@@ -547,7 +558,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
         times = times_b = solve = None
         if settings.timing_frames:
             times = decode_times(FastDecoder.from_decoder(decoder), q, root, settings.timing_frames, settings.warmup)
-            times_b = decode_times(FastDecoder.from_decoder(base), q, root, settings.timing_frames,
+            times_b = decode_times(FastDecoder.from_decoder(base), qb, rootb, settings.timing_frames,
                                    settings.warmup)  # fmt: skip
             solver32 = PoseSolver(r.hand, method=settings.pose_solve)
             solve = pose_solve_times(solver32, np.stack([f.keypoints for f in frames]), r.bone_lengths,

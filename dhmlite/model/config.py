@@ -1,6 +1,7 @@
 """Training settings: one typed dataclass, read from TOML or YAML, overridable per field.
 
-Precedence (later wins): the defaults below (the paper's configuration) < a preset
+Precedence (later wins): the defaults below (the best configuration measured, beyond the
+paper; ``--config paper`` is the paper's own) < a preset
 (``--quick`` loads ``configs/quick.toml``) < ``--config FILE`` < ``--set key=value`` and
 the per-field flags (``--lr 1e-4``). Files are flat tables of the field names below (an
 optional ``[train]`` table is read the same way). An unknown key or a value of the wrong
@@ -17,7 +18,14 @@ from pathlib import Path
 from dhmlite.errors import InputError
 from dhmlite.io.atomic import atomic_open
 from dhmlite.io.files import parse_toml, read_text
-from dhmlite.model.options import CORRECTIVES, DEPTH_MASKS, OFFSETS, POSE_INPUTS, SKELETONS, SKINNING_METHODS
+from dhmlite.model.options import (
+    CORRECTIVES,
+    DEPTH_MASKS,
+    OFFSETS,
+    POSE_INPUTS,
+    SKELETONS,
+    SKINNING_METHODS,
+)
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -33,7 +41,7 @@ CHOICES = {
     "skeleton": SKELETONS,
     "refine_pose": ("none", "root", "full"),
     "wrist_cut": ("none", "template", "joint"),
-    "pose_init": ("keypoints", "scan"),
+    "pose_init": ("keypoints", "scan", "truth"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
 
@@ -44,7 +52,8 @@ def _f(default, help: str):
 
 @dataclass
 class TrainConfig:
-    """How to train a decoder. Defaults are the paper's configuration."""
+    """How to train a decoder. The defaults are the best configuration measured on the studio
+    (docs/accuracy.md); ``configs/paper.toml`` (``--config paper``) is the paper's."""
 
     # ------------------------------------------------------------- data
     frames: str = _f("selection", "training frames: 'selection' (selection.json), 'all' training frames, "
@@ -52,28 +61,28 @@ class TrainConfig:
     n_random: int = _f(24, "how many random training frames when frames = 'random'")
     repeats: int = _f(3, "times each training frame appears per epoch (24 x 3 = 72 items)")
     batch_size: int = _f(8, "items per optimisation step (the global batch, over all processes)")
-    views: int = _f(60, "random views per item per step, drawn from the frame's view bank")
+    views: int = _f(20, "random views per item per step, drawn from the frame's view bank")
     forearm_cone: float = _f(0.0, "leave out training views within this many degrees of looking up the "
                              "forearm at the wrist (0 = keep all, the paper); see ViewBankSource")
     stride: int = _f(1, "use every stride-th pixel of the view bank's depth maps (1 = full size)")
     val_frames: int = _f(0, "validation frames to use, evenly spaced (0 = all): the subject's 'val' split, "
                          "else its unselected training frames with a view bank; never a test frame")
-    skeleton: str = _f("mean", "the template's rest joints: 'mean' (the paper: the bind skeleton re-proportioned to "
+    skeleton: str = _f("fit", "the template's rest joints: 'mean' (the paper: the bind skeleton re-proportioned to "
                        "the mean bone lengths of the training frames' keypoints, which noise makes too long) "
                        "or 'fit' (beyond the paper: the subject's skeleton fitted to those keypoints, pose and "
                        "skeleton alternated, the palm's layout included; dhmlite.pose.skeleton)")
     # ------------------------------------------------------------- model
     correctives: str = _f("both", "'both' (identity + pose), 'identity' only, or 'none' (LBS only)")
-    skinning: str = _f("lbs", "skinning method: 'lbs' or 'dqs'")
+    skinning: str = _f("dqs", "skinning method: 'lbs' or 'dqs'")
     code_dim: int = _f(32, "length of the identity code alpha")
     hidden: int = _f(256, "hidden width of the corrective MLPs")
     init_scale: float = _f(1e-3, "std of the corrective MLPs' last-layer initial weights")
-    pose_input: str = _f("absolute", "what the pose MLP reads: 'absolute' (the 88 canonical quaternions, the "
+    pose_input: str = _f("relative", "what the pose MLP reads: 'absolute' (the 88 canonical quaternions, the "
                          "paper) or 'relative' (beyond the paper, as SMPL's pose blend shapes: less the rest "
                          "pose's, the wrist's rotation left out, and the corrective zero at the rest pose)")
-    pose_scale: float = _f(1.0, "factor on the pose MLP's input (1 = the paper): joint rotations move the "
+    pose_scale: float = _f(10.0, "factor on the pose MLP's input (1 = the paper): joint rotations move the "
                            "quaternions by tenths, so at 1 the pose-dependent part of its hidden units is small")
-    offsets: str = _f("free", "how the correctives move a vertex: 'free' (any direction, the paper) or 'normal' "
+    offsets: str = _f("normal", "how the correctives move a vertex: 'free' (any direction, the paper) or 'normal' "
                       "(beyond the paper: along the template's rest vertex normal only, one number a vertex; "
                       "no depth map sees a vertex slide along the skin, so free offsets drift where "
                       "nothing holds them)")
@@ -83,7 +92,7 @@ class TrainConfig:
     wrist_mask: bool = _f(True, "mask the forearm out of the ground-truth depth (morphological opening)")
     wrist_kernel: int = _f(13, "side of the wrist mask's opening in view-bank pixels (the paper: 13 at "
                            "256x256); divided by stride (and kept odd) on subsampled maps")
-    wrist_cut: str = _f("none", "leave the forearm out of L_DM by geometry (beyond the paper): the prediction's "
+    wrist_cut: str = _f("joint", "leave the forearm out of L_DM by geometry (beyond the paper): the prediction's "
                         "and the ground truth's pixels beyond the wrist plane (normal: the posed wrist joint's "
                         "axis toward the forearm) are dropped, so stretching down the forearm earns nothing. "
                         "'template': the plane through the template's farthest vertex along that axis (where "
@@ -92,7 +101,7 @@ class TrainConfig:
     w_depth: float = _f(1.0, "weight of L_DM")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
-    w_scan: float = _f(0.0, "weight of L_S (beyond the paper): the mean squared point-to-plane distance, mm^2, of "
+    w_scan: float = _f(4.0, "weight of L_S (beyond the paper): the mean squared point-to-plane distance, mm^2, of "
                        "scan_points points of each training frame's cleaned scan (scans/clean/<id>.ply) to the "
                        "predicted mesh, those beyond the wrist plane (wrist_cut's, else the wrist joint's) and "
                        "those farther than scan_max_mm left out. The depth maps' first-hit raycast of a rough "
@@ -110,11 +119,12 @@ class TrainConfig:
                              "slide along the skin, so without it nothing keeps the vertices in their places "
                              "on it. 0 = off, the paper")
     # ------------------------------------------------------------- pose refinement
-    pose_init: str = _f("keypoints", "the training frames' poses: 'keypoints' (solved from the keypoints, the "
+    pose_init: str = _f("scan", "the training frames' poses: 'keypoints' (solved from the keypoints, the "
                         "paper) or 'scan' (beyond the paper: those poses registered to each frame's cleaned scan "
                         "once before training, dhmlite.register, cached in RUN/poses/; a frame whose scan does "
-                        "not fit keeps its keypoint pose, with a warning). Validation and test frames keep "
-                        "their keypoint poses")
+                        "not fit keeps its keypoint pose, with a warning), or 'truth' (a studio subject's true poses, "
+                        "truth/poses.npz: a rung of the accuracy ladder, docs/accuracy.md, not a method). "
+                        "Validation and test frames keep their keypoint poses")
     refine_pose: str = _f("none", "learn a per-frame correction of each training pose with the decoder "
                           "(dhmlite/model/refine.py): 'none' (the paper), 'root' (wrist position), or "
                           "'full' (and every joint's rotation); test frames are never refined")
@@ -126,7 +136,7 @@ class TrainConfig:
                             "0 = off")
     # ------------------------------------------------------------- optimisation
     epochs: int = _f(25, "epochs")
-    lr: float = _f(1e-3, "Adam learning rate")
+    lr: float = _f(3e-4, "Adam learning rate")
     seed: int = _f(0, "seed of the identity code, the initialisation, the shuffling and the views")
     device: str = _f("auto", "'auto' (cuda if available), 'cpu', 'cuda', 'cuda:N'")
     threads: int = _f(0, "torch CPU threads per process (0 = torch's default, split among processes)")

@@ -35,7 +35,12 @@ from dhmlite.pose.solver import PoseSolver, mean_bone_lengths
 from dhmlite.register import register_frames
 from dhmlite.render.diff import render_depth
 from dhmlite.render.viewbank import load_views
-from dhmlite.rig.kinematics import forward_kinematics, local_bind, quaternion_to_matrix
+from dhmlite.rig.kinematics import (
+    forward_kinematics,
+    local_bind,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+)
 from dhmlite.surface import sample_surface
 
 log = logging.getLogger(__name__)
@@ -130,6 +135,25 @@ def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, 
     bl = None if bone_lengths is None else torch.as_tensor(np.asarray(bone_lengths), dtype=torch.float64)
     pose = solver(kp, bl)
     return pose.quaternions, pose.root
+
+
+def true_poses(subject, ids, hand) -> tuple[torch.Tensor, torch.Tensor]:
+    """A studio subject's true poses of frames ``ids`` (``truth/poses.npz``) as
+    ``quaternions (N, 22, 4)``, ``root (N, 3)`` for the template ``hand`` (float64): the
+    accuracy ladder's rungs with true poses (docs/accuracy.md). The true skeleton's joint
+    frames are the template's, so its local rotations apply to any re-proportioned
+    template; the root is the true wrist position."""
+    path = Path(subject.root) / "truth" / "poses.npz"
+    if not path.exists():
+        raise InputError("pose_init = 'truth' needs a studio subject's truth/poses.npz", path)
+    with np.load(path) as z:
+        index = {str(f): k for k, f in enumerate(z["ids"])}
+        missing = [i for i in ids if str(i) not in index]
+        if missing:
+            raise InputError(f"no true pose for frame(s) {missing[:3]}", path)
+        sel = [index[str(i)] for i in ids]
+        R, root = torch.as_tensor(z["rotations"][sel]), torch.as_tensor(z["root"][sel])
+    return matrix_to_quaternion(R), root
 
 
 #: where a run keeps its registered training poses (TrainConfig.pose_init = "scan")
@@ -505,6 +529,8 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
     q, root = frame_poses(subject, ids, solver, bl)
+    if getattr(config, "pose_init", "keypoints") == "truth":
+        q, root = true_poses(subject, ids, template)
     if getattr(config, "pose_init", "keypoints") == "scan":
         q, root = registered_poses(subject, ids, template, q, root,
                                    None if run is None else Path(run) / REGISTERED_POSES, quiet)  # fmt: skip

@@ -590,7 +590,7 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
                           extra={"train_frames": setup.train_ids, "val_frames": setup.val_ids,
                                  "world_size": dist.world, "views_source": setup.notes})
     dist.barrier()
-    baselines = {"lbs": lbs_baseline(decoder)}
+    baselines = {"lbs": lbs_baseline(decoder, skinning="lbs")}
     try:
         return fit(decoder, setup.source, setup.objective, config, out, val_source=setup.val_source,
                    val_objective=setup.val_objective, baselines=baselines, resume=ckpt, quiet=quiet, dist=dist)

@@ -1,7 +1,7 @@
 """The real-time decode path: keypoints -> pose -> vertices, with everything constant baked.
 
 :class:`FastDecoder` computes exactly what :class:`~dhmlite.model.decoder.Decoder` computes
-(LBS skinning), rearranged for inference:
+(LBS or dual-quaternion skinning), rearranged for inference:
 
 - the identity corrective ``D_id(alpha)`` and the pose MLP's output bias are added to the
   template once (``rest``); the pose corrective's last layer then writes the corrected
@@ -45,7 +45,7 @@ from torch import nn
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
-from dhmlite.rig.kinematics import quat_outer_to_matrix
+from dhmlite.rig.kinematics import dqs, quat_outer_to_matrix
 from dhmlite.rig.skeleton import bind_frames, frame_child
 from dhmlite.runtime import PRECISIONS
 
@@ -232,11 +232,15 @@ class FastDecoder(nn.Module):
     """
 
     def __init__(self, rest, w1t, b1, w2t, bind, weights, parents, faces, bone_lengths,
-                 precision: str = "fp32", joint_names=None, pose_solve: str = "closed"):  # fmt: skip
+                 precision: str = "fp32", joint_names=None, pose_solve: str = "closed",
+                 skinning: str = "lbs"):  # fmt: skip
         super().__init__()
         if precision not in PRECISIONS:
             raise InputError(f"expected one of {PRECISIONS}, got {precision!r}", "precision")
+        if skinning not in ("lbs", "dqs"):
+            raise InputError(f"expected 'lbs' or 'dqs', got {skinning!r}", "skinning")
         self.precision = precision
+        self.skinning = skinning
         self._pose_solve = "closed"
         parents = np.asarray(parents, dtype=np.int64)
         perm, self._plan = _level_plan(parents)
@@ -291,7 +295,8 @@ class FastDecoder(nn.Module):
     @classmethod
     @torch.no_grad()
     def from_decoder(cls, decoder, precision: str = "fp32", pose_solve: str = "closed") -> FastDecoder:
-        """Bake a :class:`~dhmlite.model.decoder.Decoder` (LBS skinning only).
+        """Bake a :class:`~dhmlite.model.decoder.Decoder` (LBS, or dual-quaternion
+        skinning: :func:`dhmlite.rig.kinematics.dqs` on the chained transforms).
 
         ``pose_solve``: how :meth:`from_keypoints` and :meth:`solve` solve poses
         (:attr:`pose_solve`).
@@ -307,9 +312,6 @@ class FastDecoder(nn.Module):
         ``"int8"`` end to end, see bench/decode.py). Use :func:`precision_error` to see
         how far the vertices move.
         """
-        if getattr(decoder.spec, "skinning", "lbs") != "lbs":
-            raise InputError(f"the fast path does LBS only; this decoder skins with "
-                             f"{decoder.spec.skinning!r} (use the Decoder itself)", "decoder")
         dt = decoder.template.dtype
         rest = decoder.template.detach().clone()
         idc = decoder.identity_corrective()
@@ -325,7 +327,7 @@ class FastDecoder(nn.Module):
             rest = rest + b2.view(-1, 3)
         fast = cls(rest.to(dt), w1t, b1, w2t, decoder.bind.detach().double(), decoder.weights.detach(),
                    decoder.parents.cpu().numpy(), decoder.faces, decoder.bone_lengths.detach(), precision,
-                   decoder.joint_names, pose_solve)
+                   decoder.joint_names, pose_solve, getattr(decoder.spec, "skinning", "lbs"))
         return fast.to(decoder.template.device).eval()
 
     # ------------------------------------------------------------------ workspaces
@@ -423,6 +425,9 @@ class FastDecoder(nn.Module):
         else:
             x.copy_(self.rest.expand(B, -1))
         A = chain_transforms(self.conjugations(q, root, out=ws["conj"]), self._plan, out=ws["skin"])
+        if self.skinning == "dqs":
+            v = self._dqs(A, x)
+            return v if out is None else out.copy_(v)
         # LBS_CHUNK frames at a time, so that the blended transforms stay in cache
         a12 = _top_rows(A)
         if out is None:
@@ -448,7 +453,16 @@ class FastDecoder(nn.Module):
                 w2t = self.w2t if self.w2t.dtype == x.dtype else self.w2t.t()
             x = x + torch.mm(h.to(w2t.dtype), w2t).to(x.dtype)
         A = chain_transforms(self.conjugations(q, root), self._plan)
+        if self.skinning == "dqs":
+            return self._dqs(A, x)
         return blend_skin(_top_rows(A), self.weights_t, x).transpose(1, 2).contiguous()
+
+    def _dqs(self, A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Dual-quaternion skinning of ``x (B, 3V)`` (component-major) by the skinning
+        transforms ``A (J, B, 4, 4)`` (level order): :func:`dhmlite.rig.kinematics.dqs`
+        itself (joints in level order on both sides, so the blend is the same)."""
+        B, V = x.shape[0], self.n_verts
+        return dqs(x.view(B, 3, V).transpose(1, 2), self.weights_t.t(), A.transpose(0, 1))
 
     # ------------------------------------------------------------------ keypoints
     @property
@@ -570,7 +584,8 @@ class FastDecoder(nn.Module):
         )  # fmt: skip
 
     def extra_repr(self) -> str:
-        return f"verts={self.n_verts}, joints={self.n_joints}, precision={self.precision!r}"
+        return (f"verts={self.n_verts}, joints={self.n_joints}, precision={self.precision!r}, "
+                f"skinning={self.skinning!r}")
 
 
 class _SolveGraph(nn.Module):

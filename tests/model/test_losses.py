@@ -8,16 +8,16 @@ import trimesh
 
 from dhmlite.errors import InputError
 from dhmlite.model.losses import (
-    closest_on_mesh,
-    scan_loss,
     DepthLossSettings,
     PenetrationSpheres,
     beyond_plane,
     binary_opening,
+    closest_on_mesh,
     depth_loss,
     laplacian_loss,
     penetration_loss,
     penetration_spheres,
+    scan_loss,
     uniform_laplacian,
     wrist_mask,
 )  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import tomllib
@@ -28,11 +29,22 @@ def parse(argv):
     return config_from_args(p.parse_args(argv))
 
 
-def test_defaults_are_the_paper():
-    c = TrainConfig()
-    assert (c.repeats, c.batch_size, c.views, c.epochs, c.lr) == (3, 8, 60, 25, 1e-3)
-    assert (c.w_depth, c.w_penetration, c.w_laplacian) == (1.0, 1.0, 5.0)
-    assert load_config(preset("paper")) == c
+def test_the_paper_preset_is_the_paper_whatever_the_defaults():
+    """configs/paper.toml names every setting of the method, with the paper's value: the
+    defaults (the best configuration measured) may change, the paper's may not."""
+    paper = load_config(preset("paper"))
+    assert (paper.repeats, paper.batch_size, paper.views, paper.epochs, paper.lr) == (3, 8, 60, 25, 1e-3)
+    assert (paper.w_depth, paper.w_penetration, paper.w_laplacian, paper.w_scan) == (1.0, 1.0, 5.0, 0.0)
+    assert (paper.skeleton, paper.skinning, paper.offsets, paper.pose_input, paper.pose_scale) == (
+        "mean", "lbs", "free", "absolute", 1.0)
+    assert (paper.pose_init, paper.wrist_cut, paper.refine_pose, paper.correctives) == (
+        "keypoints", "none", "none", "both")
+    named = set(tomllib.loads(preset("paper").read_text()))
+    not_method = {"n_random", "val_frames", "device", "threads", "checkpoint_every", "scan_points",
+                  "scan_max_mm", "refine_lr_root", "refine_lr_rotation"}
+    missing = {f.name for f in dataclasses.fields(TrainConfig)} - named - not_method
+    assert not missing, f"paper.toml does not name {sorted(missing)}"
+    assert TrainConfig() != paper  # the defaults are not the paper's
 
 
 def test_model_choices_are_the_implementing_modules_own():

@@ -112,6 +112,24 @@ def test_fast_matches_decoder_and_reference(small_hand, gen, correctives):
         assert np.abs(slow - bare).max() > 0.5
 
 
+def test_fast_dual_quaternion_skinning_is_the_decoders(small_hand, gen):
+    """A DQS decoder (normal offsets, relative pose input) on the fast path: the same
+    vertices as the Decoder (whose skinning is :func:`dhmlite.rig.kinematics.dqs`), in
+    the real-time and the functional (exported) forms, and not LBS's."""
+    dec = Decoder(small_hand, init_scale=0.05, pose_input="relative", pose_scale=10.0, skinning="dqs",
+                  offsets="normal").eval()
+    fast = FastDecoder.from_decoder(dec)
+    q = random_quaternions(11, 22, 1.2, gen)
+    root = torch.randn(11, 3, generator=gen) * 30
+    with torch.no_grad():
+        ref = dec(q, root).numpy()
+        lbs = Decoder(small_hand, init_scale=0.05, pose_input="relative", pose_scale=10.0,
+                      offsets="normal").eval()(q, root).numpy()
+    assert np.abs(fast(q, root).numpy() - ref).max() < 1e-3
+    assert np.abs(fast.decode_functional(q, root).numpy() - ref).max() < 1e-3
+    assert np.abs(ref - lbs).max() > 0.1  # DQS is not LBS at these bends
+
+
 def test_root_none_keeps_the_bind_position(small_decoder, gen):
     fast = FastDecoder.from_decoder(small_decoder)
     q = random_quaternions(2, 22, 0.8, gen)
@@ -288,8 +306,6 @@ def test_bad_inputs(small_hand, small_decoder):
         fast.from_keypoints(torch.zeros(1, 20, 3))
     with pytest.raises(InputError, match="precision"):
         FastDecoder.from_decoder(small_decoder, "int3")
-    with pytest.raises(InputError, match="LBS"):
-        FastDecoder.from_decoder(make_decoder(small_hand).__class__(small_hand, skinning="dqs"))
 
 
 def test_stand_in_hand_is_a_valid_rig():
