@@ -21,7 +21,7 @@ d    all training frames (the "DeepHandMesh on all poses" analogue); ``repeats =
      (a): 1.4 mm) and joint turns of 9.8 degrees
 e1.. ``draws`` random draws of as many poses as (a) selects (``frames = "random"``,
      ``seed`` = 1, 2, ...: the draw and the initialisation change together)
-f_*  views per pose x learning rate: (6, 20, 60) x (1e-4, 1e-3) on the full
+f_*  views per pose x learning rate: (6, 20, 60) x (1e-4, 3e-4, 1e-3) on the full
      configuration, (v / 3, v, 2 v) x (lr / 10, lr) around ``quick``'s; the arm equal to (a) is (a)
 ==== =====================================================================================
 
@@ -151,7 +151,7 @@ def plan_arms(subject: str | os.PathLike, settings: ExperimentSettings = Experim
         arms.append(Arm(f"e{k}", "e", f"{n_sel} random poses, draw {k} (seed {base.seed + k})",
                         {"frames": "random", "n_random": n_sel, "seed": base.seed + k}))
     views = (max(1, base.views // 3), base.views, 2 * base.views) if settings.quick else (6, 20, 60)
-    lrs = (base.lr / 10, base.lr) if settings.quick else (1e-4, 1e-3)
+    lrs = (base.lr / 10, base.lr) if settings.quick else (1e-4, 3e-4, 1e-3)
     for v in views:
         for lr in lrs:
             same = "a" if (v == base.views and math.isclose(lr, base.lr)) else None

@@ -235,7 +235,7 @@ def compare_runs(subject: str | os.PathLike, runs: dict, *, stride: int = 1, fra
         raise InputError("no frames to compare on (the subject has no test frames)", subj.root)
     decoders = {n: (r if isinstance(r, Decoder) else load_run(r)) for n, r in runs.items()}
     if lbs and decoders:
-        decoders["lbs"] = lbs_baseline(next(iter(decoders.values())))
+        decoders["lbs"] = lbs_baseline(next(iter(decoders.values())), skinning="lbs")
     cfg = TrainConfig(stride=stride, depth_mask=depth_mask, wrist_mask=wrist_mask)
     out = {}
     for name, dec in decoders.items():

@@ -13,7 +13,9 @@ from dhmlite.cli import main
 from dhmlite.errors import InputError
 from tests.model.test_train_subject import make_subject
 
-TINY = {"stride": 1, "views": 2, "repeats": 1, "hidden": 32, "val_frames": 2, "epochs": 1}
+# the toy subject has view banks and no scans: training poses from the keypoints, no scan term
+TINY = {"stride": 1, "views": 2, "repeats": 1, "hidden": 32, "val_frames": 2, "epochs": 1, "pose_init": "keypoints",
+        "w_scan": 0.0}
 
 
 @pytest.fixture(scope="module")
@@ -28,15 +30,15 @@ def test_plan_arms(subject):
     keys = [a.key for a in full]
     assert keys[:4] == ["a", "b", "c", "d"] and keys[4:7] == ["e1", "e2", "e3"]
     f = [a for a in full if a.group == "f"]
-    assert len(f) == 6 and {a.overrides["views"] for a in f} == {6, 20, 60}
-    assert [a.key for a in f if a.same_as == "a"] == ["f_v60_lr0.001"]  # the paper's point is (a)
+    assert len(f) == 9 and {a.overrides["views"] for a in f} == {6, 20, 60}
+    assert [a.key for a in f if a.same_as == "a"] == ["f_v20_lr0.0003"]  # the default's point is (a)
     d = next(a for a in full if a.key == "d")
     # same items seen as (a): 25 epochs x 8 selected x 3 repeats = 600 over 10 frames
     assert d.overrides == {"frames": "all", "repeats": 1, "epochs": 60}
     e = [a for a in full if a.group == "e"]
     assert {a.overrides["seed"] for a in e} == {1, 2, 3} and all(a.overrides["n_random"] == 8 for a in e)
     some = plan_arms(subject, ExperimentSettings(arms=("c", "f")))
-    assert [a.key for a in some][:2] == ["a", "c"] and len(some) == 8  # (a) always comes along
+    assert [a.key for a in some][:2] == ["a", "c"] and len(some) == 11  # (a) always comes along
     with pytest.raises(InputError, match="unknown arm"):
         plan_arms(subject, ExperimentSettings(arms=("z",)))
     # with pose refinement in the base, (d) (each frame seen a few times) goes without it

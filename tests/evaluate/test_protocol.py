@@ -17,7 +17,8 @@ from dhmlite.cli import main
 from dhmlite.errors import InputError
 from tests.model.test_train_subject import make_subject
 
-QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2)
+# the toy subject has view banks and no scans: training poses from the keypoints, no scan term
+QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2, pose_init="keypoints", w_scan=0.0)
 
 
 def smooth_l1(x: np.ndarray, beta: float = 1.0) -> np.ndarray:
@@ -155,9 +156,14 @@ def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
     from dhmlite.model import keypoints_to_pose
     from dhmlite.rig.kinematics import pose_mesh
 
-    template = load_hand_model(run / "template")  # the run's re-proportioned template
-    bl = np.load(run / "bone_lengths.npy")
-    test = load_subject(subject).split("test")
+    from dhmlite.model.data import subject_bone_lengths
+
+    # the paper's baseline: the subject's template at its training keypoints' mean bone
+    # lengths (not the run's fitted skeleton), posed by LBS from its own solved poses
+    subj = load_subject(subject)
+    bl = subject_bone_lengths(subj, load_hand_model(subject / "hand_model"))
+    template = load_hand_model(subject / "hand_model").with_bone_lengths(bl)
+    test = subj.split("test")
     kp = torch.as_tensor(np.stack([f.keypoints for f in test]), dtype=torch.float64)
     pose = keypoints_to_pose(kp, bl, hand=template)
     verts = pose_mesh(template.tensors(dtype=torch.float64), pose.rotations, pose.root).numpy()
@@ -211,7 +217,7 @@ def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):
     test = subj.split("test")
     q, root = test_poses(test, dec.hand(), dec.bone_lengths.double().numpy())
     src = ViewBankSource(subj, [f.id for f in test], q, root)
-    obj = DepthObjective(dec.hand(), dec.faces, TrainConfig(), terms=("depth",))
+    obj = DepthObjective(dec.hand(), dec.faces, TrainConfig(wrist_cut="none"), terms=("depth",))  # the paper's L_DM
     val = trainer_evaluate(dec, src, obj)["depth"]
     assert evaluation.metrics["test_depth_loss"] == pytest.approx(val, rel=1e-4)
 

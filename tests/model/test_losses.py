@@ -485,7 +485,7 @@ def test_objective_wrist_plane_is_the_posed_wrists_x_axis():
         dist = wrist_cut_distance(hand, where, offset)
         np.testing.assert_allclose(normal.numpy(), axis, atol=1e-12)
         np.testing.assert_allclose(point.numpy(), root.numpy() + dist * axis, atol=1e-9)
-    assert DepthObjective(hand, faces, TrainConfig(), terms=("depth",)).wrist_cut is None  # the paper: off
+    assert DepthObjective(hand, faces, TrainConfig(wrist_cut="none"), terms=("depth",)).wrist_cut is None  # the paper: off
 
 
 def _grid(n: int = 6, size: float = 10.0):

@@ -23,13 +23,13 @@ from dhmlite.register.frames import FrameRegistrations
 
 
 def test_paper_keeps_keypoint_poses_and_the_flag_parses():
-    assert TrainConfig().pose_init == "keypoints"
+    assert TrainConfig().pose_init == "scan"  # the default registers them
     assert load_config(preset("paper")).pose_init == "keypoints"
     p = argparse.ArgumentParser()
     add_config_arguments(p)
-    assert config_from_args(p.parse_args(["--pose-init", "scan"])).pose_init == "scan"
+    assert config_from_args(p.parse_args(["--pose-init", "keypoints"])).pose_init == "keypoints"
     with pytest.raises(InputError, match="pose_init"):
-        TrainConfig(pose_init="truth").validate()
+        TrainConfig(pose_init="registered").validate()
 
 
 def test_registered_poses_are_cached_by_content(tmp_path, monkeypatch):

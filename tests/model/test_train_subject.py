@@ -90,8 +90,9 @@ def subject(tmp_path_factory):
     return make_subject(tmp_path_factory.mktemp("toy") / "subject")
 
 
+# the toy subject has view banks and no scans: training poses from the keypoints, no scan term
 QUICK = ["--quick", "--set", "stride=1", "--set", "views=4", "--set", "repeats=3", "--set", "lr=3e-3",
-         "--set", "hidden=64", "--set", "val_frames=0"]
+         "--set", "hidden=64", "--set", "val_frames=0", "--pose-init", "keypoints", "--w-scan", "0"]
 
 
 def _train(argv, quiet=True):
@@ -196,7 +197,7 @@ def test_validation_never_on_test_frames(subject, trained, tmp_path, caplog):
     (bare / "views" / "train_0009.npz").unlink()
     assert validation_ids(load_subject(bare), 0, selected)[0] == ["train_0008", "train_0010", "train_0011"]
     # every training frame trained on: nothing left, and training goes on without validation
-    cfg = TrainConfig(frames="all", views=4, stride=1, hidden=16)
+    cfg = TrainConfig(frames="all", views=4, stride=1, hidden=16, pose_init="keypoints", w_scan=0.0)
     with caplog.at_level(logging.WARNING, logger="dhmlite.model.data"):
         setup = prepare(subject, cfg, quiet=True)
     assert setup.val_ids == [] and setup.val_source is None and setup.notes["val_source"] == VAL_NONE
@@ -262,9 +263,15 @@ def test_the_decoder_is_built_as_configured(subject):
     from dhmlite.model.config import TrainConfig
     from dhmlite.model.data import prepare
 
-    cfg = TrainConfig(pose_input="relative", pose_scale=10.0, skinning="dqs", hidden=16, val_frames=1)
+    cfg = TrainConfig(pose_input="relative", pose_scale=10.0, skinning="dqs", hidden=16, val_frames=1,
+                      pose_init="keypoints", w_scan=0.0)
     spec = prepare(subject, cfg, quiet=True).decoder.spec
     assert (spec.pose_input, spec.pose_scale, spec.skinning, spec.hidden) == ("relative", 10.0, "dqs", 16)
+    setup = prepare(subject, cfg.replace(skinning="lbs", pose_input="absolute", offsets="free", skeleton="mean"),
+                    quiet=True)
+    spec = setup.decoder.spec
+    assert (spec.pose_input, spec.skinning, spec.offsets, setup.notes["skeleton"]) == ("absolute", "lbs", "free", "mean")
+    assert prepare(subject, cfg, quiet=True).notes["skeleton"] == "fit"
 
 
 @pytest.mark.slow
