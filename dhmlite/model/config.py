@@ -42,6 +42,7 @@ CHOICES = {
     "refine_pose": ("none", "root", "full"),
     "wrist_cut": ("none", "template", "joint"),
     "pose_init": ("keypoints", "scan", "truth"),
+    "scan_cut": ("joint", "template"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
 
@@ -107,6 +108,10 @@ class TrainConfig:
                        "those farther than scan_max_mm left out. The depth maps' first-hit raycast of a rough "
                        "scan is biased toward the camera; the scan's points are not. 0 = off, the paper")
     scan_points: int = _f(2000, "points sampled (evenly by area, fixed seed) on each training frame's cleaned scan for L_S")
+    scan_cut: str = _f("joint", "L_S leaves out the scan's points beyond this plane (normal: the posed wrist joint's "
+                       "axis toward the forearm): 'joint' through the wrist joint, 'template' through the "
+                       "template's farthest vertex along it (where the mesh ends: the wrist's stump is fitted "
+                       "too)")
     scan_max_mm: float = _f(5.0, "L_S leaves out scan points farther than this from the predicted mesh, mm")
     w_pose_offset: float = _f(0.0, "weight of a prior on the pose corrective (beyond the paper): its mean "
                               "squared offset, mm^2. With 24 poses the pose MLP can learn each training "

@@ -397,8 +397,8 @@ class DepthObjective:
         self.wrist_cut = None  # mm along the wrist joint's +x (toward the forearm) of the cut plane
         if getattr(config, "wrist_cut", "none") != "none":
             self.wrist_cut = wrist_cut_distance(hand, config.wrist_cut, config.wrist_cut_offset)
-        # the scan term always leaves the forearm out: the wrist cut's plane, else the joint's
-        self.scan_cut = self.wrist_cut if self.wrist_cut is not None else 0.0
+        # the scan term always leaves the forearm out, beyond its own plane
+        self.scan_cut = wrist_cut_distance(hand, getattr(config, "scan_cut", "joint"))
         self.spheres = None
         if "penetration" in self.terms:
             self.spheres = losses.penetration_spheres(hand.joint_positions, hand.verts, hand.parents,

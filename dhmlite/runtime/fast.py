@@ -45,7 +45,7 @@ from torch import nn
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
-from dhmlite.rig.kinematics import dqs, quat_outer_to_matrix
+from dhmlite.rig.kinematics import matrix_to_quaternion, quat_outer_to_matrix, quaternion_multiply
 from dhmlite.rig.skeleton import bind_frames, frame_child
 from dhmlite.runtime import PRECISIONS
 
@@ -280,6 +280,9 @@ class FastDecoder(nn.Module):
         self.register_buffer("conj", torch.as_tensor(_conjugation_maps(bind64.numpy()[perm])).to(dt))
         self.register_buffer("root_bind", bind64[perm[0], :3, 3].to(dt))
         self.register_buffer("weights_t", weights[:, p].t().contiguous())
+        if skinning == "dqs":  # (V, J) weights in level order, and each vertex's heaviest joint
+            self.register_buffer("dqs_weights", weights[:, p].contiguous())
+            self.register_buffer("dqs_pivot", weights[:, p].argmax(1))
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64))
         self.register_buffer("bone_lengths", torch.as_tensor(bone_lengths, dtype=dt))
         self._parents = parents
@@ -459,10 +462,23 @@ class FastDecoder(nn.Module):
 
     def _dqs(self, A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Dual-quaternion skinning of ``x (B, 3V)`` (component-major) by the skinning
-        transforms ``A (J, B, 4, 4)`` (level order): :func:`dhmlite.rig.kinematics.dqs`
-        itself (joints in level order on both sides, so the blend is the same)."""
+        transforms ``A (J, B, 4, 4)`` (level order): :func:`dhmlite.rig.kinematics.dqs`,
+        the joints' quaternions into each vertex's pivot's hemisphere by a row gather of
+        their dot products, the blend as one batched product."""
         B, V = x.shape[0], self.n_verts
-        return dqs(x.view(B, 3, V).transpose(1, 2), self.weights_t.t(), A.transpose(0, 1))
+        At = A.transpose(0, 1)  # (B, J, 4, 4)
+        qr = matrix_to_quaternion(At[..., :3, :3])
+        t = At[..., :3, 3]
+        qd = 0.5 * quaternion_multiply(torch.cat([torch.zeros_like(t[..., :1]), t], -1), qr)
+        rows = torch.matmul(qr, qr.transpose(-1, -2)).index_select(1, self.dqs_pivot)  # (B, V, J)
+        ws = torch.copysign(self.dqs_weights, rows)  # the weights (>= 0) with the dots' signs
+        b = torch.matmul(ws, torch.cat([qr, qd], -1))  # (B, V, 8)
+        n = torch.linalg.vector_norm(b[..., :4], dim=-1, keepdim=True).clamp_min(1e-12)
+        b = b / n
+        w, v, dw, dv = b[..., :1], b[..., 1:4], b[..., 4:5], b[..., 5:]
+        p = x.view(B, 3, V).transpose(1, 2)
+        rotated = p + 2 * torch.cross(v, torch.cross(v, p, dim=-1) + w * p, dim=-1)
+        return rotated + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
 
     # ------------------------------------------------------------------ keypoints
     @property
