@@ -154,9 +154,8 @@ def test_lbs_baseline_is_plain_skinning(evaluation, run, subject):
 
     from dhmlite.io import load_hand_model, load_subject
     from dhmlite.model import keypoints_to_pose
-    from dhmlite.rig.kinematics import pose_mesh
-
     from dhmlite.model.data import subject_bone_lengths
+    from dhmlite.rig.kinematics import pose_mesh
 
     # the paper's baseline: the subject's template at its training keypoints' mean bone
     # lengths (not the run's fitted skeleton), posed by LBS from its own solved poses
