@@ -10,6 +10,7 @@ from dhmlite._lazy import lazy_exports
 POSE_METHODS = ("closed", "fit")
 
 _EXPORTS = {
+    "dhmlite.pose.skeleton": ("fit_skeleton",),
     "dhmlite.pose.solver": ("Pose", "PoseSolver", "flexion_angles", "keypoints_to_joints", "keypoints_to_pose", "mean_bone_lengths", "mirror_points", "normalize_bone_lengths"),
 }  # fmt: skip
 __all__ = ["POSE_METHODS", *sorted(n for names in _EXPORTS.values() for n in names)]
