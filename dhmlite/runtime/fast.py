@@ -280,9 +280,16 @@ class FastDecoder(nn.Module):
         self.register_buffer("conj", torch.as_tensor(_conjugation_maps(bind64.numpy()[perm])).to(dt))
         self.register_buffer("root_bind", bind64[perm[0], :3, 3].to(dt))
         self.register_buffer("weights_t", weights[:, p].t().contiguous())
-        if skinning == "dqs":  # (V, J) weights in level order, and each vertex's heaviest joint
-            self.register_buffer("dqs_weights", weights[:, p].contiguous())
-            self.register_buffer("dqs_pivot", weights[:, p].argmax(1))
+        if skinning == "dqs":  # (V, J) weights in level order, each vertex's heaviest joint, and
+            # the (pivot, joint) pairs that share a vertex: where a frame can need a sign flip
+            wl = weights[:, p].contiguous()
+            pivot = wl.argmax(1)
+            pairs = torch.unique(torch.stack([pivot.repeat_interleave(wl.shape[1]),
+                                              torch.arange(wl.shape[1]).repeat(wl.shape[0])], 1)[wl.reshape(-1) > 0],
+                                 dim=0)  # fmt: skip
+            self.register_buffer("dqs_weights", wl)
+            self.register_buffer("dqs_pivot", pivot)
+            self.register_buffer("dqs_pairs", pairs[pairs[:, 0] != pairs[:, 1]].contiguous())
         self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.int64))
         self.register_buffer("bone_lengths", torch.as_tensor(bone_lengths, dtype=dt))
         self._parents = parents
@@ -457,28 +464,50 @@ class FastDecoder(nn.Module):
             x = x + torch.mm(h.to(w2t.dtype), w2t).to(x.dtype)
         A = chain_transforms(self.conjugations(q, root), self._plan)
         if self.skinning == "dqs":
-            return self._dqs(A, x)
+            return self._dqs(A, x, branchless=True)
         return blend_skin(_top_rows(A), self.weights_t, x).transpose(1, 2).contiguous()
 
-    def _dqs(self, A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _dqs(self, A: torch.Tensor, x: torch.Tensor, branchless: bool = False) -> torch.Tensor:
         """Dual-quaternion skinning of ``x (B, 3V)`` (component-major) by the skinning
-        transforms ``A (J, B, 4, 4)`` (level order): :func:`dhmlite.rig.kinematics.dqs`,
-        the joints' quaternions into each vertex's pivot's hemisphere by a row gather of
-        their dot products, the blend as one batched product."""
-        B, V = x.shape[0], self.n_verts
+        transforms ``A (J, B, 4, 4)`` (level order): :func:`dhmlite.rig.kinematics.dqs`.
+        The blend is one product of the weights with every frame's joint quaternions; a
+        frame in which some vertex's joints lie in opposite hemispheres (a negative dot
+        between two joints that share a vertex, rare) is blended again with each joint
+        brought into its vertex's pivot's hemisphere, as the reference does.
+        ``branchless``: every frame that way, no data-dependent branch (what tracers and
+        exporters need)."""
         At = A.transpose(0, 1)  # (B, J, 4, 4)
         qr = matrix_to_quaternion(At[..., :3, :3])
         t = At[..., :3, 3]
         qd = 0.5 * quaternion_multiply(torch.cat([torch.zeros_like(t[..., :1]), t], -1), qr)
-        rows = torch.matmul(qr, qr.transpose(-1, -2)).index_select(1, self.dqs_pivot)  # (B, V, J)
-        ws = torch.copysign(self.dqs_weights, rows)  # the weights (>= 0) with the dots' signs
-        b = torch.matmul(ws, torch.cat([qr, qd], -1))  # (B, V, 8)
-        n = torch.linalg.vector_norm(b[..., :4], dim=-1, keepdim=True).clamp_min(1e-12)
-        b = b / n
-        w, v, dw, dv = b[..., :1], b[..., 1:4], b[..., 4:5], b[..., 5:]
-        p = x.view(B, 3, V).transpose(1, 2)
-        rotated = p + 2 * torch.cross(v, torch.cross(v, p, dim=-1) + w * p, dim=-1)
-        return rotated + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
+        q8 = torch.cat([qr, qd], -1)  # (B, J, 8)
+        if branchless:
+            rows = torch.matmul(qr, qr.transpose(-1, -2)).index_select(1, self.dqs_pivot)  # (B, V, J)
+            return self._dq_apply(torch.matmul(torch.copysign(self.dqs_weights, rows), q8), x)
+        B, J = q8.shape[:2]
+        b = torch.mm(self.dqs_weights, q8.transpose(0, 1).reshape(J, B * 8)).view(-1, B, 8).transpose(0, 1)
+        pr = self.dqs_pairs
+        flip = ((qr[:, pr[:, 0]] * qr[:, pr[:, 1]]).sum(-1) < 0).any(-1)  # (B,)
+        for k in torch.nonzero(flip).flatten().tolist():
+            rows = (qr[k] @ qr[k].t()).index_select(0, self.dqs_pivot)  # (V, J) dots with the pivot
+            b[k] = torch.copysign(self.dqs_weights, rows) @ q8[k]
+        return self._dq_apply(b, x)
+
+    def _dq_apply(self, b: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Blended dual quaternions ``b (B, V, 8)`` normalised and applied to ``x (B, 3V)``
+        (component-major), component by component: ``p + 2 v x (v x p + w p)`` plus the
+        translation ``2 (w d - d_w v + v x d)``."""
+        B, V = x.shape[0], self.n_verts
+        b = b / torch.linalg.vector_norm(b[..., :4], dim=-1, keepdim=True).clamp_min(1e-12)
+        w, vx, vy, vz, dw, dx, dy, dz = b.transpose(1, 2).unbind(1)  # each (B, V)
+        px, py, pz = x.view(B, 3, V).unbind(1)
+        cx = vy * pz - vz * py + w * px
+        cy = vz * px - vx * pz + w * py
+        cz = vx * py - vy * px + w * pz
+        ox = px + 2 * (vy * cz - vz * cy + w * dx - dw * vx + vy * dz - vz * dy)
+        oy = py + 2 * (vz * cx - vx * cz + w * dy - dw * vy + vz * dx - vx * dz)
+        oz = pz + 2 * (vx * cy - vy * cx + w * dz - dw * vz + vx * dy - vy * dx)
+        return torch.stack([ox, oy, oz], -1)
 
     # ------------------------------------------------------------------ keypoints
     @property

@@ -128,6 +128,15 @@ def test_fast_dual_quaternion_skinning_is_the_decoders(small_hand, gen):
     assert np.abs(fast(q, root).numpy() - ref).max() < 1e-3
     assert np.abs(fast.decode_functional(q, root).numpy() - ref).max() < 1e-3
     assert np.abs(ref - lbs).max() > 0.1  # DQS is not LBS at these bends
+    # frames with and without joints in opposite hemispheres (the fast path's two branches)
+    from dhmlite.rig.kinematics import matrix_to_quaternion
+    from dhmlite.runtime.fast import chain_transforms
+
+    A = fast.conjugations(fast._level_quaternions(q / q.norm(dim=-1, keepdim=True)), root)
+    qr = matrix_to_quaternion(chain_transforms(A, fast._plan).transpose(0, 1)[..., :3, :3])
+    pr = fast.dqs_pairs
+    flips = ((qr[:, pr[:, 0]] * qr[:, pr[:, 1]]).sum(-1) < 0).any(-1)
+    assert 0 < int(flips.sum()) < len(q), flips
 
 
 def test_root_none_keeps_the_bind_position(small_decoder, gen):
