@@ -217,6 +217,9 @@ def run_export(args) -> int:
         hand, poses, root = ex.mirror_skin(hand, poses, root)
     if out.suffix.lower() not in (".gltf", ".glb"):
         out = out.with_suffix(".glb")
+    if getattr(fast, "skinning", "lbs") != "lbs":
+        print(f"note: this model skins by {fast.skinning.upper()}; a glTF skin is linear blend "
+              "skinning, so viewers pose it by LBS (bent joints lose some volume there)", file=sys.stderr)
     info = ex.export_gltf(hand, out, poses=poses, root=root, fps=args.fps, scale=args.scale)
     print(f"wrote {out} ({info['bytes'] / 1e6:.2f} MB): {info['verts']} vertices, {info['joints']} joints"
           + (f", an animation of {len(poses)} frames at {args.fps:g} fps" if poses is not None else ""))
@@ -321,7 +324,8 @@ def register(sub, formatter):
             "               zero with pose_input 'relative') with its skin: one node per joint in the bind hierarchy,\n"
             "               inverse bind matrices, 4 weights per vertex; metres (glTF's unit) unless\n"
             "               --scale 1; with --keypoints an animation of those frames. The pose\n"
-            "               corrective is not part of a glTF skin. --side left: the skin (mesh, bind\n"
+            "               corrective is not part of a glTF skin, and a glTF skin is LBS (a DQS model's\n"
+            "               skin is posed by LBS in viewers). --side left: the skin (mesh, bind\n"
             "               matrices) and animation mirrored, for the frames of a left hand.\n"
             "\nKeypoints: units and handedness as for `dhmlite decode` (--units, --side).\n"
         ),

@@ -483,7 +483,8 @@ class FastDecoder(nn.Module):
         q8 = torch.cat([qr, qd], -1)  # (B, J, 8)
         if branchless:
             rows = torch.matmul(qr, qr.transpose(-1, -2)).index_select(1, self.dqs_pivot)  # (B, V, J)
-            return self._dq_apply(torch.matmul(torch.copysign(self.dqs_weights, rows), q8), x)
+            ws = torch.where(rows < 0, -self.dqs_weights, self.dqs_weights)  # ONNX has no copysign
+            return self._dq_apply(torch.matmul(ws, q8), x)
         B, J = q8.shape[:2]
         b = torch.mm(self.dqs_weights, q8.transpose(0, 1).reshape(J, B * 8)).view(-1, B, 8).transpose(0, 1)
         pr = self.dqs_pairs

@@ -36,12 +36,14 @@ def test_onnx_matches_torch_in_onnxruntime(small_decoder, tmp_path, gen, graph):
         assert np.abs(got - ref).max() < 1e-3
 
 
-@pytest.mark.parametrize("graph", ["fast", "decoder"])
-def test_onnx_of_a_relative_pose_input_decoder(small_hand, tmp_path, gen, graph):
+@pytest.mark.parametrize("graph,skinning", [("fast", "lbs"), ("decoder", "lbs"), ("fast", "dqs")])
+def test_onnx_of_a_relative_pose_input_decoder(small_hand, tmp_path, gen, graph, skinning):
+    """Also the default's kind of decoder (DQS, normal offsets) on the fast graph."""
     ort = pytest.importorskip("onnxruntime")
     from dhmlite.model.decoder import Decoder
 
-    dec = Decoder(small_hand, init_scale=0.05, pose_input="relative", pose_scale=10.0).eval()
+    extra = {"skinning": "dqs", "offsets": "normal"} if skinning == "dqs" else {}
+    dec = Decoder(small_hand, init_scale=0.05, pose_input="relative", pose_scale=10.0, **extra).eval()
     path = tmp_path / "hand.onnx"
     assert ex.export_onnx(dec, path, graph=graph)["max_diff_mm"] < 1e-3
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
