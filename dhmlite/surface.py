@@ -15,7 +15,8 @@ of true meshes (``evaluate``: the model and the LBS baseline against the truth),
 true surface sampled and its scene built once for all candidates.
 
 For a studio scan, :func:`dhmlite.synth.scans.truth_with_forearm` rebuilds the surface
-the scanner should have seen.
+the scanner should have seen. :func:`vertex_normals` is the one vertex-normal rule of the
+package (the studio's, the registration's and the decoder's).
 """
 
 from __future__ import annotations
@@ -24,6 +25,18 @@ import numpy as np
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
+
+
+def vertex_normals(verts, faces) -> np.ndarray:
+    """``(V, 3)`` unit normals: the area-weighted mean of the adjacent faces' normals
+    (0 for a vertex on no face); float64."""
+    v = np.asarray(verts, np.float64)
+    f = np.asarray(faces)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def _scene(verts, faces):

@@ -37,6 +37,7 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skin,
 )
+from dhmlite.surface import vertex_normals
 
 
 @dataclass(frozen=True)
@@ -102,16 +103,6 @@ class DecoderSpec:
 
 
 # ------------------------------------------------------------------ pure functions
-def vertex_normals(verts, faces) -> np.ndarray:
-    """``(V, 3)`` unit area-weighted vertex normals of a mesh (NumPy, float64)."""
-    v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    out = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(out, f[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
-
-
 def pose_vector(quaternions: torch.Tensor) -> torch.Tensor:
     """``(B, J, 4)`` quaternions (w, x, y, z; any norm, any sign) -> ``(B, 4 J)`` the
     pose vector: unit quaternions canonicalised to w >= 0, flattened (88 for 22 joints)."""

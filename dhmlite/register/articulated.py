@@ -55,6 +55,7 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skinning_transforms,
 )
+from dhmlite.surface import vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -258,17 +259,6 @@ class ArticulatedModel:
 
 
 # ------------------------------------------------------------------ geometry helpers
-def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``(V, 3)`` unit normals: the area-weighted mean of the adjacent faces' normals
-    (0 for a vertex on no face)."""
-    v = np.asarray(verts, np.float64)
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def scan_from_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
     """A scan mesh as ``points (N, 3)`` mm and unit ``normals (N, 3)``: its vertices that
     lie on a face, with :func:`vertex_normals`."""

@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from dhmlite.io import load_hand_model, load_mesh
 from dhmlite.synth import sdf
 from dhmlite.synth.config import ScanConfig, load_config
-from dhmlite.synth.subject import vertex_normals
+from dhmlite.surface import vertex_normals
 from dhmlite.synth.volume import Volume, marching_cubes, sample_narrow_band
 
 

@@ -18,6 +18,7 @@ import torch
 from dhmlite.rig.hand import DIGITS, N_JOINTS, PARENTS, HandModel
 from dhmlite.rig.kinematics import dqs, forward_kinematics, skinning_transforms
 from dhmlite.rig.skeleton import frame_child
+from dhmlite.surface import vertex_normals
 from dhmlite.synth.config import SubjectConfig
 from dhmlite.synth.poses import FINGERS, flexion_angles
 from dhmlite.synth.template import joint_radii
@@ -25,15 +26,6 @@ from dhmlite.synth.template import joint_radii
 DIGIT_NAMES = ("thumb",) + FINGERS
 #: joints whose flexion drives knuckle and crease effects
 BENDING = tuple(j for f in FINGERS for j in DIGITS[f][:3]) + DIGITS["thumb"][2:4]
-
-
-def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``(V, 3)`` area-weighted unit vertex normals."""
-    n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    out = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(out, faces[:, k], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
 def segment_offsets(verts: np.ndarray, joints: np.ndarray, parents) -> np.ndarray:
