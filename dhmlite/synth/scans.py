@@ -20,9 +20,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from dhmlite.io import load_hand_model, load_mesh
+from dhmlite.surface import vertex_normals
 from dhmlite.synth import sdf
 from dhmlite.synth.config import ScanConfig, load_config
-from dhmlite.surface import vertex_normals
 from dhmlite.synth.volume import Volume, marching_cubes, sample_narrow_band
 
 
