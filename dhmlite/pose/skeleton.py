@@ -36,7 +36,7 @@ from dhmlite.pose.solver import PoseSolver, keypoints_to_joints, mean_bone_lengt
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS, tree_levels
 from dhmlite.rig.kinematics import forward_kinematics, kabsch_rotation
 
-#: the joint skeleton fits are started from (and at least this many frames are needed)
+#: the fewest frames a skeleton is fitted to; a bone seen in fewer keeps its place
 MIN_FRAMES = 5
 
 
@@ -76,6 +76,7 @@ def fit_skeleton(keypoints, hand, valid=None, iterations: int = 4, method: str =
     direction = np.zeros_like(base)  # each bone's bind direction (the template's)
     direction[1:] = base[1:] - base[par[1:]]
     direction[1:] /= np.maximum(np.linalg.norm(direction[1:], axis=1, keepdims=True), 1e-12)
+    jv = _joint_valid(v)
     rms = []
     for _ in range(int(iterations)):
         solver = PoseSolver(current, dtype=torch.float64, method=method)
@@ -83,7 +84,6 @@ def fit_skeleton(keypoints, hand, valid=None, iterations: int = 4, method: str =
                       valid=v)
         G = forward_kinematics(pose.rotations, torch.as_tensor(current.bind), PARENTS, pose.root)
         obs = keypoints_to_joints(torch.where(v[..., None], kp, pose.joints[:, list(KEYPOINT_TO_JOINT)]), current)
-        jv = _joint_valid(v)
         rms.append(float(torch.sqrt(((G[:, :, :3, 3] - obs)[jv] ** 2).sum(-1).mean())))
         palm, lengths = {}, {}
         for j in range(1, N_JOINTS):
