@@ -16,7 +16,8 @@ true surface sampled and its scene built once for all candidates.
 
 For a studio scan, :func:`dhmlite.synth.scans.truth_with_forearm` rebuilds the surface
 the scanner should have seen. :func:`vertex_normals` is the one vertex-normal rule of the
-package (the studio's, the registration's and the decoder's).
+package (the studio's, the registration's and the decoder's); :func:`closest_on_mesh`
+gives closest points as barycentrics (the training's scan term).
 """
 
 from __future__ import annotations
@@ -46,6 +47,20 @@ def _scene(verts, faces):
     scene.add_triangles(o3d.core.Tensor(np.asarray(verts, np.float32)),
                         o3d.core.Tensor(np.asarray(faces, np.uint32)))  # fmt: skip
     return scene
+
+
+def closest_on_mesh(points, verts, faces):
+    """For ``points (P, 3)``, the closest point of the mesh ``(verts, faces)`` (Open3D's
+    RaycastingScene): ``(face (P,) int64, barycentrics (P, 3), distance (P,))``, with the
+    closest point ``sum_k b_k verts[faces[face, k]]``."""
+    import open3d as o3d
+
+    x = np.asarray(points, np.float32)
+    q = _scene(verts, faces).compute_closest_points(o3d.core.Tensor(x))
+    face = q["primitive_ids"].numpy().astype(np.int64)
+    uv = q["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+    return face, bary, np.linalg.norm(q["points"].numpy() - x, axis=1).astype(np.float64)
 
 
 def _distance(scene, points) -> np.ndarray:

@@ -35,6 +35,7 @@ from dhmlite.cache import ContentCache
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.model.options import DEPTH_MASKS
+from dhmlite.surface import closest_on_mesh
 
 # --------------------------------------------------------------------------- wrist mask
 MORPHOLOGY_ENGINES = ("doubling", "maxpool", "kornia")
@@ -488,23 +489,6 @@ def laplacian_loss(verts: torch.Tensor, laplacian: torch.Tensor, reduction: str 
 
 
 # --------------------------------------------------------------------------- scan term
-def closest_on_mesh(points: np.ndarray, verts: np.ndarray, faces: np.ndarray):
-    """For ``points (P, 3)``, the closest point of the mesh ``(verts, faces)`` (Open3D's
-    RaycastingScene): ``(face (P,) int64, barycentrics (P, 3), distance (P,))``, with the
-    closest point ``sum_k b_k verts[faces[face, k]]``."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(verts, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))  # fmt: skip
-    q = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
-    face = q["primitive_ids"].numpy().astype(np.int64)
-    uv = q["primitive_uvs"].numpy().astype(np.float64)
-    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
-    dist = np.linalg.norm(q["points"].numpy() - np.asarray(points, np.float32), axis=1)
-    return face, bary, dist.astype(np.float64)
-
-
 def scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, keep: torch.Tensor | None = None,
               max_mm: float = 5.0, reduction: str = "mean") -> torch.Tensor:
     """Point-to-plane distance of scan ``points (B, P, 3)`` to the meshes ``verts (B, V, 3)``

@@ -12,7 +12,6 @@ from dhmlite.model.losses import (
     PenetrationSpheres,
     beyond_plane,
     binary_opening,
-    closest_on_mesh,
     depth_loss,
     laplacian_loss,
     penetration_loss,
@@ -22,6 +21,7 @@ from dhmlite.model.losses import (
     wrist_mask,
 )  # fmt: skip
 from dhmlite.rig.hand import JOINT_NAMES, PARENTS
+from dhmlite.surface import closest_on_mesh
 
 
 # ------------------------------------------------------------------ opening / wrist mask
