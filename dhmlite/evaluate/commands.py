@@ -38,15 +38,18 @@ and evaluated by `evaluate`'s protocol:
   (c) ours with DeepHandMesh's intersection-only depth mask
   (d) trained on all training frames (the "DeepHandMesh on all poses" analogue), with
       the same optimisation budget (items seen) as (a), times --d-budget
-  (e) random poses instead of the selected ones, --draws draws (mean and spread)
-  (f) a sweep of views per pose (6, 20, 60) and learning rate (1e-4, 1e-3)
+  (e) random poses instead of the selected ones, --draws draws (mean and spread); with
+      the studio's truth, a table of (a) against (e) at the true poses: on every test
+      frame, and on the 10% of test frames farthest from the training poses
+  (f) a sweep of views per pose (6, 20, 60) and learning rate (1e-4, 3e-4, 1e-3)
 
 with the paper's real-data figures quoted beside (ours 17.856 against DeepHandMesh's
 21.381 with the same joint poses, 20.468 with its own encoder). Restartable: finished arms
 are skipped, an interrupted arm resumes from its last checkpoint.
 
-The full configuration trains 10 runs of the paper's settings (hours on a CPU);
---quick uses `train --quick`'s settings and a smaller sweep.
+Every arm starts from `train`'s default configuration (`--config paper` for the
+paper's); the full set trains 13 runs (hours on a CPU, about 12 minutes a run on the
+full studio on 2 cores); --quick uses `train --quick`'s settings and a smaller sweep.
 
 Examples:
   dhmlite experiments studio --out runs/experiments

@@ -1,7 +1,7 @@
 """The paper's comparisons as one command (``dhmlite experiments SUBJECT``).
 
 Each *arm* is a training configuration (a set of :class:`~dhmlite.model.config.TrainConfig`
-overrides on a base: the paper's configuration, or ``train --quick``'s with ``quick``),
+overrides on a base: ``train``'s default configuration, or ``train --quick``'s with ``quick``),
 trained into ``EXP/arms/<key>/`` and scored by :func:`dhmlite.evaluate.protocol.evaluate_run`
 (all test frames, the 4 fixed views, the paper's L_DM whatever the arm trained with, and
 the vertex error where there is truth) into ``EXP/arms/<key>/eval/metrics.json``:
@@ -192,13 +192,65 @@ def run_arm(subject: Path, arm: Arm, folder: Path, base, settings: ExperimentSet
     return ev.metrics
 
 
-def _row(arm: Arm, m: dict, lbs: bool = False) -> dict:
+def _row(arm: Arm, m: dict, lbs: bool = False, coverage: dict | None = None) -> dict:
     p = "baseline_lbs_" if lbs else "test_"
-    return {"arm": arm.key, "group": arm.group, "label": arm.label, "overrides": arm.overrides,
-            "depth_loss": m[f"{p}depth_loss"] if not lbs else m["baseline_lbs_depth_loss"],
-            "vertex_error_mm_mean": m[f"{p}vertex_error_mm_mean"],
-            "vertex_error_mm_max": m[f"{p}vertex_error_mm_max"],
-            "n_test_frames": m["n_test_frames"]}  # fmt: skip
+    row = {"arm": arm.key, "group": arm.group, "label": arm.label, "overrides": arm.overrides,
+           "depth_loss": m[f"{p}depth_loss"] if not lbs else m["baseline_lbs_depth_loss"],
+           "vertex_error_mm_mean": m[f"{p}vertex_error_mm_mean"],
+           "vertex_error_mm_max": m[f"{p}vertex_error_mm_max"],
+           "n_test_frames": m["n_test_frames"]}  # fmt: skip
+    per_frame = m.get(f"{p}vertex_error_true_pose_mm_per_frame")
+    row["true_pose_vertex_mm"] = m.get(f"{p}vertex_error_true_pose_mm_mean")
+    row["true_pose_surface_mm"] = m.get(f"{p}surface_distance_true_pose_mm_mean")
+    if coverage is not None and per_frame:
+        own = coverage["arms"].get(arm.same_as or arm.key)
+        row["true_pose_vertex_far_library_mm"] = float(np.mean([per_frame[i] for i in coverage["far_library"]]))
+        if own is not None:
+            row["true_pose_vertex_far_own_mm"] = float(np.mean([per_frame[i] for i in own["far"]]))
+            row["pose_distance_to_training_mm_mean"] = own["nearest_mean"]
+            row["pose_distance_to_training_mm_max"] = own["nearest_max"]
+    return row
+
+
+#: Row fields of the selection comparison: each is averaged over (e)'s draws, with its spread.
+SELECTION_FIELDS = ("true_pose_vertex_mm", "true_pose_surface_mm", "true_pose_vertex_far_library_mm",
+                    "true_pose_vertex_far_own_mm", "pose_distance_to_training_mm_mean",
+                    "pose_distance_to_training_mm_max")
+
+
+def pose_coverage(subject: Path, arms: list[Arm], base, fraction: float = 0.1) -> dict | None:
+    """How far the test poses are from each arm's training poses, and which test frames
+    are the farthest: the studio's true poses (``truth/poses.npz``), the lever-weighted
+    geodesic pose distance of ``curate select`` (mm).
+
+    Returns ``{"far_library": ids, "arms": {key: {"far": ids, "nearest_mean", "nearest_max"}}}``,
+    where ``far_library`` is the ``fraction`` of test frames farthest from every pose of the
+    training library (the same frames for every arm) and an arm's ``far`` those farthest from
+    its own training poses; None without true poses.
+    """
+    from dhmlite.curate.select import lever_weights, pose_distance
+    from dhmlite.curate.selection import library_poses
+
+    subj = load_subject(subject)
+    try:
+        test_ids, q_test = library_poses(subj, "truth", "test")
+        lib_ids, q_lib = library_poses(subj, "truth", "train")
+    except InputError:
+        return None
+    D = pose_distance(q_test, q_lib, lever_weights(subj.hand.bone_lengths()), single=True)  # (T, L)
+    n_far = max(1, round(fraction * len(test_ids)))
+    column = {i: k for k, i in enumerate(lib_ids)}
+
+    def farthest(d):
+        return [test_ids[k] for k in np.argsort(-d, kind="stable")[:n_far]]
+
+    out = {"fraction": fraction, "n_far": n_far, "far_library": farthest(D.min(1)), "arms": {}}
+    for arm in arms:
+        if arm.train and arm.same_as is None:
+            cols = [column[i] for i in training_frame_ids(subj, base.replace(**arm.overrides)) if i in column]
+            d = D[:, cols].min(1)
+            out["arms"][arm.key] = {"far": farthest(d), "nearest_mean": float(d.mean()), "nearest_max": float(d.max())}
+    return out
 
 
 def _pct(x, ref):
@@ -227,6 +279,11 @@ def summarise(rows: list[dict]) -> tuple[list[dict], list[str], dict]:
                "vertex_error_mm_mean_std": None if v is None or len(v) < 2 else float(v.std(ddof=1)),
                "vertex_error_mm_max": max((r["vertex_error_mm_max"] or 0) for r in e) if v is not None else None,
                "n_test_frames": e[0]["n_test_frames"]}  # fmt: skip
+        for key in SELECTION_FIELDS:
+            x = [r.get(key) for r in e]
+            if all(v is not None for v in x):
+                agg[key] = float(np.mean(x))
+                agg[f"{key}_std"] = float(np.std(x, ddof=1)) if len(x) > 1 else 0.0
         agg["depth_vs_a_pct"] = _pct(agg["depth_loss"], a and a["depth_loss"])
         agg["vertex_vs_a_pct"] = _pct(agg["vertex_error_mm_mean"], a and a["vertex_error_mm_mean"])
         last = max(i for i, r in enumerate(rows) if r["group"] == "e")
@@ -274,6 +331,41 @@ def _p(v):
     return "–" if v is None else f"{v:+.1f}%"
 
 
+def selection_table(rows: list[dict], info: dict) -> list[str]:
+    """Markdown lines: does selection matter? (a), (e)'s draws and their mean +- spread, and
+    LBS, at the true poses: on every test frame, on the frames farthest from the training
+    library and from each arm's own training poses, and how far the test poses are from
+    the training poses. Empty where the arms have no true-pose figures."""
+    keep = [r for r in rows if r["group"] in ("a", "e", "b") and r.get("true_pose_vertex_mm") is not None]
+    if not any(r["group"] == "e" for r in keep):
+        return []
+    cov = info.get("coverage") or {}
+    n_far = cov.get("n_far", "–")
+
+    def cell(r, key, nd=3):
+        v = r.get(key)
+        if v is None:
+            return "–"
+        sd = r.get(f"{key}_std")
+        return f"{v:.{nd}f}" + ("" if sd is None else f" +- {sd:.{nd}f}")
+
+    md = ["", "## Does selection matter?", "",
+          f"At the true poses (the shape the pose corrective learns, without the keypoints' noise): the "
+          f"vertex error on every test frame, on the {n_far} test frames farthest from every pose of the "
+          f"training library (the same frames for every arm), and on the {n_far} farthest from the arm's own "
+          "training poses; the surface distance; and the distance from a test pose to the nearest training "
+          "pose of the arm (`curate select`'s lever-weighted geodesic distance, mm; mean and worst).", "",
+          "| arm | vertex, all | vertex, far from the library | vertex, far from its own poses | surface | "
+          "pose distance, mean | pose distance, worst |",
+          "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    keys = ("true_pose_vertex_mm", "true_pose_vertex_far_library_mm", "true_pose_vertex_far_own_mm",
+            "true_pose_surface_mm", "pose_distance_to_training_mm_mean", "pose_distance_to_training_mm_max")
+    for r in keep:
+        cells = [cell(r, k, 1 if k.startswith("pose_distance") else 3) for k in keys]
+        md.append(f"| ({r['arm']}) {r['label']} | " + " | ".join(cells) + " |")
+    return md
+
+
 def write_tables(out: Path, rows: list[dict], lines: list[str], targets: dict, info: dict) -> dict:
     """``experiments.json`` and ``experiments.md``; returns their paths."""
     paper_col = {
@@ -306,6 +398,7 @@ def write_tables(out: Path, rows: list[dict], lines: list[str], targets: dict, i
     if "a" in by and "d" in by:
         here = [f"(a) / ({k}) = {by['a']['depth_loss'] / by[k]['depth_loss']:.3f}" for k in ("d", "c") if k in by]
         md.append("Here " + "; ".join(here) + ".")
+    md += selection_table(rows, info)
     md += ["", "## Targets (issue 8, for the full configuration)", ""] + [f"- {x}" for x in lines]
     md += ["", f"Wall time: {info['seconds']:.0f} s for the arms run this time ({', '.join(info['ran']) or 'none'}); "
            f"skipped as finished: {', '.join(info['skipped']) or 'none'}.", ""]
@@ -338,6 +431,7 @@ def run_experiments(subject: str | os.PathLike, out: str | os.PathLike | None = 
     base = base_config(settings)
     ensure_views(subject, arms, base, quiet)
     rows, ran, skipped, metrics = [], [], [], {}
+    coverage = pose_coverage(subject, arms, base)
     t0 = time.perf_counter()
     for arm in [a for a in arms if a.train and a.same_as is None]:
         folder = out / "arms" / arm.key
@@ -348,13 +442,14 @@ def run_experiments(subject: str | os.PathLike, out: str | os.PathLike | None = 
         (skipped if done else ran).append(arm.key)
     for arm in arms:
         if not arm.train:
-            rows.append(_row(arm, metrics["a"], lbs=True))
+            rows.append(_row(arm, metrics["a"], lbs=True, coverage=coverage))
         else:
-            rows.append(_row(arm, metrics[arm.same_as or arm.key]))
+            rows.append(_row(arm, metrics[arm.same_as or arm.key], coverage=coverage))
     rows, lines, targets = summarise(rows)
     changed = ", ".join(f"{k}={v!r}" for k, v in settings.overrides.items())
-    base_name = "train --quick" if settings.quick else "the paper's"
+    base_name = "train --quick's" if settings.quick else "train's default"
     info = {"subject": str(subject.resolve()), "base": f"{base_name} with {changed}" if changed else base_name,
+            "coverage": coverage,
             "settings": asdict(settings), "n_test_frames": metrics["a"]["n_test_frames"],
             "seconds": time.perf_counter() - t0, "ran": ran, "skipped": skipped}  # fmt: skip
     paths = write_tables(out, rows, lines, targets, info)
@@ -391,5 +486,5 @@ def ensure_views(subject: Path, arms: list[Arm], base, quiet: bool = False) -> l
     return missing
 
 
-__all__ = ["PAPER", "TARGETS", "Arm", "ExperimentSettings", "base_config", "plan_arms", "run_arm",
-           "ensure_views", "run_experiments", "summarise", "write_tables"]
+__all__ = ["PAPER", "SELECTION_FIELDS", "TARGETS", "Arm", "ExperimentSettings", "base_config", "plan_arms",
+           "pose_coverage", "run_arm", "ensure_views", "selection_table", "run_experiments", "summarise", "write_tables"]

@@ -100,6 +100,9 @@ METRIC_KEYS: dict[str, str] = {
                                            "ones: the shape error, without the keypoints' noise (null "
                                            "without true poses)",
     "baseline_lbs_vertex_error_true_pose_mm_mean": "the same for the LBS baseline",
+    "test_vertex_error_true_pose_mm_per_frame": "{frame id: the model's mean vertex error at the true pose, mm}",
+    "baseline_lbs_vertex_error_true_pose_mm_per_frame": "{frame id: the LBS baseline's mean vertex error at "
+                                                        "the true pose, mm}",
     "test_surface_distance_true_pose_mm_mean": "symmetric surface-to-surface distance of the model to the truth "
                                                "at the true poses, mm, mean over test frames: per frame, the "
                                                "mean of the two directed mean point-to-triangle distances of "
@@ -530,7 +533,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             bar.update(1)
             err_b = vertex_errors(decode_all(base, qb, rootb, settings.batch_size), truth).astype(np.float32)
             bar.update(1)
-        true_err, region_err, region, surf, surf_s = {}, {}, None, None, None
+        true_err, true_frames, region_err, region, surf, surf_s = {}, {}, {}, None, None, None
         if true_poses is not None:
             from dhmlite.surface import surface_distances
             from dhmlite.synth.gap import POSE_REGION_MM, pose_effects
@@ -543,6 +546,7 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
                 at_true[name] = decode_all(dec, *true_poses, settings.batch_size)
                 e = vertex_errors(at_true[name], truth)
                 true_err[name] = float(e.mean())
+                true_frames[name] = e.mean(1)
                 if region is not None and region.any():
                     region_err[name] = float(e[region].mean())
                 bar.update(1)
@@ -582,6 +586,9 @@ def evaluate_run(run: str | os.PathLike, subject: str | os.PathLike | None = Non
             m[f"{prefix}_vertex_error_mm_{k}"] = v
     for name in ("test", "baseline_lbs"):
         m[f"{name}_vertex_error_true_pose_mm_mean"] = true_err.get(name)
+        e = true_frames.get(name)
+        m[f"{name}_vertex_error_true_pose_mm_per_frame"] = (
+            None if e is None else {i: float(x) for i, x in zip(ids, e, strict=True)})
         m[f"{name}_vertex_error_pose_region_mm_mean"] = region_err.get(name)
     m["pose_region_fraction"] = None if region is None else float(region.mean())
     for name in ("test", "baseline_lbs"):

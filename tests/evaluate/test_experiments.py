@@ -73,6 +73,17 @@ def test_experiments_table_and_restart(subject, tmp_path):
     for v in PAPER.values():
         assert str(v) in md
     assert "| (a) |" in md and "| (e) |" in md and ("met:" in md or "MISSED:" in md)
+    # the selection table, at the true poses, from the arms' per-frame figures
+    selection = md.split("## Does selection matter?")[1]
+    for k in ("a", "e1", "e2", "e", "b"):
+        assert rows[k]["true_pose_vertex_mm"] is not None and f"| ({k}) " in selection
+    coverage = json.loads((out / "experiments.json").read_text())["coverage"]
+    per_frame = a_metrics["test_vertex_error_true_pose_mm_per_frame"]
+    assert rows["a"]["true_pose_vertex_far_library_mm"] == pytest.approx(
+        sum(per_frame[i] for i in coverage["far_library"]) / coverage["n_far"])
+    assert rows["e"]["true_pose_vertex_mm"] == pytest.approx(
+        (rows["e1"]["true_pose_vertex_mm"] + rows["e2"]["true_pose_vertex_mm"]) / 2)
+    assert set(coverage["arms"]) == {"a", "c", "e1", "e2"}
     saved = json.loads((out / "experiments.json").read_text())
     assert saved["ran"] == ["a", "c", "e1", "e2"] and saved["paper"] == PAPER
     # the arms' runs really differ as configured
@@ -98,3 +109,41 @@ def test_cli(subject, tmp_path, capsys):
     assert main(["-q", "experiments", str(subject), "--arms", "x"]) == 2
     assert "unknown arm" in capsys.readouterr().err
     assert main(["-q", "experiments", str(tmp_path / "nope")]) == 2
+
+
+def test_pose_coverage_against_a_loop(subject):
+    """The test frames' distances to each arm's training poses, against a slow loop over
+    pairs of frames with SciPy's rotations: sum over joints of lever x relative angle."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from dhmlite.curate.select import lever_weights
+    from dhmlite.evaluate import experiments as ex
+    from dhmlite.io import load_subject
+    from dhmlite.model.data import training_frame_ids
+
+    settings = ex.ExperimentSettings(quick=True, arms=("e",), draws=2, overrides=TINY)
+    base, arms = ex.base_config(settings), ex.plan_arms(subject, settings)
+    cov = ex.pose_coverage(subject, arms, base, fraction=0.5)
+    subj = load_subject(subject)
+    z = np.load(subject / "truth" / "poses.npz")
+    R = {str(i): r for i, r in zip(z["ids"], z["rotations"], strict=True)}
+    w = lever_weights(subj.hand.bone_lengths())
+    test = [f.id for f in subj.split("test")]
+    train = [f.id for f in subj.split("train")]
+
+    def dist(a, b):
+        rel = Rotation.from_matrix(np.swapaxes(R[a], -1, -2) @ R[b])
+        return float((w * rel.magnitude()).sum())
+
+    D = np.array([[dist(t, i) for i in train] for t in test])
+    n_far = round(0.5 * len(test))
+    assert cov["n_far"] == n_far
+    assert set(cov["far_library"]) == {test[k] for k in np.argsort(-D.min(1))[:n_far]}
+    for arm in arms:
+        cols = [train.index(i) for i in training_frame_ids(subj, base.replace(**arm.overrides))]
+        d = D[:, cols].min(1)
+        got = cov["arms"][arm.key]
+        assert got["nearest_mean"] == pytest.approx(d.mean(), rel=1e-3, abs=0.05)
+        assert got["nearest_max"] == pytest.approx(d.max(), rel=1e-3, abs=0.05)
+        assert set(got["far"]) == {test[k] for k in np.argsort(-d)[:n_far]}
