@@ -25,7 +25,9 @@ Accuracy (if the folders exist):
   bone lengths, as :mod:`dhmlite.synth.gap` poses it) posed by the poses solved from the
   test frames' keypoints (bone lengths: the mean over the training frames' keypoints, as a
   run's), against the true meshes: mean vertex error, mm, closed form and fit, with all
-  keypoints and with 3 of 21 dropped at random per frame (seed 0; the same for both).
+  keypoints and with 3 of 21 dropped at random per frame (5 draws, seed 0; the same masks
+  for every method), and the fit with the training frames' keypoints as its pose library
+  (``PoseSolver(library=...)``: missing keypoints filled from the nearest training poses).
 
 The machine may be shared: figures are medians; the JSON line at the end has them all.
 """
@@ -203,9 +205,11 @@ def fit_timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
     return out
 
 
-def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0) -> dict:
+def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int = 5) -> dict:
     """The true hand posed by the solved poses of the test frames vs the true meshes (mean
-    vertex error, mm): closed form and fit, all keypoints and ``drop`` of 21 dropped."""
+    vertex error, mm): closed form, fit, and fit with the subject's training keypoints as
+    its pose library; all keypoints, and ``drop`` of 21 dropped at random per frame in each
+    of ``draws`` draws (seed ``seed``; the same masks for every method)."""
     from dhmlite.io import load_hand_model, load_mesh, load_subject
     from dhmlite.rig.kinematics import pose_mesh
     from dhmlite.synth.gap import _posed
@@ -215,24 +219,30 @@ def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0) -> dict:
     train, test = subject.split("train"), subject.split("test")
     L = mean_bone_lengths(torch.as_tensor(np.stack([f.keypoints for f in train])), hand,
                           valid=np.stack([f.valid for f in train]))  # fmt: skip
+    library = np.stack([f.keypoints for f in train if np.all(f.valid)])
     _, t, R_true, root_true, rest_true = _posed(folder, [f.id for f in test])
     truth = np.stack([load_mesh(f.truth)[0] for f in test])
     rest = torch.as_tensor(rest_true)
     kp = torch.as_tensor(np.stack([f.keypoints for f in test]))
     rng = np.random.default_rng(seed)
-    valid = np.ones((len(test), 21), bool)
-    for b in range(len(test)):
-        valid[b, rng.choice(21, drop, replace=False)] = False
-    valid = torch.as_tensor(valid)
+    masks = []
+    for _ in range(draws):
+        valid = np.ones((len(test), 21), bool)
+        for b in range(len(test)):
+            valid[b, rng.choice(21, drop, replace=False)] = False
+        masks.append(torch.as_tensor(valid))
 
     def err(R, root):
         return float(np.linalg.norm(pose_mesh(t, R, root, verts=rest).numpy() - truth, axis=-1).mean())
 
-    out = {"frames": len(test), "dropped": drop, "true_poses": err(R_true, root_true)}
-    for method in ("closed", "fit"):
-        s = PoseSolver(hand, dtype=torch.float64, method=method)
-        full, dropped = s(kp, L), s(kp, L, valid=valid)
-        out[method] = {"full": err(full.rotations, full.root), "dropped": err(dropped.rotations, dropped.root)}
+    out = {"frames": len(test), "dropped": drop, "draws": draws, "library_poses": len(library),
+           "true_poses": err(R_true, root_true)}  # fmt: skip
+    for name, method, lib in (("closed", "closed", None), ("fit", "fit", None), ("fit+library", "fit", library)):
+        s = PoseSolver(hand, dtype=torch.float64, method=method, library=lib)
+        full = s(kp, L)
+        dropped = [s(kp, L, valid=v) for v in masks]
+        out[name] = {"full": err(full.rotations, full.root),
+                     "dropped": float(np.mean([err(p.rotations, p.root) for p in dropped]))}  # fmt: skip
     return out
 
 
@@ -287,9 +297,11 @@ def main(argv=None) -> int:
         result["vertex_error"] = v = studio_vertex_error(args.studio)
         print(f"\ntrue hand at the solved poses vs its true meshes ({v['frames']} test frames), mean mm")
         print(f"at the true poses: {v['true_poses']:.3f}")
-        print(f"{'method':8s} {'all 21':>8s} {'3 dropped':>10s} {'ratio':>6s}")
-        for m in ("closed", "fit"):
-            print(f"{m:8s} {v[m]['full']:8.3f} {v[m]['dropped']:10.3f} {v[m]['dropped'] / v[m]['full']:6.3f}")
+        print(f"(3 dropped: the mean over {v['draws']} random draws; the library: "
+              f"{v['library_poses']} training frames' keypoints)")
+        print(f"{'method':12s} {'all 21':>8s} {'3 dropped':>10s} {'ratio':>6s}")
+        for m in ("closed", "fit", "fit+library"):
+            print(f"{m:12s} {v[m]['full']:8.3f} {v[m]['dropped']:10.3f} {v[m]['dropped'] / v[m]['full']:6.3f}")
     if args.real is not None and (args.real / "keypoints").is_dir():
         result["real"] = r = real_accuracy(args.real, hand)
         print("\nreal keypoints                        frames  finite  ortho_err  bone_digits_mean  bone_palm_mean  max_step")

@@ -53,6 +53,17 @@ PIP sits where its known bone lengths and the hinges put it) is fitted; what not
 observes stays at the closed form of the filled points: a missing tip's DIP (the continued
 bend), and a missing thumb MCP's place around the chord from the CMC to the IP (the CMC's
 twist, held only by its weak term).
+
+**A pose library** (``PoseSolver(library=...)``: keypoints of poses the hand has taken,
+such as the subject's training frames) fills missing keypoints better than the bend rule:
+:func:`library_fill` moves every library pose rigidly onto the frame's valid keypoints and
+averages the ``library_k`` that agree best (a missing palm keypoint still comes from the
+rigid rest palm, which the palm is: a library pose aligned on the whole hand can turn it);
+the fills then enter the fit as weak
+observations (``library_weight``), so that what the frame leaves unobserved follows the
+hand's own poses. On the quick studio (41 test frames, 2 mm keypoint noise, 3 of 21
+keypoints dropped at random per frame, a 60-pose library) it takes the true hand's
+vertex error at the fitted poses from 2.79 to 2.38 mm (all 21 keypoints: 2.03).
 """
 
 from __future__ import annotations
@@ -81,7 +92,7 @@ from dhmlite.rig.kinematics import (
 )
 
 __all__ = ["FitSettings", "FREE_JOINTS", "LIMITS_DEG", "fill_missing", "fit_pose", "fit_residuals",
-           "joint_terms", "FitModel"]  # fmt: skip
+           "joint_terms", "library_fill", "FitModel", "PALM_KEYPOINTS"]  # fmt: skip
 
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 _FINGERS = ("index", "middle", "ring", "pinky")
@@ -89,8 +100,12 @@ _FINGERS = ("index", "middle", "ring", "pinky")
 #: order of the unknowns ``w (B, 16, 3)``.
 FREE_JOINTS: tuple[int, ...] = (_J["b_r_wrist"], *DIGITS["thumb"][1:4],
                                 *(j for f in _FINGERS for j in DIGITS[f][:3]))  # fmt: skip
-_PALM = tuple(KEYPOINT_TO_JOINT.index(_J[n]) for n in ("b_r_wrist", "b_r_thumb1", "b_r_index1", "b_r_middle1",
-                                                        "b_r_ring1", "b_r_pinky1"))  # fmt: skip
+#: The keypoints of the palm's six joints (the wrist, the thumb's CMC, the four MCPs): the
+#: rigid part of the hand.
+PALM_KEYPOINTS: tuple[int, ...] = tuple(
+    KEYPOINT_TO_JOINT.index(_J[n]) for n in ("b_r_wrist", "b_r_thumb1", "b_r_index1", "b_r_middle1", "b_r_ring1",
+                                             "b_r_pinky1"))  # fmt: skip
+_PALM = PALM_KEYPOINTS
 
 #: Soft joint limits, degrees ``(lo, hi)`` of flexion (towards the palm positive) and
 #: abduction, per joint class; ``None``: no limit. Generic anatomical ranges, wider than
@@ -125,6 +140,10 @@ class FitSettings:
         limit_sigma: radians beyond a joint limit counted as one sigma [0.02].
         prior_sigma: radians of departure from the closed form counted as one sigma [1.0].
         damping: the Levenberg-Marquardt factor on ``diag(H)`` [1e-3].
+        library_k: with a pose library (``PoseSolver(library=...)``), the number of nearest
+            library poses whose keypoints, averaged, fill a frame's missing ones [3].
+        library_weight: the weight of a library-filled keypoint in the fit, relative to an
+            observed one (its sigma is ``keypoint_sigma / library_weight``) [0.3].
     """
 
     iterations: int = 5
@@ -135,10 +154,14 @@ class FitSettings:
     limit_sigma: float = 0.02
     prior_sigma: float = 1.0
     damping: float = 1e-3
+    library_k: int = 3
+    library_weight: float = 0.3
 
     def __post_init__(self):
         if not (isinstance(self.iterations, int) and 0 <= self.iterations <= 100):
             raise InputError(f"expected an integer in [0, 100], got {self.iterations!r}", "fit.iterations")
+        if not (isinstance(self.library_k, int) and self.library_k >= 1):
+            raise InputError(f"expected a positive integer, got {self.library_k!r}", "fit.library_k")
         for f in fields(self)[1:]:
             v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and (v > 0 or (f.name == "damping" and v >= 0))):
@@ -324,7 +347,9 @@ def fit_pose(buf: dict, R0: torch.Tensor, root0: torch.Tensor, keypoints: torch.
     Args:
         buf: the solver's fit buffers; R0: ``(B, 22, 3, 3)`` closed-form local rotations;
         root0: ``(B, 3)`` mm its root; keypoints ``(B, 21, 3)`` mm (finite; missing rows
-        any value); valid ``(B, 21)`` bool; lengths ``(22,)`` mm.
+        any value); valid ``(B, 21)`` bool, or a float weight per keypoint (1 observed, 0
+        left out, between: a keypoint trusted less, such as a library fill); lengths
+        ``(22,)`` mm.
         iterations: overrides ``settings.iterations``.
 
     Returns:
@@ -384,6 +409,35 @@ def _kabsch_weighted(src: torch.Tensor, dst: torch.Tensor, weight: torch.Tensor)
     H = ((src - cs) * wn[..., None]).transpose(1, 2) @ (dst - cd)  # sum w b x^T
     Q = kabsch_rotation(H)
     return Q, (cd - cs @ Q.transpose(1, 2))[:, 0]
+
+
+def library_fill(keypoints: torch.Tensor, valid: torch.Tensor, library: torch.Tensor, k: int = 3,
+                 chunk: int = 64) -> torch.Tensor:  # fmt: skip
+    """``(B, 21, 3)`` keypoints with the rows where ``valid (B, 21)`` is False filled from a
+    pose library ``(N, 21, 3)`` (keypoints of poses the same hand has taken, such as its
+    training frames): every library pose is moved rigidly onto the frame's valid keypoints
+    (Kabsch), the ``k`` that land closest (squared distance summed over the valid
+    keypoints) are kept, and their keypoints, averaged, fill the missing rows. A non-parametric pose
+    prior: where the frame's own keypoints leave a joint unobserved (a missing tip's DIP),
+    it bends as the hand's own poses that agree with the rest of the frame do. Valid rows
+    are kept as they are; ``chunk`` frames at a time bound the ``(chunk, N, 21, 3)`` buffer."""
+    out = []
+    lib = library.to(keypoints)
+    for s in range(0, keypoints.shape[0], chunk):
+        kp, v = keypoints[s:s + chunk], valid[s:s + chunk]
+        w = v.to(kp.dtype)[:, None, :, None]  # (b, 1, 21, 1)
+        dst = torch.where(v[..., None], kp, torch.zeros_like(kp))[:, None]  # (b, 1, 21, 3)
+        n = w.sum(2, keepdim=True)
+        cs = (lib[None] * w).sum(2, keepdim=True) / n  # (b, N, 1, 3)
+        cd = (dst * w).sum(2, keepdim=True) / n  # (b, 1, 1, 3)
+        H = ((lib[None] - cs) * w).transpose(-1, -2) @ (dst - cd)  # (b, N, 3, 3) = sum w b x^T
+        Q = kabsch_rotation(H)
+        moved = (lib[None] - cs) @ Q.transpose(-1, -2) + cd  # (b, N, 21, 3)
+        res = (((moved - dst) ** 2).sum(-1, keepdim=True) * w).sum((2, 3))  # (b, N)
+        near = res.topk(min(k, lib.shape[0]), dim=1, largest=False).indices
+        fill = torch.gather(moved, 1, near[..., None, None].expand(-1, -1, 21, 3)).mean(1)
+        out.append(torch.where(v[..., None], kp, fill))
+    return torch.cat(out, 0)
 
 
 def _chains() -> np.ndarray:

@@ -111,7 +111,14 @@ from torch import nn
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.pose import POSE_METHODS
-from dhmlite.pose.fit import FitModel, FitSettings, fill_missing, fit_pose
+from dhmlite.pose.fit import (
+    PALM_KEYPOINTS,
+    FitModel,
+    FitSettings,
+    fill_missing,
+    fit_pose,
+    library_fill,
+)
 from dhmlite.rig.hand import (
     DIGITS,
     JOINT_NAMES,
@@ -433,6 +440,13 @@ class PoseSolver(nn.Module):
             the template with ``bone_lengths`` (the template's own when None) and returns
             its forward-kinematic joints and root.
         fit: :class:`dhmlite.pose.fit.FitSettings` of the fit (defaults documented there).
+        library: optional ``(N, 21, 3)`` mm keypoints of poses this hand has taken (the
+            subject's training frames, right-hand space): with ``method="fit"``, missing
+            keypoints are filled from the nearest of them
+            (:func:`dhmlite.pose.fit.library_fill`) instead of by the bend rule, and the fit
+            keeps the fills as weak observations. (The closed form, which takes every
+            keypoint as exact, keeps the bend rule: an average of library poses is no
+            exact keypoint, and on the quick studio it cost the closed form 8%.)
 
     Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right",
     valid=None) -> Pose``; keypoints of the other hand than ``side`` raise
@@ -447,7 +461,7 @@ class PoseSolver(nn.Module):
 
     def __init__(self, hand, bend_range: tuple[float, float] = (20.0, 35.0),
                  fallback_weight: float = 0.1, dtype: torch.dtype = torch.float32, root: str = "palm",
-                 method: str = "closed", fit: FitSettings | None = None):  # fmt: skip
+                 method: str = "closed", fit: FitSettings | None = None, library=None):  # fmt: skip
         super().__init__()
         if method not in METHODS:
             raise InputError(f"expected one of {METHODS}, got {method!r}", "method")
@@ -623,6 +637,17 @@ class PoseSolver(nn.Module):
         for name, value in FitModel(hand, self.fit_settings).arrays().items():
             buf(name, value)
             self._fit_names.append(name)
+        self.has_library = library is not None
+        if library is not None:
+            lib = np.asarray(library.detach().cpu() if torch.is_tensor(library) else library, dtype=np.float64)
+            check_shape(lib, ("N", N_KEYPOINTS, 3), "library")
+            check_finite(lib, "library")
+            if len(lib) == 0:
+                raise InputError("expected at least one pose in the library", "library")
+            buf("fit_library", lib)
+            palm = np.zeros((N_KEYPOINTS, 1), bool)
+            palm[list(PALM_KEYPOINTS)] = True
+            self.register_buffer("fit_palm_rows", torch.as_tensor(palm), persistent=False)
 
     def fit_buffers(self) -> dict:
         """``{name: tensor}``: the buffers :mod:`dhmlite.pose.fit` takes."""
@@ -765,16 +790,22 @@ class PoseSolver(nn.Module):
         """``keypoints`` (right-hand space) -> Pose by ``self.method``, missing keypoints
         (``valid`` False, or None: all valid) filled first; the side checked unless tracing."""
         lengths = self.fit_lengths if bone_lengths is None or bone_lengths.dim() != 1 else bone_lengths
-        if valid is not None:
+        weight = valid
+        if valid is not None and self.has_library and self.method == "fit":
+            rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
+            from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k)
+            keypoints = torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid
+            weight = torch.where(valid, 1.0, self.fit_settings.library_weight).to(keypoints.dtype)
+        elif valid is not None:
             keypoints = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
         if not tracing:
             self.check_side(mirror_points(keypoints.detach()) if mirrored else keypoints.detach(), side)
         pose = self._solve(keypoints, bone_lengths, mirrored)
         if self.method == "closed":
             return pose
-        if valid is None:
-            valid = torch.ones(keypoints.shape[:2], dtype=torch.bool, device=keypoints.device)
-        R, G = fit_pose(self.fit_buffers(), pose.rotations, pose.root, keypoints, valid, lengths, self.fit_settings)
+        if weight is None:
+            weight = torch.ones(keypoints.shape[:2], dtype=torch.bool, device=keypoints.device)
+        R, G = fit_pose(self.fit_buffers(), pose.rotations, pose.root, keypoints, weight, lengths, self.fit_settings)
         joints = G[..., :3, 3]
         return Pose(R, matrix_to_quaternion(R), joints[:, 0], joints, mirrored)
 

@@ -240,3 +240,61 @@ def test_exponential_map_helpers():
     assert (lhs - rhs).abs().max() < 1e-10
     # and without the Jacobian the difference is first order (the check can fail)
     assert (lhs - R @ axis_angle_to_matrix(eps * dv)).abs().max() > 1e-8
+
+
+def test_library_fill_against_a_loop(hand):
+    """``library_fill``: each library pose moved onto the frame's valid keypoints by SciPy's
+    Kabsch (``Rotation.align_vectors`` on the centred points), the k nearest averaged; valid
+    rows untouched."""
+    from dhmlite.pose.fit import library_fill
+
+    R, root = anatomical_pose(12, seed=3)
+    library, _ = pose_keypoints(hand, R, root)
+    Rq, rootq = anatomical_pose(4, seed=4)
+    kp, _ = pose_keypoints(hand, Rq, rootq)
+    rng = np.random.default_rng(0)
+    valid = torch.ones(4, 21, dtype=torch.bool)
+    for b in range(4):
+        valid[b, rng.choice(21, 3, replace=False)] = False
+    got = library_fill(kp, valid, library, k=3, chunk=3)
+    for b in range(4):
+        v = valid[b].numpy()
+        dst = kp[b].numpy()[v]
+        moved, res = [], []
+        for src in library.numpy():
+            rot, _ = Rotation.align_vectors(dst - dst.mean(0), src[v] - src[v].mean(0))
+            m = rot.apply(src - src[v].mean(0)) + dst.mean(0)
+            moved.append(m)
+            res.append(((m[v] - dst) ** 2).sum())
+        want = np.mean([moved[i] for i in np.argsort(res)[:3]], 0)
+        np.testing.assert_allclose(got[b].numpy()[~v], want[~v], atol=1e-6)
+        np.testing.assert_array_equal(got[b].numpy()[v], kp[b].numpy()[v])
+
+
+def test_a_pose_library_recovers_what_the_keypoints_leave_unobserved(hand):
+    """Exact keypoints with a tip, a thumb MCP and a PIP missing: alone, nothing observes
+    the tip's DIP or the thumb MCP's place (the bend rule guesses them); with a library
+    that holds the same poses (moved elsewhere, among others), the fill and then the fit
+    find them. The closed form keeps
+    the bend rule whatever the library."""
+    R, root = anatomical_pose(8, seed=21)
+    kp, joints = pose_keypoints(hand, R, root)
+    valid = torch.ones(8, 21, dtype=torch.bool)
+    for n in ("b_r_index_null", "b_r_thumb2", "b_r_ring2"):  # a tip, the thumb MCP, a PIP
+        valid[:, KEYPOINT_NAMES.index(n)] = False
+    Rl, rootl = anatomical_pose(20, seed=22)
+    other, _ = pose_keypoints(hand, Rl, rootl)
+    shift = torch.as_tensor(Rotation.random(random_state=5).as_matrix())
+    library = torch.cat([other, kp @ shift.T + 30.0], 0)
+    fit = FitSettings(iterations=10, library_k=1)
+    alone = PoseSolver(hand, dtype=F64, method="fit", fit=fit)(kp, valid=valid)
+    with_lib = PoseSolver(hand, dtype=F64, method="fit", fit=fit, library=library)(kp, valid=valid)
+    e_alone = (alone.joints - joints).norm(dim=-1)
+    e_lib = (with_lib.joints - joints).norm(dim=-1)
+    # (the default 1 rad prior keeps the fit a little on the closed form's side, as above)
+    assert e_lib.max() < 0.25 and e_lib.max() < 0.1 * e_alone.max(), (float(e_lib.max()), float(e_alone.max()))
+    closed = PoseSolver(hand, dtype=F64, library=library)(kp, valid=valid)
+    ref = PoseSolver(hand, dtype=F64)(kp, valid=valid)
+    assert torch.equal(closed.rotations, ref.rotations)
+    with pytest.raises(InputError, match="library"):
+        PoseSolver(hand, method="fit", library=np.zeros((3, 20, 3)))
