@@ -101,6 +101,14 @@ def subject_bone_lengths(subject, hand) -> np.ndarray:
     return mean_bone_lengths(torch.as_tensor(kp, dtype=torch.float64), hand, valid=valid).numpy()
 
 
+def pose_library(subject) -> np.ndarray | None:
+    """``(N, 21, 3)`` mm: the keypoints of the training frames with all 21 valid, the poses
+    a run's fitted pose solve fills missing keypoints from (``pose_library.npy``); None
+    where there are none."""
+    kp = [f.keypoints for f in subject.split("train") if bool(np.all(f.valid))]
+    return np.stack(kp).astype(np.float32) if kp else None
+
+
 def subject_template(subject, skeleton: str = "mean"):
     """The decoder's template for ``subject`` and notes for run.json: the subject's hand
     model with its rest joints from the training frames' keypoints, ``skeleton`` =
@@ -484,6 +492,7 @@ class Setup:
     val_ids: list[str]
     bone_lengths: np.ndarray
     notes: dict = field(default_factory=dict)
+    pose_library: np.ndarray | None = None
 
 
 #: where :func:`validation_ids` found the frames (run.json's ``views_source.val_source``)
@@ -558,4 +567,5 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,
              "pose_init": getattr(config, "pose_init", "keypoints"),
              "image_size": list(source.size), "stride": config.stride, **skeleton_notes}  # fmt: skip
-    return Setup(decoder, source, objective, val_source, val_objective, ids, val_ids, bl, notes)
+    return Setup(decoder, source, objective, val_source, val_objective, ids, val_ids, bl, notes,
+                 pose_library=pose_library(subject))

@@ -7,6 +7,8 @@ A run folder (written by ``train``)::
                            the decoder's description, created/updated times, progress
       config.toml          the resolved training settings (with the code version on top)
       bone_lengths.npy     (22,) mm, the subject's mean bone lengths (for the pose solver)
+      pose_library.npy     (N, 21, 3) mm, the training frames' keypoints: the fitted pose
+                           solve fills a frame's missing keypoints from the nearest of them
       template/            the re-proportioned template, DeepHandMesh hand_model layout
       checkpoints/last.pt  end of the latest finished epoch (what --resume continues)
       checkpoints/best.pt  the epoch with the lowest validation loss so far
@@ -42,6 +44,7 @@ from dhmlite.rig.hand import HandModel
 RUN_FORMAT = "dhmlite-run"
 CHECKPOINT_FORMAT = "dhmlite-checkpoint"
 RUN_JSON = "run.json"
+POSE_LIBRARY = "pose_library.npy"
 CHECKPOINTS = ("best", "last")
 
 
@@ -124,6 +127,9 @@ class Run:
         config: the training settings (a dict of :class:`~dhmlite.model.config.TrainConfig`).
         meta: ``run.json``.
         checkpoint: which checkpoint was loaded (path), its ``epoch`` and ``metrics``.
+        pose_library: ``(N, 21, 3)`` mm, the subject's training keypoints
+            (``pose_library.npy``; None in a run written before it existed): give it to
+            ``PoseSolver(library=...)`` or :attr:`dhmlite.runtime.FastDecoder.pose_library`.
     """
 
     folder: Path
@@ -135,6 +141,7 @@ class Run:
     checkpoint: Path
     epoch: int
     metrics: dict = field(default_factory=dict)
+    pose_library: np.ndarray | None = None
 
 
 def read_run_json(folder: str | os.PathLike) -> dict:
@@ -178,7 +185,22 @@ def open_run(run: str | os.PathLike, which: str = "best") -> Run:
     bl = decoder.bone_lengths.double().numpy().copy()
     return Run(folder=folder, decoder=decoder, bone_lengths=bl, hand=decoder.hand(),
                config=dict(state.get("config", meta.get("config", {}))), meta=meta, checkpoint=ck,
-               epoch=int(state["epoch"]), metrics=dict(state.get("metrics", {})))
+               epoch=int(state["epoch"]), metrics=dict(state.get("metrics", {})),
+               pose_library=read_pose_library(folder))  # fmt: skip
+
+
+def read_pose_library(folder: str | os.PathLike) -> np.ndarray | None:
+    """A run's ``pose_library.npy`` ``(N, 21, 3)`` mm, or None where it has none."""
+    path = Path(folder) / POSE_LIBRARY
+    if not path.exists():
+        return None
+    try:
+        lib = np.load(path)
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"unreadable ({e})", path) from None
+    if lib.ndim != 3 or lib.shape[1:] != (21, 3) or not np.isfinite(lib).all():
+        raise CheckpointError(f"expected finite (N, 21, 3) keypoints, got shape {lib.shape}", path)
+    return lib
 
 
 def load_run(run: str | os.PathLike, which: str = "best") -> Decoder:
@@ -192,8 +214,9 @@ def load_run(run: str | os.PathLike, which: str = "best") -> Decoder:
 
 
 def create_run_folder(folder: str | os.PathLike, *, config: dict, subject: str, decoder: Decoder,
-                      extra: dict | None = None) -> dict:
-    """Write ``run.json``, ``config.toml``, ``bone_lengths.npy`` and ``template/`` (atomically)."""
+                      extra: dict | None = None, pose_library: np.ndarray | None = None) -> dict:
+    """Write ``run.json``, ``config.toml``, ``bone_lengths.npy``, ``template/`` and, where
+    given, ``pose_library.npy`` (atomically)."""
     folder = Path(folder)
     (folder / "checkpoints").mkdir(parents=True, exist_ok=True)
     version = code_version()
@@ -207,6 +230,9 @@ def create_run_folder(folder: str | os.PathLike, *, config: dict, subject: str, 
                         "git_dirty": version["git_dirty"], "subject": subject, "created": now})
     with atomic_path(folder / "bone_lengths.npy") as tmp, open(tmp, "wb") as f:
         np.save(f, decoder.bone_lengths.detach().cpu().double().numpy())
+    if pose_library is not None and len(pose_library):
+        with atomic_path(folder / POSE_LIBRARY) as tmp, open(tmp, "wb") as f:
+            np.save(f, np.asarray(pose_library, dtype=np.float32))
     save_hand_model(decoder.hand(), folder / "template")
     return meta
 

@@ -588,7 +588,8 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
     if dist.main and not resume:
         create_run_folder(out, config=config.to_dict(), subject=str(subject.resolve()), decoder=decoder,
                           extra={"train_frames": setup.train_ids, "val_frames": setup.val_ids,
-                                 "world_size": dist.world, "views_source": setup.notes})
+                                 "world_size": dist.world, "views_source": setup.notes},
+                          pose_library=setup.pose_library)
     dist.barrier()
     baselines = {"lbs": lbs_baseline(decoder, skinning="lbs")}
     try:

@@ -667,6 +667,21 @@ class PoseSolver(nn.Module):
         norm3 = (H * H).sum((-2, -1)).pow(1.5).clamp_min(torch.finfo(H.dtype).tiny)  # |H|_F^3
         return det / norm3 * self.handedness_scale
 
+    def fill(self, keypoints: torch.Tensor, valid: torch.Tensor, bone_lengths=None) -> torch.Tensor:
+        """``(B, 21, 3)`` keypoints with the rows where ``valid (B, 21)`` is False (or not
+        finite) filled as the solve fills them before it starts (the pose library with
+        ``method="fit"`` where the solver has one, else the bend rule of
+        :func:`dhmlite.pose.fit.fill_missing`); right-hand space, no side check."""
+        keypoints = torch.as_tensor(keypoints, dtype=self.linear.dtype)
+        valid = torch.as_tensor(valid, dtype=torch.bool) & torch.isfinite(keypoints).all(-1)
+        keypoints = torch.where(valid[..., None], keypoints, torch.zeros_like(keypoints))
+        lengths = self.fit_lengths if bone_lengths is None else torch.as_tensor(bone_lengths, dtype=keypoints.dtype)
+        rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
+        if not (self.has_library and self.method == "fit"):
+            return rigid
+        from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k)
+        return torch.where(self.fit_palm_rows, rigid, from_library)
+
     def check_side(self, keypoints: torch.Tensor, side: str = "right", where="keypoints") -> None:
         """Raise :class:`InputError` (naming ``where``) if any of the ``(B, 21, 3)`` keypoints
         (as given, before mirroring) look like the other hand than ``side``: handedness of
@@ -794,7 +809,7 @@ class PoseSolver(nn.Module):
         if valid is not None and self.has_library and self.method == "fit":
             rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
             from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k)
-            keypoints = torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid
+            keypoints = torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid (fill)
             weight = torch.where(valid, 1.0, self.fit_settings.library_weight).to(keypoints.dtype)
         elif valid is not None:
             keypoints = fill_missing(self.fit_buffers(), keypoints, valid, lengths)

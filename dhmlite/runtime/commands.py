@@ -59,6 +59,18 @@ def filter_summary(filt) -> dict | None:
                                       "d_cutoff": filt.d_cutoff, "fps": filt.fps}  # fmt: skip
 
 
+def run_pose_library(spec):
+    """The pose library of the run behind ``spec`` (a run folder or one of its
+    checkpoints), or None (a template, or a run without ``pose_library.npy``)."""
+    from pathlib import Path
+
+    from dhmlite.model.run import read_pose_library
+
+    p = Path(spec)
+    folder = p.parent.parent if p.is_file() and p.parent.name == "checkpoints" else p
+    return read_pose_library(folder) if (folder / "run.json").exists() else None
+
+
 def run_decode(args) -> int:
     import numpy as np
     import torch
@@ -80,6 +92,7 @@ def run_decode(args) -> int:
         torch.set_num_threads(args.threads)
     decoder = load_model(args.run)
     fast = FastDecoder.from_decoder(decoder, args.precision, pose_solve=args.pose_solve)
+    fast.pose_library = run_pose_library(args.run)
     if str(args.keypoints) == "-":
         stream = StreamDecoder(fast, args.stream_format, args.side, keypoint_filter=filt)
         how = "" if filt is None else (f"; One Euro filter (min cutoff {filt.min_cutoff:g} Hz, beta {filt.beta:g}, "
@@ -262,7 +275,9 @@ def register(sub, formatter):
             "keypoint noise (bench/filter.py); a noisier or faster source may want others.\n\n"
             "Pose solve (--pose-solve): closed, the paper's closed form (fast, the default); fit,\n"
             "least squares of the keypoints with the hand's joint limits on top of it (more\n"
-            "accurate on noisy keypoints, some 15 ms a frame instead of 0.2).\n\n"
+            "accurate on noisy keypoints, some 15 ms a frame instead of 0.2). With fit, a\n"
+            "frame's missing keypoints (NaN in a stream) are filled from the nearest of the\n"
+            "training poses the run keeps (RUN/pose_library.npy) and left to the fit.\n\n"
             "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
             "OMP_WAIT_POLICY=PASSIVE: spinning OpenMP workers can make a frame 10-20x slower.\n\n"
             "examples:\n"

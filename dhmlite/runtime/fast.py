@@ -297,6 +297,7 @@ class FastDecoder(nn.Module):
             list(JOINT_NAMES) if J == len(JOINT_NAMES) else [f"joint{j}" for j in range(J)])
         self._ws: dict = {}
         self._solver = None
+        self._pose_library = None
         self._graphs: dict = {}
         self._trace_failed = False
         self.pose_solve = pose_solve
@@ -529,6 +530,19 @@ class FastDecoder(nn.Module):
             self._solver = None
         self._pose_solve = method
 
+    @property
+    def pose_library(self):
+        """``(N, 21, 3)`` mm keypoints of the subject's own poses (a run's
+        ``pose_library.npy``) or None: with ``pose_solve = "fit"``, a frame's missing
+        keypoints (NaN rows) are filled from the nearest of them
+        (``PoseSolver(library=...)``). Settable."""
+        return self._pose_library
+
+    @pose_library.setter
+    def pose_library(self, library) -> None:
+        self._pose_library = None if library is None else np.asarray(library, dtype=np.float32)
+        self._solver = None
+
     def pose_solver(self):
         """The :class:`dhmlite.pose.solver.PoseSolver` for this decoder's skeleton, of method
         :attr:`pose_solve` (built on first use, kept on the decoder's device)."""
@@ -538,7 +552,8 @@ class FastDecoder(nn.Module):
             except ImportError:
                 raise InputError("the pose solver (dhmlite.pose.solver) is not available in this "
                                  "installation", "keypoints") from None
-            self._solver = PoseSolver(self.hand(), method=self.pose_solve).to(self.rest.device)
+            self._solver = PoseSolver(self.hand(), method=self.pose_solve,
+                                      library=self.pose_library).to(self.rest.device)  # fmt: skip
         return self._solver
 
     def solve(self, keypoints: torch.Tensor, side: str = "right"):

@@ -204,20 +204,64 @@ def read_frames(path: str | Path, units: str | None = None) -> tuple[np.ndarray,
     return kp, valid, names
 
 
-def frame_error(kp: np.ndarray, valid: np.ndarray) -> str | None:
-    """Why a ``(21, 3)`` keypoint frame can't be decoded, or None when it can."""
+#: With the fitted pose solve (``--pose-solve fit``) a frame may miss up to this many of
+#: its 21 keypoints (``null``, NaN, ``valid`` False, a ``.pts`` score of 0): they are filled
+#: (from the run's pose library, else by the bend rule) and left out of the fit. The closed
+#: form needs all 21.
+MAX_MISSING_FIT = 6
+
+
+def max_missing(fast) -> int:
+    """How many missing keypoints a frame may have for ``fast``'s pose solve."""
+    return MAX_MISSING_FIT if getattr(fast, "pose_solve", "closed") == "fit" else 0
+
+
+def frame_error(kp: np.ndarray, valid: np.ndarray, allowed_missing: int = 0) -> str | None:
+    """Why a ``(21, 3)`` keypoint frame can't be decoded, or None when it can.
+    ``allowed_missing``: how many keypoints (``valid`` False or not finite) the pose solve
+    can do without (:func:`max_missing`)."""
     if kp.shape != (N_KEYPOINTS, 3):
         return f"expected 21 keypoints of 3 coordinates, got shape {kp.shape}"
-    if not valid.all():
-        missing = [KEYPOINT_NAMES[i] for i in np.flatnonzero(~valid)]
-        return f"missing keypoint(s) {', '.join(missing)} (the pose solve needs all 21)"
-    bad = ~np.isfinite(kp).all(-1)
-    if bad.any():
-        return f"NaN or inf in keypoint(s) {', '.join(KEYPOINT_NAMES[i] for i in np.flatnonzero(bad))}"
-    extent = float(np.ptp(kp, axis=0).max())
+    finite = np.isfinite(kp).all(-1)
+    if allowed_missing:
+        gone = ~(valid & finite)
+        if gone.sum() > allowed_missing:
+            names = ", ".join(KEYPOINT_NAMES[i] for i in np.flatnonzero(gone))
+            return f"{int(gone.sum())} keypoints missing ({names}): the fitted solve takes at most {allowed_missing}"
+    else:
+        if not valid.all():
+            missing = [KEYPOINT_NAMES[i] for i in np.flatnonzero(~valid)]
+            return (f"missing keypoint(s) {', '.join(missing)} (the closed-form pose solve needs all 21; "
+                    f"--pose-solve fit takes up to {MAX_MISSING_FIT} missing)")  # fmt: skip
+        if not finite.all():
+            bad = ", ".join(KEYPOINT_NAMES[i] for i in np.flatnonzero(~finite))
+            return f"NaN or inf in keypoint(s) {bad}"
+    extent = float(np.ptp(kp[valid & finite], axis=0).max())
     if extent < 1e-6:
         return "all keypoints coincide"
     return None
+
+
+def solve_input(kp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``kp (..., 21, 3)`` with the rows that are not ``valid`` set to NaN: what the fitted
+    solve leaves out (and the One Euro filter passes through, holding their state)."""
+    return np.where(valid[..., None], kp, np.nan)
+
+
+def complete_keypoints(fast, kp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``kp (T, 21, 3)`` with its missing rows filled as ``fast``'s pose solve fills them
+    (:meth:`dhmlite.pose.solver.PoseSolver.fill`), for the checks that need all 21 (units,
+    size, handedness); frames without a missing row come back as they are."""
+    ok = valid & np.isfinite(kp).all(-1)
+    if ok.all():
+        return kp
+    out = np.array(kp, dtype=np.float64, copy=True)
+    rows = np.flatnonzero(~ok.all(-1))
+    with torch.inference_mode():
+        filled = fast.pose_solver().fill(torch.as_tensor(np.nan_to_num(kp[rows])), torch.as_tensor(ok[rows]),
+                                         fast.bone_lengths.cpu())  # fmt: skip
+    out[rows] = filled.double().numpy()
+    return out
 
 
 # ---------------------------------------------------------------------------- decode
@@ -245,9 +289,11 @@ def size_error(ratio: float, what: str = "the hand") -> str | None:
 def check_size_of_frames(fast, kp: np.ndarray, valid: np.ndarray, where=None) -> None:
     """Raise :class:`InputError` (naming ``where``) when the frames' median :func:`size_ratio`
     is beyond :data:`MAX_SIZE_RATIO` either way."""
-    good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i]) is None]
+    m = max_missing(fast)
+    good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i], m) is None]
     if good:
-        err = size_error(float(np.median(size_ratio(fast, kp[good]))), f"the hand (median of {len(good)} frames)")
+        full = complete_keypoints(fast, kp[good], valid[good])
+        err = size_error(float(np.median(size_ratio(fast, full))), f"the hand (median of {len(good)} frames)")
         if err is not None:
             raise InputError(err, where)
 
@@ -258,10 +304,11 @@ def check_side_of_frames(fast, kp: np.ndarray, valid: np.ndarray, side: str = "r
     of :meth:`~dhmlite.pose.solver.PoseSolver.handedness`) is the other hand than ``side``.
     A few such frames among many of the right side are left to :func:`decode_frames`,
     which reports them one by one."""
-    good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i]) is None]
+    m = max_missing(fast)
+    good = [i for i in range(len(kp)) if frame_error(kp[i], valid[i], m) is None]
     if not good:
         return
-    k = torch.as_tensor(kp[good], dtype=torch.float32)
+    k = torch.as_tensor(complete_keypoints(fast, kp[good], valid[good]), dtype=torch.float32)
     with torch.inference_mode():
         h = fast.pose_solver().handedness(mirror_points(k) if side == "left" else k)
     clear = h.abs() >= HANDEDNESS_MARGIN
@@ -279,19 +326,20 @@ def filter_frames(fast, kp: np.ndarray, valid: np.ndarray, keypoint_filter, side
     template's size, the hand of ``side``: what :func:`decode_frames` would refuse one by
     one); the others come back as they were, and only the filter's clock moves for them
     (``keypoint_filter.skip()``), so one bad frame does not spoil its neighbours."""
-    T = len(kp)
-    good = np.array([frame_error(kp[i], valid[i]) is None for i in range(T)], dtype=bool)
+    T, m = len(kp), max_missing(fast)
+    good = np.array([frame_error(kp[i], valid[i], m) is None for i in range(T)], dtype=bool)
     idx = np.flatnonzero(good)
     if len(idx):
-        ok = np.array([size_error(float(r)) is None for r in size_ratio(fast, kp[idx])])
-        k = torch.as_tensor(kp[idx], dtype=torch.float32)
+        full = complete_keypoints(fast, kp[idx], valid[idx])
+        ok = np.array([size_error(float(r)) is None for r in size_ratio(fast, full)])
+        k = torch.as_tensor(full, dtype=torch.float32)
         with torch.inference_mode():
             h = fast.pose_solver().handedness(mirror_points(k) if side == "left" else k)
         good[idx] = ok & (h >= -HANDEDNESS_MARGIN).numpy()
     out = np.array(kp, dtype=np.float64, copy=True)
     for i in range(T):  # a recursion in time
         if good[i]:
-            out[i] = keypoint_filter(kp[i])
+            out[i] = keypoint_filter(solve_input(kp[i], valid[i]) if m else kp[i])
         else:
             keypoint_filter.skip()
     return out
@@ -308,14 +356,16 @@ def decode_frames(fast, kp: np.ndarray, valid: np.ndarray, batch: int = 64, side
     check_side_of_frames(fast, kp, valid, side, where)
     T = len(kp)
     out = np.full((T, fast.n_verts, 3), np.nan, dtype=np.float32)
-    good = []
+    good, m = [], max_missing(fast)
     for i in range(T):
-        err = frame_error(kp[i], valid[i])
+        err = frame_error(kp[i], valid[i], m)
         if err is None:
             good.append(i)
         elif on_error is not None:
             on_error(i, err)
     good = np.asarray(good, dtype=np.int64)
+    if m:
+        kp = solve_input(kp, valid & np.isfinite(kp).all(-1))
     for s in range(0, len(good), batch):
         idx = good[s:s + batch]
         k = torch.as_tensor(kp[idx], dtype=torch.float32)
@@ -390,19 +440,22 @@ class StreamDecoder:
         except InputError as e:
             self._skip(t)
             return None, e.detail, fid, None
-        v, err = None, frame_error(kp, valid)
+        m = max_missing(self.fast)
+        v, err = None, frame_error(kp, valid, m)
+        full = kp
         if err is None:
-            units = guess_keypoint_units(kp)[0]
+            full = complete_keypoints(self.fast, kp[None], valid[None])[0]
+            units = guess_keypoint_units(full)[0]
             if not (isinstance(obj, dict) and obj.get("units")) and units != "mm":
-                err = (f"looks like {units}, not mm (wrist to middle MCP {palm_length(kp)[0]:.3g}); "
+                err = (f"looks like {units}, not mm (wrist to middle MCP {palm_length(full)[0]:.3g}); "
                        "give \"units\" in the frame")  # fmt: skip
             else:
-                err = size_error(float(size_ratio(self.fast, kp[None])[0]))
-        solve = kp
+                err = size_error(float(size_ratio(self.fast, full[None])[0]))
+        solve = solve_input(kp, valid & np.isfinite(kp).all(-1)) if m else kp
         if self.keypoint_filter is not None:
             if err is None:  # the other hand would not be decoded: it must not feed the filter
                 try:
-                    self.fast.pose_solver().check_side(torch.as_tensor(kp[None], dtype=torch.float32), self.side)
+                    self.fast.pose_solver().check_side(torch.as_tensor(full[None], dtype=torch.float32), self.side)
                     solve = self.keypoint_filter(kp, t)
                 except InputError as e:
                     err = e.detail

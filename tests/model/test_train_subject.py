@@ -134,6 +134,13 @@ def test_run_folder_and_resume(trained):
     r = open_run(run)
     assert r.epoch == int(min(rows, key=lambda x: float(x["val_depth"]))["epoch"])
     np.testing.assert_allclose(r.bone_lengths, np.load(run / "bone_lengths.npy"), rtol=1e-6)
+    # the pose library: the keypoints of every training frame (the subject's own poses)
+    from dhmlite.io import load_subject
+    from dhmlite.runtime.commands import run_pose_library
+
+    train = load_subject(Path(meta["subject"])).split("train")
+    np.testing.assert_allclose(r.pose_library, np.stack([f.keypoints for f in train]), atol=1e-4)
+    np.testing.assert_array_equal(run_pose_library(run / "checkpoints" / "best.pt"), r.pose_library)
     dec = load_run(run)
     q = torch.zeros(1, 22, 4)
     q[..., 0] = 1

@@ -142,3 +142,44 @@ def test_filter_flags_are_checked(model, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
     assert "--pose-solve" in capsys.readouterr().out
+
+
+def test_the_fit_decodes_frames_with_missing_keypoints(model, tmp_path):
+    """With ``--pose-solve fit`` a frame missing a few keypoints (NaN in a file, ``null`` in
+    a stream) is decoded: the same mesh as the solver given the mask by hand, near the
+    frame's mesh with all 21; too many missing is still a bad frame; the closed form still
+    refuses any. The One Euro filter passes the missing rows through."""
+    from dhmlite.pose.solver import PoseSolver
+
+    folder, fast, kp = model
+    fit = FastDecoder.from_decoder(load_model(folder), pose_solve="fit")
+    gone = kp[:4].copy()
+    gone[0, [3, 9]] = np.nan  # the thumb's CMC, a middle DIP
+    gone[1, 0] = np.nan  # a thumb tip
+    gone[2, :8] = np.nan  # 8 missing: too many
+    np.save(tmp_path / "kp.npy", gone)
+    out = tmp_path / "fit"
+    assert main(["-q", "decode", str(folder), "-k", str(tmp_path / "kp.npy"), "-o", str(out),
+                 "--pose-solve", "fit"]) == 0  # fmt: skip
+    v = np.load(out / "verts.npz")["verts"]
+    assert np.isfinite(v[[0, 1, 3]]).all() and np.isnan(v[2]).all()
+    solver = PoseSolver(fit.hand(), method="fit")
+    valid = torch.as_tensor(np.isfinite(gone[:2]).all(-1))
+    pose = solver(torch.as_tensor(np.nan_to_num(gone[:2]), dtype=torch.float32), fit.bone_lengths, valid=valid)
+    want = fit(pose.quaternions, pose.root).numpy()
+    assert np.abs(v[:2] - want).max() < 1e-3
+    full = decode(fit, kp[:2])
+    assert np.abs(v[:2] - full).max() > 1e-3 and np.linalg.norm(v[:2] - full, axis=-1).mean() < 5.0
+    # a stream, with the filter: a null keypoint is left to the fit; the closed form refuses it
+    line = [None if not np.isfinite(r).all() else r.tolist() for r in gone[1]]
+    o, e = io.StringIO(), io.StringIO()
+    assert StreamDecoder(fit, "jsonl").run([json.dumps(line), json.dumps(kp[1].tolist())], o, e) == 0
+    recs = [json.loads(r) for r in o.getvalue().splitlines()]
+    assert all("verts" in r for r in recs), e.getvalue()
+    o, e = io.StringIO(), io.StringIO()
+    StreamDecoder(fast, "jsonl").run([json.dumps(line)], o, e)
+    assert "error" in json.loads(o.getvalue()) and "--pose-solve fit" in e.getvalue()
+    out = tmp_path / "fit_filtered"
+    assert main(["-q", "decode", str(folder), "-k", str(tmp_path / "kp.npy"), "-o", str(out),
+                 "--pose-solve", "fit", "--filter", "one-euro"]) == 0  # fmt: skip
+    assert np.isfinite(np.load(out / "verts.npz")["verts"][[0, 1, 3]]).all()
