@@ -260,6 +260,7 @@ class ViewBankSource:
         first = self._bank(0)
         self.size = first.image_size
         self.truth = None
+        self.true_poses = None  # (quaternions, root) of a studio's validation frames (prepare)
         if truth:
             self.truth = self._load_truth()
         self.scan = self._load_scans(int(scan_points)) if scan_points else None
@@ -562,6 +563,10 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     if val_ids:
         vq, vroot = frame_poses(subject, val_ids, solver, bl)
         val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True)
+        if val_source.truth is not None and (Path(subject.root) / "truth" / "poses.npz").exists():
+            # a studio: the shape's own error at the val frames' true poses, beside the one at
+            # their solved poses (a diagnostic: the checkpoint is still chosen by depth)
+            val_source.true_poses = tuple(x.float() for x in true_poses(subject, val_ids, template))
         val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
                                        vertex_error=val_source.truth is not None)
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,

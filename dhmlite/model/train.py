@@ -184,18 +184,26 @@ def train_step(model, optimizer, batch, objective, global_batch: int, world: int
 def evaluate(decoder: Decoder, source, objective, dist: Dist = Dist(), batch_size: int = 8,
              device=None) -> dict[str, float]:
     """Mean of each per-item term of ``objective`` over all of ``source``'s frames (its
-    fixed views), the frames shared among the processes. Returns ``{term: mean}``."""
+    fixed views), the frames shared among the processes. Returns ``{term: mean}``; where
+    the source has true poses and meshes (a studio's, ``source.true_poses``), also
+    ``vertex_true_mm``: the mean vertex error decoded at the true poses (the shape's own
+    error, without the keypoints' pose noise)."""
     device = device or decoder.template.device
     was = decoder.training
     decoder.eval()
     mine = np.arange(source.n_frames)[dist.rank::dist.world]
     sums: dict[str, torch.Tensor] = {}
+    true = getattr(source, "true_poses", None) if getattr(source, "truth", None) is not None else None
     for i in range(0, len(mine), batch_size):
         batch = source.batch(mine[i:i + batch_size], None, device, decoder.template.dtype)
         terms = objective(decoder(batch.quaternions, batch.root), batch)
+        if true is not None:
+            f = torch.as_tensor(mine[i:i + batch_size])
+            v = decoder(true[0][f].to(device), true[1][f].to(device))
+            terms["vertex_true_mm"] = (v - source.truth[f].to(v)).norm(dim=-1).mean(-1)
         for k, v in terms.items():
             sums[k] = sums.get(k, torch.zeros((), dtype=torch.float64, device=device)) + v.double().sum()
-    names = list(objective.names)
+    names = list(objective.names) + (["vertex_true_mm"] if true is not None else [])
     vec = torch.stack([sums.get(k, torch.zeros((), dtype=torch.float64, device=device)) for k in names])
     vec = dist.all_sum(vec)
     decoder.train(was)

@@ -118,6 +118,30 @@ def test_quick_beats_lbs_on_held_out_frames(trained):
     assert float(last["val_vertex_mm"]) < 0.9 * float(last["baseline_lbs_vertex_mm"])
 
 
+def test_validation_at_the_true_poses(trained):
+    """A studio's validation also reports the vertex error at the val frames' true poses
+    (``val_vertex_true_mm``): the last checkpoint decoded at truth/poses.npz against the
+    true meshes, by another road (load_run, the true rotations as quaternions)."""
+    from dhmlite.io import load_mesh, load_subject
+    from dhmlite.rig.kinematics import matrix_to_quaternion
+
+    run, _ = trained
+    rows = list(csv.DictReader(open(run / "val.csv")))
+    meta = json.loads((run / "run.json").read_text())
+    subj = load_subject(Path(meta["subject"]))
+    dec = load_run(run, "last")
+    z = np.load(subj.root / "truth" / "poses.npz")
+    index = {str(i): k for k, i in enumerate(z["ids"])}
+    k = [index[i] for i in meta["val_frames"]]
+    q = matrix_to_quaternion(torch.as_tensor(z["rotations"][k])).float()
+    with torch.no_grad():
+        v = dec(q, torch.as_tensor(z["root"][k]).float()).numpy()
+    truth = np.stack([load_mesh(subj.frame(i).truth)[0] for i in meta["val_frames"]])
+    want = np.linalg.norm(v - truth, axis=-1).mean()
+    assert float(rows[-1]["val_vertex_true_mm"]) == pytest.approx(want, rel=1e-4)
+    assert float(rows[-1]["val_vertex_true_mm"]) < float(rows[-1]["baseline_lbs_vertex_true_mm"])
+
+
 def test_run_folder_and_resume(trained):
     run, first = trained
     rows = list(csv.DictReader(open(run / "val.csv")))
