@@ -13,12 +13,16 @@ The steps, in order (each counted in the report):
    (pymeshlab);
 3. spikes: a vertex is judged by its distance to the plane fitted to its neighbours
    (its 1-ring), against the scan's own noise (``spike_sigmas`` robust standard
-   deviations of that distance over the scan, at least ``spike_min_mm``) and against the
-   ring's size (more than ``spike_ratio`` of it, so that a coarse, curved region is not a
-   spike) and the ring's own thickness (three times its neighbours' RMS distance to that
-   plane, so that a vertex on a crease is not one). A spike vertex (the largest such distance among its neighbours) is moved back
-   onto its neighbours' plane, never deleted: deleting it would delete its whole fan of
-   triangles, large ones in a sparsely sampled region, and leave a hole too big to fill.
+   deviations of that distance over the scan, at least ``spike_min_mm``), by how far it
+   stands beyond its neighbours' own distances to their planes (a curved region lifts
+   them all alike; more than ``spike_ratio`` of the ring's size, so that a coarse, curved
+   region is not a spike) and against the ring's own thickness (three times its
+   neighbours' RMS distance to that plane, so that a vertex on a crease is not one). A
+   spike vertex (the largest such distance among its neighbours) is moved back to its
+   ring's centroid and then onto the quadric surface fitted to its 2-ring (a centroid is
+   a chord: on a sparse cap it lies millimetres inside the skin), never deleted: deleting
+   it would delete its whole fan of triangles, large ones in a sparsely sampled region,
+   and leave a hole too big to fill.
    Three passes (a spike's neighbours are judged again once it is back). Optionally
    (``sor_std_ratio`` > 0, off by default) Open3D's statistical outlier removal deletes
    vertices far from their ``sor_neighbors`` nearest ones, sparing a hole's rim and any
@@ -220,8 +224,8 @@ def _ring_planes(verts, faces):
 
 def repair_spikes(verts, faces, sigmas: float = 4.0, min_mm: float = 1.0, ratio: float = 0.3,
                   passes: int = 3) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Move spike vertices back to the centroid of their neighbours (see the module
-    docstring, step 3). ``verts (V, 3)`` mm, ``faces (F, 3)``. Returns ``(verts (V, 3), moved (V,)
+    """Move spike vertices back to the centroid of their neighbours, then onto their
+    2-ring's quadric (see the module docstring, step 3). ``verts (V, 3)`` mm, ``faces (F, 3)``. Returns ``(verts (V, 3), moved (V,)
     bool)``; no vertex or face is removed."""
     verts = np.array(verts, np.float64)
     moved = np.zeros(len(verts), bool)
@@ -235,15 +239,57 @@ def repair_spikes(verts, faces, sigmas: float = 4.0, min_mm: float = 1.0, ratio:
         limit = max(sigmas * sigma, min_mm)
         top = np.zeros(len(verts))
         np.maximum.at(top, a, d[b])
+        # a curved surface lifts every vertex off its ring's plane alike (by about r^2 / 2R:
+        # 4.5 mm for a 15 mm ring on a 25 mm cap), a spike alone: it is judged by how far it
+        # stands beyond its neighbours' own offsets
+        around = np.zeros(len(verts))
+        np.add.at(around, a, off[b])
+        around /= np.maximum(np.bincount(a, minlength=len(verts)), 1)
+        excess = np.abs(off - around)
         # a vertex on a crease (a cap's rim) is off its ring's plane as its ring is: not a spike
-        spike = valid & (d > limit) & (d > ratio * r) & (d > 3.0 * thick) & (d >= top)
+        spike = (valid & (d > limit) & (excess > limit) & (excess > ratio * r) & (d > 3.0 * thick)
+                 & (d >= top))  # fmt: skip
         if not spike.any():
             break
         # back to the ring's centroid: the fitted plane's tilt is noisy on a small ring,
         # its centroid is not (a curved ring's sags by r^2 / 2R: 1 mm for 7 mm on a wrist)
         verts[spike] = c[spike]
         moved |= spike
+    if moved.any():  # the centroid is a chord: put the vertex back on its 2-ring's quadric
+        verts = _onto_quadrics(verts, faces, np.flatnonzero(moved))
     return verts, moved
+
+
+def _onto_quadrics(verts, faces, idx) -> np.ndarray:
+    """``verts`` with each vertex of ``idx`` moved along its 2-ring's normal onto the
+    quadric ``z = a x^2 + b xy + c y^2 + d x + e y + f`` fitted (least squares) to that 2-ring
+    (itself and the other vertices of ``idx`` left out) in the ring plane's frame: the
+    surface's own bulge, where the ring's centroid lies on its chord. A vertex whose
+    2-ring holds fewer than 8 others keeps its place."""
+    import scipy.sparse as sp
+
+    V = len(verts)
+    e = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    A = sp.csr_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V))
+    R2 = (A + A @ A).tocsr()
+    skip = np.zeros(V, bool)
+    skip[idx] = True
+    out = verts.copy()
+    for i in idx:
+        nb = R2.indices[R2.indptr[i]:R2.indptr[i + 1]]
+        nb = nb[(nb != i) & ~skip[nb]]
+        if len(nb) < 8:
+            continue
+        p = verts[nb]
+        c = p.mean(0)
+        U = np.linalg.svd(p - c, full_matrices=False)[2]  # rows: tangent, tangent, normal
+        x, y, z = ((p - c) @ U.T).T
+        q = (verts[i] - c) @ U.T
+        M = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], 1)
+        coef = np.linalg.lstsq(M, z, rcond=None)[0]
+        zq = np.array([q[0] ** 2, q[0] * q[1], q[1] ** 2, q[0], q[1], 1.0]) @ coef
+        out[i] = c + q[0] * U[0] + q[1] * U[1] + zq * U[2]
+    return out
 
 
 def _count_bad_faces(verts, faces):

@@ -155,3 +155,24 @@ def test_clean_subject_writes_beside_raw(tmp_path):
     report = json.loads((root / "clean_report.json").read_text())
     assert set(report["scans"]) == {"train_0000", "train_0002"}
     assert clean_subject(root, workers=1)["totals"]["skipped"] == 2
+
+
+def test_a_spike_on_a_coarse_sphere_goes_back_onto_the_sphere():
+    """A closed-form case: a coarse sphere (r = 40 mm, rings of about 10 mm, where a ring's
+    centroid lies r^2 / 2R = 1.2 mm inside the skin), three vertices pushed out by 10 mm.
+    They are found, no other vertex moves, and they come back within 0.3 mm of the sphere
+    (the quadric of their 2-ring), where the centroid alone would leave them 1 mm inside."""
+    from dhmlite.curate.clean import repair_spikes
+
+    m = trimesh.creation.icosphere(subdivisions=2, radius=40.0)
+    v, f = np.array(m.vertices), np.array(m.faces)
+    tips = np.array([3, 50, 120])
+    spiked = v.copy()
+    spiked[tips] *= 1.25  # 10 mm out along the normal
+    out, moved = repair_spikes(spiked, f)
+    assert set(np.flatnonzero(moved)) == set(tips)
+    assert np.abs(np.linalg.norm(out[tips], axis=1) - 40.0).max() < 0.3
+    np.testing.assert_array_equal(out[~moved], spiked[~moved])
+    # the same sphere without spikes: its curvature lifts every vertex alike, none is one
+    _, none = repair_spikes(v, f)
+    assert not none.any()
