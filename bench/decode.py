@@ -16,6 +16,8 @@ just ran), after a warm-up:
   graph b1`` the traced graph that ``from_keypoints`` runs) and ``decode b1`` (quaternions ->
   vertices);
 - ``torch b1``: the plain Decoder (quaternions -> vertices), for comparison;
+- ``e2e fit b1``: the end-to-end path with the fitted pose solve (``pose_solve="fit"``,
+  float32) beside the closed form's ``e2e b1``;
 - ``onnx b1``: the exported decoder (the fast graph) in onnxruntime (quaternions ->
   vertices), and ``onnx e2e b1`` the keypoints -> vertices graph (pose solve included);
 - the same at batch 64 (per frame), and the bf16, int8 and int8w variants (the pose MLP's
@@ -140,6 +142,7 @@ def main(argv=None) -> int:
     fast16 = FastDecoder.from_decoder(decoder, "bf16")
     fast8 = FastDecoder.from_decoder(decoder, "int8")
     fast8w = FastDecoder.from_decoder(decoder, "int8w") if int8_weight_kernel() else None
+    fastfit = FastDecoder.from_decoder(decoder, pose_solve="fit")  # the fitted solve, fp32
     W = decoder.pose_mlp[2].weight.detach().contiguous()  # (3V, 256)
     h = torch.relu(torch.randn(W.shape[1]))
     kp1, kp64 = _keypoints(decoder, 1, 1), _keypoints(decoder, 64, 2)
@@ -203,6 +206,7 @@ def main(argv=None) -> int:
             "decode int8 b1": lambda: fast8(q1, out=out1),
             "e2e int8 b1": lambda: fast8.from_keypoints(kp1, out=out1),
             "torch b1": lambda: decoder(q1),
+            "e2e fit b1": lambda: fastfit.from_keypoints(kp1, out=out1),
         }
         if fast8w is not None:
             b1["decode int8w b1"] = lambda: fast8w(q1, out=out1)
@@ -217,6 +221,7 @@ def main(argv=None) -> int:
             "decode int8 b64": lambda: fast8(q64, out=out64),
             "e2e int8 b64": lambda: fast8.from_keypoints(kp64, out=out64),
             "torch b64": lambda: decoder(q64),
+            "e2e fit b64": lambda: fastfit.from_keypoints(kp64, out=out64),
         }
         if fast8w is not None:
             b64["decode int8w b64"] = lambda: fast8w(q64, out=out64)
@@ -288,6 +293,10 @@ def main(argv=None) -> int:
         "batch1_fp32_ms_median": b["e2e b1"]["median_ms"],
         "batch1_fp32_ms_p99": b["e2e b1"]["p99_ms"],
         "batch64_fp32_ms_per_frame": b["e2e b64"]["median_ms"],
+        "fit_over_closed_batch1": {th: round(v["e2e fit b1"]["median_ms"] / v["e2e b1"]["median_ms"], 2)
+                                   for th, v in by_threads.items()},
+        "fit_over_closed_batch64": {th: round(v["e2e fit b64"]["median_ms"] / v["e2e b64"]["median_ms"], 2)
+                                    for th, v in by_threads.items()},
         "decode_batch1_ms": b["decode b1"]["median_ms"],
         "pose_batch1_ms": b["pose b1"]["median_ms"],
         "pose_graph_batch1_ms": b["pose graph b1"]["median_ms"],
