@@ -55,7 +55,7 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skinning_transforms,
 )
-from dhmlite.surface import vertex_normals
+from dhmlite.surface import closest_on_mesh, vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -394,21 +394,6 @@ class _Scan:
             self.subset = np.arange(n)
 
 
-def _closest_on_mesh(verts: np.ndarray, faces: np.ndarray, points: np.ndarray):
-    """Closest points of ``points (N, 3)`` on the mesh: ``(tri (N,) face index, bary (N,
-    3), point (N, 3), distance (N,))``, by Open3D's ``RaycastingScene``."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    ans = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
-    tri = ans["primitive_ids"].numpy().astype(np.int64)
-    uv = ans["primitive_uvs"].numpy().astype(np.float64)
-    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
-    closest = (verts[faces[tri]] * bary[..., None]).sum(1)
-    return tri, bary, closest, np.linalg.norm(points - closest, axis=1)
-
-
 def sigma_at(settings: RegisterSettings, iteration: int) -> float:
     """The Geman-McClure scale (mm) of outer iteration ``iteration`` (1-based)."""
     half = max(1, settings.iterations // 2)
@@ -431,7 +416,9 @@ def correspondences(verts: np.ndarray, G: np.ndarray, faces: np.ndarray, scan: _
     p, ps_n = scan.points[idx], scan.normals[idx]
     face_n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
     face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-12)
-    tri, bary, closest, dist_s = _closest_on_mesh(verts, faces, p)
+    tri, bary, _ = closest_on_mesh(p, verts, faces)
+    closest = (verts[faces[tri]] * bary[..., None]).sum(1)
+    dist_s = np.linalg.norm(p - closest, axis=1)
     n_c = face_n[tri]
     r_s = ((p - closest) * n_c).sum(1)
     keep_s = (dist_s < settings.max_distance) & ((ps_n * n_c).sum(1) > settings.normal_cos)
