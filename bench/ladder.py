@@ -18,6 +18,9 @@ correctives, its own solved poses):
   prediction is outside the true skin);
 - ``pose``: the vertex error where the truth's pose effects exceed ``POSE_REGION_MM``;
 - ``wrist``: the vertex error of the vertices within 30 mm of the wrist joint at rest;
+  ``beyond``: of the vertices beyond the wrist joint's plane (its +x side at rest, toward
+  the forearm: what no scan point reaches after the wrist cut); ``offset_hand``: the
+  signed mean normal component on the hand's side of that plane;
 - ``surface``: the symmetric surface distance at the true poses (5000 points a surface,
   as ``dhmlite evaluate``);
 - ``solved``: the mean vertex error at the keypoint-solved poses.
@@ -77,6 +80,8 @@ def ladder_metrics(subject_folder, decoder) -> dict:
     rest = decoder.template.detach().double().cpu().numpy()
     wrist_joint = decoder.hand().joint_positions[0]
     wrist = np.linalg.norm(rest - wrist_joint, axis=1) < WRIST_RADIUS_MM
+    bind = np.asarray(decoder.hand().bind, dtype=np.float64)
+    beyond = (rest - bind[0, :3, 3]) @ bind[0, :3, 0] > 0  # the wrist joint's +x: toward the forearm
     at_true = {"model": decode_all(decoder, q, root), "lbs": decode_all(base, q, root)}
     surf = surface_distances(at_true, faces, truth, faces, 5000, seed=0)
     out = {}
@@ -90,6 +95,7 @@ def ladder_metrics(subject_folder, decoder) -> dict:
             "vertex": float(e.mean()), "normal": float(np.abs(dn).mean()),
             "tangential": float(np.linalg.norm(d - dn[..., None] * normals, axis=-1).mean()),
             "offset": float(dn.mean()), "pose": float(e[region].mean()), "wrist": float(e[:, wrist].mean()),
+            "beyond": float(e[:, beyond].mean()), "offset_hand": float(dn[:, ~beyond].mean()),
             "surface": float(surf[name].mean()), "solved": float(solved.mean()),
             "solved_frames_better": None,
         }  # fmt: skip
@@ -98,6 +104,7 @@ def ladder_metrics(subject_folder, decoder) -> dict:
     out["model"]["solved_frames_better"] = float(better.mean())
     out["n_test_frames"] = len(ids)
     out["n_wrist_verts"] = int(wrist.sum())
+    out["n_beyond_verts"] = int(beyond.sum())
     return out
 
 
@@ -128,7 +135,8 @@ def fit_capacity(subject_folder, steps: int, lr: float, quiet: bool = False):
 
 
 def table(rows: dict) -> str:
-    keys = ("vertex", "normal", "tangential", "offset", "pose", "wrist", "surface", "solved")
+    keys = ("vertex", "normal", "tangential", "offset", "pose", "wrist", "beyond", "offset_hand", "surface",
+            "solved")  # fmt: skip
     lines = ["| rung | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for name, m in rows.items():
         for who in ("model", "lbs"):
