@@ -27,7 +27,9 @@ Accuracy (if the folders exist):
   run's), against the true meshes: mean vertex error, mm, closed form and fit, with all
   keypoints and with 3 of 21 dropped at random per frame (5 draws, seed 0; the same masks
   for every method), and the fit with the training frames' keypoints as its pose library
-  (``PoseSolver(library=...)``: missing keypoints filled from the nearest training poses).
+  (``PoseSolver(library=...)``: missing keypoints filled from the nearest training poses);
+  each on the paper's skeleton (the template with the keypoints' mean bone lengths) and on
+  the skeleton a default run poses (``fit_skeleton`` of the training keypoints).
 
 The machine may be shared: figures are medians; the JSON line at the end has them all.
 """
@@ -211,6 +213,7 @@ def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int =
     its pose library; all keypoints, and ``drop`` of 21 dropped at random per frame in each
     of ``draws`` draws (seed ``seed``; the same masks for every method)."""
     from dhmlite.io import load_hand_model, load_mesh, load_subject
+    from dhmlite.pose import fit_skeleton
     from dhmlite.rig.kinematics import pose_mesh
     from dhmlite.synth.gap import _posed
 
@@ -237,10 +240,18 @@ def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int =
 
     out = {"frames": len(test), "dropped": drop, "draws": draws, "library_poses": len(library),
            "true_poses": err(R_true, root_true)}  # fmt: skip
-    for name, method, lib in (("closed", "closed", None), ("fit", "fit", None), ("fit+library", "fit", library)):
-        s = PoseSolver(hand, dtype=torch.float64, method=method, library=lib)
-        full = s(kp, L)
-        dropped = [s(kp, L, valid=v) for v in masks]
+    # the skeleton a run poses (train's default skeleton = "fit": the template's joints fitted
+    # to the training keypoints, dhmlite.pose.fit_skeleton), beside the paper's mean lengths
+    fitted, _ = fit_skeleton(np.stack([f.keypoints for f in train]), hand, valid=np.stack([f.valid for f in train]))
+    Lf = torch.as_tensor(fitted.bone_lengths(), dtype=torch.float64)
+    rows = (("closed", "closed", None, hand, L), ("fit", "fit", None, hand, L),
+            ("fit+library", "fit", library, hand, L), ("closed, fitted skeleton", "closed", None, fitted, Lf),
+            ("fit, fitted skeleton", "fit", None, fitted, Lf),
+            ("fit+library, fitted skeleton", "fit", library, fitted, Lf))  # fmt: skip
+    for name, method, lib, h, bl in rows:
+        s = PoseSolver(h, dtype=torch.float64, method=method, library=lib)
+        full = s(kp, bl)
+        dropped = [s(kp, bl, valid=v) for v in masks]
         out[name] = {"full": err(full.rotations, full.root),
                      "dropped": float(np.mean([err(p.rotations, p.root) for p in dropped]))}  # fmt: skip
     return out
@@ -299,9 +310,10 @@ def main(argv=None) -> int:
         print(f"at the true poses: {v['true_poses']:.3f}")
         print(f"(3 dropped: the mean over {v['draws']} random draws; the library: "
               f"{v['library_poses']} training frames' keypoints)")
-        print(f"{'method':12s} {'all 21':>8s} {'3 dropped':>10s} {'ratio':>6s}")
-        for m in ("closed", "fit", "fit+library"):
-            print(f"{m:12s} {v[m]['full']:8.3f} {v[m]['dropped']:10.3f} {v[m]['dropped'] / v[m]['full']:6.3f}")
+        print(f"{'method':30s} {'all 21':>8s} {'3 dropped':>10s} {'ratio':>6s}")
+        for m in ("closed", "fit", "fit+library", "closed, fitted skeleton", "fit, fitted skeleton",
+                  "fit+library, fitted skeleton"):  # fmt: skip
+            print(f"{m:30s} {v[m]['full']:8.3f} {v[m]['dropped']:10.3f} {v[m]['dropped'] / v[m]['full']:6.3f}")
     if args.real is not None and (args.real / "keypoints").is_dir():
         result["real"] = r = real_accuracy(args.real, hand)
         print("\nreal keypoints                        frames  finite  ortho_err  bone_digits_mean  bone_palm_mean  max_step")
