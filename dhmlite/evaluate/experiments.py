@@ -207,6 +207,9 @@ def _row(arm: Arm, m: dict, lbs: bool = False, coverage: dict | None = None) -> 
         row["true_pose_vertex_far_library_mm"] = float(np.mean([per_frame[i] for i in coverage["far_library"]]))
         if own is not None:
             row["true_pose_vertex_far_own_mm"] = float(np.mean([per_frame[i] for i in own["far"]]))
+            lbs = m.get("baseline_lbs_vertex_error_true_pose_mm_per_frame")
+            if lbs:  # how hard those frames are in themselves: the LBS baseline's error on them
+                row["lbs_true_pose_vertex_far_own_mm"] = float(np.mean([lbs[i] for i in own["far"]]))
             row["pose_distance_to_training_mm_mean"] = own["nearest_mean"]
             row["pose_distance_to_training_mm_max"] = own["nearest_max"]
     return row
@@ -214,8 +217,8 @@ def _row(arm: Arm, m: dict, lbs: bool = False, coverage: dict | None = None) -> 
 
 #: Row fields of the selection comparison: each is averaged over (e)'s draws, with its spread.
 SELECTION_FIELDS = ("true_pose_vertex_mm", "true_pose_surface_mm", "true_pose_vertex_far_library_mm",
-                    "true_pose_vertex_far_own_mm", "pose_distance_to_training_mm_mean",
-                    "pose_distance_to_training_mm_max")
+                    "true_pose_vertex_far_own_mm", "lbs_true_pose_vertex_far_own_mm",
+                    "pose_distance_to_training_mm_mean", "pose_distance_to_training_mm_max")
 
 
 def pose_coverage(subject: Path, arms: list[Arm], base, fraction: float = 0.1) -> dict | None:
@@ -353,13 +356,15 @@ def selection_table(rows: list[dict], info: dict) -> list[str]:
           f"At the true poses (the shape the pose corrective learns, without the keypoints' noise): the "
           f"vertex error on every test frame, on the {n_far} test frames farthest from every pose of the "
           f"training library (the same frames for every arm), and on the {n_far} farthest from the arm's own "
-          "training poses; the surface distance; and the distance from a test pose to the nearest training "
+          "training poses, beside the LBS baseline's error on those same frames (how hard they are in "
+          "themselves); the surface distance; and the distance from a test pose to the nearest training "
           "pose of the arm (`curate select`'s lever-weighted geodesic distance, mm; mean and worst).", "",
-          "| arm | vertex, all | vertex, far from the library | vertex, far from its own poses | surface | "
-          "pose distance, mean | pose distance, worst |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+          "| arm | vertex, all | vertex, far from the library | vertex, far from its own poses | LBS there | "
+          "surface | pose distance, mean | pose distance, worst |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     keys = ("true_pose_vertex_mm", "true_pose_vertex_far_library_mm", "true_pose_vertex_far_own_mm",
-            "true_pose_surface_mm", "pose_distance_to_training_mm_mean", "pose_distance_to_training_mm_max")
+            "lbs_true_pose_vertex_far_own_mm", "true_pose_surface_mm", "pose_distance_to_training_mm_mean",
+            "pose_distance_to_training_mm_max")  # fmt: skip
     for r in keep:
         cells = [cell(r, k, 1 if k.startswith("pose_distance") else 3) for k in keys]
         md.append(f"| ({r['arm']}) {r['label']} | " + " | ".join(cells) + " |")

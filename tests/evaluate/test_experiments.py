@@ -84,6 +84,9 @@ def test_experiments_table_and_restart(subject, tmp_path):
     assert rows["e"]["true_pose_vertex_mm"] == pytest.approx(
         (rows["e1"]["true_pose_vertex_mm"] + rows["e2"]["true_pose_vertex_mm"]) / 2)
     assert set(coverage["arms"]) == {"a", "c", "e1", "e2"}
+    lbs = a_metrics["baseline_lbs_vertex_error_true_pose_mm_per_frame"]
+    assert rows["a"]["lbs_true_pose_vertex_far_own_mm"] == pytest.approx(
+        sum(lbs[i] for i in coverage["arms"]["a"]["far"]) / coverage["n_far"])
     saved = json.loads((out / "experiments.json").read_text())
     assert saved["ran"] == ["a", "c", "e1", "e2"] and saved["paper"] == PAPER
     # the arms' runs really differ as configured
