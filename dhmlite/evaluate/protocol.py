@@ -59,7 +59,7 @@ from dhmlite.io import load_subject
 from dhmlite.io.atomic import atomic_open, atomic_path, write_json
 from dhmlite.io.meshes import load_mesh
 from dhmlite.model.config import TrainConfig
-from dhmlite.model.data import subject_template, subsample_cameras, wrist_kernel
+from dhmlite.model.data import subject_template, subsample_cameras, true_poses, wrist_kernel
 from dhmlite.model.decoder import lbs_baseline
 from dhmlite.model.losses import DepthLossSettings, depth_loss, masked_ground_truth
 from dhmlite.model.run import open_run
@@ -69,7 +69,6 @@ from dhmlite.render.diff import render_depth
 from dhmlite.render.raycast import raycast_depth
 from dhmlite.render.viewbank import load_views
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT
-from dhmlite.rig.kinematics import matrix_to_quaternion
 from dhmlite.runtime.fast import FastDecoder
 
 log = logging.getLogger(__name__)
@@ -339,16 +338,10 @@ def load_true_poses(subject, ids) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The true poses of frames ``ids`` (``truth/poses.npz`` of a studio subject:
     ``quaternions (N, 22, 4)``, ``root (N, 3)`` float64), or None where they are not all
     there. They refer to the template's bind orientations, as the solved poses do."""
-    path = Path(subject.root) / "truth" / "poses.npz"
-    if not path.exists():
+    try:
+        return true_poses(subject, ids)
+    except InputError:
         return None
-    with np.load(path) as z:
-        where = {k: i for i, k in enumerate(z["ids"].tolist())}
-        if not all(i in where for i in ids):
-            return None
-        sel = [where[i] for i in ids]
-        R, root = z["rotations"][sel], z["root"][sel]
-    return matrix_to_quaternion(torch.as_tensor(R, dtype=torch.float64)), torch.as_tensor(root, dtype=torch.float64)
 
 
 def decode_all(decoder, quaternions, root, batch_size: int = 8) -> np.ndarray:

@@ -145,12 +145,13 @@ def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, 
     return pose.quaternions, pose.root
 
 
-def true_poses(subject, ids, hand) -> tuple[torch.Tensor, torch.Tensor]:
+def true_poses(subject, ids) -> tuple[torch.Tensor, torch.Tensor]:
     """A studio subject's true poses of frames ``ids`` (``truth/poses.npz``) as
-    ``quaternions (N, 22, 4)``, ``root (N, 3)`` for the template ``hand`` (float64): the
-    accuracy ladder's rungs with true poses (docs/accuracy.md). The true skeleton's joint
-    frames are the template's, so its local rotations apply to any re-proportioned
-    template; the root is the true wrist position."""
+    ``quaternions (N, 22, 4)``, ``root (N, 3)`` float64: the accuracy ladder's rungs with
+    true poses (docs/accuracy.md), validation at the true poses, and `evaluate`. The true
+    skeleton's joint frames are the template's, so its local rotations apply to any
+    re-proportioned template; the root is the true wrist position. Raises
+    :class:`InputError` naming the file where it or a frame's pose is missing."""
     path = Path(subject.root) / "truth" / "poses.npz"
     if not path.exists():
         raise InputError("pose_init = 'truth' needs a studio subject's truth/poses.npz", path)
@@ -160,8 +161,9 @@ def true_poses(subject, ids, hand) -> tuple[torch.Tensor, torch.Tensor]:
         if missing:
             raise InputError(f"no true pose for frame(s) {missing[:3]}", path)
         sel = [index[str(i)] for i in ids]
-        R, root = torch.as_tensor(z["rotations"][sel]), torch.as_tensor(z["root"][sel])
-    return matrix_to_quaternion(R), root
+        R, root = z["rotations"][sel], z["root"][sel]
+    return (matrix_to_quaternion(torch.as_tensor(R, dtype=torch.float64)),
+            torch.as_tensor(root, dtype=torch.float64))  # fmt: skip
 
 
 #: where a run keeps its registered training poses (TrainConfig.pose_init = "scan")
@@ -540,7 +542,7 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     solver = PoseSolver(template, dtype=torch.float64)
     q, root = frame_poses(subject, ids, solver, bl)
     if getattr(config, "pose_init", "keypoints") == "truth":
-        q, root = true_poses(subject, ids, template)
+        q, root = true_poses(subject, ids)
     if getattr(config, "pose_init", "keypoints") == "scan":
         q, root = registered_poses(subject, ids, template, q, root,
                                    None if run is None else Path(run) / REGISTERED_POSES, quiet)  # fmt: skip
@@ -566,7 +568,7 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
         if val_source.truth is not None and (Path(subject.root) / "truth" / "poses.npz").exists():
             # a studio: the shape's own error at the val frames' true poses, beside the one at
             # their solved poses (a diagnostic: the checkpoint is still chosen by depth)
-            val_source.true_poses = tuple(x.float() for x in true_poses(subject, val_ids, template))
+            val_source.true_poses = tuple(x.float() for x in true_poses(subject, val_ids))
         val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
                                        vertex_error=val_source.truth is not None)
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,
