@@ -676,11 +676,21 @@ class PoseSolver(nn.Module):
         valid = torch.as_tensor(valid, dtype=torch.bool) & torch.isfinite(keypoints).all(-1)
         keypoints = torch.where(valid[..., None], keypoints, torch.zeros_like(keypoints))
         lengths = self.fit_lengths if bone_lengths is None else torch.as_tensor(bone_lengths, dtype=keypoints.dtype)
+        return self._fill(keypoints, valid, lengths)
+
+    @property
+    def fills_from_library(self) -> bool:
+        """Whether missing keypoints come from the pose library (``method="fit"`` with one)."""
+        return self.has_library and self.method == "fit"
+
+    def _fill(self, keypoints: torch.Tensor, valid: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """The rows of ``keypoints`` where ``valid`` is False filled: by the bend rule, or
+        from the pose library (:attr:`fills_from_library`) with the palm's rows kept rigid."""
         rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
-        if not (self.has_library and self.method == "fit"):
+        if not self.fills_from_library:
             return rigid
         from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k)
-        return torch.where(self.fit_palm_rows, rigid, from_library)
+        return torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid
 
     def check_side(self, keypoints: torch.Tensor, side: str = "right", where="keypoints") -> None:
         """Raise :class:`InputError` (naming ``where``) if any of the ``(B, 21, 3)`` keypoints
@@ -806,13 +816,10 @@ class PoseSolver(nn.Module):
         (``valid`` False, or None: all valid) filled first; the side checked unless tracing."""
         lengths = self.fit_lengths if bone_lengths is None or bone_lengths.dim() != 1 else bone_lengths
         weight = valid
-        if valid is not None and self.has_library and self.method == "fit":
-            rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
-            from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k)
-            keypoints = torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid (fill)
-            weight = torch.where(valid, 1.0, self.fit_settings.library_weight).to(keypoints.dtype)
-        elif valid is not None:
-            keypoints = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
+        if valid is not None:
+            keypoints = self._fill(keypoints, valid, lengths)
+            if self.fills_from_library:  # the fills enter the fit as weak observations
+                weight = torch.where(valid, 1.0, self.fit_settings.library_weight).to(keypoints.dtype)
         if not tracing:
             self.check_side(mirror_points(keypoints.detach()) if mirrored else keypoints.detach(), side)
         pose = self._solve(keypoints, bone_lengths, mirrored)
