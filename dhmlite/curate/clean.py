@@ -256,21 +256,21 @@ def repair_spikes(verts, faces, sigmas: float = 4.0, min_mm: float = 1.0, ratio:
         verts[spike] = c[spike]
         moved |= spike
     if moved.any():  # the centroid is a chord: put the vertex back on its 2-ring's quadric
-        verts = _onto_quadrics(verts, faces, np.flatnonzero(moved))
+        verts = _onto_quadrics(verts, a, b, np.flatnonzero(moved))
     return verts, moved
 
 
-def _onto_quadrics(verts, faces, idx) -> np.ndarray:
+def _onto_quadrics(verts, a, b, idx) -> np.ndarray:
     """``verts`` with each vertex of ``idx`` moved along its 2-ring's normal onto the
     quadric ``z = a x^2 + b xy + c y^2 + d x + e y + f`` fitted (least squares) to that 2-ring
     (itself and the other vertices of ``idx`` left out) in the ring plane's frame: the
-    surface's own bulge, where the ring's centroid lies on its chord. A vertex whose
-    2-ring holds fewer than 8 others keeps its place."""
+    surface's own bulge, where the ring's centroid lies on its chord. ``(a, b)``: the
+    mesh's directed edges (:func:`_ring_planes`'). A vertex whose 2-ring holds fewer than 8
+    others keeps its place."""
     import scipy.sparse as sp
 
     V = len(verts)
-    e = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-    A = sp.csr_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V))
+    A = sp.csr_matrix((np.ones(len(a)), (a, b)), shape=(V, V))
     R2 = (A + A @ A).tocsr()
     skip = np.zeros(V, bool)
     skip[idx] = True
