@@ -154,10 +154,19 @@ def read_run_json(folder: str | os.PathLike) -> dict:
     return meta
 
 
+def run_folder(run: str | os.PathLike) -> Path:
+    """The run folder of ``run``: itself, or the folder a checkpoint ``.pt`` belongs to
+    (``RUN/checkpoints/best.pt`` -> ``RUN``; a loose ``X/y.pt`` -> ``X``)."""
+    p = Path(run)
+    if p.is_file() or p.suffix == ".pt":
+        return p.parent.parent if p.parent.name == "checkpoints" else p.parent
+    return p
+
+
 def _checkpoint_path(run: str | os.PathLike, which: str) -> tuple[Path, Path]:
     p = Path(run)
     if p.is_file() or p.suffix == ".pt":
-        return p.parent.parent if p.parent.name == "checkpoints" else p.parent, p
+        return run_folder(p), p
     if not p.is_dir():
         raise InputError("run folder not found", p)
     if which not in CHECKPOINTS:

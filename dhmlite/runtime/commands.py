@@ -62,13 +62,10 @@ def filter_summary(filt) -> dict | None:
 def run_pose_library(spec):
     """The pose library of the run behind ``spec`` (a run folder or one of its
     checkpoints), or None (a template, or a run without ``pose_library.npy``)."""
-    from pathlib import Path
+    from dhmlite.model.run import RUN_JSON, read_pose_library, run_folder
 
-    from dhmlite.model.run import read_pose_library
-
-    p = Path(spec)
-    folder = p.parent.parent if p.is_file() and p.parent.name == "checkpoints" else p
-    return read_pose_library(folder) if (folder / "run.json").exists() else None
+    folder = run_folder(spec)
+    return read_pose_library(folder) if (folder / RUN_JSON).exists() else None
 
 
 def run_decode(args) -> int:
