@@ -12,6 +12,7 @@ def register(sub, formatter):
         "curate",
         help="stage 1: clean scans, select the training poses, build a template, render views",
         description="Stage 1, curation: everything between raw scans and training.\n\n"
+        "  curate keypoints SUBJECT        keypoints from the scans alone (no motion capture)\n"
         "  curate clean SUBJECT            clean scans/raw/* into scans/clean/*\n"
         "  curate select SUBJECT --n 24    pick the poses that best cover the library\n"
         "  curate template SCAN KEYPOINTS --out DIR   a rigged template from a rest scan\n"
@@ -20,6 +21,7 @@ def register(sub, formatter):
         formatter_class=formatter,
     )
     csub = p.add_subparsers(dest="curate_command", metavar="STEP", title="steps")
+    _register_keypoints(csub, formatter)
     _register_clean(csub, formatter)
     _register_select(csub, formatter)
     _register_template(csub, formatter)
@@ -31,6 +33,57 @@ def register(sub, formatter):
     else:
         register_curate_render(csub, formatter)
     p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
+
+
+# ---------------------------------------------------------------- keypoints
+def _register_keypoints(csub, formatter):
+    p = csub.add_parser(
+        "keypoints",
+        help="the 21 keypoints of each scan, from the scan alone",
+        description="Keypoints from scans, for a subject scanned without motion capture: the\n"
+        "rigged template is placed on each raw scan (which way it points, left or right hand,\n"
+        "how each digit bends), registered to it with its bone lengths free, and its joints\n"
+        "are written as DeepHandMesh .pts files (the score column is each keypoint's\n"
+        "confidence; a left hand goes in rows 21-41). Then each bone's length is the median\n"
+        "over the scans and every scan is registered again with that one skeleton.\n\n"
+        "  curate keypoints SUBJECT                     SUBJECT/keypoints/<id>.pts\n"
+        "  curate keypoints SUBJECT --out DIR           elsewhere (a subject's own keypoints stay)\n"
+        "  curate keypoints SCAN... --out DIR --hand-model HAND_MODEL_DIR\n\n"
+        "keypoints_report.json says per scan: the hand, the fit (mm), per-digit distances,\n"
+        "iterations, seconds, warnings, or why it failed. A stopped run resumes from it.\n"
+        "About 10 s a scan on 2 cores.",
+        formatter_class=formatter,
+    )
+    p.add_argument("inputs", nargs="+", type=Path, metavar="SUBJECT|SCAN", help="a subject folder, or scan files")
+    p.add_argument("--out", type=Path, help="output folder (required for loose scan files)")
+    p.add_argument("--hand-model", type=Path, help="loose scans: the template's hand_model/ folder")
+    p.add_argument("--independent", action="store_true",
+                   help="scans of different people: no shared skeleton (each scan's own bone lengths)")
+    p.add_argument("--force", action="store_true", help="start again (and replace existing keypoint files)")
+    p.add_argument("--limit", type=int, help="only the first N frames of a subject (a quick look)")
+    p.set_defaults(func=run_keypoints)
+
+
+def run_keypoints(args) -> int:
+    from dhmlite.curate.keypoints import keypoints_folder, keypoints_subject
+    from dhmlite.errors import InputError
+
+    quiet = getattr(args, "quiet", False)
+    if len(args.inputs) == 1 and args.inputs[0].is_dir() and (args.inputs[0] / "hand_model").is_dir():
+        report = keypoints_subject(args.inputs[0], args.out, args.independent, args.force, not quiet, args.limit)
+    else:
+        if args.out is None or args.hand_model is None:
+            raise InputError("loose scan files need --out DIR and --hand-model HAND_MODEL_DIR", "inputs")
+        report = keypoints_folder(args.inputs, args.out, args.hand_model, args.independent, args.force, not quiet)
+    t = report.get("totals", {"scans": len(report["scans"]), "done": 0, "failed": len(report["scans"])})
+    print(f"keypoints for {t['done']} of {t['scans']} scan(s) ({t.get('left', 0)} left hands, "
+          f"{t.get('with_warnings', 0)} with warnings); median fit {t.get('fit_mm_median') or float('nan'):.2f} mm, "
+          f"{t.get('seconds_median') or float('nan'):.1f} s a scan; report: {report.get('path')}")  # fmt: skip
+    if t["failed"]:
+        failed = [k for k, e in report["scans"].items() if e.get("status") == "failed"]
+        print(f"{t['failed']} scan(s) failed (first: {failed[0]}: {report['scans'][failed[0]]['error']})")
+        return 1
+    return 0
 
 
 # -------------------------------------------------------------------- clean

@@ -86,8 +86,12 @@ def read_pts(path: str | os.PathLike, hand: str = "right"):
     return kp, valid, score
 
 
-def write_pts(path: str | os.PathLike, keypoints, valid=None, scores=None, num_view=None) -> None:
-    """Write the right hand's 21 keypoints (mm) as a DeepHandMesh ``.pts`` file, atomically."""
+def write_pts(path: str | os.PathLike, keypoints, valid=None, scores=None, num_view=None, hand: str = "right") -> None:
+    """Write one hand's 21 keypoints (mm) as a DeepHandMesh ``.pts`` file, atomically: a
+    right hand in rows 0-20, a left one (``hand="left"``) in rows 21-41."""
+    if hand not in ("right", "left"):
+        raise InputError(f"hand must be 'right' or 'left', got {hand!r}", "hand")
+    offset = 0 if hand == "right" else N_KEYPOINTS
     kp = np.asarray(keypoints, dtype=np.float64)
     if kp.shape != (N_KEYPOINTS, 3):
         raise InputError(f"expected keypoints of shape (21, 3), got {kp.shape}", "keypoints")
@@ -98,7 +102,7 @@ def write_pts(path: str | os.PathLike, keypoints, valid=None, scores=None, num_v
     with atomic_open(path, "w", encoding="utf-8") as f:
         for i in range(N_KEYPOINTS):
             x, y, z = kp[i].tolist()
-            f.write(f"{i} {x!r} {y!r} {z!r} {float(scores[i])!r} {int(num_view[i])}\n")
+            f.write(f"{i + offset} {x!r} {y!r} {z!r} {float(scores[i])!r} {int(num_view[i])}\n")
 
 
 def _check_array(kp, path):

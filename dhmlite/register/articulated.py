@@ -47,6 +47,7 @@ from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import tree_levels
 from dhmlite.rig.kinematics import (
+    axis_angle_right_jacobian,
     axis_angle_to_matrix,
     forward_kinematics,
     lbs,
@@ -93,6 +94,16 @@ class RegisterSettings:
             ``inlier_mm`` of the other surface must reach ``min_inliers``.
         fixed: joints whose rotation stays as initialised.
         seed: of the scan's subset.
+        lengths: the bone lengths are unknowns too (each a relative change ``s``, the bone
+            ``L0 (1 + s)``; the rest mesh follows as ``HandModel.with_bone_lengths`` moves it).
+        prior_length: mm^2 per unit of ``s^2``, the pull of each length's change toward 0.
+        max_length_change: the largest ``|s|`` (a hard bound: the anatomical range about the
+            template's proportions).
+        anatomy: the weight (mm^2 per squared row) of the pose solver's anatomy rows
+            (:func:`dhmlite.pose.fit.joint_terms`: hinges that flex about their own axis,
+            MCPs that do not twist, soft joint limits, with :class:`~dhmlite.pose.fit.FitSettings`'
+            sigmas); 0 for none. Registration from a distant start needs them: without, a
+            finger can fold its last joint backward into a gap of the scan.
     """
 
     iterations: int = 12
@@ -114,6 +125,10 @@ class RegisterSettings:
     min_inliers: float = 0.75
     fixed: tuple[str, ...] = ("b_r_thumb0",)
     seed: int = 0
+    lengths: bool = False
+    prior_length: float = 2.0
+    max_length_change: float = 0.2
+    anatomy: float = 0.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -122,9 +137,10 @@ class RegisterSettings:
                 raise InputError(f"expected an integer >= 0, got {v!r}", f.name)
             if f.name in ("iterations", "inner", "max_points") and (not isinstance(v, int) or v < 1):
                 raise InputError(f"expected an integer >= 1, got {v!r}", f.name)
-            if f.name in ("tol", "prior_rotation", "prior_root", "damping") and not v >= 0:
+            if f.name in ("tol", "prior_rotation", "prior_root", "prior_length", "damping", "anatomy") and not v >= 0:
                 raise InputError(f"expected a number >= 0, got {v!r}", f.name)
-            if f.name in ("sigma", "sigma_start", "max_distance", "max_step", "max_fit_mm", "inlier_mm") and not v > 0:
+            if f.name in ("sigma", "sigma_start", "max_distance", "max_step", "max_fit_mm", "inlier_mm",
+                          "max_length_change") and not v > 0:
                 raise InputError(f"expected a number > 0 (mm), got {v!r}", f.name)
         if not -1 <= self.normal_cos <= 1:
             raise InputError(f"expected a cosine in [-1, 1], got {self.normal_cos!r}", "normal_cos")
@@ -149,6 +165,8 @@ class Registration:
         iterations: outer iterations run.
         rotation_deg: ``(22,)`` how far each joint turned from the initial pose, degrees.
         translation_mm: how far the root moved, mm.
+        bone_lengths: ``(22,)`` mm, the rest skeleton's bone lengths the fit ended with (the
+            template's unless ``RegisterSettings.lengths``).
     """
 
     quaternions: torch.Tensor
@@ -162,6 +180,7 @@ class Registration:
     iterations: int
     rotation_deg: torch.Tensor = field(repr=False, default=None)
     translation_mm: float = 0.0
+    bone_lengths: torch.Tensor = field(repr=False, default=None)
 
     def summary(self) -> dict:
         """A JSON-able digest (no tensors but the pose)."""
@@ -182,7 +201,7 @@ class ArticulatedModel:
         fixed: names of joints whose rotation is not an unknown.
     """
 
-    def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",)):
+    def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",), lengths: bool = False):
         d = torch.float64
         self.hand = hand
         self.rest = torch.as_tensor(np.asarray(hand.verts), dtype=d)
@@ -203,12 +222,71 @@ class ArticulatedModel:
             raise InputError(f"no joint named {unknown[0]!r} (fixed joints)", "fixed")
         moves = self._moves_skin()
         self.free = np.flatnonzero(moves & ~np.isin(hand.joint_names, list(fixed)))
-        self.n_params = 3 * len(self.free) + 3
+        self.n_rot = 3 * len(self.free)
+        #: bones whose length is an unknown (``lengths=True``): each joint below the root
+        #: whose subtree carries skin (a fingertip's ``_null`` joint carries none: it rides
+        #: with its parent's frame)
+        self.length_bones = np.flatnonzero(moves & (self.parents >= 0)) if lengths else np.zeros(0, np.int64)
+        self.n_params = self.n_rot + 3 + len(self.length_bones)
+        self.root_slice = slice(self.n_rot, self.n_rot + 3)
+        self.length_slice = slice(self.n_rot + 3, self.n_params)
+        self._joints0 = self.bind[:, :3, 3].clone()
+        self._length_basis = self._length_directions()
+        # the rest vertices' derivative in the length unknowns: (V, 3, L), constant
+        self._rest_basis = torch.einsum("vj,jcl->vcl", self.weights, self._length_basis)
         #: the unknowns of a rigid move: the root joint's rotation (when free) and translation
         root = int(np.flatnonzero(self.parents < 0)[0])
         k = np.flatnonzero(self.free == root)
         self.rigid = np.concatenate([3 * k[0] + np.arange(3) if len(k) else np.zeros(0, np.int64),
-                                     self.n_params - 3 + np.arange(3)])  # fmt: skip
+                                     self.n_rot + np.arange(3)])  # fmt: skip
+
+    def _length_directions(self) -> torch.Tensor:
+        """``(J, 3, L)``: how far each rest joint moves per unit relative change of each
+        free bone's length (``with_bone_lengths``: a joint moves along its bone's bind
+        direction, its descendants with it), so joints ``= joints0 + basis @ s``."""
+        p = self._joints0
+        J, L = len(self.parents), len(self.length_bones)
+        out = torch.zeros(J, 3, L, dtype=torch.float64)
+        below = np.eye(J, dtype=bool)
+        for lv in reversed(tree_levels(self.parents)[1:]):
+            np.logical_or.at(below, self.parents[lv], below[lv])
+        for c, b in enumerate(self.length_bones):
+            bone = p[b] - p[self.parents[b]]  # the bone times its length: s scales it
+            out[torch.as_tensor(below[b]), :, c] = bone
+        return out
+
+    def rest_joints(self, x) -> torch.Tensor:
+        """``(J, 3)`` rest joint positions at the length unknowns of ``x``."""
+        if not len(self.length_bones):
+            return self._joints0
+        return self._joints0 + self._length_basis @ x[self.length_slice]
+
+    def bone_lengths(self, x) -> torch.Tensor:
+        """``(J,)`` mm, each joint's distance to its parent at rest (0 for the root)."""
+        p = self.rest_joints(x)
+        out = torch.zeros(len(self.parents), dtype=p.dtype)
+        c = torch.as_tensor(self.parents >= 0)
+        out[c] = torch.linalg.vector_norm(p[c] - p[torch.as_tensor(self.parents[self.parents >= 0])], dim=-1)
+        return out
+
+    def _bind(self, x):
+        """``bind (J, 4, 4)``, its inverse and local form at the length unknowns of ``x``."""
+        if not len(self.length_bones):
+            return self.bind, self.bind_inv, self.bind_local
+        bind = self.bind.clone()
+        bind[:, :3, 3] = self.rest_joints(x)
+        R = self.bind[:, :3, :3]
+        inv = torch.zeros_like(bind)
+        inv[:, :3, :3] = R.transpose(1, 2)
+        inv[:, :3, 3] = -(R.transpose(1, 2) @ bind[:, :3, 3, None])[..., 0]
+        inv[:, 3, 3] = 1.0
+        return bind, inv, local_bind(bind, self.parents)
+
+    def rest_verts(self, x) -> torch.Tensor:
+        """``(V, 3)`` rest vertices at the length unknowns of ``x`` (``with_joint_positions``)."""
+        if not len(self.length_bones):
+            return self.rest
+        return self.rest + self._rest_basis @ x[self.length_slice]
 
     def _moves_skin(self) -> np.ndarray:
         """``(J,)`` bool: joints whose rotation moves some vertex (weight on it or below it)."""
@@ -226,18 +304,21 @@ class ArticulatedModel:
     def transforms(self, R0, root0, x) -> torch.Tensor:
         """``(J, 4, 4)`` posed joint-to-world transforms."""
         R = self.rotations(R0, x)
-        return forward_kinematics(R[None], self.bind, self.parents, (root0 + x[-3:])[None],
-                                  bind_local=self.bind_local, levels=self.levels)[0]  # fmt: skip
+        bind, _, bind_local = self._bind(x)
+        return forward_kinematics(R[None], bind, self.parents, (root0 + x[self.root_slice])[None],
+                                  bind_local=bind_local, levels=self.levels)[0]  # fmt: skip
 
     def verts(self, R0, root0, x) -> torch.Tensor:
         """``(V, 3)`` posed vertices, mm."""
         G = self.transforms(R0, root0, x)
-        return lbs(self.rest, self.weights, skinning_transforms(G[None], self.bind, self.bind_inv))[0]
+        bind, bind_inv, _ = self._bind(x)
+        return lbs(self.rest_verts(x), self.weights, skinning_transforms(G[None], bind, bind_inv))[0]
 
     def skinning(self, R0, root0, x) -> torch.Tensor:
         """``(J, 3, 4)`` the skinning transforms' top rows (rest point -> posed point)."""
         G = self.transforms(R0, root0, x)
-        return skinning_transforms(G[None], self.bind, self.bind_inv)[0, :, :3]
+        bind, bind_inv, _ = self._bind(x)
+        return skinning_transforms(G[None], bind, bind_inv)[0, :, :3]
 
     def jacobian(self, R0, root0, x) -> tuple[torch.Tensor, torch.Tensor]:
         """``verts (V, 3)`` and their Jacobian ``(V, 3, P)`` with respect to ``x (P,)``.
@@ -250,11 +331,15 @@ class ArticulatedModel:
             return A, A
 
         dA, A = torch.func.jacfwd(skin, has_aux=True)(x)  # (J, 3, 4, P), (J, 3, 4)
-        V, J, P = len(self.rest), len(A), len(x)
-        rest_h = torch.cat([self.rest, torch.ones_like(self.rest[:, :1])], 1)  # (V, 4)
+        rest = self.rest_verts(x)
+        V, J, P = len(rest), len(A), len(x)
+        rest_h = torch.cat([rest, torch.ones_like(rest[:, :1])], 1)  # (V, 4)
         WR = (self.weights[:, :, None] * rest_h[:, None, :]).reshape(V, J * 4)  # w_vj [rest_v; 1]
         Jv = (WR @ dA.permute(0, 2, 1, 3).reshape(J * 4, 3 * P)).view(V, 3, P)
         v = WR @ A.permute(0, 2, 1).reshape(J * 4, 3)
+        if len(self.length_bones):  # the rest vertices move with the lengths too
+            Abar = (self.weights @ A[:, :, :3].reshape(J, 9)).view(V, 3, 3)  # sum_j w_vj A_j
+            Jv[:, :, self.length_slice] += Abar @ self._rest_basis
         return v, Jv
 
 
@@ -318,14 +403,41 @@ def residuals(verts: torch.Tensor, corr: Correspondences) -> torch.Tensor:
 def prior_scale(model: ArticulatedModel, settings: RegisterSettings) -> torch.Tensor:
     """``(P,)`` square roots of the prior's weights (rotations then the root)."""
     s = torch.full((model.n_params,), float(np.sqrt(settings.prior_rotation)), dtype=torch.float64)
-    s[-3:] = float(np.sqrt(settings.prior_root))
+    s[model.root_slice] = float(np.sqrt(settings.prior_root))
+    s[model.length_slice] = float(np.sqrt(settings.prior_length))
     return s
 
 
+def anatomy_rows(model: ArticulatedModel, R0, x, settings: RegisterSettings, jacobian: bool = True):
+    """``(r (A,), J (A, P))``: the anatomy rows (``RegisterSettings.anatomy``) at ``x`` and
+    their Jacobian (``joint_terms``' derivative in each joint's right increment, times the
+    axis-angle right Jacobian of the joint's unknown); empty when the weight is 0 or the
+    free joints are not DeepHandMesh's. ``jacobian=False``: ``J`` is None."""
+    from dhmlite.pose.fit import FREE_JOINTS, FitSettings, _joint_weights, joint_terms
+
+    P = len(x)
+    if settings.anatomy <= 0 or not np.array_equal(model.free, FREE_JOINTS):
+        return torch.zeros(0, dtype=x.dtype), torch.zeros(0, P, dtype=x.dtype)
+    w, lo, hi = (torch.as_tensor(a, dtype=x.dtype) for a in _joint_weights(FitSettings()))
+    scale = float(np.sqrt(settings.anatomy))
+    R = model.rotations(R0, x)[torch.as_tensor(FREE_JOINTS)]
+    r, dr = joint_terms(R[None], w, lo, hi)  # (1, 16, 6), (1, 16, 6, 3)
+    r = (r[0] * scale).reshape(-1)
+    if not jacobian:
+        return r, None
+    d = x[: model.n_rot].view(-1, 3)
+    dr = (dr[0] * scale) @ axis_angle_right_jacobian(d)  # (16, 6, 3)
+    J = torch.zeros(len(FREE_JOINTS), 6, P, dtype=x.dtype)
+    for k in range(len(FREE_JOINTS)):
+        J[k, :, 3 * k: 3 * k + 3] = dr[k]
+    return r, J.reshape(-1, P)
+
+
 def residual_vector(model, R0, root0, x, corr, settings) -> torch.Tensor:
-    """The whole least-squares residual of the fixed problem: :func:`residuals` then the
-    prior's ``sqrt(lambda) x``; ``E(x)`` is its squared norm."""
-    return torch.cat([residuals(model.verts(R0, root0, x), corr), prior_scale(model, settings) * x])
+    """The whole least-squares residual of the fixed problem: :func:`residuals`, the
+    prior's ``sqrt(lambda) x``, the anatomy rows; ``E(x)`` is its squared norm."""
+    return torch.cat([residuals(model.verts(R0, root0, x), corr), prior_scale(model, settings) * x,
+                      anatomy_rows(model, R0, x, settings, jacobian=False)[0]])  # fmt: skip
 
 
 def gauss_newton_step(Jr: torch.Tensor, r: torch.Tensor, x: torch.Tensor, prior: torch.Tensor,
@@ -346,18 +458,23 @@ def solve_fixed(model, R0, root0, x, corr, settings, steps: int, damping: float,
     ``active``: optional indices of the unknowns that may move (the others stay)."""
     prior = prior_scale(model, settings)
     act = torch.arange(model.n_params) if active is None else torch.as_tensor(active)
-    rot = act < model.n_params - 3
+    rot = act < model.n_rot
+    lengths = act >= model.length_slice.start
     E = float(residual_vector(model, R0, root0, x, corr, settings).square().sum())
     for _ in range(steps):
         v, Jv = model.jacobian(R0, root0, x)
-        r = residuals(v, corr)
-        Jr = _residual_jacobian(Jv, corr)[:, act]
+        ra, Ja = anatomy_rows(model, R0, x, settings)
+        r = torch.cat([residuals(v, corr), ra])
+        Jr = torch.cat([_residual_jacobian(Jv, corr), Ja])[:, act]
         for _ in range(8):
             dx_a = gauss_newton_step(Jr, r, x[act], prior[act], damping)
             big = float(dx_a[rot].abs().max()) if bool(rot.any()) else 0.0
             if big > settings.max_step:  # a trust region: the linearisation holds for small turns
                 dx_a = dx_a * (settings.max_step / big)
             x_new = x.index_add(0, act, dx_a)
+            if bool(lengths.any()):  # the anatomical range: a hard bound on each length's change
+                li = act[lengths]
+                x_new[li] = x_new[li].clamp(-settings.max_length_change, settings.max_length_change)
             E_new = float(residual_vector(model, R0, root0, x_new, corr, settings).square().sum())
             if E_new <= E:
                 x, E, damping = x_new, E_new, max(damping / 3, 1e-9)
@@ -474,7 +591,7 @@ def register_scan(hand, quaternions, root, points, normals, settings: RegisterSe
             says the scan shows another pose (``max_fit_mm``, ``min_inliers``).
     """
     settings = settings or RegisterSettings()
-    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed)
+    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed, settings.lengths)
     points = np.asarray(points.detach().cpu() if torch.is_tensor(points) else points, np.float64)
     normals = np.asarray(normals.detach().cpu() if torch.is_tensor(normals) else normals, np.float64)
     if points.ndim != 2 or len(points) == 0:
@@ -524,4 +641,5 @@ def register_scan(hand, quaternions, root, points, normals, settings: RegisterSe
     turned = torch.zeros(hand.n_joints, dtype=torch.float64)
     turned[model.free] = torch.rad2deg(torch.linalg.vector_norm(d, dim=-1))
     return Registration(matrix_to_quaternion(R), G[0, :3, 3].clone(), G[:, :3, 3].clone(), v, energies,
-                        fit["fit_mm"], fit["inliers"], status, it, turned, float(x[-3:].norm()))  # fmt: skip
+                        fit["fit_mm"], fit["inliers"], status, it, turned, float(x[model.root_slice].norm()),
+                        model.bone_lengths(x))  # fmt: skip

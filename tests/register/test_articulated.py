@@ -245,3 +245,81 @@ def test_register_frames_skips_a_wrong_scan_loudly(hand, model, tmp_path, caplog
     assert "skipping b" in caplog.text and "does not fit" in out.reports["b"]["error"]
     with pytest.raises(InputError, match="curate clean"):
         register_frames(subject, ["c"], hand, start[:1], torch.zeros(1, 3, dtype=D))
+
+
+def test_length_unknowns_match_with_bone_lengths_and_finite_differences(hand):
+    """With ``lengths=True`` the rest skeleton and mesh at the length unknowns are
+    ``HandModel.with_bone_lengths`` of those lengths (the decoder's re-proportioning), and
+    the vertices' Jacobian in every unknown matches central differences."""
+    model = ArticulatedModel(hand, lengths=True)
+    assert len(model.length_bones) == 16  # 21 bones below the wrist less the five fingertips'
+    rng = np.random.default_rng(11)
+    x = torch.as_tensor(rng.normal(0, 0.05, model.n_params))
+    lengths = model.bone_lengths(x).numpy()
+    ref = hand.with_bone_lengths(np.where(hand.parents >= 0, lengths, 1.0))
+    # the fingertips' bones are not unknowns: they keep the template's length
+    tips = [5, 9, 13, 17, 21]
+    np.testing.assert_allclose(lengths[tips], hand.bone_lengths()[tips], rtol=1e-12)
+    np.testing.assert_allclose(model.rest_joints(x).numpy(), ref.joint_positions, atol=1e-9)
+    np.testing.assert_allclose(model.rest_verts(x).numpy(), ref.verts, atol=1e-9)
+    R0 = flexed(3)
+    root0 = torch.tensor([1.0, 2.0, 3.0], dtype=D)
+    v, Jv = model.jacobian(R0, root0, x)
+    np.testing.assert_allclose(v.numpy(), model.verts(R0, root0, x).numpy(), atol=1e-10)
+    eps = 1e-6
+    for k in list(range(model.length_slice.start, model.n_params)) + [0, model.root_slice.start]:
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (model.verts(R0, root0, x + e) - model.verts(R0, root0, x - e)) / (2 * eps)
+        scale = max(float(fd.abs().max()), 1e-3)
+        assert float((fd - Jv[:, :, k]).abs().max()) < 1e-6 * scale, f"column {k}"
+
+
+def test_registration_recovers_known_bone_lengths(hand):
+    """A scan of the template re-proportioned (bones 6% longer or shorter) and posed:
+    registering the unchanged template with ``lengths=True`` finds the lengths and the joints."""
+    rng = np.random.default_rng(4)
+    true_l = hand.bone_lengths() * np.where(rng.random(22) < 0.5, 0.94, 1.06)
+    tips = [5, 9, 13, 17, 21]
+    true_l[tips] = hand.bone_lengths()[tips]
+    subject = hand.with_bone_lengths(np.where(hand.parents >= 0, true_l, 1.0))
+    R = flexed(5)
+    root = torch.tensor([3.0, -2.0, 1.0], dtype=D)
+    truth = ArticulatedModel(subject)
+    x0 = torch.zeros(truth.n_params, dtype=D)
+    with torch.no_grad():
+        v = truth.verts(R, root, x0).numpy()
+        joints = truth.transforms(R, root, x0)[:, :3, 3].numpy()
+    points, normals = scan_from_mesh(v, hand.faces)
+    settings = RegisterSettings(lengths=True, prior_rotation=0.0, prior_root=0.0, prior_length=0.0,
+                                iterations=25, max_points=20000)
+    reg = register_scan(hand, matrix_to_quaternion(R), root, points, normals, settings)
+    moving = np.flatnonzero(hand.parents >= 0)
+    moving = np.setdiff1d(moving, tips)
+    err_l = np.abs(reg.bone_lengths.numpy()[moving] - true_l[moving])
+    assert np.median(err_l) < 0.3, err_l
+    err_j = np.linalg.norm(reg.joints.numpy() - joints, axis=1)
+    assert err_j.mean() < 0.5, err_j
+    # the template's own lengths, unregistered, are off by about 6% per bone
+    assert np.abs(hand.bone_lengths()[moving] - true_l[moving]).mean() > 1.0
+
+
+def test_anatomy_rows_jacobian_matches_finite_differences(hand):
+    """The anatomy rows (hinges, twist, soft limits) against central differences, at a pose
+    with joints beyond their limits so that the limit rows are active."""
+    from dhmlite.register.articulated import anatomy_rows
+
+    model = ArticulatedModel(hand)
+    settings = RegisterSettings(anatomy=0.01)
+    R0 = flexed(8, flex=(0.2, 1.9))  # past 95 degrees: DIP and thumb IP limits act
+    x = torch.as_tensor(np.random.default_rng(2).normal(0, 0.1, model.n_params))
+    r, J = anatomy_rows(model, R0, x, settings)
+    assert float((r != 0).sum()) > 20
+    eps = 1e-6
+    for k in range(model.n_rot):
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (anatomy_rows(model, R0, x + e, settings, jacobian=False)[0]
+              - anatomy_rows(model, R0, x - e, settings, jacobian=False)[0]) / (2 * eps)
+        assert float((fd - J[:, k]).abs().max()) < 1e-5 * max(float(fd.abs().max()), 1.0), f"column {k}"
+    assert anatomy_rows(model, R0, x, RegisterSettings())[0].numel() == 0  # off by default

@@ -1,0 +1,272 @@
+"""``curate keypoints``: the 21 keypoints of each scan from the scan alone, for people who
+have a scanner and no motion capture (beyond the paper).
+
+Per scan (:func:`prepare_scan`, then :func:`dhmlite.register.scan_keypoints.scan_keypoints`):
+the raw mesh is read (raw inputs are never modified), refused if its size says metres or
+centimetres, or if it holds two hand-sized parts; floating fragments are dropped (the
+cleaning step's rule: components under a quarter of the largest one's diagonal); a second
+part at least 150 mm and 70% of the largest one's diagonal across is a second hand. Then the
+template is placed, registered with its bone lengths free, and its joints read off.
+
+Over the scans of one subject: each bone's length is the median over the scans that
+fitted, and every scan is registered again with that skeleton (``--independent`` skips
+this, for scans of different people). Only then are the keypoint files written:
+``<id>.pts`` (DeepHandMesh's format: rows 0-20 a right hand, rows 21-41 a left one, the
+score column the keypoint's confidence) and ``keypoints_report.json`` (per scan: the hand,
+the fit, per-digit distances, iterations, seconds, warnings, or the error). Files are
+written under temporary names and renamed; the report is written after every scan, and a
+run that stops resumes from it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dhmlite.errors import InputError
+from dhmlite.io import load_mesh, write_json
+from dhmlite.io.files import read_json
+from dhmlite.io.keypoints import write_pts
+from dhmlite.io.meshes import MESH_SUFFIXES
+from dhmlite.io.units import to_mm
+
+log = logging.getLogger(__name__)
+
+REPORT = "keypoints_report.json"
+#: a part this large (bounding-box diagonal, mm) is a hand, or a hand with its forearm
+HAND_DIAGONAL = 150.0
+
+
+def prepare_scan(path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A raw scan's ``points (N, 3)`` mm and unit ``normals``, ready for registration, and
+    notes (``fragments_dropped``, ``diagonal_mm``).
+
+    Raises:
+        InputError: naming the file: not a mesh, not in mm, no hand-sized part, or two.
+    """
+    from dhmlite.curate.clean import component_diagonals
+    from dhmlite.register import scan_from_mesh
+
+    verts, faces = load_mesh(path)
+    to_mm(verts, where=path, refuse=True)
+    labels, diag = component_diagonals(verts, faces)
+    order = np.argsort(diag)[::-1]
+    if diag[order[0]] < 60.0:
+        raise InputError(f"the largest part of the scan spans {diag[order[0]]:.0f} mm: too small for a hand "
+                         f"(about 200 mm with the wrist)", path)  # fmt: skip
+    # a second part as large as a hand (and near the largest's size: a forearm cut off at
+    # the wrist is smaller) is a second hand
+    big = [int(k) for k in order if diag[k] >= HAND_DIAGONAL and diag[k] >= 0.7 * diag[order[0]]]
+    if len(big) > 1:
+        raise InputError(f"{len(big)} hand-sized parts ({', '.join(f'{diag[k]:.0f}' for k in big[:3])} mm across): "
+                         f"one hand per scan, please (crop the scan to one hand)", path)  # fmt: skip
+    keep = np.flatnonzero(diag >= 0.25 * diag[order[0]])
+    f = faces[np.isin(labels, keep)]
+    points, normals = scan_from_mesh(verts, f)
+    return points, normals, {"fragments_dropped": int(len(diag) - len(keep)), "diagonal_mm": float(diag[order[0]])}
+
+
+def _entry_pose(entry: dict):
+    p = entry["pose"]
+    return (torch.tensor(p["quaternions"], dtype=torch.float64), torch.tensor(p["root"], dtype=torch.float64),
+            np.asarray(p["bone_lengths"], np.float64))  # fmt: skip
+
+
+def _pose_dict(r) -> dict:
+    return {"quaternions": r.quaternions.tolist(), "root": r.root.tolist(),
+            "bone_lengths": np.asarray(r.bone_lengths).tolist()}  # fmt: skip
+
+
+def _write(path: Path, r) -> None:
+    """One scan's keypoints as a ``.pts`` file (a left hand in rows 21-41)."""
+    write_pts(path, r.keypoints, scores=r.confidence, hand=r.hand)
+
+
+def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, hand, independent: bool = False,
+                        force: bool = False, progress: bool = True, settings=None) -> dict:
+    """Keypoints of scans ``jobs`` (``(id, scan path, .pts path)``), the report at
+    ``report_path`` (module docstring). Returns the report."""
+    from dhmlite.register.articulated import RegistrationError
+    from dhmlite.register.scan_keypoints import ScanKeypoints, refit, scan_keypoints, subject_lengths
+
+    old = read_json(report_path) if report_path.exists() and not force else {}
+    entries: dict = dict(old.get("scans", {}))
+    report = {"format": "dhmlite-keypoints-report", "version": 1, "scans": entries}
+
+    def save():
+        report["scans"] = {k: entries[k] for k in sorted(entries)}
+        write_json(report_path, report)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="keypoints: fit", unit="scan")
+    results: dict[str, ScanKeypoints] = {}
+    clouds: dict[str, tuple] = {}
+    for fid, scan, _ in jobs:
+        e = entries.get(fid)
+        if e is not None and e.get("status") in ("fitted", "done") and e.get("scan") == str(scan):
+            if bar:
+                bar.update()
+            continue
+        t0 = time.perf_counter()
+        try:
+            points, normals, notes = prepare_scan(scan)
+            r = scan_keypoints(hand, points, normals, settings, where=str(scan))
+        except (InputError, RegistrationError) as err:
+            log.warning("keypoints: %s", err)
+            entries[fid] = {"scan": str(scan), "status": "failed", "error": str(err),
+                            "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
+        else:
+            results[fid] = r
+            clouds[fid] = (points, normals)
+            entries[fid] = {"scan": str(scan), "status": "fitted", **notes, **r.summary(), "pose": _pose_dict(r)}
+        save()
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+    fitted = [k for k, _, _ in jobs if entries.get(k, {}).get("status") in ("fitted", "done")]
+    if not fitted:
+        save()
+        return report
+    lengths = None
+    if not independent and len(fitted) >= 3:
+        pseudo = [_Stub(entries[k]["fit_mm"], _entry_pose(entries[k])[2]) for k in fitted]
+        lengths = subject_lengths(pseudo, hand)
+        report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
+    it = [j for j in jobs if j[0] in fitted]
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="keypoints: subject skeleton" if lengths is not None else "keypoints: write", unit="scan")
+    for fid, scan, out in it:
+        e = entries[fid]
+        same = lengths is None or e.get("subject_bone_lengths_mm") == report.get("subject_bone_lengths_mm")
+        if e["status"] == "done" and same and out.exists():
+            continue
+        r = results.get(fid)
+        if r is None:
+            r = _from_entry(e)
+        if lengths is not None:
+            if fid not in clouds:
+                points, normals, _ = prepare_scan(scan)
+            else:
+                points, normals = clouds[fid]
+            try:
+                r = refit(hand, r, points, normals, lengths, settings, where=str(scan))
+            except RegistrationError as err:
+                log.warning("keypoints: %s", err)
+                entries[fid] = {**e, "status": "failed", "error": f"with the subject's skeleton: {err}"}
+                save()
+                continue
+        _write(out, r)
+        entries[fid] = {"scan": str(scan), "status": "done", "keypoints": str(out),
+                        **{k: v for k, v in e.items() if k in ("fragments_dropped", "diagonal_mm")},
+                        **r.summary(), "pose": _pose_dict(r),
+                        "subject_bone_lengths_mm": report.get("subject_bone_lengths_mm")}  # fmt: skip
+        save()
+    report["totals"] = _totals(entries)
+    save()
+    report["path"] = str(report_path)
+    return report
+
+
+class _Stub:
+    """A fit's length estimate for :func:`subject_lengths` read back from a report."""
+
+    def __init__(self, fit_mm, bone_lengths):
+        self.fit_mm, self.bone_lengths = fit_mm, bone_lengths
+
+
+def _from_entry(e: dict):
+    from dhmlite.register.scan_keypoints import ScanKeypoints
+
+    q, root, bl = _entry_pose(e)
+    return ScanKeypoints(np.zeros((21, 3)), np.ones(21), e["hand"], q, root, bl, e["fit_mm"], e["inliers"],
+                         e.get("digits_mm", {}), e["iterations"], e["seconds"], e["placements_tried"],
+                         e["handedness_margin_mm"], list(e.get("warnings", [])))  # fmt: skip
+
+
+def _totals(entries: dict) -> dict:
+    done = [e for e in entries.values() if e.get("status") == "done"]
+    fits = [e["fit_mm"] for e in done]
+    return {"scans": len(entries), "done": len(done), "failed": sum(e.get("status") == "failed" for e in entries.values()),
+            "left": sum(e.get("hand") == "left" for e in done),
+            "with_warnings": sum(bool(e.get("warnings")) for e in done),
+            "fit_mm_median": float(np.median(fits)) if fits else None,
+            "seconds_median": float(np.median([e["seconds"] for e in done])) if done else None}  # fmt: skip
+
+
+def keypoints_subject(folder, out=None, independent: bool = False, force: bool = False, progress: bool = True,
+                      limit=None, settings=None) -> dict:
+    """Keypoints for every frame of the subject ``folder`` from its raw scans (the manifest's
+    ``scan`` of each frame, or ``scans/raw/*`` without a manifest), written to ``out``
+    (default ``SUBJECT/keypoints``); the report at ``out/../keypoints_report.json`` when
+    ``out`` is the default, else in ``out``. Existing keypoint files are never replaced
+    without ``force``."""
+    from dhmlite.io import load_hand_model
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise InputError("subject folder not found", root)
+    hand = load_hand_model(root / "hand_model")
+    frames = _subject_scans(root)
+    if limit is not None:
+        frames = frames[:limit]
+    out_dir = root / "keypoints" if out is None else Path(out)
+    report_path = root / REPORT if out is None else out_dir / REPORT
+    jobs = [(fid, scan, out_dir / f"{fid}.pts") for fid, scan in frames]
+    existing = [p for _, _, p in jobs if p.exists()]
+    if existing and not force and not report_path.exists():
+        raise InputError(f"{len(existing)} keypoint file(s) exist already (first: {existing[0].name}); keypoints "
+                         f"from scans would replace them: write elsewhere with --out DIR, or pass --force",
+                         out_dir)  # fmt: skip
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return keypoints_for_scans(jobs, report_path, hand, independent, force, progress, settings)
+
+
+def _subject_scans(root: Path) -> list[tuple[str, Path]]:
+    from dhmlite.io.subject import MANIFEST, load_manifest
+
+    if (root / MANIFEST).exists():
+        frames = [(str(fr["id"]), root / fr["scan"]) for fr in load_manifest(root)["frames"] if fr.get("scan")]
+    else:
+        raw = root / "scans" / "raw"
+        files = sorted(p for p in raw.glob("*") if p.suffix.lower() in MESH_SUFFIXES) if raw.is_dir() else []
+        frames = [(p.stem, p) for p in files]
+    if not frames:
+        raise InputError("no scans: expected scans/raw/* or frames with a 'scan' in manifest.json", root)
+    return frames
+
+
+def keypoints_folder(scans, out, hand_model, independent: bool = False, force: bool = False,
+                     progress: bool = True, settings=None) -> dict:
+    """Keypoints of loose scan files into ``out`` (``<stem>.pts`` and the report), with the
+    template at ``hand_model`` (a hand_model/ folder)."""
+    from dhmlite.io import load_hand_model
+
+    paths = []
+    for s in scans:
+        s = Path(s)
+        if s.is_dir():
+            paths += sorted(p for p in s.glob("*") if p.suffix.lower() in MESH_SUFFIXES)
+        else:
+            paths.append(s)
+    if not paths:
+        raise InputError("no scan files given", "scans")
+    stems = [p.stem for p in paths]
+    if len(set(stems)) != len(stems):
+        raise InputError("two scans share a file name; their keypoint files would collide", "scans")
+    hand = load_hand_model(hand_model)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(p.stem, p, out / f"{p.stem}.pts") for p in paths]
+    return keypoints_for_scans(jobs, out / REPORT, hand, independent, force, progress, settings)
+
+

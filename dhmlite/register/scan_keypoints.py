@@ -1,0 +1,257 @@
+"""Keypoints from a scan alone: the rigged template found on the scan, registered to it,
+and its joints read off as DeepHandMesh's 21 keypoints (beyond the paper).
+
+For one scan (:func:`scan_keypoints`):
+
+1. **Placement** (:func:`dhmlite.register.align.align_template`): where the hand is, which
+   way it points, whether it is a left hand (fitted in its mirror image), each digit's
+   rough bend; the best few distinct placements, best first.
+2. **Articulated registration** (:func:`dhmlite.register.register_scan`, the engine
+   training's pose refinement uses) from the best placement, with the bone lengths as
+   unknowns (``RegisterSettings.lengths``) and the pose solver's anatomy rows (hinges, soft
+   joint limits) on.
+3. **Digits again** (:func:`dhmlite.register.align.regrid_digits`): about the registered
+   pose each digit's grid is searched again; where one changes, a short registration runs
+   from there and is kept if it fits better.
+4. A fit worse than ``accept_mm`` tries the next placement (at most ``tries``); the best
+   fit wins.
+
+For a subject (:func:`subject_consistency`): the bone lengths are re-estimated over all
+scans (the median of each bone over the scans that fitted) and every scan is registered
+again from its pose with those lengths fixed, so that one skeleton explains every scan.
+
+Each keypoint gets a confidence in [0.01, 1]: the fraction of the skin around its joint
+(vertices whose main weight is on the joint or its parent) that lies within
+``inlier_mm`` of the scan, times a factor of the whole fit (1 up to ``good_fit_mm``,
+falling to 0 at ``max_fit_mm``). A fit above ``max_fit_mm``, or too few inliers, raises
+:class:`~dhmlite.register.RegistrationError`: the scan is not a hand this template fits.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from dhmlite.errors import InputError
+from dhmlite.register.align import align_template, regrid_digits
+from dhmlite.register.articulated import RegisterSettings, RegistrationError, register_scan
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+
+MIRROR = np.array([-1.0, 1.0, 1.0])
+
+#: registration from a placement: lengths free, anatomy on, a wide start
+FIRST = RegisterSettings(lengths=True, anatomy=0.01, sigma_start=10.0, max_points=4000, max_fit_mm=1e9,
+                         min_inliers=0.0)  # fmt: skip
+#: the short registrations: after a digit's regrid, and the subject's refit
+SHORT = replace(FIRST, iterations=6, rigid_iterations=0, sigma_start=4.0)
+
+
+@dataclass(frozen=True)
+class ScanKeypointSettings:
+    """Settings of :func:`scan_keypoints` (mm).
+
+    Attributes:
+        accept_mm: a fit at or below this ends the search over placements.
+        tries: placements registered at most.
+        good_fit_mm: fits up to this take full confidence.
+        max_fit_mm: a fit above this is refused (not a hand, or not found).
+        min_inliers: the fraction of points (both directions) within ``inlier_mm`` of the
+            other surface below which the fit is refused.
+        inlier_mm: the distance that counts a point as explained.
+        ambiguous_mm: the other handedness fitting within this of the chosen one is a warning.
+        register: the first registration's settings; ``short``: the short ones'.
+    """
+
+    accept_mm: float = 1.5
+    tries: int = 2
+    good_fit_mm: float = 1.5
+    max_fit_mm: float = 3.0
+    min_inliers: float = 0.6
+    inlier_mm: float = 3.0
+    ambiguous_mm: float = 0.15
+    register: RegisterSettings = FIRST
+    short: RegisterSettings = SHORT
+
+
+@dataclass
+class ScanKeypoints:
+    """What :func:`scan_keypoints` returns.
+
+    Attributes:
+        keypoints: ``(21, 3)`` mm in the scan's own frame (a left hand's as they are, not mirrored).
+        confidence: ``(21,)`` in [0.01, 1].
+        hand: ``"right"`` or ``"left"``.
+        quaternions, root, bone_lengths: the registered pose (in right-hand space: mirrored
+            for a left hand) and the rest skeleton's ``(22,)`` bone lengths, mm.
+        fit_mm: the final mean of the two directed mean distances; inliers: the fraction
+            within ``inlier_mm``.
+        digits: per digit, the mean distance (mm) of its skin to the scan.
+        iterations: registration iterations run in all; seconds: wall time.
+        tries: placements registered; handedness_margin_mm: how much worse the other
+            handedness's best placement fitted.
+        warnings: plain-language notes (a low confidence, an uncertain handedness).
+    """
+
+    keypoints: np.ndarray
+    confidence: np.ndarray
+    hand: str
+    quaternions: torch.Tensor
+    root: torch.Tensor
+    bone_lengths: np.ndarray
+    fit_mm: float
+    inliers: float
+    digits: dict
+    iterations: int
+    seconds: float
+    tries: int
+    handedness_margin_mm: float
+    warnings: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """A JSON-able digest for ``keypoints_report.json``."""
+        return {"hand": self.hand, "fit_mm": round(self.fit_mm, 4), "inliers": round(self.inliers, 4),
+                "digits_mm": {k: round(v, 3) for k, v in self.digits.items()},
+                "confidence_min": round(float(self.confidence.min()), 3),
+                "confidence_mean": round(float(self.confidence.mean()), 3),
+                "iterations": self.iterations, "seconds": round(self.seconds, 2), "placements_tried": self.tries,
+                "handedness_margin_mm": round(self.handedness_margin_mm, 3),
+                "bone_lengths_mm": [round(float(x), 3) for x in self.bone_lengths], "warnings": self.warnings}  # fmt: skip
+
+
+def _skin_owner(hand) -> np.ndarray:
+    return np.argmax(np.asarray(hand.weights), axis=1)
+
+
+def joint_support(hand, verts: np.ndarray, scan_tree, inlier_mm: float) -> tuple[np.ndarray, dict]:
+    """``(22,)`` per joint the fraction of its skin (vertices whose main weight is on the
+    joint or its parent) within ``inlier_mm`` of the scan, and per digit its skin's mean
+    distance to the scan (mm, capped at 10)."""
+    from dhmlite.register.align import FINGERS
+    from dhmlite.rig.hand import DIGITS
+
+    owner = _skin_owner(hand)
+    d, _ = scan_tree.query(verts, distance_upper_bound=10.0)
+    d = np.minimum(d, 10.0)
+    par = np.asarray(hand.parents)
+    out = np.zeros(hand.n_joints)
+    for j in range(hand.n_joints):
+        near = np.isin(owner, [j] + ([par[j]] if par[j] >= 0 else []))
+        out[j] = float(np.mean(d[near] <= inlier_mm)) if near.any() else 0.0
+    digits = {}
+    for name in ("thumb",) + FINGERS:
+        m = np.isin(owner, DIGITS[name])
+        digits[name] = float(d[m].mean()) if m.any() else float("nan")
+    return out, digits
+
+
+def _register(hand, q, root, points, normals, settings, where):
+    return register_scan(hand, q, root, points, normals, settings, where=where)
+
+
+def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None = None,
+                   where: str = "scan", lengths=None) -> ScanKeypoints:
+    """The 21 keypoints of one scan (module docstring).
+
+    Args:
+        hand: the rigged right-hand template, mm.
+        points: ``(N, 3)`` mm, the scan's points (forearm and all); normals: ``(N, 3)`` unit.
+        settings: :class:`ScanKeypointSettings`.
+        where: the scan's name in errors and warnings.
+        lengths: optional ``(22,)`` mm: the bone lengths fixed (the subject's), not fitted.
+
+    Raises:
+        RegistrationError: no placement fits (``max_fit_mm``, ``min_inliers``).
+    """
+    from scipy.spatial import cKDTree
+
+    s = settings or ScanKeypointSettings()
+    t0 = time.perf_counter()
+    pts = np.asarray(points, np.float64)
+    nrm = np.asarray(normals, np.float64)
+    template = hand if lengths is None else hand.with_bone_lengths(lengths)
+    first = s.register if lengths is None else replace(s.register, lengths=False)
+    short = s.short if lengths is None else replace(s.short, lengths=False)
+    placements = align_template(template, pts)
+    best, iters, tries = None, 0, 0
+    for al in placements[: s.tries]:
+        P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
+        reg = _register(template, al.quaternions, al.root, P, N, first, where)
+        iters += reg.iterations
+        q2, changed = regrid_digits(template, P, reg.quaternions, reg.root)
+        if changed:
+            reg2 = _register(template, q2, reg.root, P, N, short, where)
+            iters += reg2.iterations
+            if reg2.fit_mm < reg.fit_mm:
+                reg = reg2
+        tries += 1
+        if best is None or reg.fit_mm < best[0].fit_mm:
+            best = (reg, al)
+        if best[0].fit_mm <= s.accept_mm:
+            break
+    reg, al = best
+    if reg.fit_mm > s.max_fit_mm or reg.inliers < s.min_inliers:
+        raise RegistrationError(
+            f"no placement of the hand template fits this scan (best: mean distance {reg.fit_mm:.2f} mm, limit "
+            f"{s.max_fit_mm:g}; {100 * reg.inliers:.0f}% of points within {s.inlier_mm:g} mm, at least "
+            f"{100 * s.min_inliers:.0f}% needed): not a hand, or one the template cannot reach", where)
+    P = pts * MIRROR if al.mirrored else pts
+    support, digits = joint_support(template, reg.verts.numpy(), cKDTree(P), s.inlier_mm)
+    g = float(np.clip((s.max_fit_mm - reg.fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
+    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
+    joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
+    kp = joints * MIRROR if al.mirrored else joints
+    warnings = []
+    margin = al.other_hand_score - al.score
+    if margin < s.ambiguous_mm:
+        warnings.append(f"handedness uncertain: the other hand's best placement fits within {margin:.2f} mm")
+    if reg.fit_mm > s.good_fit_mm:
+        warnings.append(f"loose fit ({reg.fit_mm:.2f} mm): keypoints of lower confidence")
+    low = [i for i in range(len(conf)) if conf[i] < 0.3]
+    if low:
+        warnings.append(f"{len(low)} keypoint(s) with little scan around them (confidence < 0.3)")
+    bl = reg.bone_lengths.numpy() if reg.bone_lengths is not None else template.bone_lengths()
+    return ScanKeypoints(kp, conf, "left" if al.mirrored else "right", reg.quaternions, reg.root, bl,
+                         reg.fit_mm, reg.inliers, digits, iters, time.perf_counter() - t0, tries, margin,
+                         warnings)  # fmt: skip
+
+
+def refit(hand, result: ScanKeypoints, points, normals, lengths, settings: ScanKeypointSettings | None = None,
+          where: str = "scan") -> ScanKeypoints:
+    """``result`` registered again from its pose on the template with bone lengths
+    ``lengths (22,)`` fixed (the subject's), same handedness; the better of the two fits is
+    not chosen here: the subject's skeleton is the point."""
+    from scipy.spatial import cKDTree
+
+    s = settings or ScanKeypointSettings()
+    t0 = time.perf_counter()
+    template = hand.with_bone_lengths(lengths)
+    left = result.hand == "left"
+    P, N = (np.asarray(points) * MIRROR, np.asarray(normals) * MIRROR) if left else (points, normals)
+    reg = _register(template, result.quaternions, result.root, P, N, replace(s.short, lengths=False), where)
+    support, digits = joint_support(template, reg.verts.numpy(), cKDTree(P), s.inlier_mm)
+    g = float(np.clip((s.max_fit_mm - reg.fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
+    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
+    joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
+    warnings = [w for w in result.warnings if not w.startswith("loose fit")]
+    if reg.fit_mm > s.good_fit_mm:
+        warnings.append(f"loose fit with the subject's skeleton ({reg.fit_mm:.2f} mm)")
+    return replace(result, keypoints=joints * MIRROR if left else joints, confidence=conf,
+                   quaternions=reg.quaternions, root=reg.root, bone_lengths=np.asarray(lengths, np.float64),
+                   fit_mm=reg.fit_mm, inliers=reg.inliers, digits=digits, iterations=result.iterations + reg.iterations,
+                   seconds=result.seconds + time.perf_counter() - t0, warnings=warnings)  # fmt: skip
+
+
+def subject_lengths(results: list[ScanKeypoints], hand, max_fit_mm: float = 1.5) -> np.ndarray:
+    """``(22,)`` mm: each bone's median length over the scans whose fit is at most
+    ``max_fit_mm`` (all of them where fewer than three are), the template's for bones the
+    registration does not fit (the fingertips)."""
+    if not results:
+        raise InputError("no scan was registered: no bone lengths to estimate", "scans")
+    good = [r for r in results if r.fit_mm <= max_fit_mm]
+    use = good if len(good) >= 3 else results
+    L = np.median(np.stack([r.bone_lengths for r in use]), axis=0)
+    L[0] = 0.0
+    return L

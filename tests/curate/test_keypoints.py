@@ -1,0 +1,185 @@
+"""Keypoints from scans alone (`curate keypoints`, dhmlite.register.align and
+scan_keypoints): against scans whose joints are known by construction (the template
+re-proportioned, posed and turned by a known transform, with a forearm), their mirror
+images, and inputs that are not one hand in millimetres."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dhmlite.curate.keypoints import prepare_scan
+from dhmlite.errors import InputError
+from dhmlite.io import save_hand_model
+from dhmlite.io.keypoints import read_pts, write_pts
+from dhmlite.io.meshes import save_mesh
+from dhmlite.register import ArticulatedModel, RegistrationError
+from dhmlite.register.scan_keypoints import scan_keypoints
+from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+from dhmlite.rig.kinematics import axis_angle_to_matrix
+from dhmlite.synth import build_template
+from dhmlite.synth.template import TemplateConfig
+
+D = torch.float64
+MIRROR = np.array([-1.0, 1.0, 1.0])
+TIPS = [5, 9, 13, 17, 21]
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return build_template(TemplateConfig(grid_mm=1.6, target_verts=2500))
+
+
+def curled(hand, curl: float, seed: int) -> torch.Tensor:
+    """``(22, 3, 3)``: every finger joint flexed by ``curl`` radians (+-10%), the thumb half
+    as much, b_r_thumb0 and the tips at rest."""
+    rng = np.random.default_rng(seed)
+    rv = np.zeros((22, 3))
+    rv[:, 2] = -curl * rng.uniform(0.9, 1.1, 22)
+    rv[[2, 3, 4], 2] *= 0.5
+    rv[[0, 1] + TIPS] = 0
+    return axis_angle_to_matrix(torch.as_tensor(rv))
+
+
+def subject_scan(hand, curl: float, seed: int, forearm_mm: float = 60.0, bones_seed: int | None = None):
+    """A scan of a known hand: the template with each bone 0.94 or 1.06 as long, posed at
+    ``curl`` (bones drawn with ``bones_seed``, default ``seed``), a forearm (a capped cylinder) at the wrist, the whole turned by a random
+    rotation and moved (the forearm is a part of its own, as a gap at the wrist leaves it). Returns ``(verts, faces, true keypoints (21, 3))``."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    L = hand.bone_lengths() * np.where(np.random.default_rng(bones_seed or seed).random(22) < 0.5, 0.94, 1.06)
+    L[TIPS] = hand.bone_lengths()[TIPS]
+    subject = hand.with_bone_lengths(np.where(hand.parents >= 0, L, 1.0))
+    model = ArticulatedModel(subject)
+    x = torch.zeros(model.n_params, dtype=D)
+    R = curled(hand, curl, seed)
+    with torch.no_grad():
+        v = model.verts(R, torch.zeros(3, dtype=D), x).numpy()
+        G = model.transforms(R, torch.zeros(3, dtype=D), x).numpy()
+    hand_mesh = trimesh.Trimesh(v, hand.faces, process=False)
+    axis, wrist = G[0, :3, 0], G[0, :3, 3]  # the wrist's +x points to the elbow
+    cyl = trimesh.creation.cylinder(radius=22.0, height=forearm_mm, sections=40)
+    z = np.array([0.0, 0.0, 1.0])
+    turn = trimesh.geometry.align_vectors(z, axis)
+    cyl.apply_transform(turn)
+    cyl.apply_translation(wrist + axis * (forearm_mm / 2 + 8.0))
+    mesh = trimesh.util.concatenate([hand_mesh, cyl])
+    Q = axis_angle_to_matrix(torch.as_tensor(rng.normal(0, 1.2, 3))).numpy()
+    t = rng.normal(0, 50, 3)
+    joints = G[:, :3, 3][list(KEYPOINT_TO_JOINT)] @ Q.T + t
+    return np.asarray(mesh.vertices) @ Q.T + t, np.asarray(mesh.faces), joints
+
+
+@pytest.mark.parametrize("curl,seed", [(0.15, 0), (0.8, 1)])
+def test_keypoints_of_a_turned_hand_with_a_forearm(hand, tmp_path, curl, seed):
+    """Flat and half-closed, turned any way: the template finds the hand, its side and its
+    joints (bones 6% off the template's, recovered by the fit)."""
+    v, f, truth = subject_scan(hand, curl, seed)
+    path = tmp_path / "scan.ply"
+    save_mesh(path, v, f)
+    points, normals, notes = prepare_scan(path)
+    r = scan_keypoints(hand, points, normals, where=str(path))
+    err = np.linalg.norm(r.keypoints - truth, axis=1)
+    assert r.hand == "right"
+    assert err.mean() < 2.0, err.round(1)
+    assert np.percentile(err, 95) < 5.0, err.round(1)
+    assert r.fit_mm < 1.0
+    assert r.confidence.min() >= 0.01 and r.confidence.mean() > 0.7
+
+
+def test_a_mirrored_scan_is_found_left_and_gives_mirrored_keypoints(hand, tmp_path):
+    v, f, truth = subject_scan(hand, 0.5, 3)
+    path = tmp_path / "left.ply"
+    save_mesh(path, v * MIRROR, f[:, ::-1])
+    points, normals, _ = prepare_scan(path)
+    r = scan_keypoints(hand, points, normals, where=str(path))
+    assert r.hand == "left"
+    err = np.linalg.norm(r.keypoints - truth * MIRROR, axis=1)
+    assert err.mean() < 2.0, err.round(1)
+    out = tmp_path / "left.pts"
+    write_pts(out, r.keypoints, scores=r.confidence, hand=r.hand)
+    kp, valid, score = read_pts(out, hand="left")
+    np.testing.assert_allclose(kp, r.keypoints)
+    assert valid.all()
+    with pytest.raises(InputError, match="right hand needs all 21 rows"):
+        read_pts(out, hand="right")
+
+
+def _sphere(radius=40.0):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def _box():
+    import trimesh
+
+    m = trimesh.creation.box(extents=(180.0, 80.0, 30.0)).subdivide().subdivide().subdivide()
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "box"])
+def test_not_a_hand_is_refused_or_flagged(hand, tmp_path, shape):
+    """Never a confident wrong answer: a sphere or a box raises, or comes back flagged."""
+    v, f = _sphere() if shape == "sphere" else _box()
+    path = tmp_path / f"{shape}.ply"
+    save_mesh(path, v, f)
+    points, normals, _ = prepare_scan(path)
+    try:
+        r = scan_keypoints(hand, points, normals, where=str(path))
+    except RegistrationError as e:
+        assert str(path) in str(e) and "not a hand" in str(e)
+    else:
+        assert r.warnings and r.confidence.mean() < 0.5, (r.fit_mm, r.confidence.mean())
+
+
+def test_two_hands_and_metres_are_refused_naming_the_file(hand, tmp_path):
+    v, f, _ = subject_scan(hand, 0.3, 5)
+    two = tmp_path / "two.ply"
+    save_mesh(two, np.concatenate([v, v + 400.0]), np.concatenate([f, f + len(v)]))
+    with pytest.raises(InputError, match="2 hand-sized parts") as e:
+        prepare_scan(two)
+    assert "two.ply" in str(e.value)
+    metres = tmp_path / "metres.ply"
+    save_mesh(metres, v / 1000.0, f)
+    with pytest.raises(InputError) as e:
+        prepare_scan(metres)
+    assert "metres.ply" in str(e.value) and "m" in str(e.value)
+
+
+def test_curate_keypoints_writes_pts_and_a_report_and_resumes(hand, tmp_path, capsys):
+    """The command on a scans-only subject folder: a .pts and a report entry per scan, one
+    shared skeleton, a second run resumes (nothing refitted), existing keypoints kept."""
+    from dhmlite.cli import EXIT_INPUT, main
+
+    root = tmp_path / "subject"
+    save_hand_model(hand, root / "hand_model")
+    truths = {}
+    for k, curl in enumerate((0.1, 0.4, 0.7)):
+        v, f, truth = subject_scan(hand, curl, 10 + k, bones_seed=7)
+        save_mesh(root / "scans" / "raw" / f"s{k}.ply", v, f)
+        truths[f"s{k}"] = truth
+    raw_before = {p.name: p.read_bytes() for p in (root / "scans" / "raw").iterdir()}
+    assert main(["curate", "keypoints", str(root)]) == 0
+    rep = json.loads((root / "keypoints_report.json").read_text())
+    assert sorted(rep["scans"]) == ["s0", "s1", "s2"]
+    assert all(e["status"] == "done" for e in rep["scans"].values())
+    lengths = [e["bone_lengths_mm"] for e in rep["scans"].values()]
+    assert lengths[0] == lengths[1] == lengths[2]  # one skeleton for the subject
+    for fid, truth in truths.items():
+        kp, valid, conf = read_pts(root / "keypoints" / f"{fid}.pts")
+        assert np.linalg.norm(kp - truth, axis=1).mean() < 2.0
+        assert valid.all() and (conf > 0).all()
+    assert {p.name: p.read_bytes() for p in (root / "scans" / "raw").iterdir()} == raw_before
+    mtimes = {p.name: p.stat().st_mtime_ns for p in (root / "keypoints").iterdir()}
+    assert main(["curate", "keypoints", str(root)]) == 0  # resumes: nothing to do
+    assert {p.name: p.stat().st_mtime_ns for p in (root / "keypoints").iterdir()} == mtimes
+    # a subject that has keypoints of its own keeps them
+    (root / "keypoints_report.json").unlink()
+    assert main(["curate", "keypoints", str(root)]) == EXIT_INPUT
+    assert "exist already" in capsys.readouterr().err
