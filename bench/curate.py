@@ -3,6 +3,7 @@ cleaning's speed and quality on a studio subject.
 
     python bench/curate.py SUBJECT [--frames 12] [--repeats 3] [--library 1070]
     python bench/curate.py --real-only [--seeds 0 1 2]
+    python bench/curate.py SUBJECT --keypoints-only [--frames 8]
 
 SUBJECT: a studio subject folder (`dhmlite synth OUT --quick` makes one). Selection: a
 library of ``--library`` grasp poses from the studio's generator (dhmlite.synth.poses),
@@ -16,6 +17,13 @@ studio's code, see dhmlite.surface) before and after cleaning. Real meshes (unle
 cap beside dense surface, grazing-angle noise, spikes, fragments, shells, holes) with each
 of ``--seeds``, cleaned and measured against the unspoiled mesh. Prints tables, then
 one JSON line. The machine may be shared: the load average is printed with the results.
+
+Keypoints from scans (``--keypoints-only``, or with the rest unless ``--skip-keypoints``):
+``--frames`` raw scans of SUBJECT (spread over its frames), each timed through `curate
+keypoints`' per-scan work (read and prepare, place, register, and the refit with a subject
+skeleton, here the first scan's bone lengths), in one process with 2 threads; the first scan
+is run twice and its first time dropped (imports). Median and maximum per scan, with the
+scans' vertex counts. Accuracy is bench/keypoints.py's.
 """
 
 from __future__ import annotations
@@ -146,6 +154,42 @@ def print_real(rows) -> None:
               f"{r['largest_hole_after_mm']:6.1f}{r['seconds']:6.1f}")
 
 
+def bench_keypoints(subject: Path, n_frames: int) -> dict:
+    from dhmlite.curate.keypoints import prepare_scan
+    from dhmlite.io import load_hand_model, load_manifest, load_mesh
+    from dhmlite.register.scan_keypoints import refit, scan_keypoints
+
+    hand = load_hand_model(subject / "hand_model")
+    frames = [f for f in load_manifest(subject)["frames"] if f.get("scan")]
+    pick = frames[:: max(1, len(frames) // n_frames)][:n_frames]
+    rows, lengths = [], None
+    for k, fr in enumerate([pick[0]] + pick):
+        path = subject / fr["scan"]
+        t0 = time.perf_counter()
+        points, normals, _ = prepare_scan(path)
+        r = scan_keypoints(hand, points, normals, where=str(path))
+        t1 = time.perf_counter()
+        lengths = r.bone_lengths if lengths is None else lengths
+        refit(hand, r, points, normals, lengths)
+        t2 = time.perf_counter()
+        if k:
+            rows.append({"frame": fr["id"], "verts": len(load_mesh(path)[0]), "fit_s": t1 - t0, "refit_s": t2 - t1,
+                         "total_s": t2 - t0, "placements": r.tries, "fit_mm": r.fit_mm})  # fmt: skip
+    tot = [r["total_s"] for r in rows]
+    return {"rows": rows, "median_s": statistics.median(tot), "max_s": max(tot),
+            "verts_median": statistics.median(r["verts"] for r in rows)}  # fmt: skip
+
+
+def print_keypoints(kp: dict) -> None:
+    print(f"\nkeypoints from scans: {len(kp['rows'])} raw scans, one process, 2 threads (seconds)")
+    print("| frame | vertices | place + register | subject refit | total | placements tried |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in kp["rows"]:
+        print(f"| {r['frame']} | {r['verts']} | {r['fit_s']:.2f} | {r['refit_s']:.2f} | {r['total_s']:.2f} | "
+              f"{r['placements']} |")
+    print(f"median {kp['median_s']:.2f} s, max {kp['max_s']:.2f} s a scan (median {kp['verts_median']:.0f} vertices)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("subject", type=Path, nargs="?")
@@ -156,8 +200,18 @@ def main() -> None:
     ap.add_argument("--skip-real", action="store_true", help="no real-mesh cleaning rows")
     ap.add_argument("--real-only", action="store_true", help="only the real-mesh cleaning rows")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="real-mesh spoiling seeds")
+    ap.add_argument("--keypoints-only", action="store_true", help="only the keypoints-from-scans timing")
+    ap.add_argument("--skip-keypoints", action="store_true", help="no keypoints-from-scans timing")
     args = ap.parse_args()
     torch.set_num_threads(min(2, os.cpu_count() or 1))
+    if args.keypoints_only:
+        if args.subject is None:
+            ap.error("SUBJECT is needed for --keypoints-only")
+        kp = bench_keypoints(args.subject, args.frames)
+        print_keypoints(kp)
+        print(f"load average {os.getloadavg()}")
+        print(json.dumps({"keypoints": kp, "load_average": os.getloadavg()}))
+        return
     if args.real_only:
         rows = bench_clean_real(args.seeds)
         print_real(rows)
@@ -187,6 +241,9 @@ def main() -> None:
               f"{s['hole_area_filled_mm2']:.0f} mm^2 (planted holes {s['hole_area_planted_mm2']:.0f} mm^2)")
         print(f"  seconds per scan (one process): median {med['seconds']:.2f}")
         out["clean"] = cl
+    if not args.skip_keypoints:
+        out["keypoints"] = bench_keypoints(args.subject, args.frames)
+        print_keypoints(out["keypoints"])
     if not args.skip_real:
         out["clean_real"] = bench_clean_real(args.seeds)
         print_real(out["clean_real"])

@@ -1,6 +1,7 @@
 """Keypoints from scans alone (`curate keypoints`) against a studio's true joints (not a test).
 
     python bench/keypoints.py SUBJECT OUT [--left 6] [--limit N]
+    python bench/keypoints.py SUBJECT OUT --real [--poses 30]
 
 SUBJECT: a studio subject folder (`dhmlite synth OUT` makes one). Its raw scans go through
 `curate keypoints SUBJECT --out OUT` (its own keypoint files are not read; a finished OUT is
@@ -10,6 +11,14 @@ and over every frame, next to the studio's own noisy keypoints. Then ``--left`` 
 mirrored (``x -> -x``) into OUT/left/ and run as loose scans (``--independent``): each must
 come back as a left hand, its keypoints compared with the mirrored true joints. Prints the
 tables, then one JSON line. The machine may be shared: the load average is printed.
+
+``--real``: hands that are not the studio's. Each artist-made rigged hand of
+../shared/data/real/templates becomes a DeepHandMesh template of its own (`curate template`'s
+glTF path), is posed through ``--poses`` grasps of the studio's library (every grasp: flat,
+fist, pinch, power, ...; a random turn of the hand), and each pose is made into a raw scan by
+the studio's scanner (a forearm, holes, noise, spikes, fragments: dhmlite.synth.scans). Then
+`curate keypoints` runs on those scans with SUBJECT's template (another hand), and the
+keypoints are compared with the real hand's own posed joints.
 """
 
 from __future__ import annotations
@@ -48,7 +57,8 @@ def errors_against_truth(subject: Path, out: Path) -> dict:
         p = out / f"{fid}.pts"
         if not p.exists() or fid not in tj:
             continue
-        est, _, conf = read_pts(p)
+        hand = json.loads((out / "keypoints_report.json").read_text())["scans"].get(fid, {}).get("hand", "right")
+        est, _, conf = read_pts(p, hand=hand)  # in the scan's frame either way
         own, _, _ = read_pts(subject / fr["keypoints"])
         r = rows.setdefault(fr.get("split", "train"), {"est": [], "own": [], "conf": []})
         r["est"].append(np.linalg.norm(est - tj[fid], axis=1))
@@ -99,15 +109,92 @@ def left_hands(subject: Path, out: Path, n: int) -> dict:
             "mean_mm": float(e.mean()) if len(e) else None, "p95_mm": float(np.percentile(e, 95)) if len(e) else None}  # fmt: skip
 
 
+def real_hands(subject: Path, out: Path, n_poses: int, seed: int = 0) -> list[dict]:
+    import torch
+
+    from dhmlite.curate.keypoints import keypoints_folder
+    from dhmlite.curate.spoil import REAL_HANDS
+    from dhmlite.curate.template import build_template_files
+    from dhmlite.io import load_hand_model, save_mesh
+    from dhmlite.io.keypoints import read_pts
+    from dhmlite.io.realdata import real_data_dir
+    from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+    from dhmlite.rig.kinematics import forward_kinematics, pose_mesh
+    from dhmlite.synth import poses as P
+    from dhmlite.synth.config import ScanConfig
+    from dhmlite.synth.scans import make_scan
+
+    root = real_data_dir(Path(__file__).resolve().parents[1])
+    rows = []
+    for name in REAL_HANDS:
+        path = root / "templates" / name if root else None
+        if path is None or not path.exists():
+            print(f"real hand {name} not found: skipped")
+            continue
+        work = out / "real" / Path(name).stem
+        if not (work / "hand_model").exists():
+            build_template_files(path, path, work / "hand_model")
+        hand = load_hand_model(work / "hand_model")
+        rng = np.random.default_rng(seed)
+        names = [list(P.GRASPS)[k % len(P.GRASPS)] for k in range(n_poses)]
+        angles, _, _ = P.sample_grasps(rng, n_poses, names)
+        R = P.angles_to_rotations(angles).to(torch.float64)
+        R = P.with_wrist(R, P.random_rotations(rng, n_poses, 35.0), hand.bind)
+        T = hand.tensors(torch.float64)
+        verts = pose_mesh(T, R).numpy()
+        G = forward_kinematics(R, T["bind"], T["parents"]).numpy()
+        truth = {}
+        scans = work / "scans"
+        scans.mkdir(parents=True, exist_ok=True)
+        for k in range(n_poses):
+            fid = f"{k:02d}_{names[k]}"
+            truth[fid] = G[k, list(KEYPOINT_TO_JOINT), :3, 3]
+            dst = scans / f"{fid}.ply"
+            if not dst.exists():
+                v, f, _ = make_scan(verts[k], hand.faces, G[k, 0], np.random.default_rng(seed + k), ScanConfig())
+                save_mesh(dst, v, f)
+        t0 = time.time()
+        rep = keypoints_folder([scans], work / "keypoints", subject / "hand_model", progress=True)
+        errs, frame = [], {}
+        for fid, tj in truth.items():
+            e = rep["scans"].get(fid, {})
+            if e.get("status") != "done":
+                continue
+            kp, _, _ = read_pts(work / "keypoints" / f"{fid}.pts", hand=e["hand"])
+            errs.append(np.linalg.norm(kp - tj, axis=1))
+            frame[fid] = float(errs[-1].mean())
+        e = np.concatenate(errs) if errs else np.zeros(1)
+        rows.append({"hand": name, "poses": n_poses, "done": len(errs), "mean_mm": float(e.mean()),
+                     "p95_mm": float(np.percentile(e, 95)), "worst_pose": max(frame, key=frame.get) if frame else None,
+                     "worst_pose_mm": max(frame.values()) if frame else None, "left": rep["totals"]["left"],
+                     "seconds": time.time() - t0})  # fmt: skip
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("subject", type=Path)
     ap.add_argument("out", type=Path)
     ap.add_argument("--left", type=int, default=6, help="mirrored scans for the left-hand check (0: none)")
     ap.add_argument("--limit", type=int, help="only the first N frames")
+    ap.add_argument("--real", action="store_true", help="the real rigged hands, posed and scanned")
+    ap.add_argument("--poses", type=int, default=30, help="--real: poses per hand")
     args = ap.parse_args()
     from dhmlite import __version__
     from dhmlite.curate.keypoints import keypoints_subject
+
+    if args.real:
+        rows = real_hands(args.subject, args.out, args.poses)
+        print(f"dhmlite {__version__}, {time.strftime('%Y-%m-%d')}, {cpu_name()}, {os.cpu_count()} cores, "
+              f"load average {os.getloadavg()[0]:.1f}")
+        print(f"\nreal rigged hands posed and scanned, keypoints with {args.subject}'s template (mm)\n")
+        print("| hand | poses | done | found left | mean | p95 | worst pose |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for r in rows:
+            print(f"| {r['hand']} | {r['poses']} | {r['done']} | {r['left']} | {r['mean_mm']:.2f} | {r['p95_mm']:.2f} | "
+                  f"{r['worst_pose']} ({r['worst_pose_mm']:.1f}) |")
+        print(json.dumps({"real": rows}))
+        return
 
     t0 = time.time()
     rep = keypoints_subject(args.subject, args.out, limit=args.limit)

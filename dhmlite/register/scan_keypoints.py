@@ -13,8 +13,8 @@ For one scan (:func:`scan_keypoints`):
 3. **Digits again** (:func:`dhmlite.register.align.regrid_digits`): about the registered
    pose each digit's grid is searched again; where one changes, a short registration runs
    from there and is kept if it fits better.
-4. A fit worse than ``accept_mm`` tries the next placement (at most ``tries``); the best
-   fit wins.
+4. A fit worse than ``accept_mm`` tries the next placement (at most ``tries``, then the
+   other handedness's best if none of those was of it); the best fit wins.
 
 For a subject (:func:`subject_consistency`): the bone lengths are re-estimated over all
 scans (the median of each bone over the scans that fitted) and every scan is registered
@@ -66,7 +66,7 @@ class ScanKeypointSettings:
     """
 
     accept_mm: float = 1.5
-    tries: int = 2
+    tries: int = 4
     good_fit_mm: float = 1.5
     max_fit_mm: float = 3.0
     min_inliers: float = 0.6
@@ -175,8 +175,12 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     first = s.register if lengths is None else replace(s.register, lengths=False)
     short = s.short if lengths is None else replace(s.short, lengths=False)
     placements = align_template(template, pts)
+    order = placements[: s.tries]
+    other = [a for a in placements if a.mirrored != placements[0].mirrored]
+    if other and all(a.mirrored == placements[0].mirrored for a in order):
+        order.append(other[0])  # tried only if the first ones fit loosely: the other hand's best
     best, iters, tries = None, 0, 0
-    for al in placements[: s.tries]:
+    for al in order:
         P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
         reg = _register(template, al.quaternions, al.root, P, N, first, where)
         iters += reg.iterations
