@@ -71,7 +71,8 @@ def prepare_scan(path) -> tuple[np.ndarray, np.ndarray, dict]:
 
 
 def _entry_pose(entry: dict):
-    p = entry["pose"]
+    """The scan's own fit (its bone lengths its own), as the first pass left it."""
+    p = entry.get("scan_pose", entry["pose"])
     return (torch.tensor(p["quaternions"], dtype=torch.float64), torch.tensor(p["root"], dtype=torch.float64),
             np.asarray(p["bone_lengths"], np.float64))  # fmt: skip
 
@@ -137,7 +138,7 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         return report
     lengths = None
     if not independent and len(fitted) >= 3:
-        pseudo = [_Stub(entries[k]["fit_mm"], _entry_pose(entries[k])[2]) for k in fitted]
+        pseudo = [_Stub(entries[k]["fit_mm"], *_entry_pose(entries[k])[::2]) for k in fitted]
         lengths = subject_lengths(pseudo, hand)
         report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
     it = [j for j in jobs if j[0] in fitted]
@@ -168,7 +169,7 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         _write(out, r)
         entries[fid] = {"scan": str(scan), "status": "done", "keypoints": str(out),
                         **{k: v for k, v in e.items() if k in ("fragments_dropped", "diagonal_mm")},
-                        **r.summary(), "pose": _pose_dict(r),
+                        **r.summary(), "pose": _pose_dict(r), "scan_pose": e.get("scan_pose", e["pose"]),
                         "subject_bone_lengths_mm": report.get("subject_bone_lengths_mm")}  # fmt: skip
         save()
     report["totals"] = _totals(entries)
@@ -180,8 +181,8 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
 class _Stub:
     """A fit's length estimate for :func:`subject_lengths` read back from a report."""
 
-    def __init__(self, fit_mm, bone_lengths):
-        self.fit_mm, self.bone_lengths = fit_mm, bone_lengths
+    def __init__(self, fit_mm, quaternions, bone_lengths):
+        self.fit_mm, self.quaternions, self.bone_lengths = fit_mm, quaternions, bone_lengths
 
 
 def _from_entry(e: dict):
