@@ -138,7 +138,7 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         return report
     lengths = None
     if not independent and len(fitted) >= 3:
-        pseudo = [_Stub(entries[k]["fit_mm"], *_entry_pose(entries[k])[::2]) for k in fitted]
+        pseudo = [_Stub(entries[k]["fit_mm"], _entry_pose(entries[k])[2]) for k in fitted]
         lengths = subject_lengths(pseudo, hand)
         report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
     it = [j for j in jobs if j[0] in fitted]
@@ -181,8 +181,8 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
 class _Stub:
     """A fit's length estimate for :func:`subject_lengths` read back from a report."""
 
-    def __init__(self, fit_mm, quaternions, bone_lengths):
-        self.fit_mm, self.quaternions, self.bone_lengths = fit_mm, quaternions, bone_lengths
+    def __init__(self, fit_mm, bone_lengths):
+        self.fit_mm, self.bone_lengths = fit_mm, bone_lengths
 
 
 def _from_entry(e: dict):

@@ -17,8 +17,8 @@ For one scan (:func:`scan_keypoints`):
    other handedness's best if none of those was of it); the best fit wins.
 
 For a subject (:func:`subject_lengths`, then :func:`refit`): the bone lengths are
-re-estimated over all scans (each bone's median over the scans that fitted and bend the
-bone's far joint, weighted by the bend) and every scan is registered
+re-estimated over all scans (each bone's median over the scans that fitted) and every
+scan is registered
 again from its pose with those lengths fixed, so that one skeleton explains every scan.
 
 Each keypoint gets a confidence in [0.01, 1]: the fraction of the skin around its joint
@@ -249,37 +249,15 @@ def refit(hand, result: ScanKeypoints, points, normals, lengths, settings: ScanK
                    seconds=result.seconds + time.perf_counter() - t0, warnings=warnings)  # fmt: skip
 
 
-def subject_lengths(results: list[ScanKeypoints], hand, max_fit_mm: float = 1.5, min_bend_deg: float = 25.0) -> np.ndarray:
-    """``(22,)`` mm: each bone's length over the scans whose fit is at most ``max_fit_mm``
-    (all of them where fewer than three are), the template's for bones the registration does
-    not fit (the fingertips).
-
-    A scan tells where a joint sits only where the joint is bent (along a straight finger
-    the joint can slide without changing the surface, and the fit leaves it near the
-    template's place), so each bone's length is the median over the scans whose bend at the
-    bone's far joint is at least ``min_bend_deg`` (all scans where fewer than three are),
-    weighted by that bend."""
-    from dhmlite.rig.kinematics import quaternion_to_matrix
-
+def subject_lengths(results: list[ScanKeypoints], hand, max_fit_mm: float = 1.5) -> np.ndarray:
+    """``(22,)`` mm: each bone's median length over the scans whose fit is at most
+    ``max_fit_mm`` (all of them where fewer than three are); the fingertips' bones, which
+    the registration does not fit, keep the template's. (A median weighted by each joint's
+    bend was tried and measured worse: docs/keypoints.md.)"""
     if not results:
         raise InputError("no scan was registered: no bone lengths to estimate", "scans")
     good = [r for r in results if r.fit_mm <= max_fit_mm]
     use = good if len(good) >= 3 else results
-    L = np.stack([np.asarray(r.bone_lengths, np.float64) for r in use])  # (S, J)
-    R = quaternion_to_matrix(torch.stack([torch.as_tensor(r.quaternions) for r in use]).to(torch.float64))
-    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    bend = torch.rad2deg(torch.arccos(cos)).numpy()  # (S, J): each joint's turn
-    out = np.median(L, axis=0)
-    for j in range(1, L.shape[1]):
-        w = bend[:, j]
-        sel = w >= min_bend_deg
-        if sel.sum() >= 3:
-            out[j] = _weighted_median(L[sel, j], w[sel])
-    out[0] = 0.0
-    return out
-
-
-def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
-    o = np.argsort(x)
-    c = np.cumsum(w[o])
-    return float(x[o][np.searchsorted(c, 0.5 * c[-1])])
+    L = np.median(np.stack([np.asarray(r.bone_lengths, np.float64) for r in use]), axis=0)
+    L[0] = 0.0
+    return L

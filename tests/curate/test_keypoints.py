@@ -185,27 +185,16 @@ def test_curate_keypoints_writes_pts_and_a_report_and_resumes(hand, tmp_path, ca
     assert "exist already" in capsys.readouterr().err
 
 
-def test_subject_lengths_trust_the_scans_where_the_joint_bends(hand):
-    """Along a straight finger a joint can slide without changing the surface, so a scan
-    with the joint straight says little about the bone; the subject's length is taken from
-    the scans where the bone's far joint bends (a weighted median), not from all."""
+def test_subject_lengths_are_medians_over_the_scans_that_fit(hand):
+    """Each bone's median over the scans that fit; a loosely fitting scan does not count."""
     from types import SimpleNamespace
 
     from dhmlite.register.scan_keypoints import subject_lengths
-    from dhmlite.rig.kinematics import matrix_to_quaternion
 
     L0 = hand.bone_lengths()
-    j = 7  # b_r_index2: the bone index1 -> index2, revealed by the bend at index2
-    results = []
-    for k in range(9):
-        bent = k < 4
-        rv = np.zeros((22, 3))
-        rv[j, 2] = -0.9 if bent else -0.05
-        L = L0.copy()
-        L[j] = 1.1 * L0[j] if bent else L0[j]  # straight: the fit stays at the template's
-        q = matrix_to_quaternion(axis_angle_to_matrix(torch.as_tensor(rv)))
-        results.append(SimpleNamespace(fit_mm=1.0, quaternions=q, bone_lengths=L))
+    scales = [1.0, 1.02, 1.04, 1.06, 1.08]
+    results = [SimpleNamespace(fit_mm=1.0, bone_lengths=L0 * c) for c in scales]
+    results.append(SimpleNamespace(fit_mm=2.5, bone_lengths=L0 * 3.0))  # loose: left out
     out = subject_lengths(results, hand)
-    assert out[j] == pytest.approx(1.1 * L0[j])
-    assert np.median([r.bone_lengths[j] for r in results]) == pytest.approx(L0[j])  # what a plain median says
-    np.testing.assert_allclose(np.delete(out, [0, j]), np.delete(L0, [0, j]))
+    np.testing.assert_allclose(out[1:], 1.04 * L0[1:])
+    assert out[0] == 0.0
