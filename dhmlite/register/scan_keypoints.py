@@ -13,8 +13,9 @@ For one scan (:func:`scan_keypoints`):
 3. **Digits again** (:func:`dhmlite.register.align.regrid_digits`): about the registered
    pose each digit's grid is searched again; where one changes, a short registration runs
    from there and is kept if it fits better.
-4. A fit worse than ``accept_mm`` tries the next placement (at most ``tries``, then the
-   other handedness's best if none of those was of it); the best fit wins.
+4. The best ``probes`` placements (and the other handedness's best) are each probed first
+   by a short registration, and the full one starts from the best probe; a fit worse than
+   ``accept_mm`` goes on to the next probe (at most ``tries``); the best fit wins.
 
 For a subject (:func:`subject_lengths`, then :func:`refit`): the bone lengths are
 re-estimated over all scans (each bone's median over the scans that fitted) and every
@@ -48,6 +49,8 @@ FIRST = RegisterSettings(lengths=True, anatomy=0.01, sigma_start=10.0, max_point
                          min_inliers=0.0)  # fmt: skip
 #: the short registrations: after a digit's regrid, and the subject's refit
 SHORT = replace(FIRST, iterations=6, rigid_iterations=0, sigma_start=4.0)
+#: the probe that ranks the placements: a few iterations on few points, lengths fixed
+PROBE = replace(FIRST, lengths=False, iterations=4, rigid_iterations=1, max_points=1500)
 
 
 @dataclass(frozen=True)
@@ -63,11 +66,13 @@ class ScanKeypointSettings:
             other surface below which the fit is refused.
         inlier_mm: the distance that counts a point as explained.
         ambiguous_mm: the other handedness fitting within this of the chosen one is a warning.
+        probes: placements ranked by a probe (a short registration; ``probe``: its settings).
         register: the first registration's settings; ``short``: the short ones'.
     """
 
     accept_mm: float = 1.5
-    tries: int = 4
+    tries: int = 3
+    probes: int = 4
     good_fit_mm: float = 1.5
     max_fit_mm: float = 3.0
     min_inliers: float = 0.6
@@ -75,6 +80,7 @@ class ScanKeypointSettings:
     ambiguous_mm: float = 0.15
     register: RegisterSettings = FIRST
     short: RegisterSettings = SHORT
+    probe: RegisterSettings = PROBE
 
 
 @dataclass
@@ -92,7 +98,7 @@ class ScanKeypoints:
         digits: per digit, the mean distance (mm) of its skin to the scan.
         iterations: registration iterations run in all; seconds: wall time.
         tries: placements registered; handedness_margin_mm: how much worse the other
-            handedness's best placement fitted.
+            handedness's best probe fitted.
         warnings: plain-language notes (a low confidence, an uncertain handedness).
     """
 
@@ -174,16 +180,26 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     nrm = np.asarray(normals, np.float64)
     template = hand if lengths is None else hand.with_bone_lengths(lengths)
     first = s.register if lengths is None else replace(s.register, lengths=False)
+    probe = s.probe
     short = s.short if lengths is None else replace(s.short, lengths=False)
     placements = align_template(template, pts)
-    order = placements[: s.tries]
+    cands = placements[: s.probes]
     other = [a for a in placements if a.mirrored != placements[0].mirrored]
-    if other and all(a.mirrored == placements[0].mirrored for a in order):
-        order.append(other[0])  # tried only if the first ones fit loosely: the other hand's best
-    best, iters, tries = None, 0, 0
-    for al in order:
+    if other and all(a.mirrored == placements[0].mirrored for a in cands):
+        cands.append(other[0])  # the other hand's best is always probed
+    # a short registration of each: its fit ranks the placements far better than a rigid
+    # fit does (a flat hand and its mirror image differ little until the digits move)
+    probed, iters = [], 0
+    for al in cands:
         P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
-        reg = _register(template, al.quaternions, al.root, P, N, first, where)
+        pr = _register(template, al.quaternions, al.root, P, N, probe, where)
+        iters += pr.iterations
+        probed.append((pr.fit_mm, al, pr))
+    probed.sort(key=lambda t: t[0])
+    best, tries = None, 0
+    for _, al, pr in probed[: s.tries]:
+        P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
+        reg = _register(template, pr.quaternions, pr.root, P, N, first, where)
         iters += reg.iterations
         q2, changed = regrid_digits(template, P, reg.quaternions, reg.root)
         if changed:
@@ -209,9 +225,11 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
     kp = joints * MIRROR if al.mirrored else joints
     warnings = []
-    margin = al.other_hand_score - al.score
+    other_fits = [f for f, a, _ in probed if a.mirrored != al.mirrored]
+    mine = min(f for f, a, _ in probed if a.mirrored == al.mirrored)
+    margin = (min(other_fits) - mine) if other_fits else float("inf")
     if margin < s.ambiguous_mm:
-        warnings.append(f"handedness uncertain: the other hand's best placement fits within {margin:.2f} mm")
+        warnings.append(f"handedness uncertain: the other hand's best probe fits within {margin:.2f} mm")
     if reg.fit_mm > s.good_fit_mm:
         warnings.append(f"loose fit ({reg.fit_mm:.2f} mm): keypoints of lower confidence")
     low = [i for i in range(len(conf)) if conf[i] < 0.3]
