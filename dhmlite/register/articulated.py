@@ -45,7 +45,7 @@ import torch
 
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
-from dhmlite.rig.hand import tree_levels
+from dhmlite.rig.hand import ancestors, tree_levels
 from dhmlite.rig.kinematics import (
     axis_angle_right_jacobian,
     axis_angle_to_matrix,
@@ -245,15 +245,10 @@ class ArticulatedModel:
         free bone's length (``with_bone_lengths``: a joint moves along its bone's bind
         direction, its descendants with it), so joints ``= joints0 + basis @ s``."""
         p = self._joints0
-        J, L = len(self.parents), len(self.length_bones)
-        out = torch.zeros(J, 3, L, dtype=torch.float64)
-        below = np.eye(J, dtype=bool)
-        for lv in reversed(tree_levels(self.parents)[1:]):
-            np.logical_or.at(below, self.parents[lv], below[lv])
-        for c, b in enumerate(self.length_bones):
-            bone = p[b] - p[self.parents[b]]  # the bone times its length: s scales it
-            out[torch.as_tensor(below[b]), :, c] = bone
-        return out
+        b = self.length_bones
+        bones = p[b] - p[self.parents[b]]  # (L, 3): each bone times its length, s scales it
+        on_path = torch.as_tensor(ancestors(self.parents)[:, b])  # (J, L): bone on the root-to-joint path
+        return on_path[:, None, :] * bones.T[None]
 
     def rest_joints(self, x) -> torch.Tensor:
         """``(J, 3)`` rest joint positions at the length unknowns of ``x``."""
