@@ -35,7 +35,14 @@ import torch
 
 from dhmlite.errors import InputError
 from dhmlite.rig.hand import DIGITS
-from dhmlite.rig.kinematics import forward_kinematics, lbs, matrix_to_quaternion, skinning_transforms
+from dhmlite.rig.kinematics import (
+    forward_kinematics,
+    kabsch_rotation,
+    lbs,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    skinning_transforms,
+)
 
 #: the finger joints' flexion grid: knuckle (MCP) degrees, and the curl of PIP/DIP
 #: (fractions of ``FINGER_CURL``)
@@ -53,6 +60,10 @@ THUMB_DISTAL = (35.0, 45.0)
 #: whole-hand poses the placements start from: every finger's grid index (mcp, curl), the thumb's
 START_POSES = {"flat": ((1, 0, 1), (1, 1, 0)), "half": ((2, 1, 1), (1, 1, 1)), "fist": ((3, 3, 1), (2, 1, 2))}
 FINGERS = ("index", "middle", "ring", "pinky")
+#: every grid choice of a finger ``(mcp, curl, abd)`` and of the thumb ``(cmc, abd, curl)``
+FINGER_GRID = [(m, c, a) for m in range(len(MCP_DEG)) for c in range(len(CURL)) for a in range(len(ABD_DEG))]
+THUMB_GRID = [(a, b, c) for a in range(len(THUMB_CMC_DEG)) for b in range(len(THUMB_ABD_DEG))
+              for c in range(len(THUMB_CURL))]  # fmt: skip
 
 
 @dataclass
@@ -72,6 +83,15 @@ class Placement:
     mirrored: bool
     grid: tuple
     score: float = np.inf
+
+    def pose(self, hand) -> tuple[np.ndarray, np.ndarray]:
+        """``(R (J, 3, 3), root (3,))``: the local rotations and wrist position that pose
+        ``hand`` as placed: its grid pose, the wrist turned by ``rotation`` about the wrist
+        (``R_0 = B0^T Q B0``, ``B0`` the wrist's bind rotation) and moved."""
+        R = digit_rotations(hand.n_joints, self.grid[1:], self.grid[0])
+        B0 = hand.bind[0, :3, :3]
+        R[0] = B0.T @ self.rotation @ B0
+        return R, self.rotation @ hand.bind[0, :3, 3] + self.translation
 
 
 @dataclass
@@ -153,13 +173,12 @@ class _Posed:
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
-    """The rotation and translation taking ``src (N, 3)`` onto ``dst`` in weighted least squares."""
+    """The rotation and translation taking ``src (N, 3)`` onto ``dst`` in weighted least
+    squares (:func:`dhmlite.rig.kinematics.kabsch_rotation` on the weighted, centred sets)."""
     w = w / max(w.sum(), 1e-12)
     cs, cd = w @ src, w @ dst
     H = (src - cs).T @ ((dst - cd) * w[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
+    R = kabsch_rotation(torch.as_tensor(H)).numpy()
     return R, cd - R @ cs
 
 
@@ -228,10 +247,7 @@ class _Problem:
 
     def best_digits(self, p: Placement, rounds: int = 2) -> Placement:
         """Each digit's grid pose chosen in turn, the placement fixed (:meth:`choose_digits`)."""
-        R = digit_rotations(self.posed.hand.n_joints, p.grid[1:], p.grid[0])
-        B0 = self.posed.hand.bind[0, :3, :3]
-        R[0] = B0.T @ p.rotation @ B0
-        root = p.rotation @ self.posed.wrist + p.translation
+        R, root = p.pose(self.posed.hand)
         p.grid, _ = self.choose_digits(R, root, rounds, start=p.grid)
         return p
 
@@ -250,9 +266,7 @@ class _Problem:
 
         posed = self.posed
         J = posed.hand.n_joints
-        fgrid = [(m, c, a) for m in range(len(MCP_DEG)) for c in range(len(CURL)) for a in range(len(ABD_DEG))]
-        tgrid = [(a, b, c) for a in range(len(THUMB_CMC_DEG)) for b in range(len(THUMB_ABD_DEG))
-                 for c in range(len(THUMB_CURL))]  # fmt: skip
+        fgrid, tgrid = FINGER_GRID, THUMB_GRID
         n = max(len(fgrid), len(tgrid))
         R = np.stack([digit_rotations(J, [fgrid[k % len(fgrid)]] * 4, tgrid[k % len(tgrid)]) for k in range(n)]
                      + ([R_base] if keep_current else []))  # fmt: skip
@@ -388,7 +402,7 @@ def align_template(hand, points, rolls: int = 12, keep: int = 3, n_samples: int 
     finals.sort(key=lambda p: p.score)
     out, seen = [], []
     for p in finals:
-        a = _alignment(hand, posed, p, finals, n_tried)
+        a = _alignment(hand, p, finals, n_tried)
         joints = _joints(hand, a)
         if all(np.linalg.norm(joints - j, axis=1).mean() > distinct_mm for j in seen):
             out.append(a)
@@ -396,20 +410,15 @@ def align_template(hand, points, rolls: int = 12, keep: int = 3, n_samples: int 
     return out
 
 
-def _alignment(hand, posed: _Posed, p: Placement, finals, n_tried: int) -> Alignment:
+def _alignment(hand, p: Placement, finals, n_tried: int) -> Alignment:
     other = [o.score for o in finals if o.mirrored != p.mirrored]
-    R = digit_rotations(hand.n_joints, p.grid[1:], p.grid[0])
-    B0 = hand.bind[0, :3, :3]
-    R[0] = B0.T @ p.rotation @ B0 @ R[0]
-    root = p.rotation @ posed.wrist + p.translation
+    R, root = p.pose(hand)
     q = matrix_to_quaternion(torch.as_tensor(R, dtype=torch.float64))
     return Alignment(q, torch.as_tensor(root, dtype=torch.float64), p.mirrored, p.score,
                      float(min(other)) if other else float("inf"), n_tried)  # fmt: skip
 
 
 def _joints(hand, a: Alignment) -> np.ndarray:
-    from dhmlite.rig.kinematics import quaternion_to_matrix
-
     R = quaternion_to_matrix(a.quaternions)[None]
     G = forward_kinematics(R, torch.as_tensor(hand.bind, dtype=torch.float64), hand.parents, a.root[None])
     return G[0, :, :3, 3].numpy()
@@ -427,8 +436,6 @@ def regrid_digits(hand, points, quaternions, root, n_samples: int = 1200, cap: f
         ``(quaternions (22, 4), changed)``: the pose with each digit at its best choice, and
         the names of the digits that took a grid pose instead of the registered one.
     """
-    from dhmlite.rig.kinematics import quaternion_to_matrix
-
     posed = _Posed(hand)
     prob = _Problem(np.asarray(points, np.float64), posed, n_samples, cap, seed)
     R = quaternion_to_matrix(torch.as_tensor(np.asarray(quaternions), dtype=torch.float64)).numpy()
