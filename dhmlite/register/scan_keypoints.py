@@ -154,12 +154,21 @@ def joint_support(hand, verts: np.ndarray, scan_tree, inlier_mm: float) -> tuple
     return out, digits
 
 
-def _register(hand, q, root, points, normals, settings, where):
-    return register_scan(hand, q, root, points, normals, settings, where=where)
+def _read_off(template, reg, points, mirrored: bool, s: ScanKeypointSettings):
+    """``(keypoints (21, 3), confidence (21,), digits)`` of a registration ``reg`` of
+    ``template`` to ``points`` (in right-hand space): the joints, mirrored back to the scan's
+    frame for a left hand; the confidence as the module docstring says."""
+    from scipy.spatial import cKDTree
+
+    support, digits = joint_support(template, reg.verts.numpy(), cKDTree(points), s.inlier_mm)
+    g = float(np.clip((s.max_fit_mm - reg.fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
+    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
+    joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
+    return (joints * MIRROR if mirrored else joints), conf, digits
 
 
 def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None = None,
-                   where: str = "scan", lengths=None) -> ScanKeypoints:
+                   where: str = "scan") -> ScanKeypoints:
     """The 21 keypoints of one scan (module docstring).
 
     Args:
@@ -167,22 +176,15 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
         points: ``(N, 3)`` mm, the scan's points (forearm and all); normals: ``(N, 3)`` unit.
         settings: :class:`ScanKeypointSettings`.
         where: the scan's name in errors and warnings.
-        lengths: optional ``(22,)`` mm: the bone lengths fixed (the subject's), not fitted.
 
     Raises:
         RegistrationError: no placement fits (``max_fit_mm``, ``min_inliers``).
     """
-    from scipy.spatial import cKDTree
-
     s = settings or ScanKeypointSettings()
     t0 = time.perf_counter()
     pts = np.asarray(points, np.float64)
     nrm = np.asarray(normals, np.float64)
-    template = hand if lengths is None else hand.with_bone_lengths(lengths)
-    first = s.register if lengths is None else replace(s.register, lengths=False)
-    probe = s.probe
-    short = s.short if lengths is None else replace(s.short, lengths=False)
-    placements = align_template(template, pts)
+    placements = align_template(hand, pts)
     cands = placements[: s.probes]
     other = [a for a in placements if a.mirrored != placements[0].mirrored]
     if other and all(a.mirrored == placements[0].mirrored for a in cands):
@@ -192,18 +194,18 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     probed, iters = [], 0
     for al in cands:
         P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
-        pr = _register(template, al.quaternions, al.root, P, N, probe, where)
+        pr = register_scan(hand, al.quaternions, al.root, P, N, s.probe, where=where)
         iters += pr.iterations
         probed.append((pr.fit_mm, al, pr))
     probed.sort(key=lambda t: t[0])
     best, tries = None, 0
     for _, al, pr in probed[: s.tries]:
         P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
-        reg = _register(template, pr.quaternions, pr.root, P, N, first, where)
+        reg = register_scan(hand, pr.quaternions, pr.root, P, N, s.register, where=where)
         iters += reg.iterations
-        q2, changed = regrid_digits(template, P, reg.quaternions, reg.root)
+        q2, changed = regrid_digits(hand, P, reg.quaternions, reg.root)
         if changed:
-            reg2 = _register(template, q2, reg.root, P, N, short, where)
+            reg2 = register_scan(hand, q2, reg.root, P, N, s.short, where=where)
             iters += reg2.iterations
             if reg2.fit_mm < reg.fit_mm:
                 reg = reg2
@@ -218,12 +220,7 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
             f"no placement of the hand template fits this scan (best: mean distance {reg.fit_mm:.2f} mm, limit "
             f"{s.max_fit_mm:g}; {100 * reg.inliers:.0f}% of points within {s.inlier_mm:g} mm, at least "
             f"{100 * s.min_inliers:.0f}% needed): not a hand, or one the template cannot reach", where)
-    P = pts * MIRROR if al.mirrored else pts
-    support, digits = joint_support(template, reg.verts.numpy(), cKDTree(P), s.inlier_mm)
-    g = float(np.clip((s.max_fit_mm - reg.fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
-    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
-    joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
-    kp = joints * MIRROR if al.mirrored else joints
+    kp, conf, digits = _read_off(hand, reg, pts * MIRROR if al.mirrored else pts, al.mirrored, s)
     warnings = []
     other_fits = [f for f, a, _ in probed if a.mirrored != al.mirrored]
     mine = min(f for f, a, _ in probed if a.mirrored == al.mirrored)
@@ -235,10 +232,9 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     low = [i for i in range(len(conf)) if conf[i] < 0.3]
     if low:
         warnings.append(f"{len(low)} keypoint(s) with little scan around them (confidence < 0.3)")
-    bl = reg.bone_lengths.numpy() if reg.bone_lengths is not None else template.bone_lengths()
-    return ScanKeypoints(kp, conf, "left" if al.mirrored else "right", reg.quaternions, reg.root, bl,
-                         reg.fit_mm, reg.inliers, digits, iters, time.perf_counter() - t0, tries, margin,
-                         warnings)  # fmt: skip
+    return ScanKeypoints(kp, conf, "left" if al.mirrored else "right", reg.quaternions, reg.root,
+                         reg.bone_lengths.numpy(), reg.fit_mm, reg.inliers, digits, iters,
+                         time.perf_counter() - t0, tries, margin, warnings)  # fmt: skip
 
 
 def refit(hand, result: ScanKeypoints, points, normals, lengths, settings: ScanKeypointSettings | None = None,
@@ -246,22 +242,18 @@ def refit(hand, result: ScanKeypoints, points, normals, lengths, settings: ScanK
     """``result`` registered again from its pose on the template with bone lengths
     ``lengths (22,)`` fixed (the subject's), same handedness; the better of the two fits is
     not chosen here: the subject's skeleton is the point."""
-    from scipy.spatial import cKDTree
-
     s = settings or ScanKeypointSettings()
     t0 = time.perf_counter()
     template = hand.with_bone_lengths(lengths)
     left = result.hand == "left"
     P, N = (np.asarray(points) * MIRROR, np.asarray(normals) * MIRROR) if left else (points, normals)
-    reg = _register(template, result.quaternions, result.root, P, N, replace(s.short, lengths=False), where)
-    support, digits = joint_support(template, reg.verts.numpy(), cKDTree(P), s.inlier_mm)
-    g = float(np.clip((s.max_fit_mm - reg.fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
-    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
-    joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
+    reg = register_scan(template, result.quaternions, result.root, P, N, replace(s.short, lengths=False),
+                        where=where)  # fmt: skip
+    kp, conf, digits = _read_off(template, reg, P, left, s)
     warnings = [w for w in result.warnings if not w.startswith("loose fit")]
     if reg.fit_mm > s.good_fit_mm:
         warnings.append(f"loose fit with the subject's skeleton ({reg.fit_mm:.2f} mm)")
-    return replace(result, keypoints=joints * MIRROR if left else joints, confidence=conf,
+    return replace(result, keypoints=kp, confidence=conf,
                    quaternions=reg.quaternions, root=reg.root, bone_lengths=np.asarray(lengths, np.float64),
                    fit_mm=reg.fit_mm, inliers=reg.inliers, digits=digits, iterations=result.iterations + reg.iterations,
                    seconds=result.seconds + time.perf_counter() - t0, warnings=warnings)  # fmt: skip
