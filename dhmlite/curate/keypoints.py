@@ -70,16 +70,10 @@ def prepare_scan(path) -> tuple[np.ndarray, np.ndarray, dict]:
     return points, normals, {"fragments_dropped": int(len(diag) - len(keep)), "diagonal_mm": float(diag[order[0]])}
 
 
-def _entry_pose(entry: dict):
-    """The scan's own fit (its bone lengths its own), as the first pass left it."""
-    p = entry.get("scan_pose", entry["pose"])
-    return (torch.tensor(p["quaternions"], dtype=torch.float64), torch.tensor(p["root"], dtype=torch.float64),
-            np.asarray(p["bone_lengths"], np.float64))  # fmt: skip
-
-
 def _pose_dict(r) -> dict:
     return {"quaternions": r.quaternions.tolist(), "root": r.root.tolist(),
-            "bone_lengths": np.asarray(r.bone_lengths).tolist()}  # fmt: skip
+            "bone_lengths": np.asarray(r.bone_lengths).tolist(), "keypoints": r.keypoints.tolist(),
+            "confidence": r.confidence.tolist()}  # fmt: skip
 
 
 def _write(path: Path, r) -> None:
@@ -92,7 +86,7 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
     """Keypoints of scans ``jobs`` (``(id, scan path, .pts path)``), the report at
     ``report_path`` (module docstring). Returns the report."""
     from dhmlite.register.articulated import RegistrationError
-    from dhmlite.register.scan_keypoints import ScanKeypoints, refit, scan_keypoints, subject_lengths
+    from dhmlite.register.scan_keypoints import refit, scan_keypoints, subject_lengths
 
     old = read_json(report_path) if report_path.exists() and not force else {}
     entries: dict = dict(old.get("scans", {}))
@@ -107,8 +101,6 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="keypoints: fit", unit="scan")
-    results: dict[str, ScanKeypoints] = {}
-    clouds: dict[str, tuple] = {}
     for fid, scan, _ in jobs:
         e = entries.get(fid)
         if e is not None and e.get("status") in ("fitted", "done") and e.get("scan") == str(scan):
@@ -124,8 +116,6 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
             entries[fid] = {"scan": str(scan), "status": "failed", "error": str(err),
                             "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
         else:
-            results[fid] = r
-            clouds[fid] = (points, normals)
             entries[fid] = {"scan": str(scan), "status": "fitted", **notes, **r.summary(), "pose": _pose_dict(r)}
         save()
         if bar:
@@ -138,8 +128,7 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         return report
     lengths = None
     if not independent and len(fitted) >= 3:
-        pseudo = [_Stub(entries[k]["fit_mm"], _entry_pose(entries[k])[2]) for k in fitted]
-        lengths = subject_lengths(pseudo, hand)
+        lengths = subject_lengths([_from_entry(entries[k]) for k in fitted], hand)
         report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
     it = [j for j in jobs if j[0] in fitted]
     if progress:
@@ -151,14 +140,9 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         same = lengths is None or e.get("subject_bone_lengths_mm") == report.get("subject_bone_lengths_mm")
         if e["status"] == "done" and same and out.exists():
             continue
-        r = results.get(fid)
-        if r is None:
-            r = _from_entry(e)
+        r = _from_entry(e)  # the scan's own fit, whether from this run or a stopped one
         if lengths is not None:
-            if fid not in clouds:
-                points, normals, _ = prepare_scan(scan)
-            else:
-                points, normals = clouds[fid]
+            points, normals, _ = prepare_scan(scan)
             try:
                 r = refit(hand, r, points, normals, lengths, settings, where=str(scan))
             except RegistrationError as err:
@@ -178,18 +162,17 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
     return report
 
 
-class _Stub:
-    """A fit's length estimate for :func:`subject_lengths` read back from a report."""
-
-    def __init__(self, fit_mm, bone_lengths):
-        self.fit_mm, self.bone_lengths = fit_mm, bone_lengths
-
-
 def _from_entry(e: dict):
+    """A scan's :class:`~dhmlite.register.scan_keypoints.ScanKeypoints` read back from its
+    report entry: the pose, bone lengths and keypoints of its own fit (``scan_pose``, as the
+    first pass left them), the rest from the entry."""
     from dhmlite.register.scan_keypoints import ScanKeypoints
 
-    q, root, bl = _entry_pose(e)
-    return ScanKeypoints(np.zeros((21, 3)), np.ones(21), e["hand"], q, root, bl, e["fit_mm"], e["inliers"],
+    p = e.get("scan_pose", e["pose"])
+    q = torch.tensor(p["quaternions"], dtype=torch.float64)
+    root = torch.tensor(p["root"], dtype=torch.float64)
+    return ScanKeypoints(np.asarray(p["keypoints"], np.float64), np.asarray(p["confidence"], np.float64), e["hand"],
+                         q, root, np.asarray(p["bone_lengths"], np.float64), e["fit_mm"], e["inliers"],
                          e.get("digits_mm", {}), e["iterations"], e["seconds"], e["placements_tried"],
                          e["handedness_margin_mm"], list(e.get("warnings", [])))  # fmt: skip
 

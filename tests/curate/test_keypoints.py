@@ -179,6 +179,15 @@ def test_curate_keypoints_writes_pts_and_a_report_and_resumes(hand, tmp_path, ca
     mtimes = {p.name: p.stat().st_mtime_ns for p in (root / "keypoints").iterdir()}
     assert main(["curate", "keypoints", str(root)]) == 0  # resumes: nothing to do
     assert {p.name: p.stat().st_mtime_ns for p in (root / "keypoints").iterdir()} == mtimes
+    # a run stopped between the two passes: s0 fitted, its file not yet written; resumed
+    # with --independent, s0's keypoints come from its own fit, read back from the report
+    rep["scans"]["s0"]["status"] = "fitted"
+    (root / "keypoints_report.json").write_text(json.dumps(rep))
+    (root / "keypoints" / "s0.pts").unlink()
+    assert main(["curate", "keypoints", str(root), "--independent"]) == 0
+    kp, valid, conf = read_pts(root / "keypoints" / "s0.pts")
+    assert valid.all() and (conf > 0).all()
+    assert np.linalg.norm(kp - truths["s0"], axis=1).mean() < 2.0
     # a subject that has keypoints of its own keeps them
     (root / "keypoints_report.json").unlink()
     assert main(["curate", "keypoints", str(root)]) == EXIT_INPUT
