@@ -33,12 +33,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from machine import cpu_name  # bench/machine.py, beside this script
 
 from dhmlite.io import load_hand_model, load_mesh, load_subject
 from dhmlite.pose.solver import PoseSolver, mean_bone_lengths
@@ -130,16 +130,6 @@ def _header(solves) -> str:
 
 def _label(setting) -> str:
     return "none" if setting is None else f"fc {setting[0]:g} Hz, beta {setting[1]:g}"
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main(argv=None) -> int:
