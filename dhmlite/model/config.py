@@ -42,6 +42,7 @@ CHOICES = {
     "refine_pose": ("none", "root", "full"),
     "wrist_cut": ("none", "template", "joint"),
     "pose_init": ("keypoints", "scan", "truth"),
+    "register_skinning": ("lbs", "dqs"),
     "scan_cut": ("joint", "template"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
@@ -88,8 +89,11 @@ class TrainConfig:
                       "no depth map sees a vertex slide along the skin, so free offsets drift where "
                       "nothing holds them)")
     # ------------------------------------------------------------- loss
-    depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper) or "
-                         "'intersection' (DeepHandMesh's)")
+    depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper), "
+                         "'intersection' (DeepHandMesh's), or 'agree' (beyond the paper: both foreground and "
+                         "within depth_agree_mm of each other; no silhouettes, whose union optimum on rough "
+                         "scans is a fatter hand, docs/accuracy.md)")
+    depth_agree_mm: float = _f(2.0, "mm, depth_mask = 'agree': the largest depth difference of a pixel that counts")
     wrist_mask: bool = _f(True, "mask the forearm out of the ground-truth depth (morphological opening)")
     wrist_kernel: int = _f(13, "side of the wrist mask's opening in view-bank pixels (the paper: 13 at "
                            "256x256); divided by stride (and kept odd) on subsampled maps")
@@ -130,6 +134,13 @@ class TrainConfig:
                         "not fit keeps its keypoint pose, with a warning), or 'truth' (a studio subject's true poses, "
                         "truth/poses.npz: a rung of the accuracy ladder, docs/accuracy.md, not a method). "
                         "Validation and test frames keep their keypoint poses")
+    register_skinning: str = _f("lbs", "how pose_init = 'scan' poses the template while it registers it: 'lbs' "
+                                "or 'dqs' (as the decoder skins, `skinning`)")
+    reregister_epoch: int = _f(0, "after this many epochs, register the training poses to their scans again "
+                               "(pose_init = 'scan'), from their poses so far, on the template with the "
+                               "identity corrective learned so far, then train on (the registration's "
+                               "template was the bare one: the poses absorbed some of the subject's shape). "
+                               "Cached in RUN/poses/reregistered.npz. 0 = off")
     refine_pose: str = _f("none", "learn a per-frame correction of each training pose with the decoder "
                           "(dhmlite/model/refine.py): 'none' (the paper), 'root' (wrist position), or "
                           "'full' (and every joint's rotation); test frames are never refined")
@@ -156,19 +167,23 @@ class TrainConfig:
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
             raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}", where)
         minimum = {"n_random": 1, "repeats": 1, "batch_size": 1, "views": 1, "stride": 1,
-                   "val_frames": 0, "refine_warmup": 0, "scan_points": 1, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
+                   "val_frames": 0, "refine_warmup": 0, "reregister_epoch": 0, "scan_points": 1, "wrist_kernel": 1, "code_dim": 1, "hidden": 1, "epochs": 1, "threads": 0,
                    "checkpoint_every": 1}  # fmt: skip
         for name, lo in minimum.items():
             if getattr(self, name) < lo:
                 raise InputError(f"{name}: expected an integer >= {lo}, got {getattr(self, name)!r}", where)
         if not 0 <= self.forearm_cone < 90:
             raise InputError(f"forearm_cone: expected degrees in [0, 90), got {self.forearm_cone!r}", where)
-        for name in ("lr", "init_scale", "pose_scale", "refine_lr_root", "refine_lr_rotation", "scan_max_mm"):
+        for name in ("lr", "init_scale", "pose_scale", "refine_lr_root", "refine_lr_rotation", "scan_max_mm",
+                     "depth_agree_mm"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
         if self.refine_warmup and self.refine_pose == "none":
             raise InputError(f"refine_warmup: {self.refine_warmup} warm-up epochs need a pose refinement "
                              "(refine_pose = 'root' or 'full')", where)
+        if self.reregister_epoch and self.pose_init != "scan":
+            raise InputError(f"reregister_epoch: registering again needs pose_init = 'scan', got "
+                             f"{self.pose_init!r} (set reregister_epoch = 0)", where)
         if self.refine_warmup > self.epochs:
             raise InputError(f"refine_warmup: expected at most as many warm-up epochs as epochs ({self.epochs}), "
                              f"got {self.refine_warmup} (lower refine_warmup or raise epochs)", where)

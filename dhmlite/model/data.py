@@ -32,7 +32,7 @@ from dhmlite.model import losses
 from dhmlite.model.decoder import Decoder, DecoderSpec
 from dhmlite.pose.skeleton import fit_skeleton
 from dhmlite.pose.solver import PoseSolver, mean_bone_lengths
-from dhmlite.register import register_frames
+from dhmlite.register import RegisterSettings, register_frames
 from dhmlite.render.diff import render_depth
 from dhmlite.render.viewbank import load_views
 from dhmlite.rig.kinematics import (
@@ -171,36 +171,78 @@ REGISTERED_POSES = Path("poses") / "registered.npz"
 
 
 def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None = None,
-                     quiet: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                     quiet: bool = False, skinning: str = "lbs") -> tuple[torch.Tensor, torch.Tensor]:
     """The poses of frames ``ids`` registered to their cleaned scans
     (:func:`dhmlite.register.register_frames`) from ``quaternions (N, 22, 4)``, ``root (N,
     3)`` (their keypoint poses) on ``hand`` (the decoder's template); float64.
 
     ``cache``: an ``.npz`` file (``RUN/poses/registered.npz``) read instead when it holds
     the same frames and the same initial poses (to 1e-9), written otherwise, with the
-    per-frame reports beside it (``.json``). A frame whose scan does not fit keeps its
-    keypoint pose and is logged (``register_frames``)."""
+    per-frame reports beside it (``.json``), and registered with the same ``skinning``
+    (``RegisterSettings.skinning``). A frame whose scan does not fit keeps its keypoint
+    pose and is logged (``register_frames``)."""
     q0 = torch.as_tensor(quaternions, dtype=torch.float64)
     r0 = torch.as_tensor(root, dtype=torch.float64)
     if cache is not None and Path(cache).exists():
         with np.load(cache) as z:
             same = (list(z["ids"]) == list(ids) and z["initial_quaternions"].shape == tuple(q0.shape)
                     and np.allclose(z["initial_quaternions"], q0.numpy(), atol=1e-9, rtol=0)
-                    and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0))  # fmt: skip
+                    and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0)
+                    and (str(z["skinning"]) if "skinning" in z.files else "lbs") == skinning)  # fmt: skip
             if same:
                 log.info("%s: registered training poses read from %s", subject.root, cache)
                 return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
         log.warning("%s: holds other frames or initial poses: registering again", cache)
-    reg = register_frames(subject, ids, hand, q0, r0, progress=not quiet)
+    reg = register_frames(subject, ids, hand, q0, r0, RegisterSettings(skinning=skinning), progress=not quiet)
     if reg.skipped:
         log.warning("%s: %d of %d training frame(s) keep their keypoint poses (their scans did not fit): %s",
                     subject.root, len(reg.skipped), len(ids), ", ".join(reg.skipped))  # fmt: skip
     if cache is not None:
         Path(cache).parent.mkdir(parents=True, exist_ok=True)
         save_npz(cache, ids=np.array(ids), initial_quaternions=q0.numpy(), initial_root=r0.numpy(),
-                 quaternions=reg.quaternions.numpy(), root=reg.root.numpy(), status=np.array(reg.status))  # fmt: skip
+                 quaternions=reg.quaternions.numpy(), root=reg.root.numpy(), status=np.array(reg.status),
+                 skinning=np.array(skinning))  # fmt: skip
         write_json(Path(cache).with_suffix(".json"), reg.reports)
     return reg.quaternions, reg.root
+
+
+#: where a run keeps its training poses registered again mid-training (TrainConfig.reregister_epoch)
+REREGISTERED_POSES = Path("poses") / "reregistered.npz"
+
+
+def reregistered_poses(subject, ids, decoder, quaternions, root, cache: Path, skinning: str = "lbs",
+                       quiet: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The training poses ``quaternions (N, 22, 4)``, ``root (N, 3)`` registered again to
+    their scans on ``decoder``'s template with its identity corrective so far as the rest
+    shape (``TrainConfig.reregister_epoch``); written to ``cache`` (with the reports
+    beside it). A frame that does not fit keeps the pose it had."""
+    with torch.no_grad():
+        offsets = decoder.identity_corrective()
+    offsets = None if offsets is None else offsets.detach().cpu().double().numpy()
+    reg = register_frames(subject, ids, decoder.hand(), torch.as_tensor(quaternions, dtype=torch.float64),
+                          torch.as_tensor(root, dtype=torch.float64), RegisterSettings(skinning=skinning),
+                          rest_offsets=offsets, progress=not quiet)  # fmt: skip
+    if reg.skipped:
+        log.warning("%s: %d of %d training frame(s) keep their poses (their scans did not fit again): %s",
+                    subject.root, len(reg.skipped), len(ids), ", ".join(reg.skipped))  # fmt: skip
+    Path(cache).parent.mkdir(parents=True, exist_ok=True)
+    save_npz(cache, ids=np.array(ids), quaternions=reg.quaternions.numpy(), root=reg.root.numpy(),
+             status=np.array(reg.status), skinning=np.array(skinning))  # fmt: skip
+    write_json(Path(cache).with_suffix(".json"), reg.reports)
+    return reg.quaternions, reg.root
+
+
+def read_reregistered_poses(cache: Path, ids) -> tuple[torch.Tensor, torch.Tensor]:
+    """What :func:`reregistered_poses` wrote to ``cache`` for frames ``ids`` (a resumed run
+    past its ``reregister_epoch``). Raises :class:`InputError` naming the file if it is
+    missing or holds other frames."""
+    if not Path(cache).exists():
+        raise InputError("the run is past its reregister_epoch but its registered-again poses are missing: "
+                         "train it again with --overwrite", cache)
+    with np.load(cache) as z:
+        if list(z["ids"]) != list(ids):
+            raise InputError("holds the poses of other frames than the run's training frames", cache)
+        return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
 
 
 # ------------------------------------------------------------------ the view bank
@@ -394,7 +436,7 @@ class DepthObjective:
         self.faces = torch.as_tensor(faces, dtype=torch.int64)
         self.terms = tuple(terms)
         self.depth_settings = losses.DepthLossSettings(
-            mask=config.depth_mask,
+            mask=config.depth_mask, agree_mm=getattr(config, "depth_agree_mm", 2.0),
             wrist=config.wrist_mask, kernel=wrist_kernel(config.wrist_kernel, config.stride), reduction="none")
         self.vertex_error = vertex_error
         self.names = self.terms + (("vertex_mm",) if vertex_error else ())
@@ -545,7 +587,8 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
         q, root = true_poses(subject, ids)
     if getattr(config, "pose_init", "keypoints") == "scan":
         q, root = registered_poses(subject, ids, template, q, root,
-                                   None if run is None else Path(run) / REGISTERED_POSES, quiet)  # fmt: skip
+                                   None if run is None else Path(run) / REGISTERED_POSES, quiet,
+                                   skinning=getattr(config, "register_skinning", "lbs"))  # fmt: skip
     w_scan = getattr(config, "w_scan", 0.0)
     source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone,
                             scan_points=config.scan_points if w_scan > 0 else 0)

@@ -139,13 +139,19 @@ class DepthLossSettings:
 
     Attributes:
         mask: ``"union"`` (default, the paper: pixels where the prediction or the masked
-            ground truth is foreground) or ``"intersection"`` (DeepHandMesh: only where both
-            are); :data:`DEPTH_MASKS`.
+            ground truth is foreground), ``"intersection"`` (DeepHandMesh: only where both
+            are) or ``"agree"`` (where both are and differ by less than ``agree_mm``: the
+            surfaces' interiors, no silhouette; beyond the paper). :data:`DEPTH_MASKS`.
+            A silhouette pixel costs about its whole depth (hundreds of mm) wherever one map
+            is background, so silhouettes outweigh the interiors; and the silhouette of a
+            rough scan lies outside its smooth surface (the outline is the envelope of the
+            roughness), which makes ``"union"``'s optimum a fatter hand (docs/accuracy.md).
         wrist: apply :func:`wrist_mask` to the ground truth (default True).
         kernel: side of the wrist mask's opening (default 13, the paper's).
         engine: morphology engine of the opening (default ``"doubling"``, tested identical
             to kornia's and faster, see bench/losses.py).
         beta: smooth-L1 transition, mm (default 1, torch's and DeepHandMesh's).
+        agree_mm: ``"agree"``'s largest depth difference, mm, of a pixel that counts.
         reduction: ``"pixels"`` (default, DeepHandMesh's: the mean over all pixels of the
             masked per-pixel loss, the scale its loss weights were tuned for),
             ``"masked"`` (mean over the loss's pixels) or ``"none"`` (per sample, ``(B,)``,
@@ -158,8 +164,11 @@ class DepthLossSettings:
     engine: str = "doubling"
     beta: float = 1.0
     reduction: str = "pixels"
+    agree_mm: float = 2.0
 
     def __post_init__(self):
+        if not self.agree_mm > 0:
+            raise InputError(f"expected a number > 0 (mm), got {self.agree_mm!r}", "agree_mm")
         if self.mask not in DEPTH_MASKS:
             raise InputError(f"expected one of {DEPTH_MASKS}, got {self.mask!r}", "mask")
         if self.reduction not in REDUCTIONS:
@@ -241,6 +250,8 @@ def depth_loss(pred_depth: torch.Tensor, gt_depth: torch.Tensor,
         gt = masked_ground_truth(pred_depth, gt, settings.kernel, settings.engine)
     pred_fg, gt_fg = pred_depth.detach() != 0, gt != 0
     mask = (pred_fg | gt_fg) if settings.mask == "union" else (pred_fg & gt_fg)
+    if settings.mask == "agree":
+        mask = mask & ((pred_depth.detach() - gt).abs() < settings.agree_mm)
     if exclude is not None:
         mask = mask & ~exclude
     per_pixel = F.smooth_l1_loss(pred_depth, gt, reduction="none", beta=settings.beta) * mask

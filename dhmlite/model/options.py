@@ -9,7 +9,7 @@ POSE_INPUTS = ("absolute", "relative")
 #: Skinning methods: the keys of :data:`dhmlite.rig.kinematics.SKINNING`.
 SKINNING_METHODS = ("lbs", "dqs")
 #: Which pixels the depth loss compares (:class:`dhmlite.model.losses.DepthLossSettings`).
-DEPTH_MASKS = ("union", "intersection")
+DEPTH_MASKS = ("union", "intersection", "agree")
 #: How the correctives move a vertex: along any direction (the paper) or along the
 #: template's rest vertex normal only (:class:`dhmlite.model.decoder.DecoderSpec`).
 OFFSETS = ("free", "normal")

@@ -600,9 +600,24 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
                           pose_library=setup.pose_library)
     dist.barrier()
     baselines = {"lbs": lbs_baseline(decoder, skinning="lbs")}
+    args = dict(val_source=setup.val_source, val_objective=setup.val_objective, baselines=baselines, quiet=quiet,
+                dist=dist)
     try:
-        return fit(decoder, setup.source, setup.objective, config, out, val_source=setup.val_source,
-                   val_objective=setup.val_objective, baselines=baselines, resume=ckpt, quiet=quiet, dist=dist)
+        k = config.reregister_epoch
+        if k and k < config.epochs:  # train to epoch k, register the poses again, train on
+            cache = out / data.REREGISTERED_POSES
+            done = int(load_checkpoint(ckpt)["epoch"]) if ckpt is not None else 0
+            if done < k:
+                fit(decoder, setup.source, setup.objective, dataclasses.replace(config, epochs=k), out,
+                    resume=ckpt, **args)
+                q, root = data.reregistered_poses(load_subject(subject), setup.train_ids, decoder,
+                                                  setup.source.q, setup.source.root, cache,
+                                                  config.register_skinning, quiet or not dist.main)  # fmt: skip
+                ckpt = out / "checkpoints" / "last.pt"
+            else:
+                q, root = data.read_reregistered_poses(cache, setup.train_ids)
+            setup.source.q, setup.source.root = q.to(setup.source.q.dtype), root.to(setup.source.root.dtype)
+        return fit(decoder, setup.source, setup.objective, config, out, resume=ckpt, **args)
     finally:
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()

@@ -49,11 +49,14 @@ from dhmlite.rig.hand import ancestors, tree_levels
 from dhmlite.rig.kinematics import (
     axis_angle_right_jacobian,
     axis_angle_to_matrix,
+    dq_apply,
+    dqs_signed_weights,
+    dual_quaternions,
     forward_kinematics,
-    lbs,
     local_bind,
     matrix_to_quaternion,
     quaternion_to_matrix,
+    skin,
     skinning_transforms,
 )
 from dhmlite.surface import closest_on_mesh, vertex_normals
@@ -104,6 +107,8 @@ class RegisterSettings:
             MCPs that do not twist, soft joint limits, with :class:`~dhmlite.pose.fit.FitSettings`'
             sigmas); 0 for none. Registration from a distant start needs them: without, a
             finger can fold its last joint backward into a gap of the scan.
+        skinning: how the template is posed, ``"lbs"`` or ``"dqs"``: as the decoder whose
+            training poses are registered skins (``train`` passes its own).
     """
 
     iterations: int = 12
@@ -129,6 +134,7 @@ class RegisterSettings:
     prior_length: float = 2.0
     max_length_change: float = 0.2
     anatomy: float = 0.0
+    skinning: str = "lbs"
 
     def __post_init__(self):
         for f in fields(self):
@@ -142,6 +148,8 @@ class RegisterSettings:
             if f.name in ("sigma", "sigma_start", "max_distance", "max_step", "max_fit_mm", "inlier_mm",
                           "max_length_change") and not v > 0:
                 raise InputError(f"expected a number > 0 (mm), got {v!r}", f.name)
+        if self.skinning not in ("lbs", "dqs"):
+            raise InputError(f"unknown skinning method {self.skinning!r} (use 'lbs' or 'dqs')", "skinning")
         if not -1 <= self.normal_cos <= 1:
             raise InputError(f"expected a cosine in [-1, 1], got {self.normal_cos!r}", "normal_cos")
         if not 0 <= self.min_inliers <= 1:
@@ -199,11 +207,18 @@ class ArticulatedModel:
         rest_offsets: optional ``(V, 3)`` mm added to the rest vertices before skinning
             (a decoder's identity corrective).
         fixed: names of joints whose rotation is not an unknown.
+        lengths: the bone lengths are unknowns too.
+        skinning: ``"lbs"`` or ``"dqs"``, as the decoder whose training poses are
+            registered skins (:func:`dhmlite.rig.kinematics.skin`).
     """
 
-    def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",), lengths: bool = False):
+    def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",), lengths: bool = False,
+                 skinning: str = "lbs"):
         d = torch.float64
+        if skinning not in ("lbs", "dqs"):
+            raise InputError(f"unknown skinning method {skinning!r} (use 'lbs' or 'dqs')", "skinning")
         self.hand = hand
+        self.method = skinning
         self.rest = torch.as_tensor(np.asarray(hand.verts), dtype=d)
         if rest_offsets is not None:
             off = torch.as_tensor(np.asarray(rest_offsets), dtype=d)
@@ -307,7 +322,7 @@ class ArticulatedModel:
         """``(V, 3)`` posed vertices, mm."""
         G = self.transforms(R0, root0, x)
         bind, bind_inv, _ = self._bind(x)
-        return lbs(self.rest_verts(x), self.weights, skinning_transforms(G[None], bind, bind_inv))[0]
+        return skin(self.rest_verts(x), self.weights, skinning_transforms(G[None], bind, bind_inv), self.method)[0]
 
     def skinning(self, R0, root0, x) -> torch.Tensor:
         """``(J, 3, 4)`` the skinning transforms' top rows (rest point -> posed point)."""
@@ -320,7 +335,12 @@ class ArticulatedModel:
 
         LBS is linear in the skinning transforms, so only those are differentiated
         (``torch.func.jacfwd``, 22 x 12 outputs); the vertices' Jacobian is then one
-        product: ``dv/dx = sum_j w_vj (dA_j/dx) [rest_v; 1]``."""
+        product: ``dv/dx = sum_j w_vj (dA_j/dx) [rest_v; 1]``. DQS is linear in the joints'
+        dual quaternions up to its per-vertex normalisation: those (22 x 8) are
+        differentiated, blended with the signed weights, and chained through each vertex's
+        normalise-and-apply (``dq_apply``, differentiated per vertex)."""
+        if self.method == "dqs":
+            return self._jacobian_dqs(R0, root0, x)
         def skin(y):
             A = self.skinning(R0, root0, y)
             return A, A
@@ -337,6 +357,27 @@ class ArticulatedModel:
             Jv[:, :, self.length_slice] += Abar @ self._rest_basis
         return v, Jv
 
+
+    def _jacobian_dqs(self, R0, root0, x) -> tuple[torch.Tensor, torch.Tensor]:
+        def dual(y):
+            qr, qd = dual_quaternions(self.skinning(R0, root0, y))
+            Q = torch.cat([qr, qd], -1)
+            return Q, Q
+
+        dQ, Q = torch.func.jacfwd(dual, has_aux=True)(x)  # (J, 8, P), (J, 8)
+        ws = dqs_signed_weights(self.weights, Q[None, :, :4])[0]  # (V, J)
+        b, db = ws @ Q, torch.einsum("vj,jkp->vkp", ws, dQ)  # (V, 8), (V, 8, P)
+        rest = self.rest_verts(x)
+
+        def apply(bv, r):
+            return dq_apply(bv[:4], bv[4:], r)
+
+        v = dq_apply(b[:, :4], b[:, 4:], rest)
+        Jb, Jr = torch.func.vmap(torch.func.jacfwd(apply, argnums=(0, 1)))(b, rest)  # (V, 3, 8), (V, 3, 3)
+        Jv = torch.einsum("vck,vkp->vcp", Jb, db)
+        if len(self.length_bones):  # the rest vertices move with the lengths too
+            Jv[:, :, self.length_slice] += Jr @ self._rest_basis
+        return v, Jv
 
 # ------------------------------------------------------------------ geometry helpers
 def scan_from_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:
@@ -586,7 +627,7 @@ def register_scan(hand, quaternions, root, points, normals, settings: RegisterSe
             says the scan shows another pose (``max_fit_mm``, ``min_inliers``).
     """
     settings = settings or RegisterSettings()
-    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed, settings.lengths)
+    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed, settings.lengths, settings.skinning)
     points = np.asarray(points.detach().cpu() if torch.is_tensor(points) else points, np.float64)
     normals = np.asarray(normals.detach().cpu() if torch.is_tensor(normals) else normals, np.float64)
     if points.ndim != 2 or len(points) == 0:

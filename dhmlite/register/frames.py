@@ -83,7 +83,7 @@ def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSet
     if missing:
         raise InputError(f"no cleaned scan for {len(missing)} frame(s) (first: {missing[0]}): run "
                          f"`curate clean {subject.root}` first", Path(subject.root) / "scans" / "clean")  # fmt: skip
-    model = ArticulatedModel(hand, rest_offsets, settings.fixed)
+    model = ArticulatedModel(hand, rest_offsets, settings.fixed, skinning=settings.skinning)
     q, r = q0.clone(), r0.clone()
     status, reports = [], {}
     it = ids

@@ -219,6 +219,36 @@ def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     ], -1)  # fmt: skip
 
 
+def dual_quaternions(transforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(..., 4, 4)`` (or ``(..., 3, 4)``) rigid transforms -> their unit dual quaternions:
+    the real part ``(..., 4)`` (w, x, y, z; w >= 0) and the dual part ``(..., 4)``."""
+    qr = matrix_to_quaternion(transforms[..., :3, :3])
+    t = transforms[..., :3, 3]
+    qd = 0.5 * quaternion_multiply(torch.cat([torch.zeros_like(t[..., :1]), t], -1), qr)
+    return qr, qd
+
+
+def dqs_signed_weights(weights: torch.Tensor, qr: torch.Tensor) -> torch.Tensor:
+    """``(B, V, J)``: skinning ``weights (V, J)`` times -1 where joint ``j``'s quaternion of
+    ``qr (B, J, 4)`` lies in the other hemisphere than that of the vertex's most weighted
+    joint (DQS blends within one hemisphere). Piecewise constant: no gradient flows."""
+    pivot = weights.argmax(1)  # (V,)
+    dots = qr @ qr.transpose(-1, -2)  # (B, J, J) quaternion dot products
+    sign = torch.where(dots[:, pivot] < 0, -1.0, 1.0).to(qr.dtype)  # (B, V, J)
+    return weights[None] * sign
+
+
+def dq_apply(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Points ``x (..., 3)`` moved by blended dual quaternions ``br, bd (..., 4)``
+    (normalised here: DQS's last step)."""
+    n = torch.linalg.vector_norm(br, dim=-1, keepdim=True).clamp_min(1e-12)
+    br, bd = br / n, bd / n
+    w, v = br[..., :1], br[..., 1:]
+    dw, dv = bd[..., :1], bd[..., 1:]
+    rotated = x + 2 * torch.cross(v, torch.cross(v, x, dim=-1) + w * x, dim=-1)
+    return rotated + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
+
+
 def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
     """Dual-quaternion skinning (Kavan et al. 2007), same interface as :func:`lbs`.
 
@@ -229,24 +259,11 @@ def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) ->
     """
     if verts.dim() == 2:
         verts = verts[None].expand(transforms.shape[0], -1, -1)
-    qr = matrix_to_quaternion(transforms[:, :, :3, :3])  # (B, J, 4)
-    t = transforms[:, :, :3, 3]
-    tq = torch.cat([torch.zeros_like(t[..., :1]), t], -1)
-    qd = 0.5 * quaternion_multiply(tq, qr)  # (B, J, 4)
-    pivot = weights.argmax(1)  # (V,)
-    dots = qr @ qr.transpose(-1, -2)  # (B, J, J) quaternion dot products
-    sign = torch.where(dots[:, pivot] < 0, -1.0, 1.0).to(qr.dtype)  # (B, V, J) hemisphere of the pivot
-    ws = weights[None] * sign  # (B, V, J)
+    qr, qd = dual_quaternions(transforms)  # (B, J, 4) each
+    ws = dqs_signed_weights(weights, qr)  # (B, V, J)
     br = torch.einsum("bvj,bjk->bvk", ws, qr)
     bd = torch.einsum("bvj,bjk->bvk", ws, qd)
-    n = torch.linalg.vector_norm(br, dim=-1, keepdim=True).clamp_min(1e-12)
-    br, bd = br / n, bd / n
-    w, v = br[..., :1], br[..., 1:]
-    dw, dv = bd[..., :1], bd[..., 1:]
-    x = verts
-    rotated = x + 2 * torch.cross(v, torch.cross(v, x, dim=-1) + w * x, dim=-1)
-    trans = 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
-    return rotated + trans
+    return dq_apply(br, bd, verts)
 
 
 SKINNING = {"lbs": lbs, "dqs": dqs}

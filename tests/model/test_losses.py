@@ -108,6 +108,31 @@ def test_depth_loss_masks_closed_form():
     assert per.shape == (3,) and torch.allclose(per, torch.tensor(want * 12 / 16, dtype=torch.float64))
 
 
+def test_depth_loss_agree_mask_closed_form():
+    """``mask="agree"``: only the pixels both maps cover and that lie within ``agree_mm``
+    of each other count (no silhouette, no misplaced surface)."""
+    gt = torch.zeros(1, 1, 4, 4, dtype=torch.float64)
+    pred = torch.zeros_like(gt)
+    gt[..., 0, :] = 500.0  # row 0: ground truth only
+    pred[..., 1, :] = 500.0  # row 1: prediction only
+    gt[..., 2, :] = 400.0
+    pred[..., 2, :] = 400.5  # row 2: both, 0.5 mm apart (smooth-L1 0.125)
+    gt[..., 3, :] = 400.0
+    pred[..., 3, :2] = 401.5  # row 3: both, 1.5 mm apart (smooth-L1 1.0) ...
+    pred[..., 3, 2:] = 430.0  # ... and 30 mm apart (another surface: left out)
+    pred.requires_grad_(True)
+    agree = DepthLossSettings(mask="agree", wrist=False, reduction="masked")
+    loss = depth_loss(pred, gt, agree)
+    torch.testing.assert_close(loss, torch.tensor((4 * 0.125 + 2 * 1.0) / 6, dtype=torch.float64))
+    loss.backward()
+    assert (pred.grad[..., :2, :] == 0).all() and (pred.grad[..., 3, 2:] == 0).all()
+    assert (pred.grad[..., 2, :] > 0).all() and (pred.grad[..., 3, :2] > 0).all()
+    tight = DepthLossSettings(mask="agree", agree_mm=1.0, wrist=False, reduction="masked")
+    torch.testing.assert_close(depth_loss(pred, gt, tight), torch.tensor(0.125, dtype=torch.float64))
+    with pytest.raises(InputError, match="agree_mm"):
+        DepthLossSettings(mask="agree", agree_mm=0.0)
+
+
 def test_depth_loss_ignores_the_masked_forearm_and_gets_gradients():
     gt = torch.zeros(1, 2, 48, 48)
     gt[..., 5:30, 10:38] = 450.0

@@ -62,3 +62,77 @@ def test_registered_poses_are_cached_by_content(tmp_path, monkeypatch):
     assert len(calls) == 2
     data.registered_poses(subject, ["a"], None, q[:1], root[:1], cache)  # other frames: again
     assert len(calls) == 3
+
+
+def test_registration_skinning_is_part_of_the_cache(tmp_path, monkeypatch):
+    """Poses registered by LBS are not read back for a run that registers by DQS."""
+    seen = []
+
+    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False):
+        seen.append(settings.skinning)
+        return FrameRegistrations(list(ids), q, root, ["converged"] * len(ids), {})
+
+    monkeypatch.setattr(data, "register_frames", fake_register)
+    subject = SimpleNamespace(root=tmp_path)
+    q = torch.zeros(1, 22, 4, dtype=torch.float64)
+    q[..., 0] = 1
+    root = torch.zeros(1, 3, dtype=torch.float64)
+    cache = tmp_path / "run" / data.REGISTERED_POSES
+    data.registered_poses(subject, ["a"], None, q, root, cache)
+    data.registered_poses(subject, ["a"], None, q, root, cache)
+    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs")
+    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs")
+    assert seen == ["lbs", "dqs"]
+
+
+def test_reregister_epoch_needs_scan_poses():
+    with pytest.raises(InputError, match="reregister_epoch"):
+        TrainConfig(pose_init="keypoints", reregister_epoch=2).validate()
+    TrainConfig(pose_init="scan", reregister_epoch=2).validate()
+
+
+def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatch):
+    """``reregister_epoch = 2``: train two epochs, register the poses so far again on the
+    template plus the identity corrective learned so far, train on; a resumed run past that
+    epoch reads those poses back instead of registering again."""
+    from dhmlite.model.train import train
+    from tests.model.test_train_subject import make_subject
+
+    subject = make_subject(tmp_path / "toy", n_train=10, n_test=2, n_val=2, views=4, size=32)
+    calls = []
+
+    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False):
+        calls.append({"q": q.clone(), "offsets": rest_offsets, "skinning": settings.skinning})
+        return FrameRegistrations(list(ids), q, root + 0.5, ["converged"] * len(ids), {})
+
+    monkeypatch.setattr(data, "register_frames", fake_register)
+    cfg = TrainConfig(views=4, stride=1, hidden=16, repeats=1, epochs=3, w_scan=0.0, reregister_epoch=2,
+                      register_skinning="dqs", lr=3e-3)
+    run = tmp_path / "run"
+    train(subject, cfg, run, quiet=True)
+    assert len(calls) == 2
+    assert calls[0]["offsets"] is None and calls[0]["skinning"] == "dqs"
+    offsets = calls[1]["offsets"]
+    assert offsets.shape[1] == 3 and np.abs(offsets).max() > 0  # the identity corrective after 2 epochs
+    q_again, root_again = data.read_reregistered_poses(run / data.REREGISTERED_POSES, load_run_ids(run))
+    with np.load(run / data.REGISTERED_POSES) as z:
+        torch.testing.assert_close(root_again, torch.as_tensor(z["root"]) + 0.5)  # from the poses so far
+    epochs = [int(r.split(",")[0]) for r in (run / "val.csv").read_text().splitlines()[1:]]
+    assert epochs == [1, 2, 3]
+    train(subject, None, run, resume=True, quiet=True, given=_given(epochs=4))
+    assert len(calls) == 2  # read back
+    (run / data.REREGISTERED_POSES).unlink()
+    with pytest.raises(InputError, match="reregister"):
+        train(subject, None, run, resume=True, quiet=True, given=_given(epochs=5))
+
+
+def load_run_ids(run):
+    import json
+
+    return json.loads((run / "run.json").read_text())["train_frames"]
+
+
+def _given(**kw):
+    from dhmlite.model.config import GivenSettings
+
+    return GivenSettings((("test", {k: (v, f"--{k}") for k, v in kw.items()}),))

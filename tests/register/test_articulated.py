@@ -275,6 +275,36 @@ def test_length_unknowns_match_with_bone_lengths_and_finite_differences(hand):
         assert float((fd - Jv[:, :, k]).abs().max()) < 1e-6 * scale, f"column {k}"
 
 
+def test_dqs_model_matches_dqs_and_finite_differences(hand):
+    """``skinning="dqs"`` poses as :func:`dhmlite.rig.kinematics.dqs` does (the decoder's
+    skinning), and its Jacobian in every unknown, lengths included, matches central
+    differences of those vertices."""
+    from dhmlite.rig.kinematics import dqs, forward_kinematics, skinning_transforms
+
+    model = ArticulatedModel(hand, lengths=True, skinning="dqs")
+    rng = np.random.default_rng(12)
+    x = torch.as_tensor(rng.normal(0, 0.05, model.n_params))
+    R0 = flexed(4, flex=(0.4, 1.2))  # bent far enough that DQS and LBS differ
+    root0 = torch.tensor([1.0, -2.0, 0.5], dtype=D)
+    ref_hand = hand.with_bone_lengths(np.where(hand.parents >= 0, model.bone_lengths(x).numpy(), 1.0))
+    bind = torch.as_tensor(ref_hand.bind)
+    G = forward_kinematics(model.rotations(R0, x)[None], bind, hand.parents, (root0 + x[model.root_slice])[None])
+    ref = dqs(torch.as_tensor(ref_hand.verts), torch.as_tensor(hand.weights),
+              skinning_transforms(G, bind, torch.linalg.inv(bind)))[0]
+    v, Jv = model.jacobian(R0, root0, x)
+    np.testing.assert_allclose(model.verts(R0, root0, x).numpy(), ref.numpy(), atol=1e-8)
+    np.testing.assert_allclose(v.numpy(), ref.numpy(), atol=1e-8)
+    lbs_v = ArticulatedModel(hand, lengths=True).verts(R0, root0, x)
+    assert float((lbs_v - ref).norm(dim=-1).max()) > 0.5  # the test poses where the two differ
+    eps = 1e-6
+    for k in range(model.n_params):
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (model.verts(R0, root0, x + e) - model.verts(R0, root0, x - e)) / (2 * eps)
+        scale = max(float(fd.abs().max()), 1e-3)
+        assert float((fd - Jv[:, :, k]).abs().max()) < 1e-6 * scale, f"column {k}"
+
+
 def test_registration_recovers_known_bone_lengths(hand):
     """A scan of the template re-proportioned (bones 6% longer or shorter) and posed:
     registering the unchanged template with ``lengths=True`` finds the lengths and the joints."""
