@@ -8,13 +8,19 @@ from pathlib import Path
 from dhmlite.model.config import add_config_arguments, given_settings, preset
 
 DESCRIPTION = """\
-Train a personalised hand decoder on a curated subject folder (DeepHandMesh-Lite, the
-paper's configuration by default): the 24 poses of selection.json, each 3 times per
-epoch in batches of 8, 60 random depth views per pose from views/<id>.npz, Adam at 1e-3,
-25 epochs, L = L_P + L_DM + 5 L_L; validation every epoch on the subject's validation
-frames (split "val", which `dhmlite synth` writes; without one, the training frames
-outside the selection that have a view bank; never a test frame) at their 4 fixed views,
-beside the template posed by LBS alone. The log and run.json say which were used.
+Train a personalised hand decoder on a curated subject folder. The default is dhmlite's
+configuration, the best measured (docs/accuracy.md): the subject's skeleton fitted to its
+keypoints; each training pose registered to its cleaned scan, and registered again after
+--reregister-epoch epochs on the shape learned so far; the correctives along the
+template's normals, skinned by dual quaternions; L = w_depth L_DM + L_P + 5 L_L + 4 L_S,
+with L_S the 3D distance of the cleaned scan to the mesh, the forearm cut at the wrist;
+the 24 poses of selection.json, 3 times per epoch in batches of 8, 20 random depth views
+per pose, Adam at 3e-4, 25 epochs. `--config paper` is the paper's method
+(DeepHandMesh-Lite: 60 views, Adam at 1e-3, L = L_P + L_DM + 5 L_L, LBS, keypoint poses).
+Validation every epoch on the subject's validation frames (split "val", which `dhmlite
+synth` writes; without one, the training frames outside the selection that have a view
+bank; never a test frame) at their 4 fixed views, beside the template posed by LBS alone.
+The log and run.json say which were used.
 
 The subject needs selection.json (`curate select SUBJECT`) and a view bank for the
 training frames and the held-out frames (`curate render SUBJECT`).
@@ -39,7 +45,7 @@ Examples:
 
 
 def register(sub, formatter):
-    p = sub.add_parser("train", help="train a decoder on a curated subject (the paper's configuration)",
+    p = sub.add_parser("train", help="train a decoder on a curated subject (dhmlite's configuration; --config paper: the paper's)",
                        description=DESCRIPTION, formatter_class=formatter)
     p.add_argument("subject", type=Path, help="subject folder (with selection.json and views/)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<subject name>)")

@@ -43,6 +43,7 @@ CHOICES = {
     "wrist_cut": ("none", "template", "joint"),
     "pose_init": ("keypoints", "scan", "truth"),
     "register_skinning": ("lbs", "dqs"),
+    "val_pose_init": ("train", "keypoints", "scan"),
     "scan_cut": ("joint", "template"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
 }
@@ -89,7 +90,7 @@ class TrainConfig:
                       "no depth map sees a vertex slide along the skin, so free offsets drift where "
                       "nothing holds them)")
     # ------------------------------------------------------------- loss
-    depth_mask: str = _f("union", "depth-loss pixels: 'union' (silhouette-aware, the paper), "
+    depth_mask: str = _f("agree", "depth-loss pixels: 'union' (silhouette-aware, the paper), "
                          "'intersection' (DeepHandMesh's), or 'agree' (beyond the paper: both foreground and "
                          "within depth_agree_mm of each other; no silhouettes, whose union optimum on rough "
                          "scans is a fatter hand, docs/accuracy.md)")
@@ -103,7 +104,8 @@ class TrainConfig:
                         "'template': the plane through the template's farthest vertex along that axis (where "
                         "the mesh ends); 'joint': through the wrist joint; 'none': off (the paper)")
     wrist_cut_offset: float = _f(0.0, "mm, moves the wrist_cut plane along the forearm axis (> 0: toward the elbow)")
-    w_depth: float = _f(1.0, "weight of L_DM")
+    w_depth: float = _f(10.0, "weight of L_DM (the paper: 1, with depth_mask = 'union', whose silhouette pixels "
+                        "cost hundreds of mm each; 'agree' counts millimetres)")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
     w_scan: float = _f(4.0, "weight of L_S (beyond the paper): the mean squared point-to-plane distance, mm^2, of "
@@ -134,13 +136,20 @@ class TrainConfig:
                         "not fit keeps its keypoint pose, with a warning), or 'truth' (a studio subject's true poses, "
                         "truth/poses.npz: a rung of the accuracy ladder, docs/accuracy.md, not a method). "
                         "Validation and test frames keep their keypoint poses")
-    register_skinning: str = _f("lbs", "how pose_init = 'scan' poses the template while it registers it: 'lbs' "
+    register_skinning: str = _f("dqs", "how pose_init = 'scan' poses the template while it registers it: 'lbs' "
                                 "or 'dqs' (as the decoder skins, `skinning`)")
-    reregister_epoch: int = _f(0, "after this many epochs, register the training poses to their scans again "
+    val_pose_init: str = _f("train", "the validation frames' poses: 'train' (as pose_init finds the training "
+                            "poses: 'scan' if it is 'scan', else 'keypoints'), 'keypoints' (solved from their "
+                            "keypoints, the paper) or 'scan' (registered to their cleaned scans as the training poses are, "
+                            "cached in RUN/poses/val_registered.npz; the best checkpoint is then the lowest "
+                            "weighted sum of the validation terms, val_loss, the scan term among them: at poses "
+                            "that fit, terms whose minimum is the true surface measure the shape, where at the "
+                            "keypoints' misposed frames they measure mostly the pose)")
+    reregister_epoch: int = _f(10, "after this many epochs, register the training poses to their scans again "
                                "(pose_init = 'scan'), from their poses so far, on the template with the "
                                "identity corrective learned so far, then train on (the registration's "
                                "template was the bare one: the poses absorbed some of the subject's shape). "
-                               "Cached in RUN/poses/reregistered.npz. 0 = off")
+                               "Cached in RUN/poses/reregistered.npz. 0 (or >= epochs, or another pose_init) = off")
     refine_pose: str = _f("none", "learn a per-frame correction of each training pose with the decoder "
                           "(dhmlite/model/refine.py): 'none' (the paper), 'root' (wrist position), or "
                           "'full' (and every joint's rotation); test frames are never refined")
@@ -181,9 +190,6 @@ class TrainConfig:
         if self.refine_warmup and self.refine_pose == "none":
             raise InputError(f"refine_warmup: {self.refine_warmup} warm-up epochs need a pose refinement "
                              "(refine_pose = 'root' or 'full')", where)
-        if self.reregister_epoch and self.pose_init != "scan":
-            raise InputError(f"reregister_epoch: registering again needs pose_init = 'scan', got "
-                             f"{self.pose_init!r} (set reregister_epoch = 0)", where)
         if self.refine_warmup > self.epochs:
             raise InputError(f"refine_warmup: expected at most as many warm-up epochs as epochs ({self.epochs}), "
                              f"got {self.refine_warmup} (lower refine_warmup or raise epochs)", where)

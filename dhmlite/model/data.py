@@ -206,6 +206,9 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
     return reg.quaternions, reg.root
 
 
+#: where a run keeps its validation frames' poses registered to their scans (TrainConfig.val_pose_init)
+VAL_REGISTERED_POSES = Path("poses") / "val_registered.npz"
+
 #: where a run keeps its training poses registered again mid-training (TrainConfig.reregister_epoch)
 REREGISTERED_POSES = Path("poses") / "reregistered.npz"
 
@@ -426,12 +429,13 @@ class DepthObjective:
 
     Terms (each ``(B,)``): ``depth`` (L_DM), ``penetration`` (L_P), ``laplacian`` (L_L);
     with ``vertex_error=True`` and true meshes in the batch, also ``vertex_mm``: the mean
-    distance of the predicted vertices to the true ones (weight 0, for reporting).
+    distance of the predicted vertices to the true ones (weight 0, for reporting); with
+    ``total=True``, first, ``loss``: the weighted sum of the terms (a validation criterion).
     ``weights`` holds the weights of the total (the paper: 1, 1, 5).
     """
 
     def __init__(self, hand, faces: torch.Tensor, config, terms=("depth", "penetration", "laplacian"),
-                 vertex_error: bool = False):
+                 vertex_error: bool = False, total: bool = False):
         self.losses = losses
         self.faces = torch.as_tensor(faces, dtype=torch.int64)
         self.terms = tuple(terms)
@@ -439,7 +443,8 @@ class DepthObjective:
             mask=config.depth_mask, agree_mm=getattr(config, "depth_agree_mm", 2.0),
             wrist=config.wrist_mask, kernel=wrist_kernel(config.wrist_kernel, config.stride), reduction="none")
         self.vertex_error = vertex_error
-        self.names = self.terms + (("vertex_mm",) if vertex_error else ())
+        self.total = total
+        self.names = (("loss",) if total else ()) + self.terms + (("vertex_mm",) if vertex_error else ())
         w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian,
              "scan": getattr(config, "w_scan", 0.0)}
         self.weights = {k: w[k] for k in self.terms}
@@ -519,6 +524,8 @@ class DepthObjective:
             out["scan"] = self.losses.scan_loss(verts, self.faces, x, keep, self.scan_max_mm, reduction="none")
         if self.vertex_error and "truth" in T:
             out["vertex_mm"] = (verts - T["truth"]).norm(dim=-1).mean(-1)
+        if self.total:
+            out["loss"] = sum(self.weights[k] * out[k] for k in self.terms)
         return out
 
 
@@ -542,6 +549,16 @@ class Setup:
 
 #: where :func:`validation_ids` found the frames (run.json's ``views_source.val_source``)
 VAL_SPLIT, VAL_UNSELECTED, VAL_NONE = "val split", "unselected training frames", "none"
+
+
+def val_pose_init(config) -> str:
+    """How the validation frames are posed: ``"keypoints"`` or ``"scan"``
+    (``TrainConfig.val_pose_init``; ``"train"``: ``"scan"`` when the training poses are
+    registered, else ``"keypoints"``)."""
+    how = getattr(config, "val_pose_init", "keypoints")
+    if how == "train":
+        return "scan" if getattr(config, "pose_init", "keypoints") == "scan" else "keypoints"
+    return how
 
 
 def validation_ids(subject, n: int, train_ids) -> tuple[list[str], str]:
@@ -607,13 +624,20 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
                     "renders more training frames)", subject.root)
     if val_ids:
         vq, vroot = frame_poses(subject, val_ids, solver, bl)
-        val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True)
+        val_scan = val_pose_init(config) == "scan"
+        if val_scan:
+            vq, vroot = registered_poses(subject, val_ids, template, vq, vroot,
+                                         None if run is None else Path(run) / VAL_REGISTERED_POSES, quiet,
+                                         skinning=getattr(config, "register_skinning", "lbs"))  # fmt: skip
+        val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True,
+                                    scan_points=config.scan_points if val_scan and w_scan > 0 else 0)
         if val_source.truth is not None and (Path(subject.root) / "truth" / "poses.npz").exists():
             # a studio: the shape's own error at the val frames' true poses, beside the one at
             # their solved poses (a diagnostic: the checkpoint is still chosen by depth)
             val_source.true_poses = tuple(x.float() for x in true_poses(subject, val_ids))
-        val_objective = DepthObjective(template, decoder.faces, config, terms=("depth",),
-                                       vertex_error=val_source.truth is not None)
+        val_terms = ("depth", "scan") if val_scan and w_scan > 0 else ("depth",)
+        val_objective = DepthObjective(template, decoder.faces, config, terms=val_terms,
+                                       vertex_error=val_source.truth is not None, total=val_scan)
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,
              "pose_init": getattr(config, "pose_init", "keypoints"),
              "image_size": list(source.size), "stride": config.stride, **skeleton_notes}  # fmt: skip

@@ -604,7 +604,7 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
                 dist=dist)
     try:
         k = config.reregister_epoch
-        if k and k < config.epochs:  # train to epoch k, register the poses again, train on
+        if k and k < config.epochs and config.pose_init == "scan":  # to epoch k, register again, train on
             cache = out / data.REREGISTERED_POSES
             done = int(load_checkpoint(ckpt)["epoch"]) if ckpt is not None else 0
             if done < k:

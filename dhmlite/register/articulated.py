@@ -49,7 +49,7 @@ from dhmlite.rig.hand import ancestors, tree_levels
 from dhmlite.rig.kinematics import (
     axis_angle_right_jacobian,
     axis_angle_to_matrix,
-    dq_apply,
+    dq_apply_jacobian,
     dqs_signed_weights,
     dual_quaternions,
     forward_kinematics,
@@ -338,9 +338,10 @@ class ArticulatedModel:
         product: ``dv/dx = sum_j w_vj (dA_j/dx) [rest_v; 1]``. DQS is linear in the joints'
         dual quaternions up to its per-vertex normalisation: those (22 x 8) are
         differentiated, blended with the signed weights, and chained through each vertex's
-        normalise-and-apply (``dq_apply``, differentiated per vertex)."""
+        normalise-and-apply (:func:`~dhmlite.rig.kinematics.dq_apply_jacobian`, in closed form)."""
         if self.method == "dqs":
             return self._jacobian_dqs(R0, root0, x)
+
         def skin(y):
             A = self.skinning(R0, root0, y)
             return A, A
@@ -366,18 +367,14 @@ class ArticulatedModel:
 
         dQ, Q = torch.func.jacfwd(dual, has_aux=True)(x)  # (J, 8, P), (J, 8)
         ws = dqs_signed_weights(self.weights, Q[None, :, :4])[0]  # (V, J)
-        b, db = ws @ Q, torch.einsum("vj,jkp->vkp", ws, dQ)  # (V, 8), (V, 8, P)
-        rest = self.rest_verts(x)
-
-        def apply(bv, r):
-            return dq_apply(bv[:4], bv[4:], r)
-
-        v = dq_apply(b[:, :4], b[:, 4:], rest)
-        Jb, Jr = torch.func.vmap(torch.func.jacfwd(apply, argnums=(0, 1)))(b, rest)  # (V, 3, 8), (V, 3, 3)
-        Jv = torch.einsum("vck,vkp->vcp", Jb, db)
+        b = ws @ Q  # (V, 8) each vertex's blend
+        db = (ws @ dQ.reshape(len(Q), -1)).view(len(b), 8, -1)  # (V, 8, P)
+        v, Jb, Jr = dq_apply_jacobian(b[:, :4], b[:, 4:], self.rest_verts(x))  # (V, 3), (V, 3, 8), (V, 3, 3)
+        Jv = Jb @ db
         if len(self.length_bones):  # the rest vertices move with the lengths too
             Jv[:, :, self.length_slice] += Jr @ self._rest_basis
         return v, Jv
+
 
 # ------------------------------------------------------------------ geometry helpers
 def scan_from_mesh(verts, faces) -> tuple[np.ndarray, np.ndarray]:

@@ -249,6 +249,38 @@ def dq_apply(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor) -> torch.Tenso
     return rotated + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
 
 
+def _cross_matrix(a: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` -> ``(..., 3, 3)`` the matrix ``[a]x`` with ``[a]x b = a x b``."""
+    x, y, z = a.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*a.shape, 3)
+
+
+def dq_apply_jacobian(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor):
+    """:func:`dq_apply` and its derivatives in closed form: ``p (..., 3)``, ``dp/d(br, bd)
+    (..., 3, 8)`` and ``dp/dx (..., 3, 3)`` (the rotation). With ``r = br / |br|``,
+    ``d = bd / |br|`` (``(w, v)`` and ``(dw, dv)``): ``p = R(r) x + 2 (w dv - dw v + v x dv)``;
+    ``dr/dbr = (I - r r^T) / |br|``, ``dd/dbr = -d r^T / |br|``, ``dd/dbd = I / |br|``."""
+    n = torch.linalg.vector_norm(br, dim=-1, keepdim=True).clamp_min(1e-12)
+    r, d = br / n, bd / n
+    w, v, dw, dv = r[..., :1], r[..., 1:], d[..., :1], d[..., 1:]
+    eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(*x.shape[:-1], 3, 3)
+    V, Xc, Dv = _cross_matrix(v), _cross_matrix(x), _cross_matrix(dv)
+    vx = torch.cross(v, x, dim=-1)
+    p = x + 2 * torch.cross(v, vx + w * x, dim=-1) + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
+    rot = eye + 2 * (V @ V) + 2 * w[..., None] * V  # dp/dx
+    outer = lambda a, b: a[..., :, None] * b[..., None, :]  # noqa: E731
+    dp_dw = 2 * vx + 2 * dv
+    dp_dv = (2 * (outer(v, x) + (v * x).sum(-1)[..., None, None] * eye - 2 * outer(x, v))
+             - 2 * w[..., None] * Xc - 2 * dw[..., None] * eye - 2 * Dv)  # fmt: skip
+    dp_dr = torch.cat([dp_dw[..., None], dp_dv], -1)  # (..., 3, 4)
+    dp_dd = torch.cat([-2 * v[..., None], 2 * (w[..., None] * eye + V)], -1)  # (..., 3, 4)
+    eye4 = torch.eye(4, dtype=x.dtype, device=x.device)
+    n4 = n[..., None]
+    d_br = (dp_dr @ (eye4 - outer(r, r)) - dp_dd @ outer(d, r)) / n4
+    return p, torch.cat([d_br, dp_dd / n4], -1), rot
+
+
 def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
     """Dual-quaternion skinning (Kavan et al. 2007), same interface as :func:`lbs`.
 

@@ -17,8 +17,10 @@ from dhmlite.cli import main
 from dhmlite.errors import InputError
 from tests.model.test_train_subject import make_subject
 
-# the toy subject has view banks and no scans: training poses from the keypoints, no scan term
-QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2, pose_init="keypoints", w_scan=0.0)
+# the toy subject has view banks and no scans: training poses from the keypoints, no scan term,
+# the silhouette-aware L_DM (its fingers are 2 mm thicker, beyond the 'agree' mask's reach)
+QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2, pose_init="keypoints", w_scan=0.0,
+             depth_mask="union", w_depth=1.0)
 
 
 def smooth_l1(x: np.ndarray, beta: float = 1.0) -> np.ndarray:
@@ -216,7 +218,8 @@ def test_depth_loss_matches_the_trainers_validation(evaluation, run, subject):
     test = subj.split("test")
     q, root = test_poses(test, dec.hand(), dec.bone_lengths.double().numpy())
     src = ViewBankSource(subj, [f.id for f in test], q, root)
-    obj = DepthObjective(dec.hand(), dec.faces, TrainConfig(wrist_cut="none"), terms=("depth",))  # the paper's L_DM
+    obj = DepthObjective(dec.hand(), dec.faces, TrainConfig(wrist_cut="none", depth_mask="union"),
+                        terms=("depth",))  # the paper's L_DM, as `evaluate` reports it
     val = trainer_evaluate(dec, src, obj)["depth"]
     assert evaluation.metrics["test_depth_loss"] == pytest.approx(val, rel=1e-4)
 

@@ -411,11 +411,11 @@ def test_penetration_loss_is_batched_and_differentiable():
     assert torch.autograd.gradcheck(lambda a, b: penetration_loss(a, b, small), (j, v))
 
 
-def test_trainers_total_is_the_papers_with_the_default_weights():
-    from dhmlite.model.config import TrainConfig
+def test_trainers_total_is_the_papers_with_the_papers_weights():
+    from dhmlite.model.config import load_config, preset
     from dhmlite.model.train import total_loss
 
-    cfg = TrainConfig()
+    cfg = load_config(preset("paper"))
     weights = {"depth": cfg.w_depth, "penetration": cfg.w_penetration, "laplacian": cfg.w_laplacian}
     terms = {"penetration": torch.tensor([1.0, 0.5]), "depth": torch.tensor([2.0, 0.0]),
              "laplacian": torch.tensor([3.0, 0.25])}  # fmt: skip
@@ -511,6 +511,27 @@ def test_objective_wrist_plane_is_the_posed_wrists_x_axis():
         np.testing.assert_allclose(normal.numpy(), axis, atol=1e-12)
         np.testing.assert_allclose(point.numpy(), root.numpy() + dist * axis, atol=1e-9)
     assert DepthObjective(hand, faces, TrainConfig(wrist_cut="none"), terms=("depth",)).wrist_cut is None  # the paper: off
+
+
+def test_objective_total_is_the_weighted_sum_of_its_terms():
+    """``total=True`` (the validation criterion at registered poses): ``loss`` first among
+    the names, each item's sum of its terms times the config's weights."""
+    from dhmlite.model.config import TrainConfig
+    from dhmlite.model.data import Batch, DepthObjective
+    from tests.model.test_decoder import random_quats, toy_hand
+
+    hand = toy_hand()
+    faces = torch.as_tensor(hand.faces)
+    cfg = TrainConfig(w_penetration=2.0, w_laplacian=7.0)
+    terms = ("penetration", "laplacian")
+    obj = DepthObjective(hand, faces, cfg, terms=terms, total=True)
+    assert obj.names == ("loss", *terms)
+    q = random_quats(2)
+    verts = torch.as_tensor(hand.verts)[None].repeat(2, 1, 1) + 0.3 * torch.randn(2, hand.n_verts, 3, dtype=torch.float64)
+    out = obj(verts, Batch(torch.arange(2), q, torch.zeros(2, 3, dtype=torch.float64)))
+    torch.testing.assert_close(out["loss"], 2.0 * out["penetration"] + 7.0 * out["laplacian"])
+    assert out["loss"].shape == (2,) and float(out["laplacian"].min()) > 0
+    assert DepthObjective(hand, faces, cfg, terms=terms).names == terms  # training: no total
 
 
 def _grid(n: int = 6, size: float = 10.0):

@@ -4,6 +4,7 @@ run folder by content (the frames and their initial poses), off in the paper's c
 from __future__ import annotations
 
 import argparse
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -85,12 +86,6 @@ def test_registration_skinning_is_part_of_the_cache(tmp_path, monkeypatch):
     assert seen == ["lbs", "dqs"]
 
 
-def test_reregister_epoch_needs_scan_poses():
-    with pytest.raises(InputError, match="reregister_epoch"):
-        TrainConfig(pose_init="keypoints", reregister_epoch=2).validate()
-    TrainConfig(pose_init="scan", reregister_epoch=2).validate()
-
-
 def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatch):
     """``reregister_epoch = 2``: train two epochs, register the poses so far again on the
     template plus the identity corrective learned so far, train on; a resumed run past that
@@ -102,7 +97,7 @@ def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatc
     calls = []
 
     def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False):
-        calls.append({"q": q.clone(), "offsets": rest_offsets, "skinning": settings.skinning})
+        calls.append({"ids": list(ids), "offsets": rest_offsets, "skinning": settings.skinning})
         return FrameRegistrations(list(ids), q, root + 0.5, ["converged"] * len(ids), {})
 
     monkeypatch.setattr(data, "register_frames", fake_register)
@@ -110,25 +105,30 @@ def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatc
                       register_skinning="dqs", lr=3e-3)
     run = tmp_path / "run"
     train(subject, cfg, run, quiet=True)
-    assert len(calls) == 2
-    assert calls[0]["offsets"] is None and calls[0]["skinning"] == "dqs"
-    offsets = calls[1]["offsets"]
+    train_ids, val_ids = load_run_ids(run), json.loads((run / "run.json").read_text())["val_frames"]
+    # the training poses, then the validation frames' (val_pose_init = "train": as the training
+    # poses), then the training poses again on the shape learned in 2 epochs
+    assert [c["ids"] for c in calls] == [train_ids, val_ids, train_ids] and val_ids
+    assert all(c["skinning"] == "dqs" for c in calls)
+    assert calls[0]["offsets"] is None and calls[1]["offsets"] is None
+    offsets = calls[2]["offsets"]
     assert offsets.shape[1] == 3 and np.abs(offsets).max() > 0  # the identity corrective after 2 epochs
-    q_again, root_again = data.read_reregistered_poses(run / data.REREGISTERED_POSES, load_run_ids(run))
+    q_again, root_again = data.read_reregistered_poses(run / data.REREGISTERED_POSES, train_ids)
     with np.load(run / data.REGISTERED_POSES) as z:
         torch.testing.assert_close(root_again, torch.as_tensor(z["root"]) + 0.5)  # from the poses so far
+    assert (run / data.VAL_REGISTERED_POSES).exists()
+    header = (run / "val.csv").read_text().splitlines()[0].split(",")
+    assert header[1:3] == ["train_loss", "train_depth"] and "val_loss" in header  # the criterion
     epochs = [int(r.split(",")[0]) for r in (run / "val.csv").read_text().splitlines()[1:]]
     assert epochs == [1, 2, 3]
     train(subject, None, run, resume=True, quiet=True, given=_given(epochs=4))
-    assert len(calls) == 2  # read back
+    assert len(calls) == 3  # all read back
     (run / data.REREGISTERED_POSES).unlink()
     with pytest.raises(InputError, match="reregister"):
         train(subject, None, run, resume=True, quiet=True, given=_given(epochs=5))
 
 
 def load_run_ids(run):
-    import json
-
     return json.loads((run / "run.json").read_text())["train_frames"]
 
 

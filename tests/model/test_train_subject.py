@@ -91,8 +91,11 @@ def subject(tmp_path_factory):
 
 
 # the toy subject has view banks and no scans: training poses from the keypoints, no scan term
+# the toy subject has no scans: the keypoint poses, and the silhouette-aware L_DM (its
+# fingers are 2 mm thicker than the template's, beyond the 'agree' mask's reach)
 QUICK = ["--quick", "--set", "stride=1", "--set", "views=4", "--set", "repeats=3", "--set", "lr=3e-3",
-         "--set", "hidden=64", "--set", "val_frames=0", "--pose-init", "keypoints", "--w-scan", "0"]
+         "--set", "hidden=64", "--set", "val_frames=0", "--pose-init", "keypoints", "--w-scan", "0",
+         "--depth-mask", "union", "--w-depth", "1"]
 
 
 def _train(argv, quiet=True):

@@ -278,3 +278,24 @@ def test_quaternion_multiply_composes_rotations():
 def test_unknown_skinning_method():
     with pytest.raises(InputError, match="skinning"):
         skin(torch.zeros(1, 3), torch.ones(1, 1), torch.eye(4)[None, None], method="cubic")
+
+
+def test_dq_apply_jacobian_matches_autodiff_and_dq_apply():
+    """The closed-form derivatives of the blended dual quaternions' normalise-and-apply
+    (what registration by DQS chains through) against torch.func.jacfwd of dq_apply,
+    at unnormalised blends (as the weights make them)."""
+    from dhmlite.rig.kinematics import dq_apply, dq_apply_jacobian
+
+    g = torch.Generator().manual_seed(3)
+    br = torch.randn(50, 4, generator=g, dtype=torch.float64) * 1.3
+    bd = torch.randn(50, 4, generator=g, dtype=torch.float64) * 20.0
+    x = torch.randn(50, 3, generator=g, dtype=torch.float64) * 30.0
+    p, Jb, Jx = dq_apply_jacobian(br, bd, x)
+    torch.testing.assert_close(p, dq_apply(br, bd, x))
+
+    def one(b, xi):
+        return dq_apply(b[:4], b[4:], xi)
+
+    ref_b, ref_x = torch.func.vmap(torch.func.jacfwd(one, argnums=(0, 1)))(torch.cat([br, bd], -1), x)
+    torch.testing.assert_close(Jb, ref_b)
+    torch.testing.assert_close(Jx, ref_x)
