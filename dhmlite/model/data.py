@@ -190,12 +190,12 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
                     and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0)
                     and (str(z["skinning"]) if "skinning" in z.files else "lbs") == skinning)  # fmt: skip
             if same:
-                log.info("%s: registered training poses read from %s", subject.root, cache)
+                log.info("%s: registered poses read from %s", subject.root, cache)
                 return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
-        log.warning("%s: holds other frames or initial poses: registering again", cache)
+        log.warning("%s: holds other frames, initial poses or skinning: registering again", cache)
     reg = register_frames(subject, ids, hand, q0, r0, RegisterSettings(skinning=skinning), progress=not quiet)
     if reg.skipped:
-        log.warning("%s: %d of %d training frame(s) keep their keypoint poses (their scans did not fit): %s",
+        log.warning("%s: %d of %d frame(s) keep their keypoint poses (their scans did not fit): %s",
                     subject.root, len(reg.skipped), len(ids), ", ".join(reg.skipped))  # fmt: skip
     if cache is not None:
         Path(cache).parent.mkdir(parents=True, exist_ok=True)
