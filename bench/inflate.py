@@ -40,7 +40,13 @@ def main(argv=None) -> int:
 
     from dhmlite.io import load_mesh, load_subject
     from dhmlite.model.config import TrainConfig
-    from dhmlite.model.data import DepthObjective, ViewBankSource, subject_template, training_frame_ids, true_poses
+    from dhmlite.model.data import (
+        DepthObjective,
+        ViewBankSource,
+        subject_template,
+        training_frame_ids,
+        true_poses,
+    )
     from dhmlite.model.losses import depth_loss
     from dhmlite.surface import vertex_normals
 

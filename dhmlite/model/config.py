@@ -42,7 +42,7 @@ CHOICES = {
     "refine_pose": ("none", "root", "full"),
     "wrist_cut": ("none", "template", "joint"),
     "pose_init": ("keypoints", "scan", "truth"),
-    "register_skinning": ("lbs", "dqs"),
+    "register_skinning": SKINNING_METHODS,
     "val_pose_init": ("train", "keypoints", "scan"),
     "scan_cut": ("joint", "template"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...

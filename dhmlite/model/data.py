@@ -194,16 +194,27 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
                 return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
         log.warning("%s: holds other frames, initial poses or skinning: registering again", cache)
     reg = register_frames(subject, ids, hand, q0, r0, RegisterSettings(skinning=skinning), progress=not quiet)
-    if reg.skipped:
-        log.warning("%s: %d of %d frame(s) keep their keypoint poses (their scans did not fit): %s",
-                    subject.root, len(reg.skipped), len(ids), ", ".join(reg.skipped))  # fmt: skip
+    _kept(subject, reg, "their keypoint poses")
     if cache is not None:
-        Path(cache).parent.mkdir(parents=True, exist_ok=True)
-        save_npz(cache, ids=np.array(ids), initial_quaternions=q0.numpy(), initial_root=r0.numpy(),
-                 quaternions=reg.quaternions.numpy(), root=reg.root.numpy(), status=np.array(reg.status),
-                 skinning=np.array(skinning))  # fmt: skip
-        write_json(Path(cache).with_suffix(".json"), reg.reports)
+        _save_registrations(cache, reg, skinning, initial_quaternions=q0.numpy(), initial_root=r0.numpy())
     return reg.quaternions, reg.root
+
+
+def _kept(subject, reg, what: str) -> None:
+    """Log the frames of ``reg`` (:class:`~dhmlite.register.frames.FrameRegistrations`) whose
+    scans did not fit, and so keep ``what``."""
+    if reg.skipped:
+        log.warning("%s: %d of %d frame(s) keep %s (their scans did not fit): %s",
+                    subject.root, len(reg.skipped), len(reg.ids), what, ", ".join(reg.skipped))  # fmt: skip
+
+
+def _save_registrations(cache: Path, reg, skinning: str, **extra) -> None:
+    """Write ``reg``'s poses to ``cache`` (``.npz``: ids, quaternions, root, status,
+    skinning and ``extra``) and its per-frame reports beside it (``.json``)."""
+    Path(cache).parent.mkdir(parents=True, exist_ok=True)
+    save_npz(cache, ids=np.array(reg.ids), quaternions=reg.quaternions.numpy(), root=reg.root.numpy(),
+             status=np.array(reg.status), skinning=np.array(skinning), **extra)  # fmt: skip
+    write_json(Path(cache).with_suffix(".json"), reg.reports)
 
 
 #: where a run keeps its validation frames' poses registered to their scans (TrainConfig.val_pose_init)
@@ -225,13 +236,8 @@ def reregistered_poses(subject, ids, decoder, quaternions, root, cache: Path, sk
     reg = register_frames(subject, ids, decoder.hand(), torch.as_tensor(quaternions, dtype=torch.float64),
                           torch.as_tensor(root, dtype=torch.float64), RegisterSettings(skinning=skinning),
                           rest_offsets=offsets, progress=not quiet)  # fmt: skip
-    if reg.skipped:
-        log.warning("%s: %d of %d training frame(s) keep their poses (their scans did not fit again): %s",
-                    subject.root, len(reg.skipped), len(ids), ", ".join(reg.skipped))  # fmt: skip
-    Path(cache).parent.mkdir(parents=True, exist_ok=True)
-    save_npz(cache, ids=np.array(ids), quaternions=reg.quaternions.numpy(), root=reg.root.numpy(),
-             status=np.array(reg.status), skinning=np.array(skinning))  # fmt: skip
-    write_json(Path(cache).with_suffix(".json"), reg.reports)
+    _kept(subject, reg, "the poses they had")
+    _save_registrations(cache, reg, skinning)
     return reg.quaternions, reg.root
 
 

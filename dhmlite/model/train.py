@@ -575,14 +575,14 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
     """
     subject = Path(subject)
     out = Path(out) if out is not None else Path("runs") / subject.resolve().name
-    ckpt = None
+    ckpt, done = None, 0  # the checkpoint resumed from, and its epochs
     if resume:
         ckpt = out / "checkpoints" / "last.pt" if resume is True else Path(resume)
         meta = read_run_json(out)
         saved = TrainConfig(**{k: v for k, v in meta["config"].items()})
         layers = (GivenSettings.of(config).layers if config is not None else ()) + (given.layers if given else ())
         config = GivenSettings(layers).resume(saved)
-        load_checkpoint(ckpt)  # fail early, with the file's name, if it is corrupt
+        done = int(load_checkpoint(ckpt)["epoch"])  # fail early, with the file's name, if it is corrupt
     else:
         config = (given or GivenSettings()).apply(config)
         if (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")) and not overwrite:
@@ -606,11 +606,10 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
         k = config.reregister_epoch
         if k and k < config.epochs and config.pose_init == "scan":  # to epoch k, register again, train on
             cache = out / data.REREGISTERED_POSES
-            done = int(load_checkpoint(ckpt)["epoch"]) if ckpt is not None else 0
             if done < k:
                 fit(decoder, setup.source, setup.objective, dataclasses.replace(config, epochs=k), out,
                     resume=ckpt, **args)
-                q, root = data.reregistered_poses(load_subject(subject), setup.train_ids, decoder,
+                q, root = data.reregistered_poses(setup.source.subject, setup.train_ids, decoder,
                                                   setup.source.q, setup.source.root, cache,
                                                   config.register_skinning, quiet or not dist.main)  # fmt: skip
                 ckpt = out / "checkpoints" / "last.pt"

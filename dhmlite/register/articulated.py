@@ -49,6 +49,7 @@ from dhmlite.rig.hand import ancestors, tree_levels
 from dhmlite.rig.kinematics import (
     axis_angle_right_jacobian,
     axis_angle_to_matrix,
+    check_skinning,
     dq_apply_jacobian,
     dqs_signed_weights,
     dual_quaternions,
@@ -148,8 +149,7 @@ class RegisterSettings:
             if f.name in ("sigma", "sigma_start", "max_distance", "max_step", "max_fit_mm", "inlier_mm",
                           "max_length_change") and not v > 0:
                 raise InputError(f"expected a number > 0 (mm), got {v!r}", f.name)
-        if self.skinning not in ("lbs", "dqs"):
-            raise InputError(f"unknown skinning method {self.skinning!r} (use 'lbs' or 'dqs')", "skinning")
+        check_skinning(self.skinning)
         if not -1 <= self.normal_cos <= 1:
             raise InputError(f"expected a cosine in [-1, 1], got {self.normal_cos!r}", "normal_cos")
         if not 0 <= self.min_inliers <= 1:
@@ -215,10 +215,8 @@ class ArticulatedModel:
     def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",), lengths: bool = False,
                  skinning: str = "lbs"):
         d = torch.float64
-        if skinning not in ("lbs", "dqs"):
-            raise InputError(f"unknown skinning method {skinning!r} (use 'lbs' or 'dqs')", "skinning")
         self.hand = hand
-        self.method = skinning
+        self.method = check_skinning(skinning)
         self.rest = torch.as_tensor(np.asarray(hand.verts), dtype=d)
         if rest_offsets is not None:
             off = torch.as_tensor(np.asarray(rest_offsets), dtype=d)
@@ -357,7 +355,6 @@ class ArticulatedModel:
             Abar = (self.weights @ A[:, :, :3].reshape(J, 9)).view(V, 3, 3)  # sum_j w_vj A_j
             Jv[:, :, self.length_slice] += Abar @ self._rest_basis
         return v, Jv
-
 
     def _jacobian_dqs(self, R0, root0, x) -> tuple[torch.Tensor, torch.Tensor]:
         def dual(y):

@@ -188,6 +188,13 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ], -1).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
 
 
+def _cross_matrix(a: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` -> ``(..., 3, 3)`` the matrix ``[a]x`` with ``[a]x b = a x b``."""
+    x, y, z = a.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*a.shape, 3)
+
+
 def axis_angle_to_matrix(v: torch.Tensor) -> torch.Tensor:
     """``(..., 3)`` axis-angle vectors (radians, the axis scaled by the angle) -> ``(..., 3, 3)``
     rotations, by Rodrigues' formula ``I + a K + b K^2`` (``K`` the cross-product matrix,
@@ -200,9 +207,7 @@ def axis_angle_to_matrix(v: torch.Tensor) -> torch.Tensor:
     t = t2s.sqrt()
     a = torch.where(small, 1 - t2 / 6, torch.sin(t) / t)
     b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
+    K = _cross_matrix(v)
     eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(K)
     return eye + a * K + b * (K @ K)
 
@@ -249,13 +254,6 @@ def dq_apply(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor) -> torch.Tenso
     return rotated + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
 
 
-def _cross_matrix(a: torch.Tensor) -> torch.Tensor:
-    """``(..., 3)`` -> ``(..., 3, 3)`` the matrix ``[a]x`` with ``[a]x b = a x b``."""
-    x, y, z = a.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*a.shape, 3)
-
-
 def dq_apply_jacobian(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor):
     """:func:`dq_apply` and its derivatives in closed form: ``p (..., 3)``, ``dp/d(br, bd)
     (..., 3, 8)`` and ``dp/dx (..., 3, 3)`` (the rotation). With ``r = br / |br|``,
@@ -267,7 +265,6 @@ def dq_apply_jacobian(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor):
     eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(*x.shape[:-1], 3, 3)
     V, Xc, Dv = _cross_matrix(v), _cross_matrix(x), _cross_matrix(dv)
     vx = torch.cross(v, x, dim=-1)
-    p = x + 2 * torch.cross(v, vx + w * x, dim=-1) + 2 * (w * dv - dw * v + torch.cross(v, dv, dim=-1))
     rot = eye + 2 * (V @ V) + 2 * w[..., None] * V  # dp/dx
     outer = lambda a, b: a[..., :, None] * b[..., None, :]  # noqa: E731
     dp_dw = 2 * vx + 2 * dv
@@ -278,7 +275,7 @@ def dq_apply_jacobian(br: torch.Tensor, bd: torch.Tensor, x: torch.Tensor):
     eye4 = torch.eye(4, dtype=x.dtype, device=x.device)
     n4 = n[..., None]
     d_br = (dp_dr @ (eye4 - outer(r, r)) - dp_dd @ outer(d, r)) / n4
-    return p, torch.cat([d_br, dp_dd / n4], -1), rot
+    return dq_apply(br, bd, x), torch.cat([d_br, dp_dd / n4], -1), rot
 
 
 def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
@@ -301,13 +298,16 @@ def dqs(verts: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor) ->
 SKINNING = {"lbs": lbs, "dqs": dqs}
 
 
+def check_skinning(method: str) -> str:
+    """``method`` if it names a skinning method of :data:`SKINNING`, else :class:`InputError`."""
+    if method not in SKINNING:
+        raise InputError(f"unknown skinning method {method!r} (use 'lbs' or 'dqs')", "skinning")
+    return method
+
+
 def skin(verts, weights, transforms, method: str = "lbs") -> torch.Tensor:
     """Skin with ``method`` (``"lbs"`` or ``"dqs"``); see :func:`lbs`."""
-    try:
-        fn = SKINNING[method]
-    except KeyError:
-        raise InputError(f"unknown skinning method {method!r} (use 'lbs' or 'dqs')", "skinning") from None
-    return fn(verts, weights, transforms)
+    return SKINNING[check_skinning(method)](verts, weights, transforms)
 
 
 def pose_mesh(hand_tensors: dict, rotations: torch.Tensor, root: torch.Tensor | None = None,
@@ -356,9 +356,7 @@ def axis_angle_right_jacobian(v: torch.Tensor) -> torch.Tensor:
     t = t2s.sqrt()
     b = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / t2s)
     c = torch.where(small, 1.0 / 6 - t2 / 120, (t - torch.sin(t)) / (t2s * t))
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    K = torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
+    K = _cross_matrix(v)
     eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(K)
     return eye - b * K + c * (K @ K)
 
