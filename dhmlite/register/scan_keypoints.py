@@ -191,16 +191,17 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
         cands.append(other[0])  # the other hand's best is always probed
     # a short registration of each: its fit ranks the placements far better than a rigid
     # fit does (a flat hand and its mirror image differ little until the digits move)
+    clouds = {False: (pts, nrm), True: (pts * MIRROR, nrm * MIRROR)}  # by Alignment.mirrored
     probed, iters = [], 0
     for al in cands:
-        P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
+        P, N = clouds[al.mirrored]
         pr = register_scan(hand, al.quaternions, al.root, P, N, s.probe, where=where)
         iters += pr.iterations
         probed.append((pr.fit_mm, al, pr))
     probed.sort(key=lambda t: t[0])
     best, tries = None, 0
     for _, al, pr in probed[: s.tries]:
-        P, N = (pts * MIRROR, nrm * MIRROR) if al.mirrored else (pts, nrm)
+        P, N = clouds[al.mirrored]
         reg = register_scan(hand, pr.quaternions, pr.root, P, N, s.register, where=where)
         iters += reg.iterations
         q2, changed = regrid_digits(hand, P, reg.quaternions, reg.root)
@@ -220,7 +221,7 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
             f"no placement of the hand template fits this scan (best: mean distance {reg.fit_mm:.2f} mm, limit "
             f"{s.max_fit_mm:g}; {100 * reg.inliers:.0f}% of points within {s.inlier_mm:g} mm, at least "
             f"{100 * s.min_inliers:.0f}% needed): not a hand, or one the template cannot reach", where)
-    kp, conf, digits = _read_off(hand, reg, pts * MIRROR if al.mirrored else pts, al.mirrored, s)
+    kp, conf, digits = _read_off(hand, reg, clouds[al.mirrored][0], al.mirrored, s)
     warnings = []
     other_fits = [f for f, a, _ in probed if a.mirrored != al.mirrored]
     mine = min(f for f, a, _ in probed if a.mirrored == al.mirrored)
