@@ -35,8 +35,10 @@ Solver: Levenberg-Marquardt steps with a fixed damping (``(H + damping diag(H)) 
 traces; the Jacobian is analytic: a keypoint's derivative with respect to the right
 increment of ancestor joint ``j`` about its world axis ``a_ji`` (column i of its posed
 global rotation) is ``a_ji x (p_k - p_j)``, carried to ``w_j`` by the exponential map's
-right Jacobian (:func:`~dhmlite.rig.kinematics.axis_angle_right_jacobian`); the anatomical
-terms are linear (or atan2/asin) in ``R_j`` and differentiate through ``R_j [e_i]_x``.
+right Jacobian (:func:`~dhmlite.rig.kinematics.axis_angle_right_jacobian`'s formula); the
+anatomical terms are linear (or atan2/asin) in ``R_j`` and differentiate through
+``R_j [e_i]_x``. Each step's normal equations are solved by their block structure
+(:func:`fit_pose`).
 :func:`fit_residuals` is the same objective as one plain residual vector, the reference
 the tests hand to ``scipy.optimize.least_squares``.
 
@@ -85,9 +87,10 @@ from dhmlite.rig.hand import (
     tree_levels,
 )
 from dhmlite.rig.kinematics import (
-    axis_angle_right_jacobian,
+    _cross_matrix,
     axis_angle_to_matrix,
     forward_kinematics,
+    homogeneous,
     kabsch_rotation,
 )
 
@@ -131,7 +134,9 @@ class FitSettings:
     """Settings of the fitted solve (module text); defaults in brackets.
 
     Attributes:
-        iterations: Levenberg-Marquardt steps, a fixed count [5].
+        iterations: Levenberg-Marquardt steps, a fixed count [3: on the full studio's 39
+            validation frames 3 steps are as close to the true meshes as 5 or 8, within
+            0.002 mm, and 2 are 0.014 mm farther; ``bench/pose.py --split val``].
         keypoint_sigma: mm, the keypoints' expected noise per axis [2.0].
         hinge_sigma: sine of the tilt of a hinge's flexion axis counted as one sigma [0.02].
         twist_sigma: ``sin(angle) n_x`` of an MCP's axial twist counted as one sigma [0.05].
@@ -146,7 +151,7 @@ class FitSettings:
             observed one (its sigma is ``keypoint_sigma / library_weight``) [0.3].
     """
 
-    iterations: int = 5
+    iterations: int = 3
     keypoint_sigma: float = 2.0
     hinge_sigma: float = 0.02
     twist_sigma: float = 0.05
@@ -340,9 +345,167 @@ def fit_residuals(buf: dict, R0f: torch.Tensor, x: torch.Tensor, keypoints: torc
     return torch.cat([r_kp.reshape(B, -1), r_j.reshape(B, -1), w.reshape(B, -1) / settings.prior_sigma], 1)
 
 
+def _level_order() -> dict:
+    """The fit's skeleton in tree-level order (the wrist; the five digits' first joints;
+    ...; the thumb's tip), every level's parents in the level before, and its block
+    structure (module text, "Solver"). Keys: ``order (22,)`` the joints in level order;
+    ``perm (22,)`` the level-order rows of ``[free joints, other joints]``; ``spans``, per
+    level after the root, ``(start, size, parents)`` with ``parents`` None where each
+    joint's parent has its place in the level before (or that level is one joint), else
+    the start of the run of the level before that holds them; ``parent (21,)`` the parents
+    of the joints after the root and ``paths (22, 21)`` which of them lie on each joint's
+    path from the root (all in level order); per digit (thumb, index, middle, ring,
+    pinky), ``chain5 (5 * 5,)`` the root and the digit's four keypointed joints (base to
+    tip), ``anc (5 * 4,)`` the root and the digit's three free joints (the chain's first
+    three; level order), ``anc_free`` the same as places in :data:`FREE_JOINTS`, and
+    ``chain_kp (5 * 4,)`` the keypoints of the four. A digit's keypoints move with the root
+    (``t`` and the wrist's increment) and with its own three free joints only."""
+    levels = [lv.tolist() for lv in tree_levels(np.asarray(PARENTS))]
+    order = [j for lv in levels for j in lv]
+    at = {j: i for i, j in enumerate(order)}
+    spans, start = [], 1
+    for prev, lv in zip(levels, levels[1:]):
+        par = [prev.index(PARENTS[j]) for j in lv]
+        if len(prev) == 1 or par == list(range(len(lv))):
+            parents = None
+        elif par == list(range(par[0], par[0] + len(lv))):
+            parents = par[0]
+        else:  # pragma: no cover - DeepHandMesh's skeleton has none
+            raise ValueError("the fit's FK needs each level's parents as a run of the level before")
+        spans.append((start, len(lv), parents))
+        start += len(lv)
+    names = ("thumb", *_FINGERS)
+    chain = [j for d in names for j in DIGITS[d][-4:]]
+    free = [FREE_JOINTS.index(j) for d in names for j in DIGITS[d][-4:-1]]
+    assert free == list(range(1, len(FREE_JOINTS))), free  # the wrist, then digit by digit, base to tip
+    rows = [*FREE_JOINTS, *_OTHERS]
+    paths = np.zeros((len(order), len(order) - 1))  # paths[j, k - 1]: joint k (not the root) on j's path
+    for j in order[1:]:
+        a = j
+        while a > 0:
+            paths[at[j], at[a] - 1] = 1.0
+            a = PARENTS[a]
+    root5 = [[order[0], *chain[4 * d:4 * d + 4]] for d in range(len(names))]
+    return {"order": np.array(order), "perm": np.array([rows.index(j) for j in order]), "spans": spans,
+            "parent": np.array([at[PARENTS[j]] for j in order[1:]]), "paths": paths,
+            "chain5": np.array([at[j] for r in root5 for j in r]),
+            "anc": np.array([at[j] for r in root5 for j in r[:4]]),
+            "anc_free": np.array([FREE_JOINTS.index(j) for r in root5 for j in r[:4]]),
+            "chain_kp": np.array([KEYPOINT_TO_JOINT.index(j) for j in chain])}  # fmt: skip
+
+
+_OTHERS_T = torch.as_tensor(_OTHERS)
+_TREE = _level_order()
+_N_DIGITS = len(_TREE["chain_kp"]) // 4
+_WRIST_KP = KEYPOINT_TO_JOINT.index(_J["b_r_wrist"])
+#: ``(4 keypoints, 4 unknowns)``: whether a digit's keypoint (base to tip) moves with the
+#: wrist's rotation (column 0, always) and with each of the digit's free joints above it.
+_CHAIN_MASK = np.concatenate([np.ones((4, 1)), np.tri(4, 3, -1)], 1)
+
+
+def _joint_maps() -> np.ndarray:
+    """``(9, 28)``: the linear parts of :func:`joint_terms` as maps of a rotation's nine
+    entries (row-major): columns 0-6 ``R e_z`` (the hinge, 3), ``(R[2, 1] - R[1, 2]) / 2``
+    (the twist) and ``-R e_x`` (the child bone, 3); then, for each axis ``i``, the same of
+    ``R [e_i]_x``: their derivatives with respect to the right increment about ``e_i``."""
+    E = _E.numpy()
+    q = np.zeros((7, 3, 3))
+    q[0:3, [0, 1, 2], 2] = np.eye(3)
+    q[3, 2, 1], q[3, 1, 2] = 0.5, -0.5
+    q[4:7, [0, 1, 2], 0] = -np.eye(3)
+    # sum_rc a_rc (R E)_rc = sum_rk (a E^T)_rk R_rk
+    return np.concatenate([q.reshape(7, 9)] + [(q @ E[i].T).reshape(7, 9) for i in range(3)], 0).T
+
+
+_JOINT_MAPS = torch.as_tensor(_joint_maps())
+_HINGE_ZERO = torch.tensor([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # e_z of "R e_z - e_z"
+#: ``[e_i]_x`` flattened: ``v @ _CROSS`` is the cross-product matrix of ``v``, row-major.
+_CROSS = _E.reshape(3, 9)
+
+
+def _joint_terms_fast(R: torch.Tensor, maps: torch.Tensor, weights: torch.Tensor, weights_t: torch.Tensor,
+                      lo: torch.Tensor, hi: torch.Tensor, zero: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """:func:`joint_terms` (``r (B, 16, 6)``, ``dr (B, 16, 6, 3)``), its linear parts as one
+    product with :func:`_joint_maps` (``maps``); ``weights_t`` is ``weights[:, :, None]``,
+    ``zero`` :data:`_HINGE_ZERO` (dtype and device of R)."""
+    X = R.flatten(-2) @ maps  # (B, 16, 28)
+    v, dv = X[..., :7], X[..., 7:].unflatten(-1, (3, 7))  # (B, 16, 7), (B, 16, 3i, 7)
+    dx, dy, dz = v[..., 4], v[..., 5], v[..., 6]
+    ddx, ddy, ddz = dv[..., 4], dv[..., 5], dv[..., 6]  # (B, 16, 3i)
+    dzc = dz.clamp(-0.999, 0.999)
+    ang = torch.stack([torch.atan2(dy, -dx), torch.asin(dzc)], -1)  # flexion, abduction (B, 16, 2)
+    d_flex = (dy.unsqueeze(-1) * ddx - dx.unsqueeze(-1) * ddy) / (dx * dx + dy * dy).clamp_min(1e-12).unsqueeze(-1)
+    d_ang = torch.stack([d_flex, ddz * torch.rsqrt(1 - dzc * dzc).unsqueeze(-1)], -2)  # (B, 16, 2, 3i)
+    over, under = ang - hi, lo - ang
+    active = ((over > 0) | (under > 0)).to(R.dtype)
+    r = (torch.cat([v[..., :4], over.clamp_min(0) - under.clamp_min(0)], -1) - zero) * weights
+    dr = torch.cat([dv[..., :4].transpose(-1, -2), d_ang * active.unsqueeze(-1)], -2) * weights_t
+    return r, dr
+
+
+def _exp_and_right_jacobian(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`~dhmlite.rig.kinematics.axis_angle_to_matrix` and
+    :func:`~dhmlite.rig.kinematics.axis_angle_right_jacobian` of ``v (..., 3)`` at once
+    (the same formulas, their common factors computed once)."""
+    t2 = (v * v).sum(-1, keepdim=True).unsqueeze(-1)
+    t = t2.sqrt()
+    a = torch.sinc(t / torch.pi)  # sin(t) / t
+    b = 0.5 * torch.sinc(t / (2 * torch.pi)) ** 2  # (1 - cos t) / t^2 = 2 sin^2(t / 2) / t^2
+    t2s = t2.clamp_min(1e-8)  # read only where t2 >= 1e-8: below, the series
+    c = torch.where(t2 < 1e-8, 1.0 / 6 - t2 / 120, (t2s.sqrt() - a * t) / (t2s * t2s.sqrt()))  # (t - sin t) / t^3
+    K = (v @ _CROSS.to(v)).unflatten(-1, (3, 3))
+    K2 = K @ K
+    eye = torch.eye(3, dtype=v.dtype, device=v.device)
+    return eye + a * K + b * K2, eye - b * K + c * K2
+
+
+def _cholesky_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``A^-1 b`` for symmetric positive definite ``A (..., n, n)``: Cholesky, then two
+    triangular solves (at batch 1, a third cheaper than ``torch.cholesky_solve``)."""
+    L = torch.linalg.cholesky_ex(A)[0]
+    return torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
+
+
+class _Kinematics:
+    """FK of the fit's skeleton (the bind's local rotations, bones of the subject's
+    lengths) in :data:`_TREE`'s level order: ``(Rf (B, 16, 3, 3), t (B, 3))`` -> global
+    rotations ``(B, 22, 3, 3)``, level by level, and positions ``(B, 22, 3)``, the root
+    plus the sum of the bones on each joint's path (one product with ``paths``), with the
+    local rotations ``Rf`` at the free joints and I elsewhere."""
+
+    def __init__(self, buf: dict, lengths: torch.Tensor):
+        dev = lengths.device
+        rot = buf["fit_bind_rot_local"]
+        self.rot_free, self.rot_others = rot[_FREE_T.to(dev)], rot[_OTHERS_T.to(dev)]
+        self.perm = torch.as_tensor(_TREE["perm"], device=dev)
+        order = torch.as_tensor(_TREE["order"][1:], device=dev)
+        self.bones = (buf["fit_bone_dirs"] * lengths[:, None])[order, :, None]  # (21, 3, 1)
+        self.parent = torch.as_tensor(_TREE["parent"], device=dev)
+        self.paths = torch.as_tensor(_TREE["paths"], dtype=lengths.dtype, device=dev)
+
+    def __call__(self, Rf: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B = Rf.shape[0]
+        local = torch.cat([self.rot_free @ Rf, self.rot_others.expand(B, -1, 3, 3)], 1).index_select(1, self.perm)
+        rots = [local.narrow(1, 0, 1)]
+        for start, n, parents in _TREE["spans"]:
+            rots.append((rots[-1] if parents is None else rots[-1].narrow(1, parents, n)) @ local.narrow(1, start, n))
+        rot = torch.cat(rots, 1)
+        bones = (rot.index_select(1, self.parent) @ self.bones).squeeze(-1)  # (B, 21, 3) in the world
+        return rot, t.unsqueeze(1) + self.paths @ bones
+
+
 def fit_pose(buf: dict, R0: torch.Tensor, root0: torch.Tensor, keypoints: torch.Tensor, valid: torch.Tensor,
              lengths: torch.Tensor, settings: FitSettings, iterations: int | None = None):  # fmt: skip
     """Levenberg-Marquardt from the closed form (module text).
+
+    Each step solves the damped normal equations of all 51 unknowns exactly, by their block
+    structure: a digit's keypoints and anatomical terms involve the root's six unknowns
+    (``t`` and the wrist's increment) and the digit's own nine only, so the system is an
+    arrow of five ``9 x 9`` digit blocks and a ``6 x 6`` root block, solved by Cholesky and
+    the root's Schur complement instead of one dense ``51 x 51`` solve (the dense step is
+    the reference in the tests). FK runs by tree level and the joint terms' linear parts
+    are one product (:func:`_joint_terms_fast`): at batch 1 the cost is the number of small
+    ops, traced (:meth:`dhmlite.runtime.fast.FastDecoder.solve_graph`) or eager.
 
     Args:
         buf: the solver's fit buffers; R0: ``(B, 22, 3, 3)`` closed-form local rotations;
@@ -357,47 +520,72 @@ def fit_pose(buf: dict, R0: torch.Tensor, root0: torch.Tensor, keypoints: torch.
         transforms (joints ``G[..., :3, 3]``, root included).
     """
     B, dt, dev = keypoints.shape[0], keypoints.dtype, keypoints.device
-    F = len(FREE_JOINTS)
-    bl = _bind_local(buf, lengths)
+    F, D = len(FREE_JOINTS), _N_DIGITS
+    s = settings
+    fk = _Kinematics(buf, lengths)
+    chain5, anc, anc_free, chain_kp = (torch.as_tensor(_TREE[k], device=dev)
+                                       for k in ("chain5", "anc", "anc_free", "chain_kp"))  # fmt: skip
     R0f = R0[:, _FREE_T.to(dev)]
     t, w = root0, torch.zeros(B, F, 3, dtype=dt, device=dev)
-    s = settings
-    vk = valid.to(dt)[..., None, None] / s.keypoint_sigma  # (B, 21, 1, 1)
-    desc = buf["fit_desc"][None, :, :, None, None]  # (1, 21, 16, 1, 1)
-    E = _E.to(dt).to(dev)
+    vk = valid.to(dt) / s.keypoint_sigma  # (B, 21) each keypoint's weight on its residual
+    kp_chain, v_chain = keypoints[:, chain_kp].view(B, D, 4, 3), vk[:, chain_kp].view(B, D, 4, 1)
+    kp_wrist, v_wrist2 = keypoints[:, _WRIST_KP], vk[:, _WRIST_KP, None] ** 2
     eye3 = torch.eye(3, dtype=dt, device=dev)
-    eyeF = torch.eye(F, dtype=dt, device=dev)
+    # constant over the steps: the digits' keypoint Jacobian with respect to t, the mask of
+    # the unknowns that move each keypoint (times its weight), the wrist keypoint's block
+    J_t = (v_chain.unsqueeze(-1) * eye3).reshape(B, D, 12, 3)
+    mask = (torch.as_tensor(_CHAIN_MASK, dtype=dt, device=dev) * v_chain)[..., None, None]  # (B, D, 4k, 4a, 1, 1)
+    H_t = torch.nn.functional.pad(v_wrist2.unsqueeze(-1) * eye3, (0, 3, 0, 3))  # (B, 6, 6)
+    maps, zero = _JOINT_MAPS.to(dt).to(dev), _HINGE_ZERO.to(dt).to(dev)
+    weights, lo, hi = buf["fit_weights"], buf["fit_lo"], buf["fit_hi"]
+    weights_t = weights.unsqueeze(-1)
     prior = 1.0 / s.prior_sigma**2
-    kp_index, free = _KP_T.to(dev), _FREE_T.to(dev)
-    n = s.iterations if iterations is None else iterations
-    Rf, G = _forward(buf, R0f, t, w, bl)
-    for _ in range(n):
-        p = G[..., :3, 3]
-        pk, pf, axes = p[:, kp_index], p[:, free], G[:, free, :3, :3]  # axes (B, 16, 3c, 3i)
-        r_kp = (pk - keypoints) * vk[..., 0]  # (B, 21, 3)
-        # dp_k / dd_fi = a_fi x (p_k - p_f), a_fi = column i of f's global rotation
-        diff = (pk[:, :, None] - pf[:, None])[:, :, :, None, :]  # (B, 21, 16, 1, 3)
-        a = axes.transpose(-1, -2)[:, None]  # (B, 1, 16, 3i, 3)
-        Jd = torch.linalg.cross(a.expand(-1, N_KEYPOINTS, -1, -1, -1), diff.expand(-1, -1, -1, 3, -1), dim=-1)
-        Jr = axis_angle_right_jacobian(w)  # (B, 16, 3, 3)
-        Jw = torch.einsum("bkfic,bfij->bkcfj", Jd * desc * vk[..., None], Jr).reshape(B, 3 * N_KEYPOINTS, 3 * F)
-        Jt = (vk * eye3).expand(B, N_KEYPOINTS, 3, 3).reshape(B, 3 * N_KEYPOINTS, 3)
-        J = torch.cat([Jt, Jw], 2)  # (B, 63, 51)
-        H = J.transpose(1, 2) @ J
-        g = (J.transpose(1, 2) @ r_kp.reshape(B, -1, 1))[..., 0]
-        r_j, dr_j = joint_terms(Rf, buf["fit_weights"], buf["fit_lo"], buf["fit_hi"], E)
-        Jj = dr_j @ Jr  # (B, 16, 6, 3)
-        Hj = Jj.transpose(-1, -2) @ Jj + prior * eye3
-        gj = (Jj.transpose(-1, -2) @ r_j[..., None])[..., 0] + prior * w
-        Hbd = torch.einsum("bfij,fg->bfigj", Hj, eyeF).reshape(B, 3 * F, 3 * F)
-        H = H + torch.nn.functional.pad(Hbd, (3, 0, 3, 0))
-        g = g + torch.nn.functional.pad(gj.reshape(B, -1), (3, 0))
-        H = H + torch.diag_embed(H.diagonal(dim1=-2, dim2=-1) * s.damping)
-        step = torch.linalg.solve(H, -g)
-        t = t + step[:, :3]
-        w = w + step[:, 3:].reshape(B, F, 3)
-        Rf, G = _forward(buf, R0f, t, w, bl)
-    return _full_rotations(Rf), G
+    prior_eye, block_eye = prior * eye3, eye3[:, :, None, None]
+    scale = 1.0 + s.damping
+    Rf, Jr = R0f, None  # at w = 0 the right Jacobian is I
+    rot, pos = fk(Rf, t)
+    for _ in range(s.iterations if iterations is None else iterations):
+        # keypoints: residuals and, per digit, the Jacobian of its 4 keypoints with respect
+        # to [t, the wrist's increment, its 3 joints' increments] (B, D, 12, 15)
+        p5 = pos.index_select(1, chain5).view(B, D, 5, 3)  # the root, then the digit's keypointed joints
+        p_chain, p_anc = p5.narrow(2, 1, 4), p5.narrow(2, 0, 4)
+        r_chain = ((p_chain - kp_chain) * v_chain).view(B, D, 12, 1)
+        # column j of M: the world axis that w_aj turns about; of dp_k / dw_a: m_aj x (p_k - p_a)
+        M = rot.index_select(1, anc)
+        M = (M if Jr is None else M @ Jr.index_select(1, anc_free)).view(B, D, 4, 3, 3)
+        d = (p_chain.unsqueeze(3) - p_anc.unsqueeze(2)).unsqueeze(-2)  # (B, D, 4k, 4a, 1, 3)
+        Jw = torch.linalg.cross(M.transpose(-1, -2).unsqueeze(2), d, dim=-1) * mask
+        J = torch.cat([J_t, Jw.permute(0, 1, 2, 5, 3, 4).reshape(B, D, 12, 12)], -1)
+        Jt = J.transpose(-1, -2)
+        H_dig, g_dig = Jt @ J, Jt @ r_chain  # (B, D, 15, 15), (B, D, 15, 1)
+        # anatomy and prior, per joint (B, 16, 3, 3)
+        r_j, dr_j = _joint_terms_fast(Rf, maps, weights, weights_t, lo, hi, zero)
+        Jj = dr_j if Jr is None else dr_j @ Jr
+        Jjt = Jj.transpose(-1, -2)
+        H_j = Jjt @ Jj + prior_eye
+        g_j = (Jjt @ r_j.unsqueeze(-1)).squeeze(-1) + prior * w
+        # the arrow: root block (B, 6, 6), root-digit blocks (B, D, 6, 9), digit blocks (B, D, 9, 9)
+        H_r, H_d = H_dig.narrow(-2, 0, 6), H_dig.narrow(-2, 6, 9)
+        H_rr = H_r.narrow(-1, 0, 6).sum(1) + H_t + torch.nn.functional.pad(H_j.select(1, 0), (3, 0, 3, 0))
+        g_r = g_dig.narrow(-2, 0, 6).sum(1) + torch.cat([(t - kp_wrist) * v_wrist2, g_j.select(1, 0)], -1).unsqueeze(-1)
+        H_rd = H_r.narrow(-1, 6, 9)
+        H_jd = (H_j.narrow(1, 1, F - 1).view(B, D, 3, 1, 3, 3) * block_eye).transpose(3, 4)  # block diagonal
+        H_dd = H_d.narrow(-1, 6, 9) + H_jd.reshape(B, D, 9, 9)
+        g_d = g_dig.narrow(-2, 6, 9) + g_j.narrow(1, 1, F - 1).reshape(B, D, 9, 1)
+        H_rr.diagonal(dim1=-2, dim2=-1).mul_(scale)  # LM damping: diag(H) (1 + damping)
+        H_dd.diagonal(dim1=-2, dim2=-1).mul_(scale)
+        Y = _cholesky_solve(H_dd, torch.cat([H_rd.transpose(-1, -2), g_d], -1))
+        Y_r, Y_g = Y.narrow(-1, 0, 6), Y.narrow(-1, 6, 1)  # (B, D, 9, 6), (B, D, 9, 1)
+        S = H_rr - (H_rd @ Y_r).sum(1)  # the root's Schur complement
+        x_r = _cholesky_solve(S, g_r - (H_rd @ Y_g).sum(1))  # (B, 6, 1)
+        x_d = Y_g - Y_r @ x_r.unsqueeze(1)  # (B, D, 9, 1)
+        t = t - x_r.narrow(1, 0, 3).squeeze(-1)
+        w = w - torch.cat([x_r.narrow(1, 3, 3).view(B, 1, 3), x_d.view(B, F - 1, 3)], 1)
+        Ew, Jr = _exp_and_right_jacobian(w)
+        Rf = R0f @ Ew
+        rot, pos = fk(Rf, t)
+    unlevel = torch.as_tensor(np.argsort(_TREE["order"]), device=dev)
+    return _full_rotations(Rf), homogeneous(rot.index_select(1, unlevel), pos.index_select(1, unlevel))
 
 
 def _kabsch_weighted(src: torch.Tensor, dst: torch.Tensor, weight: torch.Tensor):

@@ -39,14 +39,15 @@ def anatomical_pose(n: int, seed: int = 0, root_scale: float = 100.0):
 
 
 def test_exact_keypoints_of_an_anatomical_pose_give_that_pose(hand):
-    """Every term but the prior is zero at the true pose. With a negligible prior the fit
-    returns it; with the default prior (1 rad) it stays a little on the closed form's side
+    """Every term but the prior is zero at the true pose. With a negligible prior the fit,
+    run to convergence, returns it; with the default prior (1 rad) it stays a little on the closed form's side
     where the closed form is off: the MCPs' and the thumb's twist (the closed form puts
     abduction before flexion, the pose is a twist-free swing), by far less than the closed
     form."""
     R, root = anatomical_pose(16)
     kp, joints = pose_keypoints(hand, R, root)
-    pose = PoseSolver(hand, dtype=F64, method="fit", fit=FitSettings(prior_sigma=100.0))(kp)
+    # converged (10 steps; the default 3 stop within 0.02 degrees of it)
+    pose = PoseSolver(hand, dtype=F64, method="fit", fit=FitSettings(prior_sigma=100.0, iterations=10))(kp)
     err = rotation_angle(pose.rotations, torch.as_tensor(R))
     assert err.max() < 1e-3, f"max rotation error {err.max():.3g} deg at joint {int(err.max(0).values.argmax())}"
     assert (pose.joints - joints).norm(dim=-1).max() < 1e-4
@@ -298,3 +299,102 @@ def test_a_pose_library_recovers_what_the_keypoints_leave_unobserved(hand):
     assert torch.equal(closed.rotations, ref.rotations)
     with pytest.raises(InputError, match="library"):
         PoseSolver(hand, method="fit", library=np.zeros((3, 20, 3)))
+
+
+def dense_fit_pose(buf, R0, root0, keypoints, valid, lengths, settings, iterations):
+    """The fit's Levenberg-Marquardt step written plainly: every keypoint's Jacobian with
+    respect to all 51 unknowns, one dense ``51 x 51`` normal-equation solve per step, FK
+    by :func:`dhmlite.rig.kinematics.forward_kinematics`, the anatomy rows by
+    :func:`joint_terms`. The reference of :func:`dhmlite.pose.fit.fit_pose`'s block solve."""
+    from dhmlite.pose.fit import _bind_local, _forward, joint_terms
+    from dhmlite.rig.hand import N_KEYPOINTS
+
+    B, dt = keypoints.shape[0], keypoints.dtype
+    F = len(FREE_JOINTS)
+    bl = _bind_local(buf, lengths)
+    free, kp_index = list(FREE_JOINTS), list(KEYPOINT_TO_JOINT)
+    R0f = R0[:, free]
+    t, w = root0, torch.zeros(B, F, 3, dtype=dt)
+    vk = valid.to(dt)[..., None, None] / settings.keypoint_sigma
+    desc = buf["fit_desc"][None, :, :, None, None]
+    eye3 = torch.eye(3, dtype=dt)
+    prior = 1.0 / settings.prior_sigma**2
+    Rf, G = _forward(buf, R0f, t, w, bl)
+    for _ in range(iterations):
+        p = G[..., :3, 3]
+        pk, pf, axes = p[:, kp_index], p[:, free], G[:, free, :3, :3]
+        r_kp = (pk - keypoints) * vk[..., 0]
+        diff = (pk[:, :, None] - pf[:, None])[:, :, :, None, :]
+        a = axes.transpose(-1, -2)[:, None]
+        Jd = torch.linalg.cross(a.expand(-1, N_KEYPOINTS, -1, -1, -1), diff.expand(-1, -1, -1, 3, -1), dim=-1)
+        Jr = axis_angle_right_jacobian(w)
+        Jw = torch.einsum("bkfic,bfij->bkcfj", Jd * desc * vk[..., None], Jr).reshape(B, 3 * N_KEYPOINTS, 3 * F)
+        Jt = (vk * eye3).expand(B, N_KEYPOINTS, 3, 3).reshape(B, 3 * N_KEYPOINTS, 3)
+        J = torch.cat([Jt, Jw], 2)
+        H = J.transpose(1, 2) @ J
+        g = (J.transpose(1, 2) @ r_kp.reshape(B, -1, 1))[..., 0]
+        r_j, dr_j = joint_terms(Rf, buf["fit_weights"], buf["fit_lo"], buf["fit_hi"])
+        Jj = dr_j @ Jr
+        Hj = Jj.transpose(-1, -2) @ Jj + prior * eye3
+        gj = (Jj.transpose(-1, -2) @ r_j[..., None])[..., 0] + prior * w
+        for f in range(F):
+            H[:, 3 + 3 * f:6 + 3 * f, 3 + 3 * f:6 + 3 * f] += Hj[:, f]
+        g[:, 3:] += gj.reshape(B, -1)
+        H = H + torch.diag_embed(H.diagonal(dim1=-2, dim2=-1) * settings.damping)
+        step = torch.linalg.solve(H, -g)
+        t = t + step[:, :3]
+        w = w + step[:, 3:].reshape(B, F, 3)
+        Rf, G = _forward(buf, R0f, t, w, bl)
+    return Rf, G
+
+
+@pytest.mark.parametrize("iterations", [1, 3, 5])
+def test_block_solve_equals_the_dense_step(hand, iterations):
+    """fit_pose's arrow-structured solve (digit blocks, the root's Schur complement) and
+    tree-level FK give the dense step's iterates: noisy keypoints, a keypoint left out and
+    one weighted down, the anatomy's limits active on some joints."""
+    from dhmlite.pose.fit import fit_pose
+
+    R, root = anatomical_pose(6, seed=11)
+    kp, _ = pose_keypoints(hand, R, root)
+    kp = kp + torch.as_tensor(np.random.default_rng(5).normal(size=kp.shape)) * 3.0
+    weight = torch.ones(6, 21, dtype=F64)
+    weight[0, KEYPOINT_NAMES.index("b_r_index2")] = 0.0
+    weight[2, KEYPOINT_NAMES.index("b_r_thumb3")] = 0.3
+    settings = FitSettings(iterations=iterations)
+    solver = PoseSolver(hand, dtype=F64, method="fit", fit=settings)
+    closed = PoseSolver(hand, dtype=F64)(kp)
+    buf, L = solver.fit_buffers(), solver.fit_lengths
+    R_new, G_new = fit_pose(buf, closed.rotations, closed.root, kp, weight, L, settings)
+    Rf_ref, G_ref = dense_fit_pose(buf, closed.rotations, closed.root, kp, weight, L, settings, iterations)
+    assert torch.allclose(R_new[:, list(FREE_JOINTS)], Rf_ref, atol=1e-10)
+    assert torch.allclose(G_new, G_ref, atol=1e-8)
+    # the step moved the pose (the comparison is not of two starts)
+    assert (G_ref[..., :3, 3] - closed.joints).norm(dim=-1).max() > 0.5
+
+
+def test_joint_terms_fast_against_joint_terms():
+    """The anatomy rows as one product (``_joint_terms_fast``) against :func:`joint_terms`:
+    values and derivatives, on rotations that put joints beyond their limits."""
+    from dhmlite.pose.fit import _HINGE_ZERO, _JOINT_MAPS, _joint_terms_fast, _joint_weights, joint_terms
+
+    R = torch.as_tensor(Rotation.random(4 * 16, random_state=1).as_matrix()).view(4, 16, 3, 3)
+    w, lo, hi = (torch.as_tensor(a) for a in _joint_weights(FitSettings()))
+    r_ref, dr_ref = joint_terms(R, w, lo, hi)
+    r, dr = _joint_terms_fast(R, _JOINT_MAPS.to(F64), w, w[..., None], lo, hi, _HINGE_ZERO.to(F64))
+    assert (r_ref[..., 4:] != 0).float().mean() > 0.2  # limits active on many joints
+    assert torch.allclose(r, r_ref, atol=1e-12) and torch.allclose(dr, dr_ref, atol=1e-9)
+
+
+def test_exp_and_right_jacobian_against_the_kinematics_functions():
+    """``_exp_and_right_jacobian`` against ``axis_angle_to_matrix`` and
+    ``axis_angle_right_jacobian``, at zero, tiny and ordinary angles."""
+    from dhmlite.pose.fit import _exp_and_right_jacobian
+
+    v = torch.as_tensor(np.random.default_rng(2).normal(size=(64, 3)) * 1.3)
+    v[0], v[1], v[2] = 0.0, 1e-6, 3e-4
+    R, Jr = _exp_and_right_jacobian(v)
+    assert torch.allclose(R, axis_angle_to_matrix(v), atol=1e-13)
+    assert torch.allclose(Jr, axis_angle_right_jacobian(v), atol=1e-11)
+    R32, Jr32 = _exp_and_right_jacobian(v.float())
+    assert torch.allclose(R32.double(), R, atol=1e-6) and torch.allclose(Jr32.double(), Jr, atol=1e-5)
