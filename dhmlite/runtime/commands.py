@@ -272,7 +272,7 @@ def register(sub, formatter):
             "keypoint noise (bench/filter.py); a noisier or faster source may want others.\n\n"
             "Pose solve (--pose-solve): closed, the paper's closed form (fast, the default); fit,\n"
             "least squares of the keypoints with the hand's joint limits on top of it (more\n"
-            "accurate on noisy keypoints, some 15 ms a frame instead of 0.2). With fit, a\n"
+            "accurate on noisy keypoints, some 1.5 ms more a frame). With fit, a\n"
             "frame's missing keypoints (NaN in a stream) are filled from the nearest of the\n"
             "training poses the run keeps (RUN/pose_library.npy) and left to the fit.\n\n"
             "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"

@@ -35,6 +35,7 @@ Not thread-safe: one FastDecoder per thread (workspaces are shared between calls
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass
 
@@ -52,6 +53,11 @@ from dhmlite.runtime import PRECISIONS
 #: Run :meth:`FastDecoder.from_keypoints`'s pose solve as a TorchScript graph
 #: (:meth:`FastDecoder.solve_graph`); False: the eager solve.
 TRACE_SOLVE = True
+#: Up to this batch size :meth:`FastDecoder.from_keypoints` runs the pose solve on one
+#: thread (torch's pool set to 1 for the solve and back): its hundreds of tiny ops each
+#: cost more to hand to a second thread than they take (a 9 x 9 Cholesky factorisation,
+#: 7.8 us on one thread, took 37 us on two with passive OpenMP workers; 2-core AMD EPYC).
+SOLVE_ONE_THREAD_BATCH = 16
 #: Frames skinned together: their blended transforms (8 x 12 x V floats, 4.8 MB for the
 #: studio's 12.5k vertices) stay in cache between the product and the multiply-adds.
 #: Measured on 2 cores at batch 64: 0.080 ms per frame against 0.099 for the whole batch
@@ -516,8 +522,8 @@ class FastDecoder(nn.Module):
     def pose_solve(self) -> str:
         """How keypoints are solved to poses: ``"closed"`` (default; the paper's closed form,
         traced: :meth:`solve_graph`) or ``"fit"`` (``PoseSolver(method="fit")``, least
-        squares of the keypoints with joint limits on top of it, eager: some 15 ms a frame
-        against 0.2 at batch 1 on 2 cores). Settable."""
+        squares of the keypoints with joint limits on top of it, traced too: at batch 1 about
+        1.8 ms a frame against 0.4, on one thread of a 2-core AMD EPYC). Settable."""
         return self._pose_solve
 
     @pose_solve.setter
@@ -528,6 +534,7 @@ class FastDecoder(nn.Module):
             raise InputError(f"expected one of {POSE_METHODS}, got {method!r}", "pose_solve")
         if method != self._pose_solve:
             self._solver = None
+            self._graphs = {}
         self._pose_solve = method
 
     @property
@@ -542,6 +549,7 @@ class FastDecoder(nn.Module):
     def pose_library(self, library) -> None:
         self._pose_library = None if library is None else np.asarray(library, dtype=np.float32)
         self._solver = None
+        self._graphs = {}
 
     def pose_solver(self):
         """The :class:`dhmlite.pose.solver.PoseSolver` for this decoder's skeleton, of method
@@ -574,23 +582,25 @@ class FastDecoder(nn.Module):
         keypoints of the other hand than ``side`` raise :class:`InputError`
         (:meth:`dhmlite.pose.solver.PoseSolver.check_side`).
 
-        The closed-form pose solve runs as a traced graph (:meth:`solve_graph`) where it
-        can: the same ops as :meth:`solve`, without Python between them; the fit
-        (:attr:`pose_solve` ``"fit"``) runs eagerly."""
+        The pose solve (either :attr:`pose_solve`) runs as a traced graph
+        (:meth:`solve_graph`) where every keypoint is finite: the same ops as :meth:`solve`,
+        without Python between them; a frame with missing keypoints (NaN rows, filled first)
+        is solved eagerly."""
         with torch.inference_mode():
             kp = self._keypoints(keypoints)
             graph = None
-            if self.pose_solve == "closed" and side in ("right", "left") and bool(torch.isfinite(kp).all()):
+            if side in ("right", "left") and bool(torch.isfinite(kp).all()):
                 graph = self.solve_graph(kp.shape[0])
-            if graph is None:  # the eager solver; it names a bad side, a frame with NaN or of the other hand
-                pose = self.pose_solver()(kp, self.bone_lengths, side=side)
-                quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
-            else:
-                from dhmlite.pose.solver import mirror_points
+            with _one_thread(kp.shape[0] <= SOLVE_ONE_THREAD_BATCH and kp.device.type == "cpu"):
+                if graph is None:  # the eager solver; it names a bad side, a frame with NaN or of the other hand
+                    pose = self.pose_solver()(kp, self.bone_lengths, side=side)
+                    quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
+                else:
+                    from dhmlite.pose.solver import mirror_points
 
-                self.pose_solver().check_side(kp, side)  # the graph has no branches: refuse the other hand here
-                mirrored = side == "left"
-                quaternions, root = graph(mirror_points(kp) if mirrored else kp)
+                    self.pose_solver().check_side(kp, side)  # the graph has no branches: refuse the other hand here
+                    mirrored = side == "left"
+                    quaternions, root = graph(mirror_points(kp) if mirrored else kp)
             verts = self._decode(quaternions, root, out)
             if mirrored:
                 verts[..., 0].neg_()
@@ -599,8 +609,8 @@ class FastDecoder(nn.Module):
     def solve_graph(self, batch: int):
         """The fused pose solve (keypoints ``(batch, 21, 3)`` -> quaternions, root), bone
         lengths normalised to this decoder's, traced and frozen by TorchScript for this
-        batch size on first use (kept for a few sizes). At batch 1 on 2 cores it takes
-        0.13 ms against 0.23 ms eager: the solve is some 70 small ops, and eager torch
+        batch size on first use (kept for a few sizes), for either :attr:`pose_solve`: the
+        closed form is some 70 small ops and the fit some 200 more a step, and eager torch
         pays Python and dispatch for each. None where tracing is off (:data:`TRACE_SOLVE`)
         or failed (a warning says why; the eager solve is used)."""
         if not TRACE_SOLVE or self._trace_failed:
@@ -649,6 +659,20 @@ class FastDecoder(nn.Module):
                 f"skinning={self.skinning!r}")
 
 
+@contextlib.contextmanager
+def _one_thread(on: bool = True):
+    """torch's intra-op pool at one thread inside the block (where ``on``), as it was after."""
+    n = torch.get_num_threads()
+    if not on or n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
 class _SolveGraph(nn.Module):
     """The fused pose solve as a module of tensors in, tensors out (what the tracer takes):
     ``keypoints (B, 21, 3)`` -> ``(quaternions (B, J, 4), root (B, 3))``."""
@@ -658,8 +682,8 @@ class _SolveGraph(nn.Module):
         self.solver = solver
         self.register_buffer("bone_lengths", bone_lengths)
 
-    def forward(self, keypoints):
-        pose = self.solver._solve(keypoints, self.bone_lengths, False)
+    def forward(self, keypoints):  # every keypoint valid: no fill, and the side is checked outside
+        pose = self.solver._solve_any(keypoints, self.bone_lengths, False, None, "right", True)
         return pose.quaternions, pose.root
 
 

@@ -266,10 +266,11 @@ def test_from_keypoints_matches_pose_solver_then_decoder(small_decoder, gen):
     assert (left * mirror - got).abs().max() < 1e-3
 
 
-def test_traced_pose_solve_is_the_eager_solve(small_decoder, gen, monkeypatch):
+@pytest.mark.parametrize("method", ["closed", "fit"])
+def test_traced_pose_solve_is_the_eager_solve(small_decoder, gen, monkeypatch, method):
     import dhmlite.runtime.fast as runtime
 
-    fast = FastDecoder.from_decoder(small_decoder)
+    fast = FastDecoder.from_decoder(small_decoder, pose_solve=method)
     q = random_quaternions(6, 22, 0.5, gen)
     kp = keypoints_of(small_decoder, q, torch.randn(6, 3, generator=gen) * 10).float()
     kp = kp + torch.randn(kp.shape, generator=gen)  # noisy keypoints: not a fixed point of the solve
@@ -286,11 +287,23 @@ def test_traced_pose_solve_is_the_eager_solve(small_decoder, gen, monkeypatch):
         monkeypatch.setattr(runtime, "TRACE_SOLVE", True)
         assert (got - ref).abs().max() < 1e-4
     assert len(fast._graphs) == 2  # one graph per batch size, reused
-    # a NaN frame still gets the solver's error, naming the keypoints
+    # the small-batch solve runs on one thread and gives the pool back as it was
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        fast.from_keypoints(kp[:1])
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    # a NaN frame: the closed form's error, naming the keypoints; the fit leaves the
+    # keypoint out (eagerly: filled, then fitted from the others)
     bad = kp[:2].clone()
     bad[1, 4, 0] = float("nan")
-    with pytest.raises(InputError, match="keypoints"):
-        fast.from_keypoints(bad)
+    if method == "closed":
+        with pytest.raises(InputError, match="keypoints"):
+            fast.from_keypoints(bad)
+    else:
+        assert torch.isfinite(fast.from_keypoints(bad)).all()
 
 
 def test_bf16_moves_vertices_less_than_0_05_mm(small_hand):
