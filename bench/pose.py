@@ -1,11 +1,12 @@
 """Benchmark and accuracy report of the pose solver (21 keypoints -> 22 local rotations).
 
     python bench/pose.py [--studio DIR] [--real DIR] [--repeats 200] [--threads 1 2] [--skip-timing]
+    python bench/pose.py --studio DIR --split val --fit-iterations 2 3 5   # choose the fit's steps
 
 Timing: one frame and 1000 frames batched (float32, CPU), median of ``--repeats`` calls
 per thread count, for the full ``Pose`` (rotations, quaternions, joints; the fused path)
 and for the step-by-step reference it is tested against (SVD palm fit); the fitted solve
-(``PoseSolver(method="fit")``, its default 5 steps) and the closed form beside it at one
+(``PoseSolver(method="fit")``, its default 3 steps) and the closed form beside it at one
 frame and 64; wall time, and for one thread also the thread's CPU time (what a call
 costs when the shared machine does not preempt it). On a busy machine two intra-op
 threads oversubscribe the cores; prefer ``torch.set_num_threads(1)`` there.
@@ -46,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dhmlite.pose.fit import FitSettings
 from dhmlite.pose.solver import (
     DIGIT_JOINTS,
     PoseSolver,
@@ -207,11 +209,13 @@ def fit_timing(hand: HandModel, repeats: int, threads: list[int]) -> dict:
     return out
 
 
-def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int = 5) -> dict:
-    """The true hand posed by the solved poses of the test frames vs the true meshes (mean
-    vertex error, mm): closed form, fit, and fit with the subject's training keypoints as
-    its pose library; all keypoints, and ``drop`` of 21 dropped at random per frame in each
-    of ``draws`` draws (seed ``seed``; the same masks for every method)."""
+def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int = 5, split: str = "test",
+                        fit: FitSettings | None = None) -> dict:  # fmt: skip
+    """The true hand posed by the solved poses of the ``split`` frames (``"test"``, or
+    ``"val"`` to choose settings) vs the true meshes (mean vertex error, mm): closed form,
+    fit (settings ``fit``, default FitSettings()), and fit with the subject's training
+    keypoints as its pose library; all keypoints, and ``drop`` of 21 dropped at random per
+    frame in each of ``draws`` draws (seed ``seed``; the same masks for every method)."""
     from dhmlite.io import load_hand_model, load_mesh, load_subject
     from dhmlite.pose import fit_skeleton
     from dhmlite.rig.kinematics import pose_mesh
@@ -219,7 +223,7 @@ def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int =
 
     hand = load_hand_model(folder / "hand_model")
     subject = load_subject(folder)
-    train, test = subject.split("train"), subject.split("test")
+    train, test = subject.split("train"), subject.split(split)
     L = mean_bone_lengths(torch.as_tensor(np.stack([f.keypoints for f in train])), hand,
                           valid=np.stack([f.valid for f in train]))  # fmt: skip
     library = np.stack([f.keypoints for f in train if np.all(f.valid)])
@@ -238,7 +242,8 @@ def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int =
     def err(R, root):
         return float(np.linalg.norm(pose_mesh(t, R, root, verts=rest).numpy() - truth, axis=-1).mean())
 
-    out = {"frames": len(test), "dropped": drop, "draws": draws, "library_poses": len(library),
+    out = {"frames": len(test), "split": split, "dropped": drop, "draws": draws, "library_poses": len(library),
+           "fit_iterations": (fit or FitSettings()).iterations,
            "true_poses": err(R_true, root_true)}  # fmt: skip
     # the skeleton a run poses (train's default skeleton = "fit": the template's joints fitted
     # to the training keypoints, dhmlite.pose.fit_skeleton), beside the paper's mean lengths
@@ -249,7 +254,7 @@ def studio_vertex_error(folder: Path, drop: int = 3, seed: int = 0, draws: int =
             ("fit, fitted skeleton", "fit", None, fitted, Lf),
             ("fit+library, fitted skeleton", "fit", library, fitted, Lf))  # fmt: skip
     for name, method, lib, h, bl in rows:
-        s = PoseSolver(h, dtype=torch.float64, method=method, library=lib)
+        s = PoseSolver(h, dtype=torch.float64, method=method, library=lib, fit=fit)
         full = s(kp, bl)
         dropped = [s(kp, bl, valid=v) for v in masks]
         out[name] = {"full": err(full.rotations, full.root),
@@ -284,6 +289,10 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--bend-range", type=float, nargs=2, default=(20.0, 35.0), help="degrees, PoseSolver's")
+    ap.add_argument("--split", choices=("test", "val"), default="test",
+                    help="the studio frames of the vertex-error table (val: for choosing settings)")
+    ap.add_argument("--fit-iterations", type=int, nargs="+", default=None, metavar="N",
+                    help="the fit's Levenberg-Marquardt steps; several: one table each (default: FitSettings')")
     args = ap.parse_args(argv)
     result = {}
     hand = template_hand(args.studio)
@@ -304,9 +313,15 @@ def main(argv=None) -> int:
                 print(f"{name:10s} {key:24s} {m['mean']:7.3f} {m['median']:7.3f} {m['p95']:7.3f} {m['max']:7.3f}")
             print(f"{name:10s} rotation err per digit  " + "  ".join(
                 f"{d} {v:.2f}" for d, v in s[name]["rotation_err_deg_per_digit"].items()))  # fmt: skip
-    if args.studio is not None and (args.studio / "truth" / "rest.ply").exists():
-        result["vertex_error"] = v = studio_vertex_error(args.studio)
-        print(f"\ntrue hand at the solved poses vs its true meshes ({v['frames']} test frames), mean mm")
+    has_truth = args.studio is not None and (args.studio / "truth" / "rest.ply").exists()
+    for n in (args.fit_iterations or [None]) if has_truth else ():
+        v = studio_vertex_error(args.studio, split=args.split, fit=None if n is None else FitSettings(iterations=n))
+        if args.fit_iterations:
+            result.setdefault("vertex_error_by_iterations", {})[n] = v
+        else:
+            result["vertex_error"] = v
+        print(f"\ntrue hand at the solved poses vs its true meshes ({v['frames']} {args.split} frames; "
+              f"fit: {v['fit_iterations']} steps), mean mm")
         print(f"at the true poses: {v['true_poses']:.3f}")
         print(f"(3 dropped: the mean over {v['draws']} random draws; the library: "
               f"{v['library_poses']} training frames' keypoints)")
