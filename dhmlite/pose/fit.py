@@ -58,14 +58,15 @@ twist, held only by its weak term).
 
 **A pose library** (``PoseSolver(library=...)``: keypoints of poses the hand has taken,
 such as the subject's training frames) fills missing keypoints better than the bend rule:
-:func:`library_fill` moves every library pose rigidly onto the frame's valid keypoints and
-averages the ``library_k`` that agree best (a missing palm keypoint still comes from the
-rigid rest palm, which the palm is: a library pose aligned on the whole hand can turn it);
-the fills then enter the fit as weak
-observations (``library_weight``), so that what the frame leaves unobserved follows the
-hand's own poses. On the quick studio (41 test frames, 2 mm keypoint noise, 3 of 21
-keypoints dropped at random per frame, a 60-pose library) it takes the true hand's
-vertex error at the fitted poses from 2.79 to 2.38 mm (all 21 keypoints: 2.03).
+:func:`library_fill` moves every library pose rigidly onto the frame's valid keypoints and,
+digit by digit, averages the ``library_k`` that agree best on that digit (a missing palm
+keypoint still comes from the rigid rest palm, which the palm is: a library pose aligned
+on the whole hand can turn it); the fills then enter the fit as weak observations
+(``library_weight``), so that what the frame leaves unobserved follows the hand's own
+poses. On the quick studio (41 test frames, 2 mm keypoint noise, 3 of 21 keypoints
+dropped at random per frame, a 60-pose library, the skeleton fitted to the training
+keypoints) it takes the true hand's vertex error at the fitted poses from 2.70 to 2.27 mm
+(all 21 keypoints: 1.93).
 """
 
 from __future__ import annotations
@@ -146,9 +147,15 @@ class FitSettings:
         prior_sigma: radians of departure from the closed form counted as one sigma [1.0].
         damping: the Levenberg-Marquardt factor on ``diag(H)`` [1e-3].
         library_k: with a pose library (``PoseSolver(library=...)``), the number of nearest
-            library poses whose keypoints, averaged, fill a frame's missing ones [3].
+            library poses whose keypoints, averaged, fill a digit's missing ones [5].
+        library_whole: in choosing a digit's nearest library poses, the weight of how well
+            the whole frame agrees beside the digit's own keypoints [0.03].
         library_weight: the weight of a library-filled keypoint in the fit, relative to an
-            observed one (its sigma is ``keypoint_sigma / library_weight``) [0.3].
+            observed one (its sigma is ``keypoint_sigma / library_weight``) [0.5].
+
+    The library's three were chosen on the full studio's 39 validation frames with 3 of 21
+    keypoints dropped (``bench/pose.py --split val``): the true hand at the solved poses
+    2.042 mm against 2.135 for the whole-hand neighbours of 0.2.3 (k 3, weight 0.3).
     """
 
     iterations: int = 3
@@ -159,8 +166,9 @@ class FitSettings:
     limit_sigma: float = 0.02
     prior_sigma: float = 1.0
     damping: float = 1e-3
-    library_k: int = 3
-    library_weight: float = 0.3
+    library_k: int = 5
+    library_weight: float = 0.5
+    library_whole: float = 0.03
 
     def __post_init__(self):
         if not (isinstance(self.iterations, int) and 0 <= self.iterations <= 100):
@@ -169,7 +177,7 @@ class FitSettings:
             raise InputError(f"expected a positive integer, got {self.library_k!r}", "fit.library_k")
         for f in fields(self)[1:]:
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and (v > 0 or (f.name == "damping" and v >= 0))):
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and (v > 0 or (f.name in ("damping", "library_whole") and v >= 0))):
                 raise InputError(f"expected a positive number, got {v!r}", f"fit.{f.name}")
 
 
@@ -599,18 +607,25 @@ def _kabsch_weighted(src: torch.Tensor, dst: torch.Tensor, weight: torch.Tensor)
     return Q, (cd - cs @ Q.transpose(1, 2))[:, 0]
 
 
-def library_fill(keypoints: torch.Tensor, valid: torch.Tensor, library: torch.Tensor, k: int = 3,
-                 chunk: int = 64) -> torch.Tensor:  # fmt: skip
+def library_fill(keypoints: torch.Tensor, valid: torch.Tensor, library: torch.Tensor, k: int = 5,
+                 whole: float = 0.03, chunk: int = 64) -> torch.Tensor:  # fmt: skip
     """``(B, 21, 3)`` keypoints with the rows where ``valid (B, 21)`` is False filled from a
     pose library ``(N, 21, 3)`` (keypoints of poses the same hand has taken, such as its
     training frames): every library pose is moved rigidly onto the frame's valid keypoints
-    (Kabsch), the ``k`` that land closest (squared distance summed over the valid
-    keypoints) are kept, and their keypoints, averaged, fill the missing rows. A non-parametric pose
-    prior: where the frame's own keypoints leave a joint unobserved (a missing tip's DIP),
-    it bends as the hand's own poses that agree with the rest of the frame do. Valid rows
-    are kept as they are; ``chunk`` frames at a time bound the ``(chunk, N, 21, 3)`` buffer."""
+    (Kabsch); for each digit the ``k`` poses that land closest are kept, and their
+    keypoints, averaged, fill the digit's missing rows. Closest: the squared distance
+    summed over the digit's own valid keypoints, plus ``whole`` times the sum over all
+    valid keypoints (a keypoint of no digit, the wrist, takes the whole sum alone). A
+    non-parametric pose prior: where the frame's own keypoints leave a joint unobserved (a
+    missing tip's DIP), it bends as the hand's own poses that agree with the rest of its
+    digit do, whatever the other digits did in them. Valid rows are kept as they are;
+    ``chunk`` frames at a time bound the ``(chunk, N, 21, 3)`` buffer."""
     out = []
     lib = library.to(keypoints)
+    groups = _LIBRARY_GROUPS.to(keypoints)  # (21, 6): each keypoint's digit, or the whole hand
+    share = groups + whole
+    share[:, 0] = 1.0
+    member = torch.as_tensor(_LIBRARY_GROUP, device=keypoints.device)
     for s in range(0, keypoints.shape[0], chunk):
         kp, v = keypoints[s:s + chunk], valid[s:s + chunk]
         w = v.to(kp.dtype)[:, None, :, None]  # (b, 1, 21, 1)
@@ -621,11 +636,27 @@ def library_fill(keypoints: torch.Tensor, valid: torch.Tensor, library: torch.Te
         H = ((lib[None] - cs) * w).transpose(-1, -2) @ (dst - cd)  # (b, N, 3, 3) = sum w b x^T
         Q = kabsch_rotation(H)
         moved = (lib[None] - cs) @ Q.transpose(-1, -2) + cd  # (b, N, 21, 3)
-        res = (((moved - dst) ** 2).sum(-1, keepdim=True) * w).sum((2, 3))  # (b, N)
-        near = res.topk(min(k, lib.shape[0]), dim=1, largest=False).indices
-        fill = torch.gather(moved, 1, near[..., None, None].expand(-1, -1, 21, 3)).mean(1)
+        res = ((moved - dst) ** 2).sum(-1) * w[..., 0]  # (b, N, 21)
+        near = (res @ share).topk(min(k, lib.shape[0]), dim=1, largest=False).indices  # (b, k, 6)
+        near = near.index_select(2, member)  # (b, k, 21): each keypoint's group's neighbours
+        fill = torch.gather(moved, 1, near[..., None].expand(-1, -1, -1, 3)).mean(1)
         out.append(torch.where(v[..., None], kp, fill))
     return torch.cat(out, 0)
+
+
+def _library_groups() -> np.ndarray:
+    """``(21,)`` each keypoint's group in :func:`library_fill`: 1-5 its digit (thumb,
+    index, middle, ring, pinky; the MCP, or the thumb's CMC, included), 0 none (the wrist)."""
+    g = np.zeros(N_KEYPOINTS, dtype=np.int64)
+    for i, d in enumerate(("thumb", *_FINGERS)):
+        for k, j in enumerate(KEYPOINT_TO_JOINT):
+            if j in DIGITS[d]:
+                g[k] = i + 1
+    return g
+
+
+_LIBRARY_GROUP = _library_groups()
+_LIBRARY_GROUPS = torch.as_tensor(np.eye(6)[_LIBRARY_GROUP])
 
 
 def _chains() -> np.ndarray:

@@ -689,7 +689,8 @@ class PoseSolver(nn.Module):
         rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
         if not self.fills_from_library:
             return rigid
-        from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k)
+        from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k,
+                                    self.fit_settings.library_whole)
         return torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid
 
     def check_side(self, keypoints: torch.Tensor, side: str = "right", where="keypoints") -> None:

@@ -245,9 +245,11 @@ def test_exponential_map_helpers():
 
 def test_library_fill_against_a_loop(hand):
     """``library_fill``: each library pose moved onto the frame's valid keypoints by SciPy's
-    Kabsch (``Rotation.align_vectors`` on the centred points), the k nearest averaged; valid
-    rows untouched."""
+    Kabsch (``Rotation.align_vectors`` on the centred points); for each digit, the k poses
+    whose moved keypoints are nearest on the digit's own valid keypoints (plus ``whole``
+    times all valid ones) averaged; valid rows untouched."""
     from dhmlite.pose.fit import library_fill
+    from dhmlite.rig.hand import DIGITS
 
     R, root = anatomical_pose(12, seed=3)
     library, _ = pose_keypoints(hand, R, root)
@@ -256,19 +258,25 @@ def test_library_fill_against_a_loop(hand):
     rng = np.random.default_rng(0)
     valid = torch.ones(4, 21, dtype=torch.bool)
     for b in range(4):
-        valid[b, rng.choice(21, 3, replace=False)] = False
-    got = library_fill(kp, valid, library, k=3, chunk=3)
+        valid[b, rng.choice(21, 4, replace=False)] = False
+    digit_of = {k: d for d in DIGITS for k, j in enumerate(KEYPOINT_TO_JOINT) if j in DIGITS[d]}
+    whole = 0.05
+    got = library_fill(kp, valid, library, k=3, whole=whole, chunk=3)
     for b in range(4):
         v = valid[b].numpy()
         dst = kp[b].numpy()[v]
-        moved, res = [], []
+        moved = []
         for src in library.numpy():
             rot, _ = Rotation.align_vectors(dst - dst.mean(0), src[v] - src[v].mean(0))
-            m = rot.apply(src - src[v].mean(0)) + dst.mean(0)
-            moved.append(m)
-            res.append(((m[v] - dst) ** 2).sum())
-        want = np.mean([moved[i] for i in np.argsort(res)[:3]], 0)
-        np.testing.assert_allclose(got[b].numpy()[~v], want[~v], atol=1e-6)
+            moved.append(rot.apply(src - src[v].mean(0)) + dst.mean(0))
+        moved = np.asarray(moved)  # (N, 21, 3)
+        sq = ((moved - kp[b].numpy()) ** 2).sum(-1) * v  # (N, 21), zero where missing
+        for k in np.flatnonzero(~v):
+            d = digit_of.get(k)
+            own = [i for i in range(21) if digit_of.get(i) == d] if d else list(range(21))
+            score = sq[:, own].sum(1) + (whole * sq.sum(1) if d else 0.0)
+            want = moved[np.argsort(score)[:3], k].mean(0)
+            np.testing.assert_allclose(got[b, k].numpy(), want, atol=1e-6)
         np.testing.assert_array_equal(got[b].numpy()[v], kp[b].numpy()[v])
 
 
