@@ -51,7 +51,7 @@ def _register_keypoints(csub, formatter):
         "  curate keypoints SCAN... --out DIR --hand-model HAND_MODEL_DIR\n\n"
         "keypoints_report.json says per scan: the hand, the fit (mm), per-digit distances,\n"
         "iterations, seconds, warnings, or why it failed. A stopped run resumes from it.\n"
-        "About 10 s a scan on 2 cores.",
+        "About 12 to 18 s a scan on 2 cores (AMD EPYC; 7.5k to 45k vertices).",
         formatter_class=formatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="SUBJECT|SCAN", help="a subject folder, or scan files")

@@ -269,13 +269,16 @@ class _Problem:
         fgrid, tgrid = FINGER_GRID, THUMB_GRID
         n = max(len(fgrid), len(tgrid))
         R = np.stack([digit_rotations(J, [fgrid[k % len(fgrid)]] * 4, tgrid[k % len(tgrid)]) for k in range(n)]
-                     + ([R_base] if keep_current else []))  # fmt: skip
+                     + ([R_base] if keep_current else []) + (_knuckle_kept(R_base) if keep_current else []))  # fmt: skip
         R[:, 0] = R_base[0]
         choices = [list(tgrid)] + [list(fgrid)] * 4
         slots = [list(range(len(tgrid)))] + [list(range(len(fgrid)))] * 4
-        if keep_current:
+        if keep_current:  # the current digit, and (fingers) its knuckle with each curl of the grid
             choices = [c + [None] for c in choices]
             slots = [s + [n] for s in slots]
+            for k in range(1, 5):
+                choices[k] = choices[k] + [("knuckle", c) for c in range(len(CURL))]
+                slots[k] = slots[k] + [n + 1 + c for c in range(len(CURL))]
         cap = self.cap
         parts = [np.flatnonzero(posed.digit_of == k) for k in range(-1, 5)]  # palm, thumb, fingers
         parts = [i[:: max(1, len(i) // 200)] for i in parts]
@@ -302,7 +305,7 @@ class _Problem:
         if start is not None:
             index = [choices[k].index(start[k]) for k in range(5)]
         else:
-            index = [len(slots[k]) - 1 if keep_current else 0 for k in range(5)]
+            index = [slots[k].index(n) if keep_current else 0 for k in range(5)]
         for _ in range(rounds):
             for k in range(5):
                 rest = palm.copy()
@@ -319,6 +322,22 @@ class _Problem:
             joints = list(DIGITS[name])
             out[joints] = R[slots[k][index[k]]][joints]
         return tuple(choices[k][index[k]] for k in range(5)), out
+
+
+def _knuckle_kept(R_base: np.ndarray) -> list[np.ndarray]:
+    """Per curl of :data:`CURL`, ``R_base (J, 3, 3)`` with every finger's PIP and DIP at that
+    curl and its knuckle (MCP flexion and abduction) as it is: a registered finger whose
+    knuckle sits right but whose distal joints stopped straight (closest points on the
+    neighbouring phalanx) finds its curl again without the grid's coarse knuckle angles."""
+    out = []
+    for c in CURL:
+        R = R_base.copy()
+        for name in FINGERS:
+            j = DIGITS[name]
+            R[j[1]] = rot(2, -c * FINGER_CURL[0])
+            R[j[2]] = rot(2, -c * FINGER_CURL[1])
+        out.append(R)
+    return out
 
 
 def _frames(points: np.ndarray, posed: _Posed, grid, rolls: int):
@@ -426,7 +445,8 @@ def _joints(hand, a: Alignment) -> np.ndarray:
 
 def regrid_digits(hand, points, quaternions, root, n_samples: int = 1200, cap: float = 10.0, seed: int = 0):
     """Search each digit's grid again about a registered pose (its palm placed far better
-    than a rigid fit places it), the registered digit kept as one more choice.
+    than a rigid fit places it), the registered digit kept as one more choice, and for each
+    finger its registered knuckle with each curl of the grid (:func:`_knuckle_kept`).
 
     Args:
         hand: the template; points: ``(N, 3)`` mm, the scan (mirrored for a left hand).
