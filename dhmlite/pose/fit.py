@@ -88,7 +88,6 @@ from dhmlite.rig.hand import (
     tree_levels,
 )
 from dhmlite.rig.kinematics import (
-    _cross_matrix,
     axis_angle_to_matrix,
     forward_kinematics,
     homogeneous,
@@ -155,7 +154,7 @@ class FitSettings:
 
     The library's three were chosen on the full studio's 39 validation frames with 3 of 21
     keypoints dropped (``bench/pose.py --split val``): the true hand at the solved poses
-    2.042 mm against 2.135 for the whole-hand neighbours of 0.2.3 (k 3, weight 0.3).
+    2.042 mm against 2.135 for 0.2.2's whole-hand neighbours (k 3, weight 0.3).
     """
 
     iterations: int = 3
@@ -177,7 +176,8 @@ class FitSettings:
             raise InputError(f"expected a positive integer, got {self.library_k!r}", "fit.library_k")
         for f in fields(self)[1:]:
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and (v > 0 or (f.name in ("damping", "library_whole") and v >= 0))):
+            may_be_zero = f.name in ("damping", "library_whole")
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and (v > 0 or (may_be_zero and v >= 0))):
                 raise InputError(f"expected a positive number, got {v!r}", f"fit.{f.name}")
 
 
@@ -372,7 +372,7 @@ def _level_order() -> dict:
     order = [j for lv in levels for j in lv]
     at = {j: i for i, j in enumerate(order)}
     spans, start = [], 1
-    for prev, lv in zip(levels, levels[1:]):
+    for prev, lv in zip(levels, levels[1:], strict=False):
         par = [prev.index(PARENTS[j]) for j in lv]
         if len(prev) == 1 or par == list(range(len(lv))):
             parents = None

@@ -384,7 +384,13 @@ def test_block_solve_equals_the_dense_step(hand, iterations):
 def test_joint_terms_fast_against_joint_terms():
     """The anatomy rows as one product (``_joint_terms_fast``) against :func:`joint_terms`:
     values and derivatives, on rotations that put joints beyond their limits."""
-    from dhmlite.pose.fit import _HINGE_ZERO, _JOINT_MAPS, _joint_terms_fast, _joint_weights, joint_terms
+    from dhmlite.pose.fit import (
+        _HINGE_ZERO,
+        _JOINT_MAPS,
+        _joint_terms_fast,
+        _joint_weights,
+        joint_terms,
+    )
 
     R = torch.as_tensor(Rotation.random(4 * 16, random_state=1).as_matrix()).view(4, 16, 3, 3)
     w, lo, hi = (torch.as_tensor(a) for a in _joint_weights(FitSettings()))
