@@ -45,8 +45,9 @@ def main() -> None:
     from dhmlite.rig.kinematics import forward_kinematics
     from dhmlite.synth import build_template, load_config
     from dhmlite.synth.scans import make_scan
-    from dhmlite.synth.studio import SUBJECT, _rng, make_poses, torch_threads
+    from dhmlite.synth.studio import SUBJECT, _rng, make_poses
     from dhmlite.synth.subject import make_subject
+    from dhmlite.threads import torch_threads
 
     cfg = load_config()
     rows = []

@@ -49,6 +49,7 @@ from dhmlite.rig.hand import JOINT_NAMES, PARENTS, HandModel, tree_levels
 from dhmlite.rig.kinematics import matrix_to_quaternion, quat_outer_to_matrix, quaternion_multiply
 from dhmlite.rig.skeleton import bind_frames, frame_child
 from dhmlite.runtime import PRECISIONS
+from dhmlite.threads import torch_threads
 
 #: Run :meth:`FastDecoder.from_keypoints`'s pose solve as a TorchScript graph
 #: (:meth:`FastDecoder.solve_graph`); False: the eager solve.
@@ -591,7 +592,8 @@ class FastDecoder(nn.Module):
             graph = None
             if side in ("right", "left") and bool(torch.isfinite(kp).all()):
                 graph = self.solve_graph(kp.shape[0])
-            with _one_thread(kp.shape[0] <= SOLVE_ONE_THREAD_BATCH and kp.device.type == "cpu"):
+            small = kp.shape[0] <= SOLVE_ONE_THREAD_BATCH and kp.device.type == "cpu"
+            with torch_threads(1) if small else contextlib.nullcontext():
                 if graph is None:  # the eager solver; it names a bad side, a frame with NaN or of the other hand
                     pose = self.pose_solver()(kp, self.bone_lengths, side=side)
                     quaternions, root, mirrored = pose.quaternions, pose.root, pose.mirrored
@@ -657,20 +659,6 @@ class FastDecoder(nn.Module):
     def extra_repr(self) -> str:
         return (f"verts={self.n_verts}, joints={self.n_joints}, precision={self.precision!r}, "
                 f"skinning={self.skinning!r}")
-
-
-@contextlib.contextmanager
-def _one_thread(on: bool = True):
-    """torch's intra-op pool at one thread inside the block (where ``on``), as it was after."""
-    n = torch.get_num_threads()
-    if not on or n == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
 
 
 class _SolveGraph(nn.Module):

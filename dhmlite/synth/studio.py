@@ -24,7 +24,6 @@ stored config (``dhmlite synth DIR --sequences-only``).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -46,6 +45,7 @@ from dhmlite.synth.config import StudioConfig
 from dhmlite.synth.scans import make_scan
 from dhmlite.synth.subject import TrueSubject, make_subject
 from dhmlite.synth.template import FINGER_RADII, THUMB_RADII, build_template
+from dhmlite.threads import torch_threads
 
 log = logging.getLogger(__name__)
 STATE = ".synth.json"
@@ -75,18 +75,6 @@ class PoseSet:
     root: np.ndarray
     split: list
     sequence: list
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """Run a block with ``n`` torch intra-op threads (restored after). The studio's tensors
-    are small: on a shared machine, more threads mostly spin (a 30x slowdown was seen)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def _rng(cfg: StudioConfig, stage: int, *more: int) -> np.random.Generator:
