@@ -253,8 +253,7 @@ class FitModel:
     ``tensors(dtype)`` -> dict of: ``bone_dirs (22, 3)`` unit bind bone directions in the
     parent's frame (root: 0), ``bind_rot_local (22, 3, 3)``, ``world_dirs (22, 3)`` unit
     bind bone directions in the world, ``bind_root (3,)``, ``ancestors (22, 22)`` (bone k on
-    the path root -> j), ``desc (21, 16)`` (keypoint k at or below free joint f),
-    ``weights (16, 6)``, ``lo, hi (16, 2)``.
+    the path root -> j), ``weights (16, 6)``, ``lo, hi (16, 2)``.
     """
 
     def __init__(self, hand, settings: FitSettings):
@@ -273,20 +272,12 @@ class FitModel:
         self.world_dirs = wd / np.maximum(np.linalg.norm(wd, axis=1, keepdims=True), 1e-12)
         self.bind_root = pos[0]
         self.ancestors = ancestors(par)
-        desc = np.zeros((N_KEYPOINTS, len(FREE_JOINTS)))
-        for k, j in enumerate(KEYPOINT_TO_JOINT):
-            a = j
-            while a >= 0:
-                if a in FREE_JOINTS:
-                    desc[k, FREE_JOINTS.index(a)] = 1.0
-                a = par[a]
-        self.desc = desc
         self.weights, self.lo, self.hi = _joint_weights(settings)
         self.levels = tree_levels(par)
 
     def arrays(self) -> dict:
         return {"fit_bone_dirs": self.bone_dirs, "fit_bind_rot_local": self.bind_rot_local,
-                "fit_world_dirs": self.world_dirs, "fit_ancestors": self.ancestors, "fit_desc": self.desc,
+                "fit_world_dirs": self.world_dirs, "fit_ancestors": self.ancestors,
                 "fit_weights": self.weights, "fit_lo": self.lo, "fit_hi": self.hi, "fit_bind_root": self.bind_root,
                 "fit_lengths": np.concatenate([[0.0], np.linalg.norm(self.bind_local_t[1:], axis=1)]),
                 "fit_fill_weight": _fill_weights()}  # fmt: skip
@@ -360,7 +351,8 @@ def _level_order() -> dict:
     ``perm (22,)`` the level-order rows of ``[free joints, other joints]``; ``spans``, per
     level after the root, ``(start, size, parents)`` with ``parents`` None where each
     joint's parent has its place in the level before (or that level is one joint), else
-    the start of the run of the level before that holds them; ``parent (21,)`` the parents
+    the start of the run of the level before that holds them; ``unlevel (22,)`` the
+    inverse of ``order``; ``parent (21,)`` the parents
     of the joints after the root and ``paths (22, 21)`` which of them lie on each joint's
     path from the root (all in level order); per digit (thumb, index, middle, ring,
     pinky), ``chain5 (5 * 5,)`` the root and the digit's four keypointed joints (base to
@@ -387,14 +379,9 @@ def _level_order() -> dict:
     free = [FREE_JOINTS.index(j) for d in names for j in DIGITS[d][-4:-1]]
     assert free == list(range(1, len(FREE_JOINTS))), free  # the wrist, then digit by digit, base to tip
     rows = [*FREE_JOINTS, *_OTHERS]
-    paths = np.zeros((len(order), len(order) - 1))  # paths[j, k - 1]: joint k (not the root) on j's path
-    for j in order[1:]:
-        a = j
-        while a > 0:
-            paths[at[j], at[a] - 1] = 1.0
-            a = PARENTS[a]
+    paths = ancestors(PARENTS)[np.ix_(order, order[1:])]  # paths[j, k - 1]: bone k (not the root's) on j's path
     root5 = [[order[0], *chain[4 * d:4 * d + 4]] for d in range(len(names))]
-    return {"order": np.array(order), "perm": np.array([rows.index(j) for j in order]), "spans": spans,
+    return {"order": np.array(order), "unlevel": np.argsort(order), "perm": np.array([rows.index(j) for j in order]), "spans": spans,
             "parent": np.array([at[PARENTS[j]] for j in order[1:]]), "paths": paths,
             "chain5": np.array([at[j] for r in root5 for j in r]),
             "anc": np.array([at[j] for r in root5 for j in r[:4]]),
@@ -592,7 +579,7 @@ def fit_pose(buf: dict, R0: torch.Tensor, root0: torch.Tensor, keypoints: torch.
         Ew, Jr = _exp_and_right_jacobian(w)
         Rf = R0f @ Ew
         rot, pos = fk(Rf, t)
-    unlevel = torch.as_tensor(np.argsort(_TREE["order"]), device=dev)
+    unlevel = torch.as_tensor(_TREE["unlevel"], device=dev)
     return _full_rotations(Rf), homogeneous(rot.index_select(1, unlevel), pos.index_select(1, unlevel))
 
 

@@ -315,7 +315,7 @@ def dense_fit_pose(buf, R0, root0, keypoints, valid, lengths, settings, iteratio
     by :func:`dhmlite.rig.kinematics.forward_kinematics`, the anatomy rows by
     :func:`joint_terms`. The reference of :func:`dhmlite.pose.fit.fit_pose`'s block solve."""
     from dhmlite.pose.fit import _bind_local, _forward, joint_terms
-    from dhmlite.rig.hand import N_KEYPOINTS
+    from dhmlite.rig.hand import N_KEYPOINTS, PARENTS
 
     B, dt = keypoints.shape[0], keypoints.dtype
     F = len(FREE_JOINTS)
@@ -324,7 +324,13 @@ def dense_fit_pose(buf, R0, root0, keypoints, valid, lengths, settings, iteratio
     R0f = R0[:, free]
     t, w = root0, torch.zeros(B, F, 3, dtype=dt)
     vk = valid.to(dt)[..., None, None] / settings.keypoint_sigma
-    desc = buf["fit_desc"][None, :, :, None, None]
+    desc = torch.zeros(N_KEYPOINTS, F, dtype=dt)  # keypoint k at or below free joint f
+    for k, j in enumerate(KEYPOINT_TO_JOINT):
+        while j >= 0:
+            if j in FREE_JOINTS:
+                desc[k, FREE_JOINTS.index(j)] = 1.0
+            j = PARENTS[j]
+    desc = desc[None, :, :, None, None]
     eye3 = torch.eye(3, dtype=dt)
     prior = 1.0 / settings.prior_sigma**2
     Rf, G = _forward(buf, R0f, t, w, bl)
