@@ -126,6 +126,14 @@ def rot(axis: int, deg: float) -> np.ndarray:
     return R
 
 
+def _curl_finger(R: np.ndarray, name: str, curl: float) -> None:
+    """Set finger ``name``'s PIP and DIP in ``R (J, 3, 3)`` to ``curl`` (a fraction of
+    :data:`FINGER_CURL`), in place."""
+    j = DIGITS[name]
+    R[j[1]] = rot(2, -curl * FINGER_CURL[0])
+    R[j[2]] = rot(2, -curl * FINGER_CURL[1])
+
+
 def digit_rotations(n_joints: int, fingers, thumb) -> np.ndarray:
     """``(J, 3, 3)`` local rotations of a grid pose: ``fingers`` four ``(mcp, curl, abd)``
     grid indices, ``thumb`` one ``(cmc, abd, curl)``; flexion is ``R_z(-deg)`` (toward the
@@ -134,8 +142,7 @@ def digit_rotations(n_joints: int, fingers, thumb) -> np.ndarray:
     for name, (m, c, a) in zip(FINGERS, fingers, strict=True):
         j = DIGITS[name]
         R[j[0]] = rot(1, ABD_DEG[a]) @ rot(2, -MCP_DEG[m])
-        R[j[1]] = rot(2, -CURL[c] * FINGER_CURL[0])
-        R[j[2]] = rot(2, -CURL[c] * FINGER_CURL[1])
+        _curl_finger(R, name, CURL[c])
     t = DIGITS["thumb"]
     cmc, abd, curl = thumb
     R[t[1]] = rot(1, THUMB_ABD_DEG[abd]) @ rot(2, -THUMB_CMC_DEG[cmc])
@@ -269,7 +276,7 @@ class _Problem:
         fgrid, tgrid = FINGER_GRID, THUMB_GRID
         n = max(len(fgrid), len(tgrid))
         R = np.stack([digit_rotations(J, [fgrid[k % len(fgrid)]] * 4, tgrid[k % len(tgrid)]) for k in range(n)]
-                     + ([R_base] if keep_current else []) + (_knuckle_kept(R_base) if keep_current else []))  # fmt: skip
+                     + ([R_base, *_knuckle_kept(R_base)] if keep_current else []))  # fmt: skip
         R[:, 0] = R_base[0]
         choices = [list(tgrid)] + [list(fgrid)] * 4
         slots = [list(range(len(tgrid)))] + [list(range(len(fgrid)))] * 4
@@ -333,9 +340,7 @@ def _knuckle_kept(R_base: np.ndarray) -> list[np.ndarray]:
     for c in CURL:
         R = R_base.copy()
         for name in FINGERS:
-            j = DIGITS[name]
-            R[j[1]] = rot(2, -c * FINGER_CURL[0])
-            R[j[2]] = rot(2, -c * FINGER_CURL[1])
+            _curl_finger(R, name, c)
         out.append(R)
     return out
 
