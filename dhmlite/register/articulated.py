@@ -21,8 +21,10 @@ minimise the fixed quadratic problem
 
     E(x) = mean_s w_s r_s^2 + mean_m w_m r_m^2 + prior_rotation |d|^2 + prior_root |t|^2
 
-whose last two terms pull weakly toward the initial pose (``x = 0``). The Jacobian is
-``torch.func.jacfwd`` of the posed vertices (one forward-mode pass per unknown, batched).
+whose last two terms pull weakly toward the initial pose (``x = 0``). The residuals'
+Jacobian is in closed form for LBS (:meth:`ArticulatedModel.residual_jacobian`: each
+joint's turn about its posed origin); DQS, and the tests' reference, differentiate the
+skinning transforms by ``torch.func.jacfwd``.
 
 The forearm is left out: scan points and posed vertices beyond the plane through the
 posed wrist joint (moved by ``wrist_offset`` mm) whose normal is the wrist frame's +x axis
@@ -247,6 +249,13 @@ class ArticulatedModel:
         self._length_basis = self._length_directions()
         # the rest vertices' derivative in the length unknowns: (V, 3, L), constant
         self._rest_basis = torch.einsum("vj,jcl->vcl", self.weights, self._length_basis)
+        # the closed-form Jacobian's buffers (:meth:`residual_jacobian`): which free joints'
+        # rotations and which bones' lengths move each joint (its own rotation included)
+        anc = ancestors(self.parents)
+        below = anc.copy()
+        below[:, self.parents < 0] = 1.0  # the root turns every joint
+        self._moved_by = torch.as_tensor(below[:, self.free])  # (J, F)
+        self._on_path = torch.as_tensor(anc[:, self.length_bones])  # (J, L)
         #: the unknowns of a rigid move: the root joint's rotation (when free) and translation
         root = int(np.flatnonzero(self.parents < 0)[0])
         k = np.flatnonzero(self.free == root)
@@ -355,6 +364,61 @@ class ArticulatedModel:
             Abar = (self.weights @ A[:, :, :3].reshape(J, 9)).view(V, 3, 3)  # sum_j w_vj A_j
             Jv[:, :, self.length_slice] += Abar @ self._rest_basis
         return v, Jv
+
+    def residual_jacobian(self, R0, root0, x, corr: Correspondences) -> tuple[torch.Tensor, torch.Tensor]:
+        """``verts (V, 3)`` and the Jacobian ``(S + M, P)`` of :func:`residuals` at ``x``.
+
+        LBS in closed form: turning free joint ``k`` by its increment's component ``c``
+        turns every joint below it about its posed origin ``o_k`` with angular velocity
+        ``w_kc = Rot(G_k) J_r(d_k) e_c`` (world frame; ``J_r`` the exponential map's right
+        Jacobian), so a vertex moves by ``w_kc x z_vk`` with ``z_vk = sum_{j below k} w_vj
+        (A_j rest_v - o_k)``, and a residual ``n . v`` by ``w_kc . (z_vk x n)``. The root's
+        translation moves every vertex by itself. A bone's relative length ``s_b`` moves
+        the rest joints below it along the bone (``bone_b``), hence each skinning transform
+        below it by ``(Arot_parent(b) - Arot_j) bone_b`` and the rest vertices by their
+        weights' share. :meth:`jacobian`
+        (``torch.func.jacfwd``) is the reference in the tests; DQS goes through it."""
+        if self.method == "dqs":
+            v, Jv = self.jacobian(R0, root0, x)
+            return v, _residual_jacobian(Jv, corr)
+        R = self.rotations(R0, x)
+        bind, bind_inv, bind_local = self._bind(x)
+        G = forward_kinematics(R[None], bind, self.parents, (root0 + x[self.root_slice])[None],
+                               bind_local=bind_local, levels=self.levels)[0]  # fmt: skip
+        A = (G @ bind_inv)[:, :3]  # (J, 3, 4) skinning transforms
+        rest, W = self.rest_verts(x), self.weights  # (V, 3), (V, J)
+        J, V = W.shape[1], len(rest)
+        free = torch.as_tensor(self.free)
+        # Y[v, :, j] = w_vj A_j [rest_v; 1]: each joint's share of each posed vertex (one GEMM)
+        Y = ((rest @ A[:, :, :3].permute(2, 1, 0).reshape(3, 3 * J)) + A[:, :, 3].T.reshape(1, 3 * J)).view(V, 3, J) * W[:, None, :]
+        v = Y.sum(-1)
+        # rotations: z_vk = sum_{j below k} Y[v, :, j] - (sum_{j below k} w_vj) o_k
+        z = (Y.view(3 * V, J) @ self._moved_by).view(V, 3, -1) - (W @ self._moved_by)[:, None, :] * G[free, :3, 3].T
+        Om = G[free, :3, :3] @ axis_angle_right_jacobian(x[: self.n_rot].view(-1, 3))  # (F, 3, 3): columns w_kc
+        n_rows = torch.cat([corr.scan_normals, corr.model_normals])  # (S + M, 3)
+        sw = torch.cat([-corr.scan_weights.sqrt(), corr.model_weights.sqrt()])  # scan rows: r = n . (p - c)
+        F, R = len(free), len(sw)
+        zr = _at_rows(z.view(V, -1), corr).view(R, 3, F)
+        n = [n_rows[:, a, None] for a in range(3)]
+        zn = [zr[:, 1] * n[2] - zr[:, 2] * n[1], zr[:, 2] * n[0] - zr[:, 0] * n[2], zr[:, 0] * n[1] - zr[:, 1] * n[0]]
+        out = torch.empty(R, self.n_params, dtype=v.dtype)
+        rot = out[:, : self.n_rot].view(R, F, 3)
+        for c in range(3):  # residual . (w_kc x z) = w_kc . (z x n)
+            rot[:, :, c] = zn[0] * Om[:, 0, c] + zn[1] * Om[:, 1, c] + zn[2] * Om[:, 2, c]
+        out[:, self.root_slice] = n_rows
+        if len(self.length_bones):
+            b = self.length_bones
+            Arot = A[:, :, :3]
+            bones = self._joints0[b] - self._joints0[self.parents[b]]  # (L, 3)
+            E = (Arot @ bones.T).transpose(1, 2)  # (J, L, 3): Arot_j bone_b
+            Ep = E[torch.as_tensor(self.parents[b]), torch.arange(len(b))]  # (L, 3): Arot_parent(b) bone_b
+            share = W @ self._on_path  # (V, L): the weights below bone b
+            Abar = (W @ Arot.reshape(J, 9)).view(3 * V, 3)  # sum_j w_vj Arot_j, row by row
+            below = (W @ (self._on_path[..., None] * E).reshape(J, -1)).view(V, -1, 3)  # sum_j w_vj [b on j's path] E_jb
+            D = share[..., None] * (Ep[None] + (Abar @ bones.T).view(V, 3, -1).transpose(1, 2)) - below  # (V, L, 3): dv/ds_b
+            Dr = _at_rows(D.view(V, -1), corr).view(R, -1, 3)
+            out[:, self.length_slice] = (Dr * n_rows[:, None, :]).sum(-1)
+        return v, out.mul_(sw[:, None])
 
     def _jacobian_dqs(self, R0, root0, x) -> tuple[torch.Tensor, torch.Tensor]:
         def dual(y):
@@ -492,10 +556,10 @@ def solve_fixed(model, R0, root0, x, corr, settings, steps: int, damping: float,
     lengths = act >= model.length_slice.start
     E = float(residual_vector(model, R0, root0, x, corr, settings).square().sum())
     for _ in range(steps):
-        v, Jv = model.jacobian(R0, root0, x)
+        v, Jres = model.residual_jacobian(R0, root0, x, corr)
         ra, Ja = anatomy_rows(model, R0, x, settings)
         r = torch.cat([residuals(v, corr), ra])
-        Jr = torch.cat([_residual_jacobian(Jv, corr), Ja])[:, act]
+        Jr = torch.cat([Jres, Ja])[:, act]
         for _ in range(8):
             dx_a = gauss_newton_step(Jr, r, x[act], prior[act], damping)
             big = float(dx_a[rot].abs().max()) if bool(rot.any()) else 0.0
@@ -513,6 +577,13 @@ def solve_fixed(model, R0, root0, x, corr, settings, steps: int, damping: float,
         else:
             break
     return x, damping, E
+
+
+def _at_rows(f: torch.Tensor, corr: Correspondences) -> torch.Tensor:
+    """``(S + M, C)``: a per-vertex field ``f (V, C)`` at the residuals' points: each scan
+    pair's barycentric point on its triangle, then each model pair's vertex."""
+    at_scan = torch.bmm(corr.scan_bary[:, None, :], f[corr.scan_tri])[:, 0]
+    return torch.cat([at_scan, f[corr.model_verts]])
 
 
 def _residual_jacobian(Jv: torch.Tensor, corr: Correspondences) -> torch.Tensor:
@@ -572,7 +643,9 @@ def correspondences(verts: np.ndarray, G: np.ndarray, faces: np.ndarray, scan: _
     w_s = _geman_mcclure(r_s, sigma) * keep_s / max(int(keep_s.sum()), 1)
     # model -> scan: the posed vertices on the hand's side against the scan (hand side)
     v_keep = np.flatnonzero(~beyond_wrist(verts, G, settings.wrist_offset))
-    dist_m, nn = scan.tree.query(verts[v_keep])
+    reach = max(settings.max_distance, settings.inlier_mm)  # farther pairs count only as far
+    dist_m, nn = scan.tree.query(verts[v_keep], distance_upper_bound=reach, workers=-1)
+    nn = np.where(np.isfinite(dist_m), nn, 0)  # a placeholder: those pairs are dropped
     vn = vertex_normals(verts, faces)[v_keep]
     target, t_n = scan.points[nn], scan.normals[nn]
     r_m = ((verts[v_keep] - target) * t_n).sum(1)

@@ -166,6 +166,40 @@ def test_residual_jacobian_matches_finite_differences(hand, model):
     assert float(Jr.abs().max()) > 1e-3  # the residuals do depend on the pose
 
 
+@pytest.mark.parametrize("lengths", [False, True])
+def test_closed_form_residual_jacobian_matches_autodiff_and_finite_differences(hand, lengths):
+    """The LBS residual Jacobian in closed form (turns about each joint's origin, the
+    bones' lengths along the bones) against ``torch.func.jacfwd`` through the skinning
+    transforms (:meth:`ArticulatedModel.jacobian`) and central differences of the
+    residuals, at a pose away from the start, lengths changed."""
+    model = ArticulatedModel(hand, lengths=lengths)
+    settings = RegisterSettings(lengths=lengths)
+    R0, root0, corr = _fixed_problem(hand, model, settings)
+    x = torch.as_tensor(np.random.default_rng(7).normal(0, 0.05, model.n_params))
+    v, Jr = model.residual_jacobian(R0, root0, x, corr)
+    np.testing.assert_allclose(v.numpy(), model.verts(R0, root0, x).numpy(), atol=1e-10)
+    ref = _residual_jacobian(model.jacobian(R0, root0, x)[1], corr)
+    assert Jr.shape == ref.shape == (len(corr.scan_points) + len(corr.model_verts), model.n_params)
+    np.testing.assert_allclose(Jr.numpy(), ref.numpy(), atol=1e-10 * float(ref.abs().max()))
+    eps = 1e-6
+    for k in range(0, model.n_params, 5):
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
+        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * max(float(fd.abs().max()), 1e-3), f"column {k}"
+    assert float(Jr[:, model.length_slice].abs().max() if lengths else 1.0) > 1e-3
+
+
+def test_dqs_residual_jacobian_is_the_autodiff_one(hand):
+    """DQS has no closed form here: :meth:`ArticulatedModel.residual_jacobian` is the
+    jacfwd one."""
+    model = ArticulatedModel(hand, skinning="dqs")
+    R0, root0, corr = _fixed_problem(hand, model, RegisterSettings())
+    x = torch.as_tensor(np.random.default_rng(8).normal(0, 0.05, model.n_params))
+    _, Jr = model.residual_jacobian(R0, root0, x, corr)
+    np.testing.assert_array_equal(Jr.numpy(), _residual_jacobian(model.jacobian(R0, root0, x)[1], corr).numpy())
+
+
 def test_gauss_newton_matches_scipy_least_squares(hand, model):
     """On one fixed problem (correspondences and weights held), the damped Gauss-Newton
     steps reach the minimum that scipy's trust-region solver finds."""
