@@ -11,8 +11,8 @@ from dhmlite.pose import POSE_METHODS
 EVALUATE = """\
 Evaluate a trained run on its subject's test frames, the paper's protocol: every test
 frame (the rest -> pose -> rest sequences), posed from its keypoints by the run's pose
-solver (as a user's decode: the closed form, or with --pose-solve fit the fitted solve,
-as decode --pose-solve fit), rendered at the 4 fixed views of the view bank (top, bottom,
+solver (as a user's decode: the fitted solve, or with --pose-solve closed the paper's
+closed form, as decode --pose-solve closed), rendered at the 4 fixed views of the view bank (top, bottom,
 left, right) and scored by L_DM, the training loss; the same for the template posed by
 LBS alone (no correctives, the same poses). Where the subject has true meshes (the
 studio's truth/meshes), the vertex error in mm too; with the true poses as well
@@ -71,10 +71,10 @@ def register(sub, formatter):
     p.add_argument("--no-figures", action="store_true", help="metrics and report only")
     p.add_argument("--surface-points", type=int, default=5000,
                    help="points sampled on each surface for the surface distance at the true poses (0: skip)")
-    p.add_argument("--pose-solve", choices=POSE_METHODS, default="closed",
-                   help="how the test frames' keypoints are solved to poses: closed (the paper's closed form, "
-                        "as decode does by default) or fit (least squares with joint limits on top of it, "
-                        "decode --pose-solve fit)")
+    p.add_argument("--pose-solve", choices=POSE_METHODS, default="fit",
+                   help="how the test frames' keypoints are solved to poses: fit (least squares with joint "
+                        "limits on top of the closed form, as decode does by default) or closed (the paper's "
+                        "closed form, decode --pose-solve closed)")
     p.set_defaults(func=run_evaluate)
 
     q = sub.add_parser("experiments", help="the paper's comparisons (a)-(f) as one table",

@@ -160,8 +160,9 @@ class EvalSettings:
             true poses (fixed seeds; the standard error of a frame's mean is well under
             0.05 mm at 5000). 0: not measured.
         pose_solve: how the test frames' keypoints are solved to poses, the
-            :class:`~dhmlite.pose.solver.PoseSolver` method: ``"closed"`` (the paper's
-            closed form, default) or ``"fit"`` (least squares with joint limits on top).
+            :class:`~dhmlite.pose.solver.PoseSolver` method: ``"fit"`` (default, as ``decode``
+            solves: least squares with joint limits on top of the closed form) or ``"closed"``
+            (the paper's closed form).
     """
 
     stride: int = 1
@@ -174,7 +175,7 @@ class EvalSettings:
     figures: bool = True
     antialias: bool = True
     surface_points: int = 5000
-    pose_solve: str = "closed"
+    pose_solve: str = "fit"
 
     def __post_init__(self):
         from dhmlite.pose import POSE_METHODS

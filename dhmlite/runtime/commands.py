@@ -270,9 +270,10 @@ def register(sub, formatter):
             "has one). Bad frames do not feed it; the filter resumes from its state after them.\n"
             "The defaults were tuned on the studio's validation sequences at 30 fps with 2 mm\n"
             "keypoint noise (bench/filter.py); a noisier or faster source may want others.\n\n"
-            "Pose solve (--pose-solve): closed, the paper's closed form (fast, the default); fit,\n"
-            "least squares of the keypoints with the hand's joint limits on top of it (more\n"
-            "accurate on noisy keypoints, some 1.5 ms more a frame). With fit, a\n"
+            "Pose solve (--pose-solve): fit (the default), least squares of the keypoints with the\n"
+            "hand's joint limits, started from the paper's closed form (on the studio's keypoints,\n"
+            "2 mm noise, the hand it poses is 1.94 mm from the truth against the closed form's\n"
+            "2.71; 1.3-1.8 ms more a frame); closed, the paper's closed form alone. With fit, a\n"
             "frame's missing keypoints (NaN in a stream) are filled from the nearest of the\n"
             "training poses the run keeps (RUN/pose_library.npy) and left to the fit.\n\n"
             "On a busy machine (more runnable processes than cores) use --threads 1 or set\n"
@@ -314,9 +315,10 @@ def register(sub, formatter):
     p.add_argument("--fps", type=float, default=30.0,
                    help="the keypoints' frame rate, frames per second: the filter's time step (streaming: where "
                         "a line has no \"t\")")
-    p.add_argument("--pose-solve", choices=POSE_METHODS, default="closed",
-                   help="keypoints -> pose: closed (the paper's closed form) or fit (least squares "
-                        "with joint limits on top of it; slower, more accurate on noisy keypoints)")
+    p.add_argument("--pose-solve", choices=POSE_METHODS, default="fit",
+                   help="keypoints -> pose: fit (least squares with joint limits on top of the closed form; "
+                        "more accurate on noisy keypoints, and takes frames missing keypoints) or closed (the "
+                        "paper's closed form alone; faster)")
     p.set_defaults(func=run_decode)
 
     e = sub.add_parser(

@@ -101,7 +101,9 @@ def run(subject, tmp_path_factory):
 def evaluation(run):
     from dhmlite.evaluate.protocol import EvalSettings, evaluate_run
 
-    return evaluate_run(run, settings=EvalSettings(timing_frames=8, warmup=1), quiet=True)
+    # the closed form: the toy's poses are not a hand's (no hinges, no limits), so the fit's
+    # anatomy would pull them off; test_pose_solve_fit covers the default, the fit
+    return evaluate_run(run, settings=EvalSettings(timing_frames=8, warmup=1, pose_solve="closed"), quiet=True)
 
 
 def test_metrics_keys_are_all_documented(evaluation):
@@ -234,7 +236,7 @@ def test_depth_loss_against_open3d_and_numpy(run, subject, tmp_path):
     from dhmlite.render.viewbank import load_views
 
     ev = evaluate_run(run, subject, tmp_path / "ev",
-                      EvalSettings(antialias=False, figures=False, timing_frames=0), quiet=True)
+                      EvalSettings(antialias=False, figures=False, timing_frames=0, pose_solve="closed"), quiet=True)
     dec = load_run(run)
     test = load_subject(subject).split("test")
     kp = torch.as_tensor(np.stack([f.keypoints for f in test]), dtype=torch.float32)
@@ -302,6 +304,7 @@ def test_pose_solve_fit(run, subject, tmp_path):
 
     with pytest.raises(InputError, match="pose_solve"):
         EvalSettings(pose_solve="exact")
+    assert EvalSettings().pose_solve == "fit"  # the default, as decode's
     dec = load_run(run)
     test = load_subject(subject).split("test")
     bl = dec.bone_lengths.double().numpy()

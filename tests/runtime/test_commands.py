@@ -20,6 +20,10 @@ from dhmlite.runtime.fast import FastDecoder, random_quaternions
 from dhmlite.runtime.stream import StreamDecoder, load_model, read_frames
 from tests.runtime.conftest import keypoints_of
 
+#: the toy hands' frames are random rotations, not a hand's poses (no hinges, no limits):
+#: they are decoded by the closed form, which reproduces them; the fit is tested apart
+DECODE = ["decode", "--pose-solve", "closed"]
+
 
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory, small_hand):
@@ -43,7 +47,7 @@ def test_decode_file_writes_verts_and_meshes(model_dir, fast_and_frames, tmp_pat
     bad[2, 7] = np.nan
     np.save(tmp_path / "kp.npy", bad)
     out = tmp_path / "out"
-    assert main(["decode", str(model_dir), "--keypoints", str(tmp_path / "kp.npy"), "--out", str(out),
+    assert main([*DECODE, str(model_dir), "--keypoints", str(tmp_path / "kp.npy"), "--out", str(out),
                  "--meshes", "ply"]) == 0  # fmt: skip
     data = np.load(out / "verts.npz")
     v = data["verts"]
@@ -77,10 +81,10 @@ def test_decode_refuses_a_left_file_given_as_right(arched_model, tmp_path, capsy
     folder, fast, kp, ref = arched_model
     left = kp * np.array([-1.0, 1.0, 1.0])
     np.save(tmp_path / "left.npy", left)
-    assert main(["decode", str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "a")]) == 2
+    assert main([*DECODE, str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "left.npy" in err[0] and "--side left" in err[0], err
-    assert main(["decode", str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "b"),
+    assert main([*DECODE, str(folder), "-k", str(tmp_path / "left.npy"), "-o", str(tmp_path / "b"),
                  "--side", "left"]) == 0  # fmt: skip
     got = np.load(tmp_path / "b" / "verts.npz")
     assert np.abs(got["verts"] - ref * np.array([-1.0, 1.0, 1.0])).max() < 1e-3
@@ -88,7 +92,7 @@ def test_decode_refuses_a_left_file_given_as_right(arched_model, tmp_path, capsy
     mixed = kp.copy()
     mixed[3] = left[3]
     np.save(tmp_path / "mixed.npy", mixed)
-    assert main(["decode", str(folder), "-k", str(tmp_path / "mixed.npy"), "-o", str(tmp_path / "c")]) == 0
+    assert main([*DECODE, str(folder), "-k", str(tmp_path / "mixed.npy"), "-o", str(tmp_path / "c")]) == 0
     v = np.load(tmp_path / "c" / "verts.npz")["verts"]
     assert np.isnan(v[3]).all() and np.abs(v[[0, 1, 2, 4]] - ref[[0, 1, 2, 4]]).max() < 1e-3
     bad = json.loads((tmp_path / "c" / "decode.json").read_text())["bad"]
@@ -213,11 +217,11 @@ def test_decode_refuses_keypoints_of_another_size_than_the_template(model_dir, f
     exit 2, naming the file and the ratio; --units says what they are."""
     _, kp, ref = fast_and_frames
     np.save(tmp_path / "big.npy", kp * 3.0)
-    assert main(["decode", str(model_dir), "-k", str(tmp_path / "big.npy"), "-o", str(tmp_path / "a")]) == 2
+    assert main([*DECODE, str(model_dir), "-k", str(tmp_path / "big.npy"), "-o", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "big.npy" in err[0] and "3.0x" in err[0] and "--units" in err[0], err
     np.save(tmp_path / "cm.npy", kp / 10.0)
-    assert main(["decode", str(model_dir), "-k", str(tmp_path / "cm.npy"), "-o", str(tmp_path / "b"),
+    assert main([*DECODE, str(model_dir), "-k", str(tmp_path / "cm.npy"), "-o", str(tmp_path / "b"),
                  "--units", "cm"]) == 0  # fmt: skip
     assert np.abs(np.load(tmp_path / "b" / "verts.npz")["verts"] - ref).max() < 1e-3
     out, err = io.StringIO(), io.StringIO()  # a stream: that frame reported, the next decoded
@@ -271,7 +275,7 @@ def test_stream_goes_on_after_bad_lines(fast_and_frames):
 def test_stream_through_the_cli(model_dir, fast_and_frames):
     fast, kp, ref = fast_and_frames
     text = "\n".join([json.dumps(kp[0].tolist()), "oops", json.dumps(kp[4].tolist())]) + "\n"
-    r = subprocess.run([sys.executable, "-m", "dhmlite", "decode", str(model_dir), "--keypoints", "-"],
+    r = subprocess.run([sys.executable, "-m", "dhmlite", *DECODE, str(model_dir), "--keypoints", "-"],
                        input=text.encode(), capture_output=True, timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr.decode()
     frames = np.frombuffer(r.stdout, dtype="<f4").reshape(-1, fast.n_verts, 3)

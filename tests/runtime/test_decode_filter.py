@@ -47,7 +47,7 @@ def test_decode_file_with_the_one_euro_filter(model, tmp_path):
     np.save(tmp_path / "kp.npy", bad)
     out = tmp_path / "out"
     assert main(["decode", str(folder), "-k", str(tmp_path / "kp.npy"), "-o", str(out), "--filter", "one-euro",
-                 "--min-cutoff", "1.5", "--beta", "0.02", "--fps", "60"]) == 0  # fmt: skip
+                 "--min-cutoff", "1.5", "--beta", "0.02", "--fps", "60", "--pose-solve", "closed"]) == 0  # fmt: skip
     v = np.load(out / "verts.npz")["verts"]
     assert v.shape == (T, fast.n_verts, 3) and np.isnan(v[5]).all()
     good = np.array([i for i in range(T) if i != 5])
@@ -106,11 +106,11 @@ def test_stream_with_the_one_euro_filter(model):
 
 
 def test_pose_solve_fit_decodes(model, tmp_path):
+    """The fitted solve is decode's default."""
     folder, fast, kp = model
     np.save(tmp_path / "kp.npy", kp[:3])
     out = tmp_path / "fit"
-    assert main(["decode", str(folder), "-k", str(tmp_path / "kp.npy"), "-o", str(out), "--pose-solve", "fit",
-                 "--filter", "one-euro"]) == 0  # fmt: skip
+    assert main(["decode", str(folder), "-k", str(tmp_path / "kp.npy"), "-o", str(out), "--filter", "one-euro"]) == 0
     v = np.load(out / "verts.npz")["verts"]
     fit = FastDecoder.from_decoder(load_model(folder), pose_solve="fit")
     assert fit.pose_solver().method == "fit"
