@@ -190,7 +190,7 @@ def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
 
 
 #: queries of at least this many points run on every core (below, threads cost more than they save)
-BIG_QUERY = 2000
+BIG_QUERY = 1000
 
 
 def _query(tree, points: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
