@@ -43,6 +43,7 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skinning_transforms,
 )
+from dhmlite.threads import torch_threads
 
 #: the finger joints' flexion grid: knuckle (MCP) degrees, and the curl of PIP/DIP
 #: (fractions of ``FINGER_CURL``)
@@ -391,7 +392,7 @@ def _frames(points: np.ndarray, posed: _Posed, grid, rolls: int):
 
 
 def align_template(hand, points, rolls: int = 12, keep: int = 3, n_samples: int = 1200, cap: float = 10.0,
-                   mirror: bool = True, seed: int = 0, distinct_mm: float = 5.0) -> list[Alignment]:
+                   mirror: bool = True, seed: int = 0, distinct_mm: float = 5.0, threads: int = 2) -> list[Alignment]:
     """Place the rigged template ``hand`` on a scan's ``points (N, 3)`` mm (module docstring).
 
     Args:
@@ -404,6 +405,8 @@ def align_template(hand, points, rolls: int = 12, keep: int = 3, n_samples: int 
         mirror: also try the mirrored scan (left hands).
         seed: of the samples.
         distinct_mm: a placement whose joints lie within this (mean) of a better one's is dropped.
+        threads: the first round's placements are scored on this many threads (the result
+            does not depend on it).
 
     Returns:
         :class:`Alignment` s, the best first, each differing from those before it; with
@@ -417,12 +420,23 @@ def align_template(hand, points, rolls: int = 12, keep: int = 3, n_samples: int 
     if mirror:
         problems[True] = _Problem(pts * np.array([-1.0, 1.0, 1.0]), posed, n_samples, cap, seed)
     starts = [(START_POSES[k][1],) + (START_POSES[k][0],) * 4 for k in START_POSES]
-    cands = []
+    first = []
     for mirrored, prob in problems.items():
         for grid in starts:
+            prob.template(grid)  # built (and its sample drawn) here, in order: the threads only read it
             for p in _frames(prob.points, posed, grid, rolls):
                 p.mirrored = mirrored
-                cands.append(prob.score(p, 3, coarse=True))
+                first.append((prob, p))
+    # the first round's placements are independent: side by side on ``threads`` threads
+    # (the k-d trees and NumPy release the GIL), torch on one thread each
+    score = lambda job: job[0].score(job[1], 3, coarse=True)  # noqa: E731
+    if threads > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with torch_threads(1), ThreadPoolExecutor(threads) as pool:
+            cands = list(pool.map(score, first))
+    else:
+        cands = [score(job) for job in first]
     n_tried = len(cands)
     cands.sort(key=lambda p: p.score)
     # the best few of each handedness go on: digits chosen, then ICP at that pose

@@ -41,6 +41,7 @@ from dhmlite.errors import InputError
 from dhmlite.register.align import align_template, regrid_digits
 from dhmlite.register.articulated import RegisterSettings, RegistrationError, register_scan
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT
+from dhmlite.threads import torch_threads
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 
@@ -68,6 +69,9 @@ class ScanKeypointSettings:
         ambiguous_mm: the other handedness fitting within this of the chosen one is a warning.
         probes: placements ranked by a probe (a short registration; ``probe``: its settings).
         register: the first registration's settings; ``short``: the short ones'.
+        threads: the placements' first round and the probes run side by side on this many
+            threads, torch on one thread each (they are independent: the result does not
+            depend on it).
     """
 
     accept_mm: float = 1.5
@@ -81,6 +85,7 @@ class ScanKeypointSettings:
     register: RegisterSettings = FIRST
     short: RegisterSettings = SHORT
     probe: RegisterSettings = PROBE
+    threads: int = 2
 
 
 @dataclass
@@ -184,7 +189,7 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     t0 = time.perf_counter()
     pts = np.asarray(points, np.float64)
     nrm = np.asarray(normals, np.float64)
-    placements = align_template(hand, pts)
+    placements = align_template(hand, pts, threads=s.threads)
     cands = placements[: s.probes]
     other = [a for a in placements if a.mirrored != placements[0].mirrored]
     if other and all(a.mirrored == placements[0].mirrored for a in cands):
@@ -192,12 +197,19 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
     # a short registration of each: its fit ranks the placements far better than a rigid
     # fit does (a flat hand and its mirror image differ little until the digits move)
     clouds = {False: (pts, nrm), True: (pts * MIRROR, nrm * MIRROR)}  # by Alignment.mirrored
-    probed, iters = [], 0
-    for al in cands:
+    def probe(al):
         P, N = clouds[al.mirrored]
-        pr = register_scan(hand, al.quaternions, al.root, P, N, s.probe, where=where)
-        iters += pr.iterations
-        probed.append((pr.fit_mm, al, pr))
+        return register_scan(hand, al.quaternions, al.root, P, N, s.probe, where=where)
+
+    if s.threads > 1 and len(cands) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with torch_threads(1), ThreadPoolExecutor(s.threads) as pool:
+            regs = list(pool.map(probe, cands))
+    else:
+        regs = [probe(al) for al in cands]
+    probed = [(pr.fit_mm, al, pr) for al, pr in zip(cands, regs, strict=True)]
+    iters = sum(pr.iterations for pr in regs)
     probed.sort(key=lambda t: t[0])
     best, tries = None, 0
     for _, al, pr in probed[: s.tries]:

@@ -91,6 +91,23 @@ def test_keypoints_of_a_turned_hand_with_a_forearm(hand, tmp_path, curl, seed):
     assert r.confidence.min() >= 0.01 and r.confidence.mean() > 0.7
 
 
+def test_the_threaded_search_equals_the_sequential_one(hand, tmp_path):
+    """The placements' first round and the probes run on two threads by default: the same
+    keypoints, fit and confidences as on one."""
+    from dhmlite.register.scan_keypoints import ScanKeypointSettings
+
+    v, f, _ = subject_scan(hand, 0.5, 2)
+    path = tmp_path / "scan.ply"
+    save_mesh(path, v, f)
+    points, normals, _ = prepare_scan(path)
+    assert ScanKeypointSettings().threads == 2
+    one = scan_keypoints(hand, points, normals, ScanKeypointSettings(threads=1))
+    two = scan_keypoints(hand, points, normals, ScanKeypointSettings(threads=2))
+    np.testing.assert_allclose(two.keypoints, one.keypoints, atol=1e-9)
+    np.testing.assert_allclose(two.confidence, one.confidence, atol=1e-9)
+    assert two.fit_mm == pytest.approx(one.fit_mm, abs=1e-9) and two.tries == one.tries
+
+
 def _keypoints_of(hand, tmp_path, v, f, name):
     path = tmp_path / name
     save_mesh(path, v, f)
