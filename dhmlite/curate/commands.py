@@ -51,7 +51,7 @@ def _register_keypoints(csub, formatter):
         "  curate keypoints SCAN... --out DIR --hand-model HAND_MODEL_DIR\n\n"
         "keypoints_report.json says per scan: the hand, the fit (mm), per-digit distances,\n"
         "iterations, seconds, warnings, or why it failed. A stopped run resumes from it.\n"
-        "About 12 to 18 s a scan on 2 cores (AMD EPYC; 7.5k to 45k vertices).",
+        "About 10 to 12 s a scan of 45k vertices on 2 cores (AMD EPYC).",
         formatter_class=formatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="SUBJECT|SCAN", help="a subject folder, or scan files")
