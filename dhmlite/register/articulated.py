@@ -376,8 +376,8 @@ class ArticulatedModel:
         translation moves every vertex by itself. A bone's relative length ``s_b`` moves
         the rest joints below it along the bone (``bone_b``), hence each skinning transform
         below it by ``(Arot_parent(b) - Arot_j) bone_b`` and the rest vertices by their
-        weights' share. :meth:`jacobian`
-        (``torch.func.jacfwd``) is the reference in the tests; DQS goes through it."""
+        weights' share. :meth:`jacobian` (``torch.func.jacfwd``) is the reference in the
+        tests; DQS goes through it."""
         if self.method == "dqs":
             v, Jv = self.jacobian(R0, root0, x)
             return v, _residual_jacobian(Jv, corr)
@@ -395,14 +395,13 @@ class ArticulatedModel:
         # rotations: z_vk = sum_{j below k} Y[v, :, j] - (sum_{j below k} w_vj) o_k
         z = (Y.view(3 * V, J) @ self._moved_by).view(V, 3, -1) - (W @ self._moved_by)[:, None, :] * G[free, :3, 3].T
         Om = G[free, :3, :3] @ axis_angle_right_jacobian(x[: self.n_rot].view(-1, 3))  # (F, 3, 3): columns w_kc
-        n_rows = torch.cat([corr.scan_normals, corr.model_normals])  # (S + M, 3)
-        sw = torch.cat([-corr.scan_weights.sqrt(), corr.model_weights.sqrt()])  # scan rows: r = n . (p - c)
-        F, R = len(free), len(sw)
-        zr = _at_rows(z.view(V, -1), corr).view(R, 3, F)
+        n_rows, sw = _row_normals(corr)
+        F, rows = len(free), len(sw)
+        zr = _at_rows(z.view(V, -1), corr).view(rows, 3, F)
         n = [n_rows[:, a, None] for a in range(3)]
         zn = [zr[:, 1] * n[2] - zr[:, 2] * n[1], zr[:, 2] * n[0] - zr[:, 0] * n[2], zr[:, 0] * n[1] - zr[:, 1] * n[0]]
-        out = torch.empty(R, self.n_params, dtype=v.dtype)
-        rot = out[:, : self.n_rot].view(R, F, 3)
+        out = torch.empty(rows, self.n_params, dtype=v.dtype)
+        rot = out[:, : self.n_rot].view(rows, F, 3)
         for c in range(3):  # residual . (w_kc x z) = w_kc . (z x n)
             rot[:, :, c] = zn[0] * Om[:, 0, c] + zn[1] * Om[:, 1, c] + zn[2] * Om[:, 2, c]
         out[:, self.root_slice] = n_rows
@@ -416,7 +415,7 @@ class ArticulatedModel:
             Abar = (W @ Arot.reshape(J, 9)).view(3 * V, 3)  # sum_j w_vj Arot_j, row by row
             below = (W @ (self._on_path[..., None] * E).reshape(J, -1)).view(V, -1, 3)  # sum_j w_vj [b on j's path] E_jb
             D = share[..., None] * (Ep[None] + (Abar @ bones.T).view(V, 3, -1).transpose(1, 2)) - below  # (V, L, 3): dv/ds_b
-            Dr = _at_rows(D.view(V, -1), corr).view(R, -1, 3)
+            Dr = _at_rows(D.view(V, -1), corr).view(rows, -1, 3)
             out[:, self.length_slice] = (Dr * n_rows[:, None, :]).sum(-1)
         return v, out.mul_(sw[:, None])
 
@@ -586,12 +585,18 @@ def _at_rows(f: torch.Tensor, corr: Correspondences) -> torch.Tensor:
     return torch.cat([at_scan, f[corr.model_verts]])
 
 
+def _row_normals(corr: Correspondences) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(S + M, 3)`` each residual's normal and ``(S + M,)`` its factor, ``sqrt(w)`` signed
+    as the residual reads the point it differentiates (scan rows ``n . (p - c)``: minus)."""
+    return (torch.cat([corr.scan_normals, corr.model_normals]),
+            torch.cat([-corr.scan_weights.sqrt(), corr.model_weights.sqrt()]))  # fmt: skip
+
+
 def _residual_jacobian(Jv: torch.Tensor, corr: Correspondences) -> torch.Tensor:
     """``(S + M, P)`` Jacobian of :func:`residuals` from the vertices' ``Jv (V, 3, P)``."""
-    Jc = (Jv[corr.scan_tri] * corr.scan_bary[..., None, None]).sum(1)  # (S, 3, P)
-    J_s = -(Jc * corr.scan_normals[..., None]).sum(1) * corr.scan_weights.sqrt()[:, None]
-    J_m = (Jv[corr.model_verts] * corr.model_normals[..., None]).sum(1) * corr.model_weights.sqrt()[:, None]
-    return torch.cat([J_s, J_m])
+    n_rows, sw = _row_normals(corr)
+    Jp = _at_rows(Jv.reshape(len(Jv), -1), corr).view(len(sw), 3, -1)  # the residuals' points
+    return (Jp * n_rows[:, :, None]).sum(1) * sw[:, None]
 
 
 # ------------------------------------------------------------------ correspondences

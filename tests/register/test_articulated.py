@@ -190,14 +190,21 @@ def test_closed_form_residual_jacobian_matches_autodiff_and_finite_differences(h
     assert float(Jr[:, model.length_slice].abs().max() if lengths else 1.0) > 1e-3
 
 
-def test_dqs_residual_jacobian_is_the_autodiff_one(hand):
-    """DQS has no closed form here: :meth:`ArticulatedModel.residual_jacobian` is the
-    jacfwd one."""
+def test_dqs_residual_jacobian_matches_finite_differences(hand):
+    """DQS has no closed form here: :meth:`ArticulatedModel.residual_jacobian` goes through
+    jacfwd, and matches central differences of the DQS residuals (not LBS's)."""
     model = ArticulatedModel(hand, skinning="dqs")
     R0, root0, corr = _fixed_problem(hand, model, RegisterSettings())
     x = torch.as_tensor(np.random.default_rng(8).normal(0, 0.05, model.n_params))
     _, Jr = model.residual_jacobian(R0, root0, x, corr)
-    np.testing.assert_array_equal(Jr.numpy(), _residual_jacobian(model.jacobian(R0, root0, x)[1], corr).numpy())
+    eps = 1e-6
+    for k in range(0, model.n_params, 7):
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
+        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * max(float(fd.abs().max()), 1e-3), f"column {k}"
+    _, J_lbs = ArticulatedModel(hand).residual_jacobian(R0, root0, x, corr)
+    assert float((J_lbs - Jr).abs().max()) > 1e-3  # the two skinnings differ here
 
 
 def test_gauss_newton_matches_scipy_least_squares(hand, model):
