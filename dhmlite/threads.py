@@ -22,3 +22,17 @@ def torch_threads(n: int):
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def thread_map(fn, items, threads: int) -> list:
+    """``[fn(x) for x in items]``, in order, run on ``threads`` Python threads with torch on
+    one intra-op thread meanwhile (independent jobs whose NumPy, SciPy and torch calls
+    release the GIL: the cores go to the jobs, not to OpenMP workers). ``threads <= 1`` or
+    a single item: the plain loop."""
+    items = list(items)
+    if threads <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with torch_threads(1), ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(fn, items))

@@ -43,7 +43,7 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skinning_transforms,
 )
-from dhmlite.threads import torch_threads
+from dhmlite.threads import thread_map
 
 #: the finger joints' flexion grid: knuckle (MCP) degrees, and the curl of PIP/DIP
 #: (fractions of ``FINGER_CURL``)
@@ -429,14 +429,7 @@ def align_template(hand, points, rolls: int = 12, keep: int = 3, n_samples: int 
                 first.append((prob, p))
     # the first round's placements are independent: side by side on ``threads`` threads
     # (the k-d trees and NumPy release the GIL), torch on one thread each
-    score = lambda job: job[0].score(job[1], 3, coarse=True)  # noqa: E731
-    if threads > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with torch_threads(1), ThreadPoolExecutor(threads) as pool:
-            cands = list(pool.map(score, first))
-    else:
-        cands = [score(job) for job in first]
+    cands = thread_map(lambda job: job[0].score(job[1], 3, coarse=True), first, threads)
     n_tried = len(cands)
     cands.sort(key=lambda p: p.score)
     # the best few of each handedness go on: digits chosen, then ICP at that pose

@@ -41,7 +41,7 @@ from dhmlite.errors import InputError
 from dhmlite.register.align import align_template, regrid_digits
 from dhmlite.register.articulated import RegisterSettings, RegistrationError, register_scan
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT
-from dhmlite.threads import torch_threads
+from dhmlite.threads import thread_map
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 
@@ -201,13 +201,7 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
         P, N = clouds[al.mirrored]
         return register_scan(hand, al.quaternions, al.root, P, N, s.probe, where=where)
 
-    if s.threads > 1 and len(cands) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with torch_threads(1), ThreadPoolExecutor(s.threads) as pool:
-            regs = list(pool.map(probe, cands))
-    else:
-        regs = [probe(al) for al in cands]
+    regs = thread_map(probe, cands, s.threads)
     probed = [(pr.fit_mm, al, pr) for al, pr in zip(cands, regs, strict=True)]
     iters = sum(pr.iterations for pr in regs)
     probed.sort(key=lambda t: t[0])
