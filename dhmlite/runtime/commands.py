@@ -36,6 +36,14 @@ class _Given(argparse.Action):
         namespace.given_flags = (getattr(namespace, "given_flags", None) or set()) | {option_string}
 
 
+
+def add_pose_solve(p) -> None:
+    """``--pose-solve`` as decode, export and view take it (the fitted solve by default)."""
+    p.add_argument("--pose-solve", choices=POSE_METHODS, default="fit",
+                   help="keypoints -> pose: fit (least squares with joint limits on top of the closed form; "
+                        "more accurate on noisy keypoints, and takes frames missing keypoints) or closed (the "
+                        "paper's closed form alone; faster)")
+
 def keypoint_filter(args):
     """The filter ``decode --filter`` asks for (a fresh one), or None; ``--min-cutoff`` or
     ``--beta`` without ``--filter one-euro`` is refused (a flag given is the user's)."""
@@ -178,7 +186,7 @@ def run_export(args) -> int:
         info = ex.export_torchscript(decoder, out, check=not args.no_check)
         print(f"wrote {out} ({info['bytes'] / 1e6:.1f} MB): torch.jit.load(path)(quaternions, root) -> verts")
         return 0
-    fast = FastDecoder.from_decoder(decoder)
+    fast = FastDecoder.from_decoder(decoder, pose_solve=args.pose_solve)
     kp = valid = names = None
     if args.keypoints:
         kp, valid, names = read_frames(args.keypoints, args.units)
@@ -315,10 +323,7 @@ def register(sub, formatter):
     p.add_argument("--fps", type=float, default=30.0,
                    help="the keypoints' frame rate, frames per second: the filter's time step (streaming: where "
                         "a line has no \"t\")")
-    p.add_argument("--pose-solve", choices=POSE_METHODS, default="fit",
-                   help="keypoints -> pose: fit (least squares with joint limits on top of the closed form; "
-                        "more accurate on noisy keypoints, and takes frames missing keypoints) or closed (the "
-                        "paper's closed form alone; faster)")
+    add_pose_solve(p)
     p.set_defaults(func=run_decode)
 
     e = sub.add_parser(
@@ -351,6 +356,7 @@ def register(sub, formatter):
                    help="file (onnx, torchscript, gltf) or folder (obj, ply); default hand.onnx, "
                         "hand.torchscript.pt, hand.glb, posed_obj/, posed_ply/")
     e.add_argument("--keypoints", "-k", default=None, metavar="FILE", help="frames to pose (obj, ply, gltf)")
+    add_pose_solve(e)
     e.add_argument("--units", choices=("mm", "cm", "m"), default=None,
                    help="units of --keypoints; unset: guessed per frame from the hand's size")
     e.add_argument("--side", choices=("right", "left"), default="right",

@@ -41,10 +41,10 @@ def run_view(args) -> int:
 
         args.keypoints = str(Path(args.subject) / "keypoints")  # its frames, in name order
     decoder = load_model(args.path)
-    fast = FastDecoder.from_decoder(decoder)
+    fast = FastDecoder.from_decoder(decoder, pose_solve=args.pose_solve)
     baseline = None  # a trained model: the template by skinning alone beside it, toggled
     if decoder.spec.correctives != "none":
-        baseline = FastDecoder.from_decoder(lbs_baseline(decoder))
+        baseline = FastDecoder.from_decoder(lbs_baseline(decoder), pose_solve=args.pose_solve)
     frames = lbs = None
     if args.keypoints and args.keypoints != "-":
         kp, valid, names = read_frames(args.keypoints, args.units)
@@ -85,6 +85,8 @@ def run_view(args) -> int:
 
 
 def register(sub, formatter):
+    from dhmlite.runtime.commands import add_pose_solve
+
     p = sub.add_parser(
         "view",
         help="look at the hand in a browser: a keypoint file frame by frame, or live from stdin",
@@ -116,6 +118,7 @@ def register(sub, formatter):
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
     p.add_argument("--fps", type=float, default=30.0, help="play rate of a keypoint file")
     p.add_argument("--side", choices=("right", "left"), default="right", help="as for `dhmlite decode`")
+    add_pose_solve(p)
     p.add_argument("--units", choices=("mm", "cm", "m"), default=None, help="as for `dhmlite decode`")
     p.add_argument("--opacity", type=float, default=1.0,
                    help="the mesh's opacity at start (below 1 the skeleton shows through; a slider in the page)")

@@ -160,7 +160,7 @@ def test_export_side_left(arched_model, tmp_path, capsys):
     folder, fast, kp, ref = arched_model
     np.save(tmp_path / "left.npy", kp * np.array([-1.0, 1.0, 1.0]))
     mirrored = ref * np.array([-1.0, 1.0, 1.0])
-    args = ["export", str(folder), "-k", str(tmp_path / "left.npy")]
+    args = ["export", str(folder), "-k", str(tmp_path / "left.npy"), "--pose-solve", "closed"]  # the toy: see DECODE
     assert main(args + ["-f", "obj", "-o", str(tmp_path / "a")]) == 2
     assert "--side left" in capsys.readouterr().err
     assert main(args + ["-f", "obj", "-o", str(tmp_path / "objs"), "--side", "left"]) == 0
@@ -288,10 +288,10 @@ def test_export_command(model_dir, fast_and_frames, tmp_path, capsys):
     _, kp, ref = fast_and_frames
     np.save(tmp_path / "kp.npy", kp[:2])
     assert main(["export", str(model_dir), "-f", "gltf", "-o", str(tmp_path / "h.glb"),
-                 "-k", str(tmp_path / "kp.npy")]) == 0  # fmt: skip
+                 "-k", str(tmp_path / "kp.npy"), "--pose-solve", "closed"]) == 0  # fmt: skip
     assert "animation of 2 frames" in capsys.readouterr().out
     assert main(["export", str(model_dir), "-f", "obj", "-o", str(tmp_path / "objs"),
-                 "-k", str(tmp_path / "kp.npy")]) == 0  # fmt: skip
+                 "-k", str(tmp_path / "kp.npy"), "--pose-solve", "closed"]) == 0  # fmt: skip
     import trimesh
 
     m = trimesh.load(tmp_path / "objs" / "000001.obj", process=False, force="mesh")
@@ -322,3 +322,12 @@ def test_help_explains(capsys):
         assert e.value.code == 0
         out = capsys.readouterr().out
         assert all(w in out for w in words), (cmd, out)
+
+
+def test_commands_that_pose_from_keypoints_solve_by_the_fit_by_default():
+    from dhmlite.cli import build_parser
+
+    parser = build_parser()
+    for argv in (["decode", "RUN", "-k", "x.npy"], ["export", "RUN", "-f", "obj"], ["view", "RUN"], ["evaluate", "RUN"]):
+        assert parser.parse_args(argv).pose_solve == "fit", argv
+        assert parser.parse_args(argv + ["--pose-solve", "closed"]).pose_solve == "closed", argv
