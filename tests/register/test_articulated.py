@@ -149,6 +149,17 @@ def _fixed_problem(hand, model, settings):
     return start, root, corr
 
 
+def assert_central_differences(model, R0, root0, x, corr, Jr, columns) -> None:
+    """Each of ``columns`` of the residual Jacobian ``Jr`` against central differences of
+    :func:`residuals` of the model's vertices."""
+    eps = 1e-6
+    for k in columns:
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
+        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * max(float(fd.abs().max()), 1e-3), f"column {k}"
+
+
 def test_residual_jacobian_matches_finite_differences(hand, model):
     settings = RegisterSettings()
     R0, root0, corr = _fixed_problem(hand, model, settings)
@@ -156,13 +167,7 @@ def test_residual_jacobian_matches_finite_differences(hand, model):
     v, Jv = model.jacobian(R0, root0, x)
     np.testing.assert_allclose(v.numpy(), model.verts(R0, root0, x).numpy(), atol=1e-10)
     Jr = _residual_jacobian(Jv, corr)
-    eps = 1e-6
-    for k in range(model.n_params):  # every column: the reference is cheap
-        e = torch.zeros_like(x)
-        e[k] = eps
-        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
-        scale = max(float(fd.abs().max()), 1e-3)
-        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * scale, f"column {k}"
+    assert_central_differences(model, R0, root0, x, corr, Jr, range(model.n_params))  # every column: cheap
     assert float(Jr.abs().max()) > 1e-3  # the residuals do depend on the pose
 
 
@@ -181,12 +186,7 @@ def test_closed_form_residual_jacobian_matches_autodiff_and_finite_differences(h
     ref = _residual_jacobian(model.jacobian(R0, root0, x)[1], corr)
     assert Jr.shape == ref.shape == (len(corr.scan_points) + len(corr.model_verts), model.n_params)
     np.testing.assert_allclose(Jr.numpy(), ref.numpy(), atol=1e-10 * float(ref.abs().max()))
-    eps = 1e-6
-    for k in range(0, model.n_params, 5):
-        e = torch.zeros_like(x)
-        e[k] = eps
-        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
-        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * max(float(fd.abs().max()), 1e-3), f"column {k}"
+    assert_central_differences(model, R0, root0, x, corr, Jr, range(0, model.n_params, 5))
     assert float(Jr[:, model.length_slice].abs().max() if lengths else 1.0) > 1e-3
 
 
@@ -197,12 +197,7 @@ def test_dqs_residual_jacobian_matches_finite_differences(hand):
     R0, root0, corr = _fixed_problem(hand, model, RegisterSettings())
     x = torch.as_tensor(np.random.default_rng(8).normal(0, 0.05, model.n_params))
     _, Jr = model.residual_jacobian(R0, root0, x, corr)
-    eps = 1e-6
-    for k in range(0, model.n_params, 7):
-        e = torch.zeros_like(x)
-        e[k] = eps
-        fd = (residuals(model.verts(R0, root0, x + e), corr) - residuals(model.verts(R0, root0, x - e), corr)) / (2 * eps)
-        assert float((fd - Jr[:, k]).abs().max()) < 1e-6 * max(float(fd.abs().max()), 1e-3), f"column {k}"
+    assert_central_differences(model, R0, root0, x, corr, Jr, range(0, model.n_params, 7))
     _, J_lbs = ArticulatedModel(hand).residual_jacobian(R0, root0, x, corr)
     assert float((J_lbs - Jr).abs().max()) > 1e-3  # the two skinnings differ here
 
