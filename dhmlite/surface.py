@@ -17,7 +17,8 @@ true surface sampled and its scene built once for all candidates.
 For a studio scan, :func:`dhmlite.synth.scans.truth_with_forearm` rebuilds the surface
 the scanner should have seen. :func:`vertex_normals` is the one vertex-normal rule of the
 package (the studio's, the registration's and the decoder's); :func:`closest_on_mesh`
-gives closest points as barycentrics (the training's scan term).
+gives closest points as barycentrics (the training's scan term); :func:`nearest_within` a
+k-d tree's nearest points within a distance (the registrations' pairs).
 """
 
 from __future__ import annotations
@@ -26,6 +27,17 @@ import numpy as np
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
+
+#: queries of at least this many points run on every core (below, threads cost more than they save)
+BIG_QUERY = 1000
+
+
+def nearest_within(tree, points: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """``tree.query(points)`` (a ``scipy.spatial.cKDTree``) searched only within ``bound``
+    mm (a far query costs ten times a near one): distances beyond are inf, their indices 0,
+    a placeholder (callers cap or drop those pairs). Large queries use every core."""
+    d, i = tree.query(points, distance_upper_bound=bound, workers=-1 if len(points) >= BIG_QUERY else 1)
+    return d, np.where(np.isfinite(d), i, 0)
 
 
 def vertex_normals(verts, faces) -> np.ndarray:

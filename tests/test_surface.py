@@ -9,7 +9,13 @@ import pytest
 import trimesh
 
 from dhmlite.errors import InputError
-from dhmlite.surface import sample_surface, surface_distance, surface_distances
+from dhmlite.surface import (
+    BIG_QUERY,
+    nearest_within,
+    sample_surface,
+    surface_distance,
+    surface_distances,
+)
 
 
 def _sphere(radius):
@@ -82,3 +88,22 @@ def test_bad_input():
         surface_distances({"a": v[None].repeat(2, 0)}, f, v[None], f)
     with pytest.raises(InputError, match="n"):
         surface_distance(v, f, v, f, n=0)
+
+
+@pytest.mark.parametrize("n", [300, BIG_QUERY + 1])  # one thread, and every core
+def test_nearest_within_matches_the_unbounded_query_within_its_bound(n):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    data = rng.uniform(-50, 50, (5000, 3))
+    points = rng.uniform(-60, 60, (n, 3))
+    tree = cKDTree(data)
+    d_ref, i_ref = tree.query(points)
+    d, i = nearest_within(tree, points, 5.0)
+    near = d_ref < 5.0
+    assert 0.2 < near.mean() < 0.8  # both kinds of point are tested
+    np.testing.assert_array_equal(d[near], d_ref[near])
+    np.testing.assert_array_equal(i[near], i_ref[near])
+    assert np.isinf(d[~near]).all() and (i[~near] == 0).all()
+    # what the callers do with them: capped at the bound, the same as capping the true distance
+    np.testing.assert_array_equal(np.minimum(d, 5.0), np.minimum(d_ref, 5.0))

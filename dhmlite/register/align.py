@@ -43,6 +43,7 @@ from dhmlite.rig.kinematics import (
     quaternion_to_matrix,
     skinning_transforms,
 )
+from dhmlite.surface import nearest_within
 from dhmlite.threads import thread_map
 
 #: the finger joints' flexion grid: knuckle (MCP) degrees, and the curl of PIP/DIP
@@ -190,18 +191,6 @@ def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
     return R, cd - R @ cs
 
 
-#: queries of at least this many points run on every core (below, threads cost more than they save)
-BIG_QUERY = 1000
-
-
-def _query(tree, points: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
-    """``tree.query(points)`` searched only within ``bound`` mm (a far query costs ten times
-    a near one): distances beyond are inf, their indices 0, a placeholder (callers cap or
-    drop those pairs). Large queries use every core."""
-    d, i = tree.query(points, distance_upper_bound=bound, workers=-1 if len(points) >= BIG_QUERY else 1)
-    return d, np.where(np.isfinite(d), i, 0)
-
-
 class _Problem:
     """One scan (or its mirror) against the template's poses: k-d trees built once."""
 
@@ -247,10 +236,10 @@ class _Problem:
             cut = max(3 * cap * (1 - it / max(iterations, 1)), cap) if it < iterations else cap
             # scan -> template: scan points on the hand's side of the template's wrist
             s = sample[(sample - wrist) @ forearm <= 5.0]
-            d1, i1 = _query(tree, (s - t) @ Q, cut)  # into template coordinates
+            d1, i1 = nearest_within(tree, (s - t) @ Q, cut)  # into template coordinates
             # template -> scan
             u = tsample @ Q.T + t
-            d2, i2 = _query(self.tree, u, cut)
+            d2, i2 = nearest_within(self.tree, u, cut)
             near = self.points[i2]
             ok2 = (near - wrist) @ forearm <= 5.0
             score = 0.5 * (np.minimum(d1, cap).mean() if len(d1) else cap) + 0.5 * np.minimum(np.where(ok2, d2, cap), cap).mean()
@@ -317,7 +306,7 @@ class _Problem:
         to_scan, from_scan = [], []
         for k in range(5):
             pts = V[slots[k]][:, parts[k + 1]]
-            d, nn = _query(self.tree, pts.reshape(-1, 3), cap)
+            d, nn = nearest_within(self.tree, pts.reshape(-1, 3), cap)
             d = np.where((self.points[nn] - wrist) @ forearm <= 5.0, d, cap)
             to_scan.append(np.minimum(d, cap).reshape(len(slots[k]), -1).sum(1))
             from_scan.append(np.stack([cKDTree(q).query(s, distance_upper_bound=cap)[0] for q in pts]))

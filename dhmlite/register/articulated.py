@@ -62,7 +62,7 @@ from dhmlite.rig.kinematics import (
     skin,
     skinning_transforms,
 )
-from dhmlite.surface import closest_on_mesh, vertex_normals
+from dhmlite.surface import closest_on_mesh, nearest_within, vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -246,31 +246,26 @@ class ArticulatedModel:
         self.root_slice = slice(self.n_rot, self.n_rot + 3)
         self.length_slice = slice(self.n_rot + 3, self.n_params)
         self._joints0 = self.bind[:, :3, 3].clone()
-        self._length_basis = self._length_directions()
-        # the rest vertices' derivative in the length unknowns: (V, 3, L), constant
-        self._rest_basis = torch.einsum("vj,jcl->vcl", self.weights, self._length_basis)
-        # the closed-form Jacobian's buffers (:meth:`residual_jacobian`): which free joints'
-        # rotations and which bones' lengths move each joint (its own rotation included)
+        # which free joints' rotations and which free bones' lengths move each joint (its
+        # own rotation, its own bone included), and each free bone: (J, F), (J, L), (L, 3)
         anc = ancestors(self.parents)
         below = anc.copy()
         below[:, self.parents < 0] = 1.0  # the root turns every joint
-        self._moved_by = torch.as_tensor(below[:, self.free])  # (J, F)
-        self._on_path = torch.as_tensor(anc[:, self.length_bones])  # (J, L)
+        self._moved_by = torch.as_tensor(below[:, self.free])
+        self._on_path = torch.as_tensor(anc[:, self.length_bones])
+        b = self.length_bones
+        self._bones = self._joints0[b] - self._joints0[self.parents[b]]  # each bone times its length: s scales it
+        # (J, 3, L): how far each rest joint moves per unit relative change of each free
+        # bone's length (``with_bone_lengths``: a joint moves along its bone's bind
+        # direction, its descendants with it), so joints = joints0 + basis @ s
+        self._length_basis = self._on_path[:, None, :] * self._bones.T[None]
+        # the rest vertices' derivative in the length unknowns: (V, 3, L), constant
+        self._rest_basis = torch.einsum("vj,jcl->vcl", self.weights, self._length_basis)
         #: the unknowns of a rigid move: the root joint's rotation (when free) and translation
         root = int(np.flatnonzero(self.parents < 0)[0])
         k = np.flatnonzero(self.free == root)
         self.rigid = np.concatenate([3 * k[0] + np.arange(3) if len(k) else np.zeros(0, np.int64),
                                      self.n_rot + np.arange(3)])  # fmt: skip
-
-    def _length_directions(self) -> torch.Tensor:
-        """``(J, 3, L)``: how far each rest joint moves per unit relative change of each
-        free bone's length (``with_bone_lengths``: a joint moves along its bone's bind
-        direction, its descendants with it), so joints ``= joints0 + basis @ s``."""
-        p = self._joints0
-        b = self.length_bones
-        bones = p[b] - p[self.parents[b]]  # (L, 3): each bone times its length, s scales it
-        on_path = torch.as_tensor(ancestors(self.parents)[:, b])  # (J, L): bone on the root-to-joint path
-        return on_path[:, None, :] * bones.T[None]
 
     def rest_joints(self, x) -> torch.Tensor:
         """``(J, 3)`` rest joint positions at the length unknowns of ``x``."""
@@ -381,11 +376,8 @@ class ArticulatedModel:
         if self.method == "dqs":
             v, Jv = self.jacobian(R0, root0, x)
             return v, _residual_jacobian(Jv, corr)
-        R = self.rotations(R0, x)
-        bind, bind_inv, bind_local = self._bind(x)
-        G = forward_kinematics(R[None], bind, self.parents, (root0 + x[self.root_slice])[None],
-                               bind_local=bind_local, levels=self.levels)[0]  # fmt: skip
-        A = (G @ bind_inv)[:, :3]  # (J, 3, 4) skinning transforms
+        G = self.transforms(R0, root0, x)
+        A = (G @ self._bind(x)[1])[:, :3]  # (J, 3, 4) skinning transforms
         rest, W = self.rest_verts(x), self.weights  # (V, 3), (V, J)
         J, V = W.shape[1], len(rest)
         free = torch.as_tensor(self.free)
@@ -406,9 +398,8 @@ class ArticulatedModel:
             rot[:, :, c] = zn[0] * Om[:, 0, c] + zn[1] * Om[:, 1, c] + zn[2] * Om[:, 2, c]
         out[:, self.root_slice] = n_rows
         if len(self.length_bones):
-            b = self.length_bones
+            b, bones = self.length_bones, self._bones
             Arot = A[:, :, :3]
-            bones = self._joints0[b] - self._joints0[self.parents[b]]  # (L, 3)
             E = (Arot @ bones.T).transpose(1, 2)  # (J, L, 3): Arot_j bone_b
             Ep = E[torch.as_tensor(self.parents[b]), torch.arange(len(b))]  # (L, 3): Arot_parent(b) bone_b
             share = W @ self._on_path  # (V, L): the weights below bone b
@@ -649,8 +640,7 @@ def correspondences(verts: np.ndarray, G: np.ndarray, faces: np.ndarray, scan: _
     # model -> scan: the posed vertices on the hand's side against the scan (hand side)
     v_keep = np.flatnonzero(~beyond_wrist(verts, G, settings.wrist_offset))
     reach = max(settings.max_distance, settings.inlier_mm)  # farther pairs count only as far
-    dist_m, nn = scan.tree.query(verts[v_keep], distance_upper_bound=reach, workers=-1)
-    nn = np.where(np.isfinite(dist_m), nn, 0)  # a placeholder: those pairs are dropped
+    dist_m, nn = nearest_within(scan.tree, verts[v_keep], reach)  # beyond: inf, dropped
     vn = vertex_normals(verts, faces)[v_keep]
     target, t_n = scan.points[nn], scan.normals[nn]
     r_m = ((verts[v_keep] - target) * t_n).sum(1)
