@@ -12,12 +12,12 @@ EVALUATE = """\
 Evaluate a trained run on its subject's test frames, the paper's protocol: every test
 frame (the rest -> pose -> rest sequences), posed from its keypoints by the run's pose
 solver (as a user's decode: the fitted solve, or with --pose-solve closed the paper's
-closed form, as decode --pose-solve closed), rendered at the 4 fixed views of the view bank (top, bottom,
-left, right) and scored by L_DM, the training loss; the same for the template posed by
-LBS alone (no correctives, the same poses). Where the subject has true meshes (the
-studio's truth/meshes), the vertex error in mm too; with the true poses as well
-(truth/poses.npz), the vertex error and the symmetric surface-to-surface distance of
-both meshes decoded at the true poses.
+closed form, as decode --pose-solve closed), rendered at the 4 fixed views of the view
+bank (top, bottom, left, right) and scored by L_DM, the training loss; the same for the
+template posed by LBS alone (no correctives, the same poses). Where the subject has
+true meshes (the studio's truth/meshes), the vertex error in mm too; with the true poses
+as well (truth/poses.npz), the vertex error and the symmetric surface-to-surface distance
+of both meshes decoded at the true poses.
 
 Writes OUT (default RUN/eval): metrics.json (every key documented in report.md),
 frames.csv, report.md, eval_per_frame.png (Figure 4), eval_depth_grid.png (Figure 5),

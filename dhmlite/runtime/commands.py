@@ -36,13 +36,13 @@ class _Given(argparse.Action):
         namespace.given_flags = (getattr(namespace, "given_flags", None) or set()) | {option_string}
 
 
-
 def add_pose_solve(p) -> None:
     """``--pose-solve`` as decode, export and view take it (the fitted solve by default)."""
     p.add_argument("--pose-solve", choices=POSE_METHODS, default="fit",
                    help="keypoints -> pose: fit (least squares with joint limits on top of the closed form; "
                         "more accurate on noisy keypoints, and takes frames missing keypoints) or closed (the "
                         "paper's closed form alone; faster)")
+
 
 def keypoint_filter(args):
     """The filter ``decode --filter`` asks for (a fresh one), or None; ``--min-cutoff`` or
