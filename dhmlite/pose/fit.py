@@ -58,15 +58,18 @@ twist, held only by its weak term).
 
 **A pose library** (``PoseSolver(library=...)``: keypoints of poses the hand has taken,
 such as the subject's training frames) fills missing keypoints better than the bend rule:
-:func:`library_fill` moves every library pose rigidly onto the frame's valid keypoints and,
-digit by digit, averages the ``library_k`` that agree best on that digit (a missing palm
-keypoint still comes from the rigid rest palm, which the palm is: a library pose aligned
-on the whole hand can turn it); the fills then enter the fit as weak observations
-(``library_weight``), so that what the frame leaves unobserved follows the hand's own
-poses. On the quick studio (41 test frames, 2 mm keypoint noise, 3 of 21 keypoints
-dropped at random per frame, a 60-pose library, the skeleton fitted to the training
-keypoints) it takes the true hand's vertex error at the fitted poses from 2.70 to 2.27 mm
-(all 21 keypoints: 1.93).
+:func:`library_fill` moves every library pose rigidly onto the frame's valid keypoints,
+keeps the ``library_k`` that land closest, and fills the missing coordinates by the
+conditional mean of their Gaussian given the valid ones (a local linear prediction: how
+the missing keypoints moved with the observed ones in the hand's nearby poses). The palm's
+rows are filled so too: the palm is rigid, but a missing wrist leaves its tilt about the
+knuckles to the thumb's CMC alone, and the hand's poses know more. The fills then enter
+the fit as weak observations (``library_weight``), so that what the frame leaves
+unobserved follows the hand's own poses. On the full studio (148 test frames, 2 mm
+keypoint noise, 3 of 21 keypoints dropped at random per frame, the 1,070 training poses as
+the library, the skeleton fitted to the training keypoints) the true hand at the fitted
+poses is 2.083 mm from its true meshes, 1.076 times its error with all 21 (1.936); the
+rigid rest palm and per-digit averages of the 5 nearest poses gave 2.270 (1.17x).
 """
 
 from __future__ import annotations
@@ -146,15 +149,16 @@ class FitSettings:
         prior_sigma: radians of departure from the closed form counted as one sigma [1.0].
         damping: the Levenberg-Marquardt factor on ``diag(H)`` [1e-3].
         library_k: with a pose library (``PoseSolver(library=...)``), the number of nearest
-            library poses whose keypoints, averaged, fill a digit's missing ones [5].
-        library_whole: in choosing a digit's nearest library poses, the weight of how well
-            the whole frame agrees beside the digit's own keypoints [0.03].
+            library poses whose local Gaussian fills the missing keypoints [150].
+        library_ridge: mm^2 added to the variance of each valid coordinate in that
+            Gaussian (the frame's own noise; it keeps the solve well posed) [12.0].
         library_weight: the weight of a library-filled keypoint in the fit, relative to an
-            observed one (its sigma is ``keypoint_sigma / library_weight``) [0.5].
+            observed one (its sigma is ``keypoint_sigma / library_weight``) [0.8].
 
     The library's three were chosen on the full studio's 39 validation frames with 3 of 21
-    keypoints dropped (``bench/pose.py --split val``): the true hand at the solved poses
-    2.042 mm against 2.135 for 0.2.2's whole-hand neighbours (k 3, weight 0.3).
+    keypoints dropped (``bench/pose.py --split val``, 5 draws): the true hand at the solved
+    poses 1.928 mm, 1.049 times its 1.837 with all 21, against 2.042 (1.112x) for 0.2.4's
+    per-digit averages of 5 neighbours (docs/results.md, dhmlite 0.2.5).
     """
 
     iterations: int = 3
@@ -165,9 +169,9 @@ class FitSettings:
     limit_sigma: float = 0.02
     prior_sigma: float = 1.0
     damping: float = 1e-3
-    library_k: int = 5
-    library_weight: float = 0.5
-    library_whole: float = 0.03
+    library_k: int = 150
+    library_ridge: float = 12.0
+    library_weight: float = 0.8
 
     def __post_init__(self):
         if not (isinstance(self.iterations, int) and 0 <= self.iterations <= 100):
@@ -176,7 +180,7 @@ class FitSettings:
             raise InputError(f"expected a positive integer, got {self.library_k!r}", "fit.library_k")
         for f in fields(self)[1:]:
             v = getattr(self, f.name)
-            may_be_zero = f.name in ("damping", "library_whole")
+            may_be_zero = f.name == "damping"
             if not (isinstance(v, (int, float)) and np.isfinite(v) and (v > 0 or (may_be_zero and v >= 0))):
                 raise InputError(f"expected a positive number, got {v!r}", f"fit.{f.name}")
 
@@ -594,56 +598,49 @@ def _kabsch_weighted(src: torch.Tensor, dst: torch.Tensor, weight: torch.Tensor)
     return Q, (cd - cs @ Q.transpose(1, 2))[:, 0]
 
 
-def library_fill(keypoints: torch.Tensor, valid: torch.Tensor, library: torch.Tensor, k: int = 5,
-                 whole: float = 0.03, chunk: int = 64) -> torch.Tensor:  # fmt: skip
+def library_fill(keypoints: torch.Tensor, valid: torch.Tensor, library: torch.Tensor, k: int = 150,
+                 ridge: float = 12.0, chunk: int = 64) -> torch.Tensor:  # fmt: skip
     """``(B, 21, 3)`` keypoints with the rows where ``valid (B, 21)`` is False filled from a
     pose library ``(N, 21, 3)`` (keypoints of poses the same hand has taken, such as its
-    training frames): every library pose is moved rigidly onto the frame's valid keypoints
-    (Kabsch); for each digit the ``k`` poses that land closest are kept, and their
-    keypoints, averaged, fill the digit's missing rows. Closest: the squared distance
-    summed over the digit's own valid keypoints, plus ``whole`` times the sum over all
-    valid keypoints (a keypoint of no digit, the wrist, takes the whole sum alone). A
-    non-parametric pose prior: where the frame's own keypoints leave a joint unobserved (a
-    missing tip's DIP), it bends as the hand's own poses that agree with the rest of its
-    digit do, whatever the other digits did in them. Valid rows are kept as they are;
+    training frames) by a local Gaussian: every library pose is moved rigidly onto the
+    frame's valid keypoints (Kabsch); the ``k`` that land closest (squared distance summed
+    over the valid keypoints) give a mean ``mu`` and a covariance ``C`` of the 63
+    coordinates; the missing coordinates ``m`` are the Gaussian's conditional mean given the
+    valid ones ``o``, ``mu_m + C_mo (C_oo + ridge I)^-1 (x_o - mu_o)``. ``ridge`` (mm^2)
+    stands for the frame's own keypoint noise and keeps the solve well posed when ``k`` is
+    small. A non-parametric pose prior that is linear near the frame: where its keypoints
+    leave a joint unobserved (a missing tip's DIP, a missing wrist's place below the
+    knuckles), it follows how that joint moves with the observed ones in the hand's own
+    nearby poses. ``k = 1`` copies the nearest pose. Valid rows are kept as they are;
     ``chunk`` frames at a time bound the ``(chunk, N, 21, 3)`` buffer."""
     out = []
     lib = library.to(keypoints)
-    groups = _LIBRARY_GROUPS.to(keypoints)  # (21, 6): each keypoint's digit, or the whole hand
-    share = groups + whole
-    share[:, 0] = 1.0
-    member = torch.as_tensor(_LIBRARY_GROUP, device=keypoints.device)
+    n = min(k, lib.shape[0])
     for s in range(0, keypoints.shape[0], chunk):
         kp, v = keypoints[s:s + chunk], valid[s:s + chunk]
+        b = kp.shape[0]
         w = v.to(kp.dtype)[:, None, :, None]  # (b, 1, 21, 1)
         dst = torch.where(v[..., None], kp, torch.zeros_like(kp))[:, None]  # (b, 1, 21, 3)
-        n = w.sum(2, keepdim=True)
-        cs = (lib[None] * w).sum(2, keepdim=True) / n  # (b, N, 1, 3)
-        cd = (dst * w).sum(2, keepdim=True) / n  # (b, 1, 1, 3)
+        count = w.sum(2, keepdim=True)
+        cs = (lib[None] * w).sum(2, keepdim=True) / count  # (b, N, 1, 3)
+        cd = (dst * w).sum(2, keepdim=True) / count  # (b, 1, 1, 3)
         H = ((lib[None] - cs) * w).transpose(-1, -2) @ (dst - cd)  # (b, N, 3, 3) = sum w b x^T
         Q = kabsch_rotation(H)
         moved = (lib[None] - cs) @ Q.transpose(-1, -2) + cd  # (b, N, 21, 3)
-        res = ((moved - dst) ** 2).sum(-1) * w[..., 0]  # (b, N, 21)
-        near = (res @ share).topk(min(k, lib.shape[0]), dim=1, largest=False).indices  # (b, k, 6)
-        near = near.index_select(2, member)  # (b, k, 21): each keypoint's group's neighbours
-        fill = torch.gather(moved, 1, near[..., None].expand(-1, -1, -1, 3)).mean(1)
+        res = (((moved - dst) ** 2).sum(-1) * w[..., 0]).sum(-1)  # (b, N)
+        near = res.topk(n, dim=1, largest=False).indices  # (b, n)
+        X = torch.gather(moved.reshape(b, -1, 3 * N_KEYPOINTS), 1, near[..., None].expand(-1, -1, 3 * N_KEYPOINTS))
+        mu = X.mean(1)  # (b, 63)
+        Xc = X - mu[:, None]
+        C = Xc.transpose(1, 2) @ Xc / max(n - 1, 1)  # (b, 63, 63)
+        o = v.repeat_interleave(3, dim=1).to(kp.dtype)  # (b, 63): 1 where observed
+        # C_oo + ridge I on the observed block, the identity elsewhere: one SPD solve whose
+        # missing entries come out zero, so that C y is C_mo (C_oo + ridge I)^-1 (x_o - mu_o)
+        A = C * o[:, :, None] * o[:, None, :] + torch.diag_embed(ridge * o + (1 - o))
+        y = torch.cholesky_solve(((dst[:, 0].reshape(b, -1) - mu) * o)[..., None], torch.linalg.cholesky(A))
+        fill = (mu + (C @ y)[..., 0]).view(b, N_KEYPOINTS, 3)
         out.append(torch.where(v[..., None], kp, fill))
     return torch.cat(out, 0)
-
-
-def _library_groups() -> np.ndarray:
-    """``(21,)`` each keypoint's group in :func:`library_fill`: 1-5 its digit (thumb,
-    index, middle, ring, pinky; the MCP, or the thumb's CMC, included), 0 none (the wrist)."""
-    g = np.zeros(N_KEYPOINTS, dtype=np.int64)
-    for i, d in enumerate(("thumb", *_FINGERS)):
-        for k, j in enumerate(KEYPOINT_TO_JOINT):
-            if j in DIGITS[d]:
-                g[k] = i + 1
-    return g
-
-
-_LIBRARY_GROUP = _library_groups()
-_LIBRARY_GROUPS = torch.as_tensor(np.eye(6)[_LIBRARY_GROUP])
 
 
 def _chains() -> np.ndarray:

@@ -112,7 +112,6 @@ from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.pose import POSE_METHODS
 from dhmlite.pose.fit import (
-    PALM_KEYPOINTS,
     FitModel,
     FitSettings,
     fill_missing,
@@ -442,11 +441,12 @@ class PoseSolver(nn.Module):
         fit: :class:`dhmlite.pose.fit.FitSettings` of the fit (defaults documented there).
         library: optional ``(N, 21, 3)`` mm keypoints of poses this hand has taken (the
             subject's training frames, right-hand space): with ``method="fit"``, missing
-            keypoints are filled from the nearest of them
-            (:func:`dhmlite.pose.fit.library_fill`) instead of by the bend rule, and the fit
-            keeps the fills as weak observations. (The closed form, which takes every
-            keypoint as exact, keeps the bend rule: an average of library poses is no
-            exact keypoint, and on the quick studio it cost the closed form 8%.)
+            keypoints are filled from the nearest of them (a local Gaussian's conditional
+            mean, :func:`dhmlite.pose.fit.library_fill`) instead of by the bend rule, and
+            the fit keeps the fills as weak observations. (The closed form, which takes
+            every keypoint as exact, keeps the bend rule: a prediction from library poses
+            is no exact keypoint, and on the quick studio an average of them cost the
+            closed form 8%.)
 
     Call it as ``solver(keypoints (B, 21, 3) mm, bone_lengths=None, side="right",
     valid=None) -> Pose``; keypoints of the other hand than ``side`` raise
@@ -645,9 +645,6 @@ class PoseSolver(nn.Module):
             if len(lib) == 0:
                 raise InputError("expected at least one pose in the library", "library")
             buf("fit_library", lib)
-            palm = np.zeros((N_KEYPOINTS, 1), bool)
-            palm[list(PALM_KEYPOINTS)] = True
-            self.register_buffer("fit_palm_rows", torch.as_tensor(palm), persistent=False)
 
     def fit_buffers(self) -> dict:
         """``{name: tensor}``: the buffers :mod:`dhmlite.pose.fit` takes."""
@@ -685,13 +682,19 @@ class PoseSolver(nn.Module):
 
     def _fill(self, keypoints: torch.Tensor, valid: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         """The rows of ``keypoints`` where ``valid`` is False filled: by the bend rule, or
-        from the pose library (:attr:`fills_from_library`) with the palm's rows kept rigid."""
+        from the pose library (:attr:`fills_from_library`)."""
+        return self._fills(keypoints, valid, lengths)[0]
+
+    def _fills(self, keypoints: torch.Tensor, valid: torch.Tensor,
+               lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """``(filled, rigid)``: :meth:`_fill`'s keypoints, and the bend rule's, whose palm is
+        the template's rest palm moved onto the valid keypoints (what the side check reads:
+        it then judges the valid keypoints alone, never a library pose's palm)."""
         rigid = fill_missing(self.fit_buffers(), keypoints, valid, lengths)
         if not self.fills_from_library:
-            return rigid
-        from_library = library_fill(keypoints, valid, self.fit_library, self.fit_settings.library_k,
-                                    self.fit_settings.library_whole)
-        return torch.where(self.fit_palm_rows, rigid, from_library)  # the palm: rigid
+            return rigid, rigid
+        s = self.fit_settings
+        return library_fill(keypoints, valid, self.fit_library, s.library_k, s.library_ridge), rigid
 
     def check_side(self, keypoints: torch.Tensor, side: str = "right", where="keypoints") -> None:
         """Raise :class:`InputError` (naming ``where``) if any of the ``(B, 21, 3)`` keypoints
@@ -816,13 +819,13 @@ class PoseSolver(nn.Module):
         """``keypoints`` (right-hand space) -> Pose by ``self.method``, missing keypoints
         (``valid`` False, or None: all valid) filled first; the side checked unless tracing."""
         lengths = self.fit_lengths if bone_lengths is None or bone_lengths.dim() != 1 else bone_lengths
-        weight = valid
+        weight, checked = valid, keypoints
         if valid is not None:
-            keypoints = self._fill(keypoints, valid, lengths)
+            keypoints, checked = self._fills(keypoints, valid, lengths)
             if self.fills_from_library:  # the fills enter the fit as weak observations
                 weight = torch.where(valid, 1.0, self.fit_settings.library_weight).to(keypoints.dtype)
         if not tracing:
-            self.check_side(mirror_points(keypoints.detach()) if mirrored else keypoints.detach(), side)
+            self.check_side(mirror_points(checked.detach()) if mirrored else checked.detach(), side)
         pose = self._solve(keypoints, bone_lengths, mirrored)
         if self.method == "closed":
             return pose

@@ -243,41 +243,70 @@ def test_exponential_map_helpers():
     assert (lhs - R @ axis_angle_to_matrix(eps * dv)).abs().max() > 1e-8
 
 
-def test_library_fill_against_a_loop(hand):
+@pytest.mark.parametrize("k", [1, 7, 30])
+def test_library_fill_against_a_loop(hand, k):
     """``library_fill``: each library pose moved onto the frame's valid keypoints by SciPy's
-    Kabsch (``Rotation.align_vectors`` on the centred points); for each digit, the k poses
-    whose moved keypoints are nearest on the digit's own valid keypoints (plus ``whole``
-    times all valid ones) averaged; valid rows untouched."""
+    Kabsch (``Rotation.align_vectors`` on the centred points); the k poses whose moved
+    keypoints are nearest on the valid keypoints give a mean and a covariance, and the
+    missing coordinates are the conditional mean, written out with NumPy on the index
+    sets: ``mu_m + C_mo (C_oo + ridge I)^-1 (x_o - mu_o)`` (k = 1: the nearest pose itself);
+    valid rows untouched. Noisy keypoints, so that the solve is exercised off the library."""
     from dhmlite.pose.fit import library_fill
-    from dhmlite.rig.hand import DIGITS
 
-    R, root = anatomical_pose(12, seed=3)
+    R, root = anatomical_pose(40, seed=3)
     library, _ = pose_keypoints(hand, R, root)
     Rq, rootq = anatomical_pose(4, seed=4)
     kp, _ = pose_keypoints(hand, Rq, rootq)
     rng = np.random.default_rng(0)
+    kp = kp + torch.as_tensor(rng.normal(scale=2.0, size=kp.shape))
     valid = torch.ones(4, 21, dtype=torch.bool)
     for b in range(4):
         valid[b, rng.choice(21, 4, replace=False)] = False
-    digit_of = {k: d for d in DIGITS for k, j in enumerate(KEYPOINT_TO_JOINT) if j in DIGITS[d]}
-    whole = 0.05
-    got = library_fill(kp, valid, library, k=3, whole=whole, chunk=3)
+    ridge = 5.0
+    got = library_fill(kp, valid, library, k=k, ridge=ridge, chunk=3)
     for b in range(4):
         v = valid[b].numpy()
-        dst = kp[b].numpy()[v]
+        x = kp[b].numpy()
+        dst = x[v]
         moved = []
         for src in library.numpy():
             rot, _ = Rotation.align_vectors(dst - dst.mean(0), src[v] - src[v].mean(0))
             moved.append(rot.apply(src - src[v].mean(0)) + dst.mean(0))
         moved = np.asarray(moved)  # (N, 21, 3)
-        sq = ((moved - kp[b].numpy()) ** 2).sum(-1) * v  # (N, 21), zero where missing
-        for k in np.flatnonzero(~v):
-            d = digit_of.get(k)
-            own = [i for i in range(21) if digit_of.get(i) == d] if d else list(range(21))
-            score = sq[:, own].sum(1) + (whole * sq.sum(1) if d else 0.0)
-            want = moved[np.argsort(score)[:3], k].mean(0)
-            np.testing.assert_allclose(got[b, k].numpy(), want, atol=1e-6)
-        np.testing.assert_array_equal(got[b].numpy()[v], kp[b].numpy()[v])
+        score = (((moved - x) ** 2).sum(-1) * v).sum(1)
+        X = moved[np.argsort(score)[:k]].reshape(k, 63)
+        mu = X.mean(0)
+        C = np.cov(X, rowvar=False) if k > 1 else np.zeros((63, 63))
+        o = np.repeat(v, 3)
+        m = ~o
+        want = mu[m] + C[np.ix_(m, o)] @ np.linalg.solve(C[np.ix_(o, o)] + ridge * np.eye(o.sum()), x.reshape(63)[o] - mu[o])
+        np.testing.assert_allclose(got[b].numpy().reshape(63)[m], want, atol=1e-6)
+        np.testing.assert_array_equal(got[b].numpy()[v], x[v])
+
+
+def test_side_check_reads_the_valid_keypoints_not_the_library_fills(hand):
+    """With the wrist and the thumb's CMC missing, a library of left hands (the frames'
+    own poses mirrored) fills palms that look left; the side check judges a frame by its
+    valid keypoints (the rest palm moved onto them), so these right hands pass. A left
+    hand with a tip missing is still refused."""
+    from dhmlite.pose.fit import library_fill
+    from dhmlite.pose.solver import mirror_points
+
+    R, root = anatomical_pose(6, seed=32)
+    kp, _ = pose_keypoints(hand, R, root)
+    library = mirror_points(kp)
+    valid = torch.ones(6, 21, dtype=torch.bool)
+    for n in ("b_r_wrist", "b_r_thumb1"):
+        valid[:, KEYPOINT_NAMES.index(n)] = False
+    solver = PoseSolver(hand, dtype=F64, method="fit", library=library)
+    filled = library_fill(kp, valid, library, k=5)
+    assert (solver.handedness(filled) < -0.5).any()  # the fills alone would be refused
+    pose = solver(kp, valid=valid)
+    assert torch.isfinite(pose.rotations).all()
+    tip = torch.ones(6, 21, dtype=torch.bool)
+    tip[:, KEYPOINT_NAMES.index("b_r_index_null")] = False
+    with pytest.raises(InputError, match="left hand"):
+        solver(mirror_points(kp), valid=tip)
 
 
 def test_a_pose_library_recovers_what_the_keypoints_leave_unobserved(hand):
