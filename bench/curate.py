@@ -3,7 +3,7 @@ cleaning's speed and quality on a studio subject.
 
     python bench/curate.py SUBJECT [--frames 12] [--repeats 3] [--library 1070]
     python bench/curate.py --real-only [--seeds 0 1 2]
-    python bench/curate.py SUBJECT --keypoints-only [--frames 8]
+    python bench/curate.py SUBJECT --keypoints-only [--frames 8] [--workers 1 2 [--rounds 2]]
 
 SUBJECT: a studio subject folder (`dhmlite synth OUT --quick` makes one). Selection: a
 library of ``--library`` grasp poses from the studio's generator (dhmlite.synth.poses),
@@ -23,7 +23,10 @@ Keypoints from scans (``--keypoints-only``, or with the rest unless ``--skip-key
 keypoints`' per-scan work (read and prepare, place, register, and the refit with a subject
 skeleton, here the first scan's bone lengths), in one process with 2 threads; the first scan
 is run twice and its first time dropped (imports). Median and maximum per scan, with the
-scans' vertex counts. Accuracy is bench/keypoints.py's.
+scans' vertex counts. With ``--workers 1 2``: the command's whole work on the same scans
+(``keypoints_for_scans``: fit, subject skeleton, refit, files), once per worker count and
+round, alternated: wall seconds per scan, the cost a subject's scans see. Accuracy is
+bench/keypoints.py's.
 """
 
 from __future__ import annotations
@@ -180,6 +183,42 @@ def bench_keypoints(subject: Path, n_frames: int) -> dict:
             "verts_median": statistics.median(r["verts"] for r in rows)}  # fmt: skip
 
 
+def bench_keypoints_command(subject: Path, n_frames: int, workers: list[int], rounds: int) -> dict:
+    """The command's whole work on ``n_frames`` raw scans (`curate keypoints`' fit, subject
+    skeleton and refit, files written to a temporary folder, worker start-up included) per
+    ``workers`` setting, the settings alternated ``rounds`` times: wall seconds per scan,
+    and the median of the scans' own first-fit seconds (from the report)."""
+    from dhmlite.curate.keypoints import keypoints_for_scans
+    from dhmlite.io import load_hand_model, load_manifest
+
+    hand = load_hand_model(subject / "hand_model")
+    frames = [f for f in load_manifest(subject)["frames"] if f.get("scan")]
+    pick = frames[:: max(1, len(frames) // n_frames)][:n_frames]
+    runs = {w: [] for w in workers}
+    for _ in range(rounds):
+        for w in workers:
+            with tempfile.TemporaryDirectory() as tmp:
+                jobs = [(f["id"], subject / f["scan"], Path(tmp) / f"{f['id']}.pts") for f in pick]
+                t0 = time.perf_counter()
+                rep = keypoints_for_scans(jobs, Path(tmp) / "report.json", hand, progress=False, workers=w)
+                wall = time.perf_counter() - t0
+            done = [e for e in rep["scans"].values() if e["status"] == "done"]
+            runs[w].append({"per_scan_s": wall / len(pick), "wall_s": wall, "done": len(done),
+                            "scan_s_median": statistics.median(e["seconds"] for e in done) if done else None})  # fmt: skip
+    return {"frames": len(pick), "rounds": rounds, "runs": {str(w): r for w, r in runs.items()}}
+
+
+def print_keypoints_command(kc: dict) -> None:
+    print(f"\n`curate keypoints` as a whole: {kc['frames']} raw scans, fit + subject skeleton + refit, "
+          f"wall seconds per scan (each scan's own fit, median)")
+    ws = list(kc["runs"])
+    print("| round | " + " | ".join(f"--workers {w}" for w in ws) + " |")
+    print("| --- |" + " --- |" * len(ws))
+    for k in range(kc["rounds"]):
+        cells = [f"{kc['runs'][w][k]['per_scan_s']:.2f} ({kc['runs'][w][k]['scan_s_median']:.1f})" for w in ws]
+        print(f"| {k + 1} | " + " | ".join(cells) + " |")
+
+
 def print_keypoints(kp: dict) -> None:
     print(f"\nkeypoints from scans: {len(kp['rows'])} raw scans, one process, 2 threads (seconds)")
     print("| frame | vertices | place + register | subject refit | total | placements tried |")
@@ -202,6 +241,10 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="real-mesh spoiling seeds")
     ap.add_argument("--keypoints-only", action="store_true", help="only the keypoints-from-scans timing")
     ap.add_argument("--skip-keypoints", action="store_true", help="no keypoints-from-scans timing")
+    ap.add_argument("--workers", type=int, nargs="+", default=None, metavar="N",
+                    help="with --keypoints-only: also time the command's whole work (keypoints_for_scans) with "
+                         "each of these worker counts, alternated --rounds times")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     if args.keypoints_only:
@@ -209,8 +252,13 @@ def main() -> None:
             ap.error("SUBJECT is needed for --keypoints-only")
         kp = bench_keypoints(args.subject, args.frames)
         print_keypoints(kp)
-        print(f"load average {os.getloadavg()}")
-        print(json.dumps({"keypoints": kp, "load_average": os.getloadavg()}))
+        out = {"keypoints": kp}
+        if args.workers:
+            out["keypoints_command"] = bench_keypoints_command(args.subject, args.frames, args.workers, args.rounds)
+            print_keypoints_command(out["keypoints_command"])
+        out["load_average"] = os.getloadavg()
+        print(f"load average {out['load_average']}")
+        print(json.dumps(out))
         return
     if args.real_only:
         rows = bench_clean_real(args.seeds)

@@ -28,15 +28,19 @@ import numpy as np
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 
-#: queries of at least this many points run on every core (below, threads cost more than they save)
+#: queries of at least this many points run on ``QUERY_WORKERS`` threads (below, threads
+#: cost more than they save)
 BIG_QUERY = 1000
+#: threads of a big query: -1 every core (a worker process that is one core sets 1)
+QUERY_WORKERS = -1
 
 
 def nearest_within(tree, points: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
     """``tree.query(points)`` (a ``scipy.spatial.cKDTree``) searched only within ``bound``
     mm (a far query costs ten times a near one): distances beyond are inf, their indices 0,
-    a placeholder (callers cap or drop those pairs). Large queries use every core."""
-    d, i = tree.query(points, distance_upper_bound=bound, workers=-1 if len(points) >= BIG_QUERY else 1)
+    a placeholder (callers cap or drop those pairs). Large queries use every core
+    (:data:`QUERY_WORKERS`)."""
+    d, i = tree.query(points, distance_upper_bound=bound, workers=QUERY_WORKERS if len(points) >= BIG_QUERY else 1)
     return d, np.where(np.isfinite(d), i, 0)
 
 

@@ -51,7 +51,8 @@ def _register_keypoints(csub, formatter):
         "  curate keypoints SCAN... --out DIR --hand-model HAND_MODEL_DIR\n\n"
         "keypoints_report.json says per scan: the hand, the fit (mm), per-digit distances,\n"
         "iterations, seconds, warnings, or why it failed. A stopped run resumes from it.\n"
-        "About 10 to 12 s a scan of 45k vertices on 2 cores (AMD EPYC).",
+        "Scans run side by side, one per core (--workers): on 2 cores (AMD EPYC) about 7.5 s\n"
+        "a scan of 45k vertices, each taking about 15 s; one scan alone on both cores, about 11 s.",
         formatter_class=formatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="SUBJECT|SCAN", help="a subject folder, or scan files")
@@ -61,20 +62,32 @@ def _register_keypoints(csub, formatter):
                    help="scans of different people: no shared skeleton (each scan's own bone lengths)")
     p.add_argument("--force", action="store_true", help="start again (and replace existing keypoint files)")
     p.add_argument("--limit", type=int, help="only the first N frames of a subject (a quick look)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="scans fitted side by side, each in a process on one core (default: the CPU cores; "
+                        "1: one at a time, on every core); the keypoints do not depend on it")  # fmt: skip
     p.set_defaults(func=run_keypoints)
 
 
 def run_keypoints(args) -> int:
+    import os
+
+    from dhmlite.checks import check_positive_int
     from dhmlite.curate.keypoints import keypoints_folder, keypoints_subject
     from dhmlite.errors import InputError
 
     quiet = getattr(args, "quiet", False)
+    if args.workers is None:
+        workers = os.cpu_count() or 1
+    else:
+        workers = check_positive_int(args.workers, "--workers")
     if len(args.inputs) == 1 and args.inputs[0].is_dir() and (args.inputs[0] / "hand_model").is_dir():
-        report = keypoints_subject(args.inputs[0], args.out, args.independent, args.force, not quiet, args.limit)
+        report = keypoints_subject(args.inputs[0], args.out, args.independent, args.force, not quiet, args.limit,
+                                   workers=workers)  # fmt: skip
     else:
         if args.out is None or args.hand_model is None:
             raise InputError("loose scan files need --out DIR and --hand-model HAND_MODEL_DIR", "inputs")
-        report = keypoints_folder(args.inputs, args.out, args.hand_model, args.independent, args.force, not quiet)
+        report = keypoints_folder(args.inputs, args.out, args.hand_model, args.independent, args.force, not quiet,
+                                  workers=workers)  # fmt: skip
     t = report.get("totals", {"scans": len(report["scans"]), "done": 0, "failed": len(report["scans"])})
     print(f"keypoints for {t['done']} of {t['scans']} scan(s) ({t.get('left', 0)} left hands, "
           f"{t.get('with_warnings', 0)} with warnings); median fit {t.get('fit_mm_median') or float('nan'):.2f} mm, "

@@ -20,8 +20,10 @@ run that stops resumes from it.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -81,13 +83,122 @@ def _write(path: Path, r) -> None:
     write_pts(path, r.keypoints, scores=r.confidence, hand=r.hand)
 
 
-def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, hand, independent: bool = False,
-                        force: bool = False, progress: bool = True, settings=None) -> dict:
-    """Keypoints of scans ``jobs`` (``(id, scan path, .pts path)``), the report at
-    ``report_path`` (module docstring). Returns the report."""
+def _fit_job(job) -> tuple[str, dict]:
+    """One scan's first fit: ``(id, report entry)``, ``status`` "fitted" or "failed"."""
     from dhmlite.register.articulated import RegistrationError
-    from dhmlite.register.scan_keypoints import refit, scan_keypoints, subject_lengths
+    from dhmlite.register.scan_keypoints import scan_keypoints
 
+    hand, fid, scan, settings = job
+    t0 = time.perf_counter()
+    try:
+        points, normals, notes = prepare_scan(scan)
+        r = scan_keypoints(hand, points, normals, settings, where=str(scan))
+    except (InputError, RegistrationError) as err:
+        log.warning("keypoints: %s", err)
+        return fid, {"scan": str(scan), "status": "failed", "error": str(err),
+                     "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
+    return fid, {"scan": str(scan), "status": "fitted", **notes, **r.summary(), "pose": _pose_dict(r)}
+
+
+def _refit_job(job) -> tuple[str, dict]:
+    """One fitted scan registered again with the subject's skeleton (``lengths``; None:
+    its own), its keypoint file written: ``(id, report entry)``, "done" or "failed"."""
+    from dhmlite.register.articulated import RegistrationError
+    from dhmlite.register.scan_keypoints import refit
+
+    hand, fid, scan, out, e, lengths, subject_mm, settings = job
+    r = _from_entry(e)  # the scan's own fit, whether from this run or a stopped one
+    if lengths is not None:
+        points, normals, _ = prepare_scan(scan)
+        try:
+            r = refit(hand, r, points, normals, lengths, settings, where=str(scan))
+        except RegistrationError as err:
+            log.warning("keypoints: %s", err)
+            return fid, {**e, "status": "failed", "error": f"with the subject's skeleton: {err}"}
+    _write(out, r)
+    return fid, {"scan": str(scan), "status": "done", "keypoints": str(out),
+                 **{k: v for k, v in e.items() if k in ("fragments_dropped", "diagonal_mm")},
+                 **r.summary(), "pose": _pose_dict(r), "scan_pose": e.get("scan_pose", e["pose"]),
+                 "subject_bone_lengths_mm": subject_mm}  # fmt: skip
+
+
+def _worker_init() -> None:
+    """A worker process of :func:`_map`: one core's worth of threads (torch's, and the k-d
+    tree queries'; the jobs' settings run the placements and probes on one thread)."""
+    import dhmlite.surface
+
+    torch.set_num_threads(1)
+    dhmlite.surface.QUERY_WORKERS = 1
+
+
+@contextlib.contextmanager
+def _pool(workers: int, n_jobs: int):
+    """``workers`` processes (spawned, each one core: :func:`_worker_init`) for both passes
+    over the scans, or None for one at a time here: two single-threaded scans side by
+    side use 2 cores better than one scan on both (its small steps leave the second core
+    idle)."""
+    if workers <= 1 or n_jobs <= 1:
+        yield None
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(min(workers, n_jobs), mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init) as ex:  # fmt: skip
+        yield ex
+
+
+def _map(fn, jobs: list, pool):
+    """``fn(job)`` for each of ``jobs``, yielded as they finish: in ``pool``'s processes,
+    one scan at a time each, or here in order (``pool`` None). A scan's work is the same
+    wherever it runs."""
+    if pool is None:
+        for job in jobs:
+            yield fn(job)
+        return
+    from concurrent.futures import as_completed
+
+    for f in as_completed([pool.submit(fn, job) for job in jobs]):
+        yield f.result()
+
+
+def _run_pass(fn, todo: list, entries: dict, pool, save, progress: bool, what: str, total: int,
+              initial: int = 0) -> None:  # fmt: skip
+    """``fn`` over ``todo`` (:func:`_map`), each result ``(id, entry)`` recorded and the
+    report saved after every scan, so that a stopped run resumes from there."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=initial, desc=what, unit="scan")
+    for fid, entry in _map(fn, todo, pool):
+        entries[fid] = entry
+        save()
+        if bar:
+            bar.update()
+    if bar:
+        bar.close()
+
+
+def _fit_pass(jobs, entries: dict, hand, settings, pool, save, progress: bool) -> None:
+    """The first pass: every scan not fitted yet (by a stopped run) fitted on its own."""
+    todo = []
+    for fid, scan, _ in jobs:
+        e = entries.get(fid)
+        if not (e is not None and e.get("status") in ("fitted", "done") and e.get("scan") == str(scan)):
+            todo.append((hand, fid, scan, settings))
+    _run_pass(_fit_job, todo, entries, pool, save, progress, "keypoints: fit", len(jobs), len(jobs) - len(todo))
+
+
+def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, hand, independent: bool = False,
+                        force: bool = False, progress: bool = True, settings=None, workers: int = 1) -> dict:
+    """Keypoints of scans ``jobs`` (``(id, scan path, .pts path)``), the report at
+    ``report_path`` (module docstring), ``workers`` scans at a time (worker processes on
+    one thread each; 1: this process, on ``settings.threads``). Returns the report."""
+    from dhmlite.register.scan_keypoints import ScanKeypointSettings, subject_lengths
+
+    if workers > 1:  # each worker process is one core: the scan's own threads off
+        settings = replace(settings or ScanKeypointSettings(), threads=1)
     old = read_json(report_path) if report_path.exists() and not force else {}
     entries: dict = dict(old.get("scans", {}))
     report = {"format": "dhmlite-keypoints-report", "version": 1, "scans": entries}
@@ -96,66 +207,26 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         report["scans"] = {k: entries[k] for k in sorted(entries)}
         write_json(report_path, report)
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(jobs), desc="keypoints: fit", unit="scan")
-    for fid, scan, _ in jobs:
-        e = entries.get(fid)
-        if e is not None and e.get("status") in ("fitted", "done") and e.get("scan") == str(scan):
-            if bar:
-                bar.update()
-            continue
-        t0 = time.perf_counter()
-        try:
-            points, normals, notes = prepare_scan(scan)
-            r = scan_keypoints(hand, points, normals, settings, where=str(scan))
-        except (InputError, RegistrationError) as err:
-            log.warning("keypoints: %s", err)
-            entries[fid] = {"scan": str(scan), "status": "failed", "error": str(err),
-                            "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
-        else:
-            entries[fid] = {"scan": str(scan), "status": "fitted", **notes, **r.summary(), "pose": _pose_dict(r)}
-        save()
-        if bar:
-            bar.update()
-    if bar:
-        bar.close()
-    fitted = [k for k, _, _ in jobs if entries.get(k, {}).get("status") in ("fitted", "done")]
-    if not fitted:
-        save()
-        return report
-    lengths = None
-    if not independent and len(fitted) >= 3:
-        lengths = subject_lengths([_from_entry(entries[k]) for k in fitted], hand)
-        report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
-    it = [j for j in jobs if j[0] in fitted]
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc="keypoints: subject skeleton" if lengths is not None else "keypoints: write", unit="scan")
-    for fid, scan, out in it:
-        e = entries[fid]
-        same = lengths is None or e.get("subject_bone_lengths_mm") == report.get("subject_bone_lengths_mm")
-        if e["status"] == "done" and same and out.exists():
-            continue
-        r = _from_entry(e)  # the scan's own fit, whether from this run or a stopped one
-        if lengths is not None:
-            points, normals, _ = prepare_scan(scan)
-            try:
-                r = refit(hand, r, points, normals, lengths, settings, where=str(scan))
-            except RegistrationError as err:
-                log.warning("keypoints: %s", err)
-                entries[fid] = {**e, "status": "failed", "error": f"with the subject's skeleton: {err}"}
-                save()
+    with _pool(workers, len(jobs)) as pool:
+        _fit_pass(jobs, entries, hand, settings, pool, save, progress)
+        fitted = [k for k, _, _ in jobs if entries.get(k, {}).get("status") in ("fitted", "done")]
+        if not fitted:
+            save()
+            return report
+        lengths = None
+        if not independent and len(fitted) >= 3:
+            lengths = subject_lengths([_from_entry(entries[k]) for k in fitted], hand)
+            report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
+        todo = []
+        for fid, scan, out in jobs:
+            if fid not in fitted:
                 continue
-        _write(out, r)
-        entries[fid] = {"scan": str(scan), "status": "done", "keypoints": str(out),
-                        **{k: v for k, v in e.items() if k in ("fragments_dropped", "diagonal_mm")},
-                        **r.summary(), "pose": _pose_dict(r), "scan_pose": e.get("scan_pose", e["pose"]),
-                        "subject_bone_lengths_mm": report.get("subject_bone_lengths_mm")}  # fmt: skip
-        save()
+            e = entries[fid]
+            same = lengths is None or e.get("subject_bone_lengths_mm") == report.get("subject_bone_lengths_mm")
+            if not (e["status"] == "done" and same and out.exists()):
+                todo.append((hand, fid, scan, out, e, lengths, report.get("subject_bone_lengths_mm"), settings))
+        what = "keypoints: subject skeleton" if lengths is not None else "keypoints: write"
+        _run_pass(_refit_job, todo, entries, pool, save, progress and bool(todo), what, len(todo))
     report["totals"] = _totals(entries)
     save()
     report["path"] = str(report_path)
@@ -188,12 +259,12 @@ def _totals(entries: dict) -> dict:
 
 
 def keypoints_subject(folder, out=None, independent: bool = False, force: bool = False, progress: bool = True,
-                      limit=None, settings=None) -> dict:
+                      limit=None, settings=None, workers: int = 1) -> dict:
     """Keypoints for every frame of the subject ``folder`` from its raw scans (the manifest's
     ``scan`` of each frame, or ``scans/raw/*`` without a manifest), written to ``out``
     (default ``SUBJECT/keypoints``); the report at ``out/../keypoints_report.json`` when
     ``out`` is the default, else in ``out``. Existing keypoint files are never replaced
-    without ``force``."""
+    without ``force``. ``workers``: as :func:`keypoints_for_scans`."""
     from dhmlite.io import load_hand_model
 
     root = Path(folder)
@@ -212,7 +283,7 @@ def keypoints_subject(folder, out=None, independent: bool = False, force: bool =
                          f"from scans would replace them: write elsewhere with --out DIR, or pass --force",
                          out_dir)  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
-    return keypoints_for_scans(jobs, report_path, hand, independent, force, progress, settings)
+    return keypoints_for_scans(jobs, report_path, hand, independent, force, progress, settings, workers)
 
 
 def _subject_scans(root: Path) -> list[tuple[str, Path]]:
@@ -230,9 +301,10 @@ def _subject_scans(root: Path) -> list[tuple[str, Path]]:
 
 
 def keypoints_folder(scans, out, hand_model, independent: bool = False, force: bool = False,
-                     progress: bool = True, settings=None) -> dict:
+                     progress: bool = True, settings=None, workers: int = 1) -> dict:
     """Keypoints of loose scan files into ``out`` (``<stem>.pts`` and the report), with the
-    template at ``hand_model`` (a hand_model/ folder)."""
+    template at ``hand_model`` (a hand_model/ folder); ``workers``: as
+    :func:`keypoints_for_scans`."""
     from dhmlite.io import load_hand_model
 
     paths = []
@@ -251,6 +323,6 @@ def keypoints_folder(scans, out, hand_model, independent: bool = False, force: b
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(p.stem, p, out / f"{p.stem}.pts") for p in paths]
-    return keypoints_for_scans(jobs, out / REPORT, hand, independent, force, progress, settings)
+    return keypoints_for_scans(jobs, out / REPORT, hand, independent, force, progress, settings, workers)
 
 

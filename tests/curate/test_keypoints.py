@@ -232,6 +232,32 @@ def test_curate_keypoints_writes_pts_and_a_report_and_resumes(hand, tmp_path, ca
     assert "exist already" in capsys.readouterr().err
 
 
+def test_worker_processes_give_the_keypoints_of_one_process(hand, tmp_path):
+    """``workers=2``: scans fitted and refitted in two single-threaded processes give the
+    keypoint files, fits and skeleton that one process on two threads gives."""
+    from dhmlite.curate.keypoints import keypoints_subject
+    from dhmlite.io.subject import MANIFEST
+
+    root = tmp_path / "subject"
+    save_hand_model(hand, root / "hand_model")
+    for k, curl in enumerate((0.1, 0.5, 0.8)):
+        v, f, _ = subject_scan(hand, curl, 20 + k, bones_seed=9)
+        save_mesh(root / "scans" / "raw" / f"s{k}.ply", v, f)
+    assert not (root / MANIFEST).exists()
+    reports = {}
+    for workers in (1, 2):
+        reports[workers] = keypoints_subject(root, out=tmp_path / f"w{workers}", progress=False, workers=workers)
+    one, two = reports[1]["scans"], reports[2]["scans"]
+    assert sorted(one) == sorted(two) == ["s0", "s1", "s2"]
+    assert reports[1]["subject_bone_lengths_mm"] == reports[2]["subject_bone_lengths_mm"]
+    for fid in ("s0", "s1", "s2"):
+        assert one[fid]["status"] == two[fid]["status"] == "done"
+        assert two[fid]["fit_mm"] == pytest.approx(one[fid]["fit_mm"], abs=1e-6)
+        a, b = (read_pts(tmp_path / f"w{w}" / f"{fid}.pts") for w in (1, 2))
+        np.testing.assert_allclose(b[0], a[0], atol=1e-6)
+        np.testing.assert_allclose(b[2], a[2], atol=1e-6)
+
+
 def test_subject_lengths_are_medians_over_the_scans_that_fit(hand):
     """Each bone's median over the scans that fit; a loosely fitting scan does not count."""
     from types import SimpleNamespace
