@@ -124,11 +124,35 @@ def _refit_job(job) -> tuple[str, dict]:
 
 def _worker_init() -> None:
     """A worker process of :func:`_map`: one core's worth of threads (torch's, and the k-d
-    tree queries'; the jobs' settings run the placements and probes on one thread)."""
+    tree queries'; the jobs' settings run the placements and probes on one thread), and
+    glibc's allocator told to keep freed memory (:func:`_keep_freed_memory`)."""
     import dhmlite.surface
 
     torch.set_num_threads(1)
     dhmlite.surface.QUERY_WORKERS = 1
+    _keep_freed_memory()
+
+
+def _keep_freed_memory() -> None:
+    """glibc only (elsewhere nothing): serve the registration's temporaries (a few MB each,
+    made and freed a few hundred times a scan) from the heap instead of fresh ``mmap``
+    pages, and keep the heap instead of trimming it. Otherwise every temporary costs page
+    faults, and two workers fault side by side: a pool of two ran 6 scans in 41.2 s with
+    these settings and 45.8 s without (AMD EPYC, 2 cores). Each worker holds a few hundred
+    MB more."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
+    mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest on 64-bit
+    mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    mallopt(M_TOP_PAD, 256 << 20)
 
 
 @contextlib.contextmanager

@@ -407,7 +407,7 @@ class ArticulatedModel:
             below = (W @ (self._on_path[..., None] * E).reshape(J, -1)).view(V, -1, 3)  # sum_j w_vj [b on j's path] E_jb
             D = share[..., None] * (Ep[None] + (Abar @ bones.T).view(V, 3, -1).transpose(1, 2)) - below  # (V, L, 3): dv/ds_b
             Dr = _at_rows(D.view(V, -1), corr).view(rows, -1, 3)
-            out[:, self.length_slice] = (Dr * n_rows[:, None, :]).sum(-1)
+            out[:, self.length_slice] = torch.bmm(Dr, n_rows[:, :, None])[..., 0]  # n . dv/ds_b, row by row
         return v, out.mul_(sw[:, None])
 
     def _jacobian_dqs(self, R0, root0, x) -> tuple[torch.Tensor, torch.Tensor]:
