@@ -51,8 +51,8 @@ def _register_keypoints(csub, formatter):
         "  curate keypoints SCAN... --out DIR --hand-model HAND_MODEL_DIR\n\n"
         "keypoints_report.json says per scan: the hand, the fit (mm), per-digit distances,\n"
         "iterations, seconds, warnings, or why it failed. A stopped run resumes from it.\n"
-        "Scans run side by side, one per core (--workers): on 2 cores (AMD EPYC) about 7.5 s\n"
-        "a scan of 45k vertices, each taking about 15 s; one scan alone on both cores, about 11 s.",
+        "Scans run side by side, one per core (--workers): on 2 cores (AMD EPYC) 7.5 to 8.5 s\n"
+        "a scan of 45k vertices, each taking 13 to 15 s; one at a time (--workers 1), 11 to 12 s.",
         formatter_class=formatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="SUBJECT|SCAN", help="a subject folder, or scan files")

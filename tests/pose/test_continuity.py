@@ -63,12 +63,14 @@ def hands():
     return {"test": make_hand(), "synth": synth}
 
 
+@pytest.mark.parametrize("method", ["closed", "fit"])
 @pytest.mark.parametrize("noise", [0.0, 0.3])
 @pytest.mark.parametrize("digit", range(5), ids=["thumb", "index", "middle", "ring", "pinky"])
-def test_digit_through_straight_and_hyperextension_never_jumps(hands, digit, noise):
+def test_digit_through_straight_and_hyperextension_never_jumps(hands, digit, noise, method):
+    """The paper's closed form and the fit (``decode``'s default)."""
     g = torch.Generator().manual_seed(digit)
     for name, hand in hands.items():
-        solver = PoseSolver(hand, dtype=torch.float64)
+        solver = PoseSolver(hand, dtype=torch.float64, method=method)
         for k, (abduction, roll) in enumerate([(0.0, 0.0), (0.3, 0.2), (-0.3, 0.5)]):
             R = digit_sweep(digit, abduction, roll, seed=10 * digit + k)
             kp, _ = pose_keypoints(hand, R)
@@ -122,13 +124,14 @@ def _captures():
     return sorted(folder.glob("*.npz")) if folder is not None and folder.is_dir() else []
 
 
+@pytest.mark.parametrize("method", ["closed", "fit"])
 @pytest.mark.parametrize("path", _captures() or [None], ids=lambda p: "none" if p is None else p.stem)
-def test_real_captures_never_jump(hands, path):
+def test_real_captures_never_jump(hands, path, method):
     if path is None:
         pytest.skip("../shared/data/real/keypoints is absent")
     from dhmlite.io.realdata import load_real_keypoints
 
     kp = torch.as_tensor(load_real_keypoints(path).keypoints, dtype=torch.float64)
     for name, hand in hands.items():
-        bad, worst = jumps(PoseSolver(hand, dtype=torch.float64)(kp).rotations, kp)
+        bad, worst = jumps(PoseSolver(hand, dtype=torch.float64, method=method)(kp).rotations, kp)
         assert bad == 0, f"{path.stem} on the {name} hand: {bad} jumps, up to {worst:.1f} deg"
