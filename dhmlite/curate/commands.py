@@ -70,12 +70,14 @@ def _register_keypoints(csub, formatter):
 
 def run_keypoints(args) -> int:
     import os
+    import time
 
     from dhmlite.checks import check_positive_int
     from dhmlite.curate.keypoints import keypoints_folder, keypoints_subject
     from dhmlite.errors import InputError
 
     quiet = getattr(args, "quiet", False)
+    t0 = time.perf_counter()
     if args.workers is None:
         workers = os.cpu_count() or 1
     else:
@@ -91,7 +93,8 @@ def run_keypoints(args) -> int:
     t = report.get("totals", {"scans": len(report["scans"]), "done": 0, "failed": len(report["scans"])})
     print(f"keypoints for {t['done']} of {t['scans']} scan(s) ({t.get('left', 0)} left hands, "
           f"{t.get('with_warnings', 0)} with warnings); median fit {t.get('fit_mm_median') or float('nan'):.2f} mm, "
-          f"{t.get('seconds_median') or float('nan'):.1f} s a scan; report: {report.get('path')}")  # fmt: skip
+          f"{t.get('seconds_median') or float('nan'):.1f} s a scan (median), {time.perf_counter() - t0:.0f} s in all "
+          f"on {workers} worker(s); report: {report.get('path')}")  # fmt: skip
     if t["failed"]:
         failed = [k for k, e in report["scans"].items() if e.get("status") == "failed"]
         print(f"{t['failed']} scan(s) failed (first: {failed[0]}: {report['scans'][failed[0]]['error']})")
