@@ -144,7 +144,8 @@ def real_hands(subject: Path, out: Path, n_poses: int, seed: int = 0) -> list[di
                 v, f, _ = make_scan(verts[k], hand.faces, G[k, 0], np.random.default_rng(seed + k), ScanConfig())
                 save_mesh(dst, v, f)
         t0 = time.time()
-        rep = keypoints_folder([scans], work / "keypoints", subject / "hand_model", progress=True)
+        rep = keypoints_folder([scans], work / "keypoints", subject / "hand_model", progress=True,
+                               workers=os.cpu_count() or 1)  # fmt: skip
         errs, frame = [], {}
         for fid, tj in truth.items():
             e = rep["scans"].get(fid, {})
