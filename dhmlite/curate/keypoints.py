@@ -218,11 +218,10 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
                         force: bool = False, progress: bool = True, settings=None, workers: int = 1) -> dict:
     """Keypoints of scans ``jobs`` (``(id, scan path, .pts path)``), the report at
     ``report_path`` (module docstring), ``workers`` scans at a time (worker processes on
-    one thread each; 1: this process, on ``settings.threads``). Returns the report."""
+    one thread each; 1, or a single scan: this process, on ``settings.threads``). Returns
+    the report."""
     from dhmlite.register.scan_keypoints import ScanKeypointSettings, subject_lengths
 
-    if workers > 1:  # each worker process is one core: the scan's own threads off
-        settings = replace(settings or ScanKeypointSettings(), threads=1)
     old = read_json(report_path) if report_path.exists() and not force else {}
     entries: dict = dict(old.get("scans", {}))
     report = {"format": "dhmlite-keypoints-report", "version": 1, "scans": entries}
@@ -232,6 +231,8 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         write_json(report_path, report)
 
     with _pool(workers, len(jobs)) as pool:
+        if pool is not None:  # each worker process is one core: the scan's own threads off
+            settings = replace(settings or ScanKeypointSettings(), threads=1)
         _fit_pass(jobs, entries, hand, settings, pool, save, progress)
         fitted = [k for k, _, _ in jobs if entries.get(k, {}).get("status") in ("fitted", "done")]
         if not fitted:

@@ -258,6 +258,24 @@ def test_worker_processes_give_the_keypoints_of_one_process(hand, tmp_path):
         np.testing.assert_allclose(b[2], a[2], atol=1e-6)
 
 
+def test_one_scan_with_workers_runs_here_on_its_own_threads(hand, tmp_path, monkeypatch):
+    """No pool for a single scan: it runs in this process with the settings' threads (two
+    by default), not on the one thread a worker process gets."""
+    import dhmlite.curate.keypoints as K
+    from dhmlite.register.scan_keypoints import ScanKeypointSettings
+
+    seen = []
+
+    def fit_job(job):
+        seen.append(job[-1])
+        return job[1], {"scan": str(job[2]), "status": "failed", "error": "stub", "seconds": 0.0}
+
+    monkeypatch.setattr(K, "_fit_job", fit_job)
+    jobs = [("s0", tmp_path / "s0.ply", tmp_path / "s0.pts")]
+    K.keypoints_for_scans(jobs, tmp_path / "report.json", hand, progress=False, workers=2)
+    assert len(seen) == 1 and (seen[0] or ScanKeypointSettings()).threads == 2
+
+
 def test_subject_lengths_are_medians_over_the_scans_that_fit(hand):
     """Each bone's median over the scans that fit; a loosely fitting scan does not count."""
     from types import SimpleNamespace
