@@ -157,6 +157,11 @@ def print_real(rows) -> None:
               f"{r['largest_hole_after_mm']:6.1f}{r['seconds']:6.1f}")
 
 
+def _spread(frames: list, n: int) -> list:
+    """``n`` of ``frames`` spread evenly over them (every k-th from the first)."""
+    return frames[:: max(1, len(frames) // n)][:n]
+
+
 def bench_keypoints(subject: Path, n_frames: int) -> dict:
     from dhmlite.curate.keypoints import prepare_scan
     from dhmlite.io import load_hand_model, load_manifest, load_mesh
@@ -164,7 +169,7 @@ def bench_keypoints(subject: Path, n_frames: int) -> dict:
 
     hand = load_hand_model(subject / "hand_model")
     frames = [f for f in load_manifest(subject)["frames"] if f.get("scan")]
-    pick = frames[:: max(1, len(frames) // n_frames)][:n_frames]
+    pick = _spread(frames, n_frames)
     rows, lengths = [], None
     for k, fr in enumerate([pick[0]] + pick):
         path = subject / fr["scan"]
@@ -193,7 +198,7 @@ def bench_keypoints_command(subject: Path, n_frames: int, workers: list[int], ro
 
     hand = load_hand_model(subject / "hand_model")
     frames = [f for f in load_manifest(subject)["frames"] if f.get("scan")]
-    pick = frames[:: max(1, len(frames) // n_frames)][:n_frames]
+    pick = _spread(frames, n_frames)
     runs = {w: [] for w in workers}
     for _ in range(rounds):
         for w in workers:
