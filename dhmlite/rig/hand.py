@@ -253,6 +253,49 @@ class HandModel:
             new[level] = new[par] + d / np.maximum(n, 1e-12) * lengths[level, None]
         return self.with_joint_positions(new)
 
+    def palm_axis(self) -> np.ndarray:
+        """``(3,)`` unit vector across the palm at rest: from the pinky's base toward the
+        index's, square to the wrist -> middle-base direction."""
+        p = self.joint_positions
+        along = p[DIGITS["middle"][0]] - p[WRIST]
+        along = along / max(float(np.linalg.norm(along)), 1e-12)
+        a = p[DIGITS["index"][0]] - p[DIGITS["pinky"][0]]
+        a = a - (a @ along) * along
+        n = float(np.linalg.norm(a))
+        if n < 1e-9:
+            raise InputError("the index and pinky bases coincide across the palm: no palm axis", "hand")
+        return a / n
+
+    def palm_width_field(self, axis=None) -> tuple[np.ndarray, np.ndarray]:
+        """What widening the palm by 100% moves: ``(joints (J, 3), verts (V, 3))`` mm at rest.
+
+        Widening is across ``axis`` (default :meth:`palm_axis`) about the middle finger's
+        base: each digit moves sideways rigidly by its base's offset from the middle's,
+        the skin follows its digits by its weights, and the wrist's own skin stretches in
+        proportion to its offset. :meth:`with_palm_width` scales it."""
+        u = self.palm_axis() if axis is None else np.asarray(axis, np.float64)
+        check_shape(u, (3,), "axis")
+        u = u / max(float(np.linalg.norm(u)), 1e-12)
+        p = self.joint_positions
+        c = p[DIGITS["middle"][0]]
+        dj = np.zeros_like(p)
+        for idx in DIGITS.values():
+            dj[list(idx)] = float((p[idx[0]] - c) @ u) * u
+        dv = self.weights[:, WRIST, None] * ((self.verts - c) @ u)[:, None] * u + self.weights @ dj
+        return dj, dv
+
+    def with_palm_width(self, scale: float, axis=None) -> HandModel:
+        """This template with its palm ``scale`` times as wide (:meth:`palm_width_field`);
+        the joint frames keep their orientation."""
+        scale = float(scale)
+        if not (np.isfinite(scale) and scale > 0):
+            raise InputError(f"palm width scale must be a positive number, got {scale!r}", "palm_width")
+        dj, dv = self.palm_width_field(axis)
+        out = self.copy()
+        out.bind[:, :3, 3] = self.joint_positions + (scale - 1.0) * dj
+        out.verts = self.verts + (scale - 1.0) * dv
+        return out
+
     def with_joint_positions(self, positions) -> HandModel:
         """This template with its joints moved to ``positions (J, 3)`` mm at rest (a
         personalised skeleton, e.g. :func:`dhmlite.pose.skeleton.fit_skeleton`'s). The joint

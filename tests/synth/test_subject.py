@@ -89,3 +89,21 @@ def test_dqs_truth_keeps_volume_where_lbs_loses_it(subject):
            for v in (subject.rest, v_dqs[0].numpy(), v_lbs[0].numpy())]
     assert abs(vol[1] - vol[0]) < abs(vol[2] - vol[0])
     assert vol[2] < vol[0]  # LBS collapses the bend
+
+
+def test_with_palm_width_is_the_studios_palm_width(template):
+    """``HandModel.with_palm_width`` across the template's x is the studio subject's palm
+    step: a subject drawn with every other difference off is the template widened by its
+    drawn palm scale (joints and rest mesh); the derived palm axis is x to within 5 deg."""
+    from dataclasses import replace
+
+    from dhmlite.synth.subject import make_subject
+
+    cfg = replace(CFG, bone_length=0.0, finger_thickness=0.0, local_shape_mm=0.0)
+    subj = make_subject(template, cfg, np.random.default_rng(3))
+    pw = subj.params["palm_width_scale"]
+    assert abs(pw - 1) > 0.01
+    ref = template.with_palm_width(pw, axis=(1.0, 0.0, 0.0))
+    np.testing.assert_allclose(ref.joint_positions, subj.joints, atol=1e-9)
+    np.testing.assert_allclose(ref.verts, subj.rest, atol=1e-9)
+    assert abs(template.palm_axis() @ np.array([1.0, 0.0, 0.0])) > np.cos(np.radians(5))  # its sign does not matter
