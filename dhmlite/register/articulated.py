@@ -14,7 +14,10 @@ Levenberg-Marquardt on point-to-plane distances in both directions:
 Unknowns ``x (P,)``: an axis-angle increment per free joint, in the joint's own frame
 (``R_j = R0_j exp(d_j)``, ``d_j`` radians), then the root's translation ``(3,)`` mm.
 Free joints are those whose rotation moves some skin, less ``RegisterSettings.fixed``
-(``b_r_thumb0`` by default: the solver and the studio keep it at I). Correspondences,
+(``b_r_thumb0`` by default: the solver and the studio keep it at I). With
+``RegisterSettings.lengths`` the bones' relative lengths are unknowns too, and with
+``palm_width`` the palm's relative width (``HandModel.with_palm_width``): the template's
+proportions, for scans of a hand it was not made from. Correspondences,
 their robust weights (Geman-McClure, a distance cut, a normal check) and the forearm cut
 are recomputed at each outer iteration; between, a few damped Gauss-Newton steps
 minimise the fixed quadratic problem
@@ -47,7 +50,7 @@ import torch
 
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
-from dhmlite.rig.hand import ancestors, tree_levels
+from dhmlite.rig.hand import DIGITS, ancestors, tree_levels
 from dhmlite.rig.kinematics import (
     axis_angle_right_jacobian,
     axis_angle_to_matrix,
@@ -105,6 +108,10 @@ class RegisterSettings:
         prior_length: mm^2 per unit of ``s^2``, the pull of each length's change toward 0.
         max_length_change: the largest ``|s|`` (a hard bound: the anatomical range about the
             template's proportions).
+        palm_width: the palm's width is an unknown too (a relative change ``s``, the palm
+            ``1 + s`` times as wide: ``HandModel.with_palm_width``), with the lengths' prior
+            and bound. Bone lengths along the template's directions cannot widen a palm:
+            without it, a wider palm's metacarpals come out long and its wrist short.
         anatomy: the weight (mm^2 per squared row) of the pose solver's anatomy rows
             (:func:`dhmlite.pose.fit.joint_terms`: hinges that flex about their own axis,
             MCPs that do not twist, soft joint limits, with :class:`~dhmlite.pose.fit.FitSettings`'
@@ -136,6 +143,7 @@ class RegisterSettings:
     lengths: bool = False
     prior_length: float = 2.0
     max_length_change: float = 0.2
+    palm_width: bool = False
     anatomy: float = 0.0
     skinning: str = "lbs"
 
@@ -177,6 +185,8 @@ class Registration:
         translation_mm: how far the root moved, mm.
         bone_lengths: ``(22,)`` mm, the rest skeleton's bone lengths the fit ended with (the
             template's unless ``RegisterSettings.lengths``).
+        palm_width: the palm's width the fit ended with, relative to the template's (1
+            unless ``RegisterSettings.palm_width``).
     """
 
     quaternions: torch.Tensor
@@ -191,6 +201,7 @@ class Registration:
     rotation_deg: torch.Tensor = field(repr=False, default=None)
     translation_mm: float = 0.0
     bone_lengths: torch.Tensor = field(repr=False, default=None)
+    palm_width: float = 1.0
 
     def summary(self) -> dict:
         """A JSON-able digest (no tensors but the pose)."""
@@ -210,12 +221,14 @@ class ArticulatedModel:
             (a decoder's identity corrective).
         fixed: names of joints whose rotation is not an unknown.
         lengths: the bone lengths are unknowns too.
+        palm: the palm's width is an unknown too (after the lengths: a relative change
+            ``s``, the palm ``1 + s`` times as wide, as ``HandModel.with_palm_width``).
         skinning: ``"lbs"`` or ``"dqs"``, as the decoder whose training poses are
             registered skins (:func:`dhmlite.rig.kinematics.skin`).
     """
 
     def __init__(self, hand, rest_offsets=None, fixed=("b_r_thumb0",), lengths: bool = False,
-                 skinning: str = "lbs"):
+                 skinning: str = "lbs", palm: bool = False):
         d = torch.float64
         self.hand = hand
         self.method = check_skinning(skinning)
@@ -242,25 +255,51 @@ class ArticulatedModel:
         #: whose subtree carries skin (a fingertip's ``_null`` joint carries none: it rides
         #: with its parent's frame)
         self.length_bones = np.flatnonzero(moves & (self.parents >= 0)) if lengths else np.zeros(0, np.int64)
-        self.n_params = self.n_rot + 3 + len(self.length_bones)
+        self.palm = bool(palm)
+        #: the proportion unknowns: the bones' relative lengths, then the palm's width
+        self.n_shape = len(self.length_bones) + int(self.palm)
+        self.n_params = self.n_rot + 3 + self.n_shape
         self.root_slice = slice(self.n_rot, self.n_rot + 3)
         self.length_slice = slice(self.n_rot + 3, self.n_params)
         self._joints0 = self.bind[:, :3, 3].clone()
-        # which free joints' rotations and which free bones' lengths move each joint (its
-        # own rotation, its own bone included), and each free bone: (J, F), (J, L), (L, 3)
+        # Each proportion unknown moves rest joints by columns: a column (joint b, vector u)
+        # moves b and every joint below it by u per unit. A bone's length is one column (b,
+        # its bone: s scales it); the palm's width is one column per digit (its base, the
+        # base's sideways offset) plus a stretch of the wrist's own skin. ``_mix`` (unknowns,
+        # columns) sums the columns of each unknown.
+        b = self.length_bones
+        col_joint, col_vec = [torch.as_tensor(b)], [self._joints0[b] - self._joints0[self.parents[b]]]
+        extra = torch.zeros(hand.n_verts, 3, self.n_shape, dtype=d)
+        if self.palm:
+            dj, dv = hand.palm_width_field()
+            roots = np.array([idx[0] for idx in DIGITS.values()])
+            col_joint.append(torch.as_tensor(roots))
+            col_vec.append(torch.as_tensor(dj[roots], dtype=d))
+            extra[:, :, -1] = torch.as_tensor(dv - np.asarray(hand.weights) @ dj, dtype=d)
+        self._col_joint = torch.cat(col_joint).numpy()
+        self._vec = torch.cat(col_vec)  # (C, 3)
+        C = len(self._col_joint)
+        mix = torch.zeros(self.n_shape, C, dtype=d)
+        mix[torch.arange(len(b)), torch.arange(len(b))] = 1.0
+        if self.palm:
+            mix[-1, len(b):] = 1.0
+        self._mix = mix
+        self._extra = extra if self.palm else None  # (V, 3, n_shape): rest skin not carried by joints
+        # which free joints' rotations and which columns move each joint (its own rotation,
+        # its own bone included): (J, F), (J, C)
         anc = ancestors(self.parents)
         below = anc.copy()
         below[:, self.parents < 0] = 1.0  # the root turns every joint
         self._moved_by = torch.as_tensor(below[:, self.free])
-        self._on_path = torch.as_tensor(anc[:, self.length_bones])
-        b = self.length_bones
-        self._bones = self._joints0[b] - self._joints0[self.parents[b]]  # each bone times its length: s scales it
-        # (J, 3, L): how far each rest joint moves per unit relative change of each free
-        # bone's length (``with_bone_lengths``: a joint moves along its bone's bind
-        # direction, its descendants with it), so joints = joints0 + basis @ s
-        self._length_basis = self._on_path[:, None, :] * self._bones.T[None]
-        # the rest vertices' derivative in the length unknowns: (V, 3, L), constant
+        self._on_path = torch.as_tensor(anc[:, self._col_joint])
+        # (J, 3, n_shape): how far each rest joint moves per unit of each unknown
+        # (``with_bone_lengths``: a joint moves along its bone's bind direction, its
+        # descendants with it), so joints = joints0 + basis @ s
+        self._length_basis = (self._on_path[:, None, :] * self._vec.T[None]) @ mix.T
+        # the rest vertices' derivative in the proportion unknowns: (V, 3, n_shape), constant
         self._rest_basis = torch.einsum("vj,jcl->vcl", self.weights, self._length_basis)
+        if self.palm:
+            self._rest_basis = self._rest_basis + extra
         #: the unknowns of a rigid move: the root joint's rotation (when free) and translation
         root = int(np.flatnonzero(self.parents < 0)[0])
         k = np.flatnonzero(self.free == root)
@@ -269,7 +308,7 @@ class ArticulatedModel:
 
     def rest_joints(self, x) -> torch.Tensor:
         """``(J, 3)`` rest joint positions at the length unknowns of ``x``."""
-        if not len(self.length_bones):
+        if not self.n_shape:
             return self._joints0
         return self._joints0 + self._length_basis @ x[self.length_slice]
 
@@ -281,9 +320,13 @@ class ArticulatedModel:
         out[c] = torch.linalg.vector_norm(p[c] - p[torch.as_tensor(self.parents[self.parents >= 0])], dim=-1)
         return out
 
+    def palm_width(self, x) -> float:
+        """The palm's width at ``x``, relative to the template's (1 unless ``palm``)."""
+        return 1.0 + float(x[self.n_params - 1]) if self.palm else 1.0
+
     def _bind(self, x):
         """``bind (J, 4, 4)``, its inverse and local form at the length unknowns of ``x``."""
-        if not len(self.length_bones):
+        if not self.n_shape:
             return self.bind, self.bind_inv, self.bind_local
         bind = self.bind.clone()
         bind[:, :3, 3] = self.rest_joints(x)
@@ -296,7 +339,7 @@ class ArticulatedModel:
 
     def rest_verts(self, x) -> torch.Tensor:
         """``(V, 3)`` rest vertices at the length unknowns of ``x`` (``with_joint_positions``)."""
-        if not len(self.length_bones):
+        if not self.n_shape:
             return self.rest
         return self.rest + self._rest_basis @ x[self.length_slice]
 
@@ -355,7 +398,7 @@ class ArticulatedModel:
         WR = (self.weights[:, :, None] * rest_h[:, None, :]).reshape(V, J * 4)  # w_vj [rest_v; 1]
         Jv = (WR @ dA.permute(0, 2, 1, 3).reshape(J * 4, 3 * P)).view(V, 3, P)
         v = WR @ A.permute(0, 2, 1).reshape(J * 4, 3)
-        if len(self.length_bones):  # the rest vertices move with the lengths too
+        if self.n_shape:  # the rest vertices move with the proportions too
             Abar = (self.weights @ A[:, :, :3].reshape(J, 9)).view(V, 3, 3)  # sum_j w_vj A_j
             Jv[:, :, self.length_slice] += Abar @ self._rest_basis
         return v, Jv
@@ -397,16 +440,19 @@ class ArticulatedModel:
         for c in range(3):  # residual . (w_kc x z) = w_kc . (z x n)
             rot[:, :, c] = zn[0] * Om[:, 0, c] + zn[1] * Om[:, 1, c] + zn[2] * Om[:, 2, c]
         out[:, self.root_slice] = n_rows
-        if len(self.length_bones):
-            b, bones = self.length_bones, self._bones
+        if self.n_shape:
+            b, vec = self._col_joint, self._vec
             Arot = A[:, :, :3]
-            E = (Arot @ bones.T).transpose(1, 2)  # (J, L, 3): Arot_j bone_b
-            Ep = E[torch.as_tensor(self.parents[b]), torch.arange(len(b))]  # (L, 3): Arot_parent(b) bone_b
-            share = W @ self._on_path  # (V, L): the weights below bone b
+            E = (Arot @ vec.T).transpose(1, 2)  # (J, C, 3): Arot_j u_c
+            Ep = E[torch.as_tensor(self.parents[b]), torch.arange(len(b))]  # (C, 3): Arot_parent(b) u_c
+            share = W @ self._on_path  # (V, C): the weights below column c's joint
             Abar = (W @ Arot.reshape(J, 9)).view(3 * V, 3)  # sum_j w_vj Arot_j, row by row
-            below = (W @ (self._on_path[..., None] * E).reshape(J, -1)).view(V, -1, 3)  # sum_j w_vj [b on j's path] E_jb
-            D = share[..., None] * (Ep[None] + (Abar @ bones.T).view(V, 3, -1).transpose(1, 2)) - below  # (V, L, 3): dv/ds_b
-            Dr = _at_rows(D.view(V, -1), corr).view(rows, -1, 3)
+            below = (W @ (self._on_path[..., None] * E).reshape(J, -1)).view(V, -1, 3)  # sum_j w_vj [c on j's path] E_jc
+            D = share[..., None] * (Ep[None] + (Abar @ vec.T).view(V, 3, -1).transpose(1, 2)) - below  # (V, C, 3): dv/du_c
+            if self.palm:  # columns -> unknowns, and the wrist skin's own stretch
+                D = torch.einsum("vcd,pc->vpd", D, self._mix)
+                D = D + (Abar.view(V, 3, 3) @ self._extra).transpose(1, 2)
+            Dr = _at_rows(D.reshape(V, -1), corr).view(rows, -1, 3)
             out[:, self.length_slice] = torch.bmm(Dr, n_rows[:, :, None])[..., 0]  # n . dv/ds_b, row by row
         return v, out.mul_(sw[:, None])
 
@@ -422,7 +468,7 @@ class ArticulatedModel:
         db = (ws @ dQ.reshape(len(Q), -1)).view(len(b), 8, -1)  # (V, 8, P)
         v, Jb, Jr = dq_apply_jacobian(b[:, :4], b[:, 4:], self.rest_verts(x))  # (V, 3), (V, 3, 8), (V, 3, 3)
         Jv = Jb @ db
-        if len(self.length_bones):  # the rest vertices move with the lengths too
+        if self.n_shape:  # the rest vertices move with the proportions too
             Jv[:, :, self.length_slice] += Jr @ self._rest_basis
         return v, Jv
 
@@ -689,7 +735,8 @@ def register_scan(hand, quaternions, root, points, normals, settings: RegisterSe
             says the scan shows another pose (``max_fit_mm``, ``min_inliers``).
     """
     settings = settings or RegisterSettings()
-    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed, settings.lengths, settings.skinning)
+    model = model or ArticulatedModel(hand, rest_offsets, settings.fixed, settings.lengths, settings.skinning,
+                                      settings.palm_width)  # fmt: skip
     points = np.asarray(points.detach().cpu() if torch.is_tensor(points) else points, np.float64)
     normals = np.asarray(normals.detach().cpu() if torch.is_tensor(normals) else normals, np.float64)
     if points.ndim != 2 or len(points) == 0:
@@ -740,4 +787,4 @@ def register_scan(hand, quaternions, root, points, normals, settings: RegisterSe
     turned[model.free] = torch.rad2deg(torch.linalg.vector_norm(d, dim=-1))
     return Registration(matrix_to_quaternion(R), G[0, :3, 3].clone(), G[:, :3, 3].clone(), v, energies,
                         fit["fit_mm"], fit["inliers"], status, it, turned, float(x[model.root_slice].norm()),
-                        model.bone_lengths(x))  # fmt: skip
+                        model.bone_lengths(x), model.palm_width(x))  # fmt: skip

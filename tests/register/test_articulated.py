@@ -171,14 +171,15 @@ def test_residual_jacobian_matches_finite_differences(hand, model):
     assert float(Jr.abs().max()) > 1e-3  # the residuals do depend on the pose
 
 
-@pytest.mark.parametrize("lengths", [False, True])
-def test_closed_form_residual_jacobian_matches_autodiff_and_finite_differences(hand, lengths):
+@pytest.mark.parametrize("lengths, palm", [(False, False), (True, False), (True, True), (False, True)])
+def test_closed_form_residual_jacobian_matches_autodiff_and_finite_differences(hand, lengths, palm):
     """The LBS residual Jacobian in closed form (turns about each joint's origin, the
-    bones' lengths along the bones) against ``torch.func.jacfwd`` through the skinning
-    transforms (:meth:`ArticulatedModel.jacobian`) and central differences of the
-    residuals, at a pose away from the start, lengths changed."""
-    model = ArticulatedModel(hand, lengths=lengths)
-    settings = RegisterSettings(lengths=lengths)
+    bones' lengths along the bones, the palm's width across it) against
+    ``torch.func.jacfwd`` through the skinning transforms (:meth:`ArticulatedModel.jacobian`)
+    and central differences of the residuals, at a pose away from the start, proportions
+    changed."""
+    model = ArticulatedModel(hand, lengths=lengths, palm=palm)
+    settings = RegisterSettings(lengths=lengths, palm_width=palm)
     R0, root0, corr = _fixed_problem(hand, model, settings)
     x = torch.as_tensor(np.random.default_rng(7).normal(0, 0.05, model.n_params))
     v, Jr = model.residual_jacobian(R0, root0, x, corr)
@@ -186,8 +187,8 @@ def test_closed_form_residual_jacobian_matches_autodiff_and_finite_differences(h
     ref = _residual_jacobian(model.jacobian(R0, root0, x)[1], corr)
     assert Jr.shape == ref.shape == (len(corr.scan_points) + len(corr.model_verts), model.n_params)
     np.testing.assert_allclose(Jr.numpy(), ref.numpy(), atol=1e-10 * float(ref.abs().max()))
-    assert_central_differences(model, R0, root0, x, corr, Jr, range(0, model.n_params, 5))
-    assert float(Jr[:, model.length_slice].abs().max() if lengths else 1.0) > 1e-3
+    assert_central_differences(model, R0, root0, x, corr, Jr, list(range(0, model.n_params, 5)) + [model.n_params - 1])
+    assert float(Jr[:, model.length_slice].abs().max() if lengths or palm else 1.0) > 1e-3
 
 
 def test_dqs_residual_jacobian_matches_finite_differences(hand):
@@ -389,3 +390,60 @@ def test_anatomy_rows_jacobian_matches_finite_differences(hand):
               - anatomy_rows(model, R0, x - e, settings, jacobian=False)[0]) / (2 * eps)
         assert float((fd - J[:, k]).abs().max()) < 1e-5 * max(float(fd.abs().max()), 1.0), f"column {k}"
     assert anatomy_rows(model, R0, x, RegisterSettings())[0].numel() == 0  # off by default
+
+
+def test_palm_width_unknown_matches_with_palm_width_and_finite_differences(hand):
+    """With ``palm=True`` the last unknown widens the palm: alone, the rest skeleton and
+    mesh are ``HandModel.with_palm_width`` of it; the DQS vertices' Jacobian in it matches
+    central differences."""
+    model = ArticulatedModel(hand, lengths=True, palm=True, skinning="dqs")
+    assert model.n_shape == 17
+    x = torch.zeros(model.n_params, dtype=D)
+    x[-1] = 0.08
+    ref = hand.with_palm_width(1.08)
+    assert model.palm_width(x) == pytest.approx(1.08)
+    np.testing.assert_allclose(model.rest_joints(x).numpy(), ref.joint_positions, atol=1e-9)
+    np.testing.assert_allclose(model.rest_verts(x).numpy(), ref.verts, atol=1e-9)
+    # the digits' bases spread: the index's and the pinky's 8% farther apart across the palm
+    u = hand.palm_axis()
+    gap = lambda h: float((h.joint_positions[6] - h.joint_positions[18]) @ u)  # noqa: E731
+    assert gap(ref) == pytest.approx(1.08 * gap(hand), rel=1e-9)
+    x = torch.as_tensor(np.random.default_rng(13).normal(0, 0.05, model.n_params))
+    R0, root0 = flexed(2), torch.tensor([0.5, 1.0, -1.0], dtype=D)
+    _, Jv = model.jacobian(R0, root0, x)
+    eps = 1e-6
+    for k in (model.n_params - 1, model.n_params - 2, 0):
+        e = torch.zeros_like(x)
+        e[k] = eps
+        fd = (model.verts(R0, root0, x + e) - model.verts(R0, root0, x - e)) / (2 * eps)
+        assert float((fd - Jv[:, :, k]).abs().max()) < 1e-6 * max(float(fd.abs().max()), 1e-3), f"column {k}"
+
+
+def test_registration_recovers_a_known_palm_width(hand):
+    """A scan of the template with a palm 7% wider and bones re-proportioned, posed:
+    registering the unchanged template with lengths and palm free finds the width and
+    the joints; with the lengths alone the joints come out farther off."""
+    rng = np.random.default_rng(5)
+    tips = [5, 9, 13, 17, 21]
+    true_l = hand.bone_lengths() * np.where(rng.random(22) < 0.5, 0.96, 1.04)
+    true_l[tips] = hand.bone_lengths()[tips]
+    subject = hand.with_palm_width(1.07).with_bone_lengths(np.where(hand.parents >= 0, true_l, 1.0))
+    R, root = flexed(6), torch.tensor([1.0, 0.0, -2.0], dtype=D)
+    truth = ArticulatedModel(subject)
+    x0 = torch.zeros(truth.n_params, dtype=D)
+    with torch.no_grad():
+        v = truth.verts(R, root, x0).numpy()
+        joints = truth.transforms(R, root, x0)[:, :3, 3].numpy()
+    points, normals = scan_from_mesh(v, hand.faces)
+    errs = {}
+    for palm in (True, False):
+        settings = RegisterSettings(lengths=True, palm_width=palm, prior_rotation=0.0, prior_root=0.0,
+                                    prior_length=0.0, iterations=25, max_points=20000)
+        reg = register_scan(hand, matrix_to_quaternion(R), root, points, normals, settings)
+        errs[palm] = np.linalg.norm(reg.joints.numpy() - joints, axis=1)
+        if palm:
+            assert reg.palm_width == pytest.approx(1.07, abs=0.01)
+        else:
+            assert reg.palm_width == 1.0
+    assert errs[True].mean() < 0.3, errs[True]
+    assert errs[False].mean() > 1.5 * errs[True].mean()
