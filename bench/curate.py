@@ -170,15 +170,15 @@ def bench_keypoints(subject: Path, n_frames: int) -> dict:
     hand = load_hand_model(subject / "hand_model")
     frames = [f for f in load_manifest(subject)["frames"] if f.get("scan")]
     pick = _spread(frames, n_frames)
-    rows, lengths = [], None
+    rows, lengths, palm = [], None, 1.0
     for k, fr in enumerate([pick[0]] + pick):
         path = subject / fr["scan"]
         t0 = time.perf_counter()
         points, normals, _ = prepare_scan(path)
         r = scan_keypoints(hand, points, normals, where=str(path))
         t1 = time.perf_counter()
-        lengths = r.bone_lengths if lengths is None else lengths
-        refit(hand, r, points, normals, lengths)
+        lengths, palm = (r.bone_lengths, r.palm_width) if lengths is None else (lengths, palm)
+        refit(hand, r, points, normals, lengths, palm_width=palm)
         t2 = time.perf_counter()
         if k:
             rows.append({"frame": fr["id"], "verts": len(load_mesh(path)[0]), "fit_s": t1 - t0, "refit_s": t2 - t1,

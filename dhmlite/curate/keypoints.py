@@ -74,7 +74,8 @@ def prepare_scan(path) -> tuple[np.ndarray, np.ndarray, dict]:
 
 def _pose_dict(r) -> dict:
     return {"quaternions": r.quaternions.tolist(), "root": r.root.tolist(),
-            "bone_lengths": np.asarray(r.bone_lengths).tolist(), "keypoints": r.keypoints.tolist(),
+            "bone_lengths": np.asarray(r.bone_lengths).tolist(), "palm_width": float(r.palm_width),
+            "keypoints": r.keypoints.tolist(),
             "confidence": r.confidence.tolist()}  # fmt: skip
 
 
@@ -106,12 +107,12 @@ def _refit_job(job) -> tuple[str, dict]:
     from dhmlite.register.articulated import RegistrationError
     from dhmlite.register.scan_keypoints import refit
 
-    hand, fid, scan, out, e, lengths, subject_mm, settings = job
+    hand, fid, scan, out, e, (lengths, palm), subject_mm, settings = job
     r = _from_entry(e)  # the scan's own fit, whether from this run or a stopped one
     if lengths is not None:
         points, normals, _ = prepare_scan(scan)
         try:
-            r = refit(hand, r, points, normals, lengths, settings, where=str(scan))
+            r = refit(hand, r, points, normals, lengths, settings, where=str(scan), palm_width=palm)
         except RegistrationError as err:
             log.warning("keypoints: %s", err)
             return fid, {**e, "status": "failed", "error": f"with the subject's skeleton: {err}"}
@@ -119,7 +120,7 @@ def _refit_job(job) -> tuple[str, dict]:
     return fid, {"scan": str(scan), "status": "done", "keypoints": str(out),
                  **{k: v for k, v in e.items() if k in ("fragments_dropped", "diagonal_mm")},
                  **r.summary(), "pose": _pose_dict(r), "scan_pose": e.get("scan_pose", e["pose"]),
-                 "subject_bone_lengths_mm": subject_mm}  # fmt: skip
+                 "subject_bone_lengths_mm": subject_mm, "subject_palm_width": None if lengths is None else palm}  # fmt: skip
 
 
 def _worker_init() -> None:
@@ -220,7 +221,11 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
     ``report_path`` (module docstring), ``workers`` scans at a time (worker processes on
     one thread each; 1, or a single scan: this process, on ``settings.threads``). Returns
     the report."""
-    from dhmlite.register.scan_keypoints import ScanKeypointSettings, subject_lengths
+    from dhmlite.register.scan_keypoints import (
+        ScanKeypointSettings,
+        subject_lengths,
+        subject_palm_width,
+    )
 
     old = read_json(report_path) if report_path.exists() and not force else {}
     entries: dict = dict(old.get("scans", {}))
@@ -238,18 +243,21 @@ def keypoints_for_scans(jobs: list[tuple[str, Path, Path]], report_path: Path, h
         if not fitted:
             save()
             return report
-        lengths = None
+        lengths, palm = None, 1.0
         if not independent and len(fitted) >= 3:
-            lengths = subject_lengths([_from_entry(entries[k]) for k in fitted], hand)
+            own = [_from_entry(entries[k]) for k in fitted]
+            lengths, palm = subject_lengths(own, hand), round(subject_palm_width(own), 5)
             report["subject_bone_lengths_mm"] = [round(float(x), 3) for x in lengths]
+            report["subject_palm_width"] = palm
         todo = []
         for fid, scan, out in jobs:
             if fid not in fitted:
                 continue
             e = entries[fid]
-            same = lengths is None or e.get("subject_bone_lengths_mm") == report.get("subject_bone_lengths_mm")
+            same = lengths is None or (e.get("subject_bone_lengths_mm") == report.get("subject_bone_lengths_mm")
+                                       and e.get("subject_palm_width") == palm)
             if not (e["status"] == "done" and same and out.exists()):
-                todo.append((hand, fid, scan, out, e, lengths, report.get("subject_bone_lengths_mm"), settings))
+                todo.append((hand, fid, scan, out, e, (lengths, palm), report.get("subject_bone_lengths_mm"), settings))
         what = "keypoints: subject skeleton" if lengths is not None else "keypoints: write"
         _run_pass(_refit_job, todo, entries, pool, save, progress and bool(todo), what, len(todo))
     report["totals"] = _totals(entries)
@@ -270,7 +278,7 @@ def _from_entry(e: dict):
     return ScanKeypoints(np.asarray(p["keypoints"], np.float64), np.asarray(p["confidence"], np.float64), e["hand"],
                          q, root, np.asarray(p["bone_lengths"], np.float64), e["fit_mm"], e["inliers"],
                          e.get("digits_mm", {}), e["iterations"], e["seconds"], e["placements_tried"],
-                         e["handedness_margin_mm"], list(e.get("warnings", [])))  # fmt: skip
+                         e["handedness_margin_mm"], list(e.get("warnings", [])), float(p.get("palm_width", 1.0)))  # fmt: skip
 
 
 def _totals(entries: dict) -> dict:

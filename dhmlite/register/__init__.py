@@ -16,7 +16,7 @@ _EXPORTS = {
     "dhmlite.register.frames": ("FrameRegistrations", "register_frames"),
     "dhmlite.register.align": ("Alignment", "align_template", "regrid_digits"),
     "dhmlite.register.scan_keypoints": ("ScanKeypointSettings", "ScanKeypoints", "refit", "scan_keypoints",
-                                        "subject_lengths"),
+                                        "subject_lengths", "subject_palm_width"),
 }  # fmt: skip
 __all__ = sorted(n for names in _EXPORTS.values() for n in names)
 __getattr__, __dir__ = lazy_exports(globals(), _EXPORTS)

@@ -17,10 +17,10 @@ For one scan (:func:`scan_keypoints`):
    by a short registration, and the full one starts from the best probe; a fit worse than
    ``accept_mm`` goes on to the next probe (at most ``tries``); the best fit wins.
 
-For a subject (:func:`subject_lengths`, then :func:`refit`): the bone lengths are
-re-estimated over all scans (each bone's median over the scans that fitted) and every
-scan is registered
-again from its pose with those lengths fixed, so that one skeleton explains every scan.
+For a subject (:func:`subject_lengths` and :func:`subject_palm_width`, then
+:func:`refit`): the bone lengths and the palm's width are re-estimated over all scans (each
+one's median over the scans that fitted) and every scan is registered again from its pose
+with them fixed, so that one skeleton explains every scan.
 
 Each keypoint gets a confidence in [0.01, 1]: the fraction of the skin around its joint
 (vertices whose main weight is on the joint or its parent) that lies within
@@ -45,13 +45,15 @@ from dhmlite.threads import thread_map
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 
-#: registration from a placement: lengths free, anatomy on, a wide start
-FIRST = RegisterSettings(lengths=True, anatomy=0.01, sigma_start=10.0, max_points=4000, max_fit_mm=1e9,
-                         min_inliers=0.0)  # fmt: skip
+#: registration from a placement: lengths and the palm's width free (held weakly: a scan's
+#: energy is a mean over its points, and the subject's skeleton is a median over the scans),
+#: anatomy on, a wide start
+FIRST = RegisterSettings(lengths=True, palm_width=True, prior_length=0.2, anatomy=0.01, sigma_start=10.0,
+                         max_points=4000, max_fit_mm=1e9, min_inliers=0.0)  # fmt: skip
 #: the short registrations: after a digit's regrid, and the subject's refit
 SHORT = replace(FIRST, iterations=6, rigid_iterations=0, sigma_start=4.0)
 #: the probe that ranks the placements: a few iterations on few points, lengths fixed
-PROBE = replace(FIRST, lengths=False, iterations=4, rigid_iterations=1, max_points=1500)
+PROBE = replace(FIRST, lengths=False, palm_width=False, iterations=4, rigid_iterations=1, max_points=1500)
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,7 @@ class ScanKeypoints:
         hand: ``"right"`` or ``"left"``.
         quaternions, root, bone_lengths: the registered pose (in right-hand space: mirrored
             for a left hand) and the rest skeleton's ``(22,)`` bone lengths, mm.
+        palm_width: the palm's width relative to the template's (``HandModel.with_palm_width``).
         fit_mm: the final mean of the two directed mean distances; inliers: the fraction
             within ``inlier_mm``.
         digits: per digit, the mean distance (mm) of its skin to the scan.
@@ -121,6 +124,7 @@ class ScanKeypoints:
     tries: int
     handedness_margin_mm: float
     warnings: list = field(default_factory=list)
+    palm_width: float = 1.0
 
     def summary(self) -> dict:
         """A JSON-able digest for ``keypoints_report.json``."""
@@ -130,7 +134,8 @@ class ScanKeypoints:
                 "confidence_mean": round(float(self.confidence.mean()), 3),
                 "iterations": self.iterations, "seconds": round(self.seconds, 2), "placements_tried": self.tries,
                 "handedness_margin_mm": round(self.handedness_margin_mm, 3),
-                "bone_lengths_mm": [round(float(x), 3) for x in self.bone_lengths], "warnings": self.warnings}  # fmt: skip
+                "bone_lengths_mm": [round(float(x), 3) for x in self.bone_lengths],
+                "palm_width": round(self.palm_width, 5), "warnings": self.warnings}  # fmt: skip
 
 
 def _skin_owner(hand) -> np.ndarray:
@@ -170,6 +175,13 @@ def _read_off(template, reg, points, mirrored: bool, s: ScanKeypointSettings):
     conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
     joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
     return (joints * MIRROR if mirrored else joints), conf, digits
+
+
+def proportioned(hand, lengths, palm_width: float = 1.0):
+    """The template with its palm ``palm_width`` times as wide, then its bones ``lengths
+    (22,)`` mm long (the root's entry ignored)."""
+    wide = hand.with_palm_width(palm_width) if palm_width != 1.0 else hand
+    return wide.with_bone_lengths(np.where(np.asarray(hand.parents) >= 0, lengths, 1.0))
 
 
 def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None = None,
@@ -241,27 +253,29 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
         warnings.append(f"{len(low)} keypoint(s) with little scan around them (confidence < 0.3)")
     return ScanKeypoints(kp, conf, "left" if al.mirrored else "right", reg.quaternions, reg.root,
                          reg.bone_lengths.numpy(), reg.fit_mm, reg.inliers, digits, iters,
-                         time.perf_counter() - t0, tries, margin, warnings)  # fmt: skip
+                         time.perf_counter() - t0, tries, margin, warnings, reg.palm_width)  # fmt: skip
 
 
 def refit(hand, result: ScanKeypoints, points, normals, lengths, settings: ScanKeypointSettings | None = None,
-          where: str = "scan") -> ScanKeypoints:
-    """``result`` registered again from its pose on the template with bone lengths
-    ``lengths (22,)`` fixed (the subject's), same handedness; the better of the two fits is
-    not chosen here: the subject's skeleton is the point."""
+          where: str = "scan", palm_width: float = 1.0) -> ScanKeypoints:
+    """``result`` registered again from its pose on the template with the palm
+    ``palm_width`` times as wide and bone lengths ``lengths (22,)``, both fixed (the
+    subject's), same handedness; the better of the two fits is not chosen here: the
+    subject's skeleton is the point."""
     s = settings or ScanKeypointSettings()
     t0 = time.perf_counter()
-    template = hand.with_bone_lengths(lengths)
+    template = proportioned(hand, lengths, palm_width)
     left = result.hand == "left"
     P, N = (np.asarray(points) * MIRROR, np.asarray(normals) * MIRROR) if left else (points, normals)
-    reg = register_scan(template, result.quaternions, result.root, P, N, replace(s.short, lengths=False),
-                        where=where)  # fmt: skip
+    reg = register_scan(template, result.quaternions, result.root, P, N,
+                        replace(s.short, lengths=False, palm_width=False), where=where)  # fmt: skip
     kp, conf, digits = _read_off(template, reg, P, left, s)
     warnings = [w for w in result.warnings if not w.startswith("loose fit")]
     if reg.fit_mm > s.good_fit_mm:
         warnings.append(f"loose fit with the subject's skeleton ({reg.fit_mm:.2f} mm)")
     return replace(result, keypoints=kp, confidence=conf,
                    quaternions=reg.quaternions, root=reg.root, bone_lengths=np.asarray(lengths, np.float64),
+                   palm_width=float(palm_width),
                    fit_mm=reg.fit_mm, inliers=reg.inliers, digits=digits, iterations=result.iterations + reg.iterations,
                    seconds=result.seconds + time.perf_counter() - t0, warnings=warnings)  # fmt: skip
 
@@ -278,3 +292,12 @@ def subject_lengths(results: list[ScanKeypoints], hand, max_fit_mm: float = 1.5)
     L = np.median(np.stack([np.asarray(r.bone_lengths, np.float64) for r in use]), axis=0)
     L[0] = 0.0
     return L
+
+
+def subject_palm_width(results: list[ScanKeypoints], max_fit_mm: float = 1.5) -> float:
+    """The palm's median width over the scans, chosen as :func:`subject_lengths` chooses."""
+    if not results:
+        raise InputError("no scan was registered: no palm width to estimate", "scans")
+    good = [r for r in results if r.fit_mm <= max_fit_mm]
+    use = good if len(good) >= 3 else results
+    return float(np.median([r.palm_width for r in use]))

@@ -44,16 +44,19 @@ def curled(hand, curl: float, seed: int) -> torch.Tensor:
     return axis_angle_to_matrix(torch.as_tensor(rv))
 
 
-def subject_scan(hand, curl: float, seed: int, forearm_mm: float = 60.0, bones_seed: int | None = None):
-    """A scan of a known hand: the template with each bone 0.94 or 1.06 as long, posed at
-    ``curl`` (bones drawn with ``bones_seed``, default ``seed``), a forearm (a capped cylinder) at the wrist, the whole turned by a random
-    rotation and moved (the forearm is a part of its own, as a gap at the wrist leaves it). Returns ``(verts, faces, true keypoints (21, 3))``."""
+def subject_scan(hand, curl: float, seed: int, forearm_mm: float = 60.0, bones_seed: int | None = None,
+                 palm: float = 1.0):
+    """A scan of a known hand: the template with its palm ``palm`` times as wide and each
+    bone 0.94 or 1.06 as long, posed at ``curl`` (bones drawn with ``bones_seed``, default
+    ``seed``), a forearm (a capped cylinder) at the wrist, the whole turned by a random
+    rotation and moved (the forearm is a part of its own, as a gap at the wrist leaves it).
+    Returns ``(verts, faces, true keypoints (21, 3))``."""
     import trimesh
 
     rng = np.random.default_rng(seed)
     L = hand.bone_lengths() * np.where(np.random.default_rng(bones_seed or seed).random(22) < 0.5, 0.94, 1.06)
     L[TIPS] = hand.bone_lengths()[TIPS]
-    subject = hand.with_bone_lengths(np.where(hand.parents >= 0, L, 1.0))
+    subject = hand.with_palm_width(palm).with_bone_lengths(np.where(hand.parents >= 0, L, 1.0))
     model = ArticulatedModel(subject)
     x = torch.zeros(model.n_params, dtype=D)
     R = curled(hand, curl, seed)
@@ -209,6 +212,8 @@ def test_curate_keypoints_writes_pts_and_a_report_and_resumes(hand, tmp_path, ca
     assert all(e["status"] == "done" for e in rep["scans"].values())
     lengths = [e["bone_lengths_mm"] for e in rep["scans"].values()]
     assert lengths[0] == lengths[1] == lengths[2]  # one skeleton for the subject
+    assert len({e["palm_width"] for e in rep["scans"].values()}) == 1  # one palm too
+    assert abs(rep["subject_palm_width"] - 1.0) < 0.03  # the scans' palm is the template's
     for fid, truth in truths.items():
         kp, valid, conf = read_pts(root / "keypoints" / f"{fid}.pts")
         assert np.linalg.norm(kp - truth, axis=1).mean() < 2.0
@@ -289,3 +294,27 @@ def test_subject_lengths_are_medians_over_the_scans_that_fit(hand):
     out = subject_lengths(results, hand)
     np.testing.assert_allclose(out[1:], 1.04 * L0[1:])
     assert out[0] == 0.0
+
+
+def test_subject_palm_width_is_the_median_over_the_scans_that_fit():
+    from types import SimpleNamespace
+
+    from dhmlite.register.scan_keypoints import subject_palm_width
+
+    results = [SimpleNamespace(fit_mm=1.0, palm_width=w) for w in (0.98, 1.05, 1.01, 1.03, 1.0)]
+    results.append(SimpleNamespace(fit_mm=2.5, palm_width=1.5))  # loose: left out
+    assert subject_palm_width(results) == pytest.approx(1.01)
+    with pytest.raises(InputError, match="no scan"):
+        subject_palm_width([])
+
+
+def test_a_wider_palm_is_measured(hand, tmp_path):
+    """A scan of a hand whose palm is 8% wider than the template's: the registration
+    finds the width, and the keypoints are as close as for a palm of the template's."""
+    v, f, truth = subject_scan(hand, 0.4, 3, palm=1.08)
+    path = tmp_path / "wide.ply"
+    save_mesh(path, v, f)
+    points, normals, _ = prepare_scan(path)
+    r = scan_keypoints(hand, points, normals, where=str(path))
+    assert r.palm_width == pytest.approx(1.08, abs=0.025)
+    assert np.linalg.norm(r.keypoints - truth, axis=1).mean() < 1.5
