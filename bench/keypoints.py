@@ -188,7 +188,7 @@ def main() -> None:
         return
 
     t0 = time.time()
-    rep = keypoints_subject(args.subject, args.out, limit=args.limit)
+    rep = keypoints_subject(args.subject, args.out, limit=args.limit, workers=os.cpu_count() or 1)
     wall = time.time() - t0
     rows = errors_against_truth(args.subject, args.out)
     print(f"dhmlite {__version__}, {time.strftime('%Y-%m-%d')}, {cpu_name()}, {os.cpu_count()} cores, "
