@@ -42,17 +42,18 @@ def _register_keypoints(csub, formatter):
         help="the 21 keypoints of each scan, from the scan alone",
         description="Keypoints from scans, for a subject scanned without motion capture: the\n"
         "rigged template is placed on each raw scan (which way it points, left or right hand,\n"
-        "how each digit bends), registered to it with its bone lengths free, and its joints\n"
-        "are written as DeepHandMesh .pts files (the score column is each keypoint's\n"
-        "confidence; a left hand goes in rows 21-41). Then each bone's length is the median\n"
-        "over the scans and every scan is registered again with that one skeleton.\n\n"
+        "how each digit bends), registered to it with its bone lengths and palm width free,\n"
+        "and its joints are written as DeepHandMesh .pts files (the score column is each\n"
+        "keypoint's confidence; a left hand goes in rows 21-41). Then each bone's length and\n"
+        "the palm's width are the medians over the scans, and every scan is registered again\n"
+        "with that one skeleton.\n\n"
         "  curate keypoints SUBJECT                     SUBJECT/keypoints/<id>.pts\n"
         "  curate keypoints SUBJECT --out DIR           elsewhere (a subject's own keypoints stay)\n"
         "  curate keypoints SCAN... --out DIR --hand-model HAND_MODEL_DIR\n\n"
         "keypoints_report.json says per scan: the hand, the fit (mm), per-digit distances,\n"
         "iterations, seconds, warnings, or why it failed. A stopped run resumes from it.\n"
-        "Scans run side by side, one per core (--workers): on 2 cores (AMD EPYC) 7.5 to 8.5 s\n"
-        "a scan of 45k vertices, each taking 13 to 15 s; one at a time (--workers 1), 11 to 12 s.",
+        "Scans run side by side, one per core (--workers): on 2 cores, 3.7 s a scan of 45k\n"
+        "vertices on an AVX-512 AMD EPYC (one scan alone 5.5 s), 7.5 to 8.5 s on an AVX2 one.",
         formatter_class=formatter,
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="SUBJECT|SCAN", help="a subject folder, or scan files")

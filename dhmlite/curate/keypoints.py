@@ -6,10 +6,11 @@ the raw mesh is read (raw inputs are never modified), refused if its size says m
 centimetres, or if it holds two hand-sized parts; floating fragments are dropped (the
 cleaning step's rule: components under a quarter of the largest one's diagonal); a second
 part at least 150 mm and 70% of the largest one's diagonal across is a second hand. Then the
-template is placed, registered with its bone lengths free, and its joints read off.
+template is placed, registered with its bone lengths and palm width free, and its joints
+read off.
 
-Over the scans of one subject: each bone's length is the median over the scans that
-fitted, and every scan is registered again with that skeleton (``--independent`` skips
+Over the scans of one subject: each bone's length and the palm's width are the medians over
+the scans that fitted, and every scan is registered again with that skeleton (``--independent`` skips
 this, for scans of different people). Only then are the keypoint files written:
 ``<id>.pts`` (DeepHandMesh's format: rows 0-20 a right hand, rows 21-41 a left one, the
 score column the keypoint's confidence) and ``keypoints_report.json`` (per scan: the hand,
