@@ -164,6 +164,11 @@ DDP_SCRIPT = textwrap.dedent("""
         np.save(sys.argv[1], torch.cat([p.detach().flatten() for p in dec.parameters()]).numpy())
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
+    # the work is done: leave without the interpreter's teardown, where gloo's threads can
+    # still be joinable and abort the process (std::terminate; seen once in CI, 2026-12-24)
+    import os
+    sys.stdout.flush(); sys.stderr.flush()
+    os._exit(0)
 """)
 
 
