@@ -25,7 +25,9 @@ with them fixed, so that one skeleton explains every scan.
 Each keypoint gets a confidence in [0.01, 1]: the fraction of the skin around its joint
 (vertices whose main weight is on the joint or its parent) that lies within
 ``inlier_mm`` of the scan, times a factor of the whole fit (1 up to ``good_fit_mm``,
-falling to 0 at ``max_fit_mm``). A fit above ``max_fit_mm``, or too few inliers, raises
+falling to 0 at ``max_fit_mm``) and the same factor of its digit's own fit (its skin's mean
+distance to the scan): a finger registered into another pose lies near some scan, but not
+all of it. A fit above ``max_fit_mm``, or too few inliers, raises
 :class:`~dhmlite.register.RegistrationError`: the scan is not a hand this template fits.
 """
 
@@ -164,6 +166,24 @@ def joint_support(hand, verts: np.ndarray, scan_tree, inlier_mm: float) -> tuple
     return out, digits
 
 
+def fit_factor(fit_mm: float, s: ScanKeypointSettings) -> float:
+    """1 for a fit up to ``good_fit_mm``, falling linearly to 0 at ``max_fit_mm``."""
+    return float(np.clip((s.max_fit_mm - fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
+
+
+def digit_factors(digits: dict, s: ScanKeypointSettings) -> np.ndarray:
+    """``(21,)``: each keypoint's :func:`fit_factor` of its digit's fit (``digits``: name ->
+    mm, as :func:`joint_support` gives them); 1 for the wrist."""
+    from dhmlite.rig.hand import DIGITS
+
+    out = np.ones(len(KEYPOINT_TO_JOINT))
+    for name, joints in DIGITS.items():
+        f = digits.get(name, float("nan"))
+        fac = fit_factor(f, s) if np.isfinite(f) else 1.0
+        out[np.isin(KEYPOINT_TO_JOINT, joints)] = fac
+    return out
+
+
 def _read_off(template, reg, points, mirrored: bool, s: ScanKeypointSettings):
     """``(keypoints (21, 3), confidence (21,), digits)`` of a registration ``reg`` of
     ``template`` to ``points`` (in right-hand space): the joints, mirrored back to the scan's
@@ -171,8 +191,8 @@ def _read_off(template, reg, points, mirrored: bool, s: ScanKeypointSettings):
     from scipy.spatial import cKDTree
 
     support, digits = joint_support(template, reg.verts.numpy(), cKDTree(points), s.inlier_mm)
-    g = float(np.clip((s.max_fit_mm - reg.fit_mm) / (s.max_fit_mm - s.good_fit_mm), 0.0, 1.0))
-    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g, 0.01, 1.0)
+    g = fit_factor(reg.fit_mm, s)
+    conf = np.clip(support[list(KEYPOINT_TO_JOINT)] * g * digit_factors(digits, s), 0.01, 1.0)
     joints = reg.joints.numpy()[list(KEYPOINT_TO_JOINT)]
     return (joints * MIRROR if mirrored else joints), conf, digits
 

@@ -315,3 +315,18 @@ def test_a_wider_palm_is_measured(hand, tmp_path):
     r = scan_keypoints(hand, points, normals, where=str(path))
     assert r.palm_width == pytest.approx(1.08, abs=0.025)
     assert np.linalg.norm(r.keypoints - truth, axis=1).mean() < 1.5
+
+
+def test_a_digit_that_fits_loosely_lowers_its_own_keypoints_confidence():
+    """The digit factor: 1 up to good_fit_mm (1.5), 0 from max_fit_mm (3.0), linear
+    between; only that digit's keypoints, never the wrist's."""
+    from dhmlite.register.scan_keypoints import ScanKeypointSettings, digit_factors
+    from dhmlite.rig.hand import KEYPOINT_NAMES
+
+    s = ScanKeypointSettings()
+    f = digit_factors({"thumb": 1.0, "index": 2.25, "middle": 3.5, "ring": 1.5, "pinky": float("nan")}, s)
+    by_name = dict(zip(KEYPOINT_NAMES, f, strict=True))
+    assert by_name["b_r_thumb_null"] == by_name["b_r_thumb1"] == 1.0
+    assert by_name["b_r_index1"] == by_name["b_r_index_null"] == pytest.approx(0.5)
+    assert by_name["b_r_middle2"] == 0.0
+    assert by_name["b_r_ring3"] == 1.0 and by_name["b_r_pinky2"] == 1.0 and by_name["b_r_wrist"] == 1.0
