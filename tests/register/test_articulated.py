@@ -342,6 +342,18 @@ def test_dqs_model_matches_dqs_and_finite_differences(hand):
         assert float((fd - Jv[:, :, k]).abs().max()) < 1e-6 * scale, f"column {k}"
 
 
+def _scan_of(subject, R, root):
+    """``(points, normals, joints (22, 3))``: ``subject`` posed at ``R``, ``root`` (LBS) as a
+    scan, and its posed joints."""
+    truth = ArticulatedModel(subject)
+    x0 = torch.zeros(truth.n_params, dtype=D)
+    with torch.no_grad():
+        v = truth.verts(R, root, x0).numpy()
+        joints = truth.transforms(R, root, x0)[:, :3, 3].numpy()
+    points, normals = scan_from_mesh(v, subject.faces)
+    return points, normals, joints
+
+
 def test_registration_recovers_known_bone_lengths(hand):
     """A scan of the template re-proportioned (bones 6% longer or shorter) and posed:
     registering the unchanged template with ``lengths=True`` finds the lengths and the joints."""
@@ -352,12 +364,7 @@ def test_registration_recovers_known_bone_lengths(hand):
     subject = hand.with_bone_lengths(np.where(hand.parents >= 0, true_l, 1.0))
     R = flexed(5)
     root = torch.tensor([3.0, -2.0, 1.0], dtype=D)
-    truth = ArticulatedModel(subject)
-    x0 = torch.zeros(truth.n_params, dtype=D)
-    with torch.no_grad():
-        v = truth.verts(R, root, x0).numpy()
-        joints = truth.transforms(R, root, x0)[:, :3, 3].numpy()
-    points, normals = scan_from_mesh(v, hand.faces)
+    points, normals, joints = _scan_of(subject, R, root)
     settings = RegisterSettings(lengths=True, prior_rotation=0.0, prior_root=0.0, prior_length=0.0,
                                 iterations=25, max_points=20000)
     reg = register_scan(hand, matrix_to_quaternion(R), root, points, normals, settings)
@@ -429,12 +436,7 @@ def test_registration_recovers_a_known_palm_width(hand):
     true_l[tips] = hand.bone_lengths()[tips]
     subject = hand.with_palm_width(1.07).with_bone_lengths(np.where(hand.parents >= 0, true_l, 1.0))
     R, root = flexed(6), torch.tensor([1.0, 0.0, -2.0], dtype=D)
-    truth = ArticulatedModel(subject)
-    x0 = torch.zeros(truth.n_params, dtype=D)
-    with torch.no_grad():
-        v = truth.verts(R, root, x0).numpy()
-        joints = truth.transforms(R, root, x0)[:, :3, 3].numpy()
-    points, normals = scan_from_mesh(v, hand.faces)
+    points, normals, joints = _scan_of(subject, R, root)
     errs = {}
     for palm in (True, False):
         settings = RegisterSettings(lengths=True, palm_width=palm, prior_rotation=0.0, prior_root=0.0,
