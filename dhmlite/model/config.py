@@ -73,7 +73,9 @@ class TrainConfig:
     skeleton: str = _f("fit", "the template's rest joints: 'mean' (the paper: the bind skeleton re-proportioned to "
                        "the mean bone lengths of the training frames' keypoints, which noise makes too long) "
                        "or 'fit' (beyond the paper: the subject's skeleton fitted to those keypoints, pose and "
-                       "skeleton alternated, the palm's layout included; dhmlite.pose.skeleton)")
+                       "skeleton alternated, the palm's layout included; dhmlite.pose.skeleton; where the "
+                       "keypoints came from `curate keypoints`, the skeleton they were read off, palm width "
+                       "included: SUBJECT/keypoints_report.json)")
     # ------------------------------------------------------------- model
     correctives: str = _f("both", "'both' (identity + pose), 'identity' only, or 'none' (LBS only)")
     skinning: str = _f("dqs", "skinning method: 'lbs' or 'dqs'")

@@ -109,14 +109,46 @@ def pose_library(subject) -> np.ndarray | None:
     return np.stack(kp).astype(np.float32) if kp else None
 
 
+def scans_skeleton(subject) -> tuple[np.ndarray, float] | None:
+    """``(bone_lengths (22,), palm_width)``: the skeleton `curate keypoints` read the
+    subject's keypoints off (``SUBJECT/keypoints_report.json``), or None where its keypoints
+    did not come from there (no report, no subject skeleton in it, or a training frame the
+    report did not write)."""
+    from dhmlite.curate.keypoints import REPORT
+    from dhmlite.io.files import read_json
+
+    path = Path(subject.root) / REPORT
+    if not path.exists():
+        return None
+    rep = read_json(path)
+    lengths = rep.get("subject_bone_lengths_mm")
+    scans = rep.get("scans", {})
+    if lengths is None or any(scans.get(f.id, {}).get("status") != "done" for f in subject.split("train")):
+        return None
+    return np.asarray(lengths, np.float64), float(rep.get("subject_palm_width") or 1.0)
+
+
 def subject_template(subject, skeleton: str = "mean"):
     """The decoder's template for ``subject`` and notes for run.json: the subject's hand
     model with its rest joints from the training frames' keypoints, ``skeleton`` =
     ``"mean"`` (the paper: re-proportioned to their mean bone lengths) or ``"fit"``
-    (:func:`dhmlite.pose.skeleton.fit_skeleton`)."""
+    (:func:`dhmlite.pose.skeleton.fit_skeleton`). Where the keypoints came from `curate
+    keypoints` (:func:`scans_skeleton`), ``"fit"`` takes the skeleton they were read off:
+    its bone lengths and its palm's width, which stretches the palm's skin too
+    (``HandModel.with_palm_width``); a skeleton fitted to its joints can only come back
+    less exact, and without the width."""
     if skeleton == "mean":
         bl = subject_bone_lengths(subject, subject.hand)
         return subject.hand.with_bone_lengths(bl), {"skeleton": "mean"}
+    from_scans = scans_skeleton(subject)
+    if from_scans is not None:
+        from dhmlite.register.scan_keypoints import proportioned
+
+        lengths, palm = from_scans
+        log.info("%s: the skeleton curate keypoints read the keypoints off (keypoints_report.json: palm %.3f "
+                 "times the template's)", subject.root, palm)
+        return proportioned(subject.hand, lengths, palm), {"skeleton": "fit", "skeleton_from": "keypoints_report.json",
+                                                           "palm_width": palm}  # fmt: skip
     frames = subject.split("train")
     kp = np.stack([f.keypoints for f in frames])
     valid = np.stack([f.valid for f in frames])

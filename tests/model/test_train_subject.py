@@ -324,3 +324,37 @@ def test_torchrun_two_processes_cli(subject, tmp_path):
     assert p.stdout.count("best validation") == 1  # printed by rank 0 only
     meta = json.loads((run / "run.json").read_text())
     assert meta["world_size"] == 2 and (run / "checkpoints" / "last.pt").exists()
+
+
+def test_keypoints_from_scans_bring_their_skeleton(subject, tmp_path):
+    """Where `curate keypoints` wrote the subject's keypoints (its report holds the subject's
+    bone lengths and palm width, every training frame done), the default skeleton is that
+    one: the template widened and re-proportioned to it, not a skeleton fitted to the
+    keypoints; without the report, or with a training frame it did not write, the fit."""
+    import shutil
+
+    from dhmlite.io import load_subject
+    from dhmlite.model.data import subject_template
+
+    root = tmp_path / "subject"
+    shutil.copytree(subject, root)
+    s = load_subject(root)
+    fitted, notes = subject_template(s, "fit")
+    assert "skeleton_from" not in notes
+    lengths = s.hand.bone_lengths() * 1.05
+    report = {"format": "dhmlite-keypoints-report", "version": 1, "subject_bone_lengths_mm": lengths.tolist(),
+              "subject_palm_width": 1.1, "scans": {f.id: {"status": "done"} for f in s.split("train")}}
+    (root / "keypoints_report.json").write_text(json.dumps(report))
+    template, notes = subject_template(load_subject(root), "fit")
+    assert notes["skeleton_from"] == "keypoints_report.json" and notes["palm_width"] == 1.1
+    ref = s.hand.with_palm_width(1.1).with_bone_lengths(np.where(s.hand.parents >= 0, lengths, 1.0))
+    np.testing.assert_allclose(template.joint_positions, ref.joint_positions, atol=1e-9)
+    np.testing.assert_allclose(template.verts, ref.verts, atol=1e-9)
+    np.testing.assert_allclose(template.bone_lengths()[1:], lengths[1:], rtol=1e-9)
+    assert subject_template(load_subject(root), "mean")[1] == {"skeleton": "mean"}  # the paper's stays
+    first = s.split("train")[0].id
+    report["scans"][first]["status"] = "failed"
+    (root / "keypoints_report.json").write_text(json.dumps(report))
+    again, notes = subject_template(load_subject(root), "fit")
+    assert "skeleton_from" not in notes
+    np.testing.assert_allclose(again.joint_positions, fitted.joint_positions, atol=1e-9)
