@@ -132,7 +132,8 @@ def subject_template(subject, skeleton: str = "mean"):
     """The decoder's template for ``subject`` and notes for run.json: the subject's hand
     model with its rest joints from the training frames' keypoints, ``skeleton`` =
     ``"mean"`` (the paper: re-proportioned to their mean bone lengths) or ``"fit"``
-    (:func:`dhmlite.pose.skeleton.fit_skeleton`). Where the keypoints came from `curate
+    (:func:`dhmlite.pose.skeleton.fit_skeleton`, the wrist's skin widened as the fitted
+    digits' bases spread: ``HandModel.palm_width_of``). Where the keypoints came from `curate
     keypoints` (:func:`scans_skeleton`), ``"fit"`` takes the skeleton they were read off:
     its bone lengths and its palm's width, which stretches the palm's skin too
     (``HandModel.with_palm_width``); a skeleton fitted to its joints can only come back
@@ -152,14 +153,18 @@ def subject_template(subject, skeleton: str = "mean"):
     frames = subject.split("train")
     kp = np.stack([f.keypoints for f in frames])
     valid = np.stack([f.valid for f in frames])
-    template, report = fit_skeleton(kp, subject.hand, valid)
+    fitted, report = fit_skeleton(kp, subject.hand, valid)
+    # the fitted palm layout spreads the digits' bases; the wrist's own skin spreads with
+    # them (HandModel.with_palm_width), which joint moves alone do not carry
+    palm = subject.hand.palm_width_of(fitted.joint_positions)
+    template = subject.hand.with_palm_width(palm).with_joint_positions(fitted.joint_positions)
     moved = np.linalg.norm(template.joint_positions - subject.hand.with_bone_lengths(
         subject_bone_lengths(subject, subject.hand)).joint_positions, axis=1)
     log.info("%s: skeleton fitted to %d training frames' keypoints (RMS residual %.2f mm; the joints "
-             "moved %.2f mm on average from the mean bone lengths')", subject.root, len(frames),
-             report["rms_mm"][-1], moved.mean())
+             "moved %.2f mm on average from the mean bone lengths'; palm %.3f times the template's)",
+             subject.root, len(frames), report["rms_mm"][-1], moved.mean(), palm)
     return template, {"skeleton": "fit", "skeleton_rms_mm": report["rms_mm"],
-                      "skeleton_moved_mm": float(moved.mean())}
+                      "skeleton_moved_mm": float(moved.mean()), "palm_width": palm}
 
 
 def frame_poses(subject, ids, solver, bone_lengths=None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -284,6 +284,19 @@ class HandModel:
         dv = self.weights[:, WRIST, None] * ((self.verts - c) @ u)[:, None] * u + self.weights @ dj
         return dj, dv
 
+    def palm_width_of(self, positions, axis=None) -> float:
+        """How much wider than this template's a palm whose rest joints are ``positions
+        (J, 3)``: the least-squares ratio of the digits' bases' sideways offsets from the
+        middle finger's base (along ``axis``, default :meth:`palm_axis`)."""
+        u = self.palm_axis() if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
+        new = np.asarray(positions, np.float64)
+        check_shape(new, (self.n_joints, 3), "positions")
+        bases = [idx[0] for name, idx in DIGITS.items() if name != "middle"]
+        m = DIGITS["middle"][0]
+        a = (new[bases] - new[m]) @ u
+        b = (self.joint_positions[bases] - self.joint_positions[m]) @ u
+        return float(a @ b / max(float(b @ b), 1e-12))
+
     def with_palm_width(self, scale: float, axis=None) -> HandModel:
         """This template with its palm ``scale`` times as wide (:meth:`palm_width_field`);
         the joint frames keep their orientation."""

@@ -341,6 +341,16 @@ def test_keypoints_from_scans_bring_their_skeleton(subject, tmp_path):
     s = load_subject(root)
     fitted, notes = subject_template(s, "fit")
     assert "skeleton_from" not in notes
+    # the fit: joints from fit_skeleton, the wrist's skin widened as its digits' bases spread
+    from dhmlite.pose.skeleton import fit_skeleton
+
+    frames = s.split("train")
+    joints = fit_skeleton(np.stack([f.keypoints for f in frames]), s.hand, np.stack([f.valid for f in frames]))[0]
+    joints = joints.joint_positions
+    w = s.hand.palm_width_of(joints)
+    assert notes["palm_width"] == pytest.approx(w)
+    np.testing.assert_allclose(fitted.joint_positions, joints, atol=1e-9)
+    np.testing.assert_allclose(fitted.verts, s.hand.with_palm_width(w).with_joint_positions(joints).verts, atol=1e-9)
     lengths = s.hand.bone_lengths() * 1.05
     report = {"format": "dhmlite-keypoints-report", "version": 1, "subject_bone_lengths_mm": lengths.tolist(),
               "subject_palm_width": 1.1, "scans": {f.id: {"status": "done"} for f in s.split("train")}}

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from dhmlite.rig.hand import DIGITS, PARENTS
@@ -107,3 +108,6 @@ def test_with_palm_width_is_the_studios_palm_width(template):
     np.testing.assert_allclose(ref.joint_positions, subj.joints, atol=1e-9)
     np.testing.assert_allclose(ref.verts, subj.rest, atol=1e-9)
     assert abs(template.palm_axis() @ np.array([1.0, 0.0, 0.0])) > np.cos(np.radians(5))  # its sign does not matter
+    # palm_width_of reads the width back from the joints, along either axis
+    assert template.palm_width_of(subj.joints, axis=(1.0, 0.0, 0.0)) == pytest.approx(pw, rel=1e-9)
+    assert template.palm_width_of(template.with_palm_width(1.07).joint_positions) == pytest.approx(1.07, rel=1e-9)
