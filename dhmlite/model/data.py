@@ -143,13 +143,11 @@ def subject_template(subject, skeleton: str = "mean"):
         return subject.hand.with_bone_lengths(bl), {"skeleton": "mean"}
     from_scans = scans_skeleton(subject)
     if from_scans is not None:
-        from dhmlite.register.scan_keypoints import proportioned
-
         lengths, palm = from_scans
         log.info("%s: the skeleton curate keypoints read the keypoints off (keypoints_report.json: palm %.3f "
                  "times the template's)", subject.root, palm)
-        return proportioned(subject.hand, lengths, palm), {"skeleton": "fit", "skeleton_from": "keypoints_report.json",
-                                                           "palm_width": palm}  # fmt: skip
+        return subject.hand.with_proportions(lengths, palm), {"skeleton": "fit", "palm_width": palm,
+                                                              "skeleton_from": "keypoints_report.json"}  # fmt: skip
     frames = subject.split("train")
     kp = np.stack([f.keypoints for f in frames])
     valid = np.stack([f.valid for f in frames])

@@ -269,13 +269,14 @@ class ArticulatedModel:
         # columns) sums the columns of each unknown.
         b = self.length_bones
         col_joint, col_vec = [torch.as_tensor(b)], [self._joints0[b] - self._joints0[self.parents[b]]]
-        extra = torch.zeros(hand.n_verts, 3, self.n_shape, dtype=d)
+        #: (V, 3): the palm unknown's move of the rest skin that its joints do not carry
+        self._palm_skin = None
         if self.palm:
             dj, dv = hand.palm_width_field()
             roots = np.array([idx[0] for idx in DIGITS.values()])
             col_joint.append(torch.as_tensor(roots))
             col_vec.append(torch.as_tensor(dj[roots], dtype=d))
-            extra[:, :, -1] = torch.as_tensor(dv - np.asarray(hand.weights) @ dj, dtype=d)
+            self._palm_skin = torch.as_tensor(dv - np.asarray(hand.weights) @ dj, dtype=d)
         self._col_joint = torch.cat(col_joint).numpy()
         self._vec = torch.cat(col_vec)  # (C, 3)
         C = len(self._col_joint)
@@ -284,7 +285,6 @@ class ArticulatedModel:
         if self.palm:
             mix[-1, len(b):] = 1.0
         self._mix = mix
-        self._extra = extra if self.palm else None  # (V, 3, n_shape): rest skin not carried by joints
         # which free joints' rotations and which columns move each joint (its own rotation,
         # its own bone included): (J, F), (J, C)
         anc = ancestors(self.parents)
@@ -299,7 +299,7 @@ class ArticulatedModel:
         # the rest vertices' derivative in the proportion unknowns: (V, 3, n_shape), constant
         self._rest_basis = torch.einsum("vj,jcl->vcl", self.weights, self._length_basis)
         if self.palm:
-            self._rest_basis = self._rest_basis + extra
+            self._rest_basis[:, :, -1] += self._palm_skin
         #: the unknowns of a rigid move: the root joint's rotation (when free) and translation
         root = int(np.flatnonzero(self.parents < 0)[0])
         k = np.flatnonzero(self.free == root)
@@ -451,7 +451,7 @@ class ArticulatedModel:
             D = share[..., None] * (Ep[None] + (Abar @ vec.T).view(V, 3, -1).transpose(1, 2)) - below  # (V, C, 3): dv/du_c
             if self.palm:  # columns -> unknowns, and the wrist skin's own stretch
                 D = torch.einsum("vcd,pc->vpd", D, self._mix)
-                D = D + (Abar.view(V, 3, 3) @ self._extra).transpose(1, 2)
+                D[:, -1] += (Abar.view(V, 3, 3) @ self._palm_skin[:, :, None])[..., 0]
             Dr = _at_rows(D.reshape(V, -1), corr).view(rows, -1, 3)
             out[:, self.length_slice] = torch.bmm(Dr, n_rows[:, :, None])[..., 0]  # n . dv/ds_b, row by row
         return v, out.mul_(sw[:, None])

@@ -197,13 +197,6 @@ def _read_off(template, reg, points, mirrored: bool, s: ScanKeypointSettings):
     return (joints * MIRROR if mirrored else joints), conf, digits
 
 
-def proportioned(hand, lengths, palm_width: float = 1.0):
-    """The template with its palm ``palm_width`` times as wide, then its bones ``lengths
-    (22,)`` mm long (the root's entry ignored)."""
-    wide = hand.with_palm_width(palm_width) if palm_width != 1.0 else hand
-    return wide.with_bone_lengths(np.where(np.asarray(hand.parents) >= 0, lengths, 1.0))
-
-
 def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None = None,
                    where: str = "scan") -> ScanKeypoints:
     """The 21 keypoints of one scan (module docstring).
@@ -284,7 +277,7 @@ def refit(hand, result: ScanKeypoints, points, normals, lengths, settings: ScanK
     subject's skeleton is the point."""
     s = settings or ScanKeypointSettings()
     t0 = time.perf_counter()
-    template = proportioned(hand, lengths, palm_width)
+    template = hand.with_proportions(lengths, palm_width)
     left = result.hand == "left"
     P, N = (np.asarray(points) * MIRROR, np.asarray(normals) * MIRROR) if left else (points, normals)
     reg = register_scan(template, result.quaternions, result.root, P, N,
@@ -305,10 +298,7 @@ def subject_lengths(results: list[ScanKeypoints], hand, max_fit_mm: float = 1.5)
     ``max_fit_mm`` (all of them where fewer than three are); the fingertips' bones, which
     the registration does not fit, keep the template's. (A median weighted by each joint's
     bend was tried and measured worse: docs/keypoints.md.)"""
-    if not results:
-        raise InputError("no scan was registered: no bone lengths to estimate", "scans")
-    good = [r for r in results if r.fit_mm <= max_fit_mm]
-    use = good if len(good) >= 3 else results
+    use = _subject_scans(results, max_fit_mm, "bone lengths")
     L = np.median(np.stack([np.asarray(r.bone_lengths, np.float64) for r in use]), axis=0)
     L[0] = 0.0
     return L
@@ -316,8 +306,13 @@ def subject_lengths(results: list[ScanKeypoints], hand, max_fit_mm: float = 1.5)
 
 def subject_palm_width(results: list[ScanKeypoints], max_fit_mm: float = 1.5) -> float:
     """The palm's median width over the scans, chosen as :func:`subject_lengths` chooses."""
+    return float(np.median([r.palm_width for r in _subject_scans(results, max_fit_mm, "palm width")]))
+
+
+def _subject_scans(results: list[ScanKeypoints], max_fit_mm: float, what: str) -> list[ScanKeypoints]:
+    """The scans a subject's proportions come from: those whose fit is at most
+    ``max_fit_mm``, or all of them where fewer than three are."""
     if not results:
-        raise InputError("no scan was registered: no palm width to estimate", "scans")
+        raise InputError(f"no scan was registered: no {what} to estimate", "scans")
     good = [r for r in results if r.fit_mm <= max_fit_mm]
-    use = good if len(good) >= 3 else results
-    return float(np.median([r.palm_width for r in use]))
+    return good if len(good) >= 3 else results

@@ -266,6 +266,14 @@ class HandModel:
             raise InputError("the index and pinky bases coincide across the palm: no palm axis", "hand")
         return a / n
 
+    def _palm_unit(self, axis) -> np.ndarray:
+        """``axis`` as a unit vector, or :meth:`palm_axis` where it is None."""
+        if axis is None:
+            return self.palm_axis()
+        u = np.asarray(axis, np.float64)
+        check_shape(u, (3,), "axis")
+        return u / max(float(np.linalg.norm(u)), 1e-12)
+
     def palm_width_field(self, axis=None) -> tuple[np.ndarray, np.ndarray]:
         """What widening the palm by 100% moves: ``(joints (J, 3), verts (V, 3))`` mm at rest.
 
@@ -273,9 +281,7 @@ class HandModel:
         base: each digit moves sideways rigidly by its base's offset from the middle's,
         the skin follows its digits by its weights, and the wrist's own skin stretches in
         proportion to its offset. :meth:`with_palm_width` scales it."""
-        u = self.palm_axis() if axis is None else np.asarray(axis, np.float64)
-        check_shape(u, (3,), "axis")
-        u = u / max(float(np.linalg.norm(u)), 1e-12)
+        u = self._palm_unit(axis)
         p = self.joint_positions
         c = p[DIGITS["middle"][0]]
         dj = np.zeros_like(p)
@@ -288,7 +294,7 @@ class HandModel:
         """How much wider than this template's a palm whose rest joints are ``positions
         (J, 3)``: the least-squares ratio of the digits' bases' sideways offsets from the
         middle finger's base (along ``axis``, default :meth:`palm_axis`)."""
-        u = self.palm_axis() if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
+        u = self._palm_unit(axis)
         new = np.asarray(positions, np.float64)
         check_shape(new, (self.n_joints, 3), "positions")
         bases = [idx[0] for name, idx in DIGITS.items() if name != "middle"]
@@ -308,6 +314,13 @@ class HandModel:
         out.bind[:, :3, 3] = self.joint_positions + (scale - 1.0) * dj
         out.verts = self.verts + (scale - 1.0) * dv
         return out
+
+    def with_proportions(self, lengths, palm_width: float = 1.0) -> HandModel:
+        """This template with its palm ``palm_width`` times as wide (:meth:`with_palm_width`),
+        then its bones ``lengths (J,)`` mm long (:meth:`with_bone_lengths`; the root's entry
+        ignored): the proportions `curate keypoints` estimates."""
+        wide = self.with_palm_width(palm_width) if palm_width != 1.0 else self
+        return wide.with_bone_lengths(np.where(self.parents >= 0, np.asarray(lengths, np.float64), 1.0))
 
     def with_joint_positions(self, positions) -> HandModel:
         """This template with its joints moved to ``positions (J, 3)`` mm at rest (a
