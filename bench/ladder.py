@@ -1,14 +1,15 @@
 """Accuracy ladder on a studio subject: how close the decoder gets to the truth, rung by rung.
 
     python bench/ladder.py capacity SUBJECT [--steps 600] [--lr 1e-3] [--json FILE]
-    python bench/ladder.py measure SUBJECT RUN [RUN ...] [--which best|last] [--json FILE]
+    python bench/ladder.py measure SUBJECT RUN [RUN ...] [--which best|last] [--split test|val] [--json FILE]
 
 ``capacity``: the decoder (the training template, ``train --quick``'s settings) fitted
 directly to the true meshes of the selected training frames, posed at their true poses,
 with a 3D loss (mean vertex distance, full batch, Adam): what the decoder can learn at
 all. ``measure``: the same metrics for trained runs (their ``best`` or ``last`` checkpoints).
 
-Every figure is on the test frames, beside the paper's LBS baseline (as `dhmlite evaluate`:
+Every figure is on the test frames (``--split val``: the validation frames, where settings
+are chosen), beside the paper's LBS baseline (as `dhmlite evaluate`:
 the subject's template re-proportioned to its keypoints' mean bone lengths, LBS, no
 correctives, its own solved poses):
 
@@ -49,8 +50,8 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
-def ladder_metrics(subject_folder, decoder) -> dict:
-    """``{"model": {...}, "lbs": {...}}`` of the module docstring's figures."""
+def ladder_metrics(subject_folder, decoder, split: str = "test") -> dict:
+    """``{"model": {...}, "lbs": {...}}`` of the module docstring's figures on ``split``'s frames."""
     from dhmlite.evaluate.protocol import (
         decode_all,
         load_true_poses,
@@ -65,7 +66,9 @@ def ladder_metrics(subject_folder, decoder) -> dict:
     from dhmlite.synth.gap import POSE_REGION_MM, pose_effects
 
     subj = load_subject(subject_folder)
-    frames = test_frames(subj)
+    frames = test_frames(subj) if split == "test" else subj.split(split)
+    if not frames:
+        sys.exit(f"ladder.py: {subject_folder} has no {split!r} frames")
     ids = [f.id for f in frames]
     decoder = decoder.eval()
     base_hand = paper_template(subj)  # the paper's baseline, as `dhmlite evaluate` has it
@@ -102,7 +105,8 @@ def ladder_metrics(subject_folder, decoder) -> dict:
         out[name]["_solved_per_frame"] = solved.mean(1)
     better = out["model"].pop("_solved_per_frame") < out["lbs"].pop("_solved_per_frame")
     out["model"]["solved_frames_better"] = float(better.mean())
-    out["n_test_frames"] = len(ids)
+    out["n_frames"] = len(ids)
+    out["split"] = split
     out["n_wrist_verts"] = int(wrist.sum())
     out["n_beyond_verts"] = int(beyond.sum())
     return out
@@ -156,6 +160,8 @@ def main(argv=None) -> int:
     m.add_argument("subject")
     m.add_argument("runs", nargs="+")
     m.add_argument("--which", default="best", choices=("best", "last"), help="the runs' checkpoint")
+    m.add_argument("--split", default="test", choices=("test", "val"),
+                   help="the frames measured: 'test', or 'val' to choose settings on")
     m.add_argument("--json")
     a = p.parse_args(argv)
     torch.manual_seed(0)
@@ -167,7 +173,7 @@ def main(argv=None) -> int:
         from dhmlite.model.run import load_run
 
         for r in a.runs:
-            rows[f"{r} ({a.which})"] = ladder_metrics(a.subject, load_run(r, a.which))
+            rows[f"{r} ({a.which}, {a.split})"] = ladder_metrics(a.subject, load_run(r, a.which), a.split)
     print(table(rows))
     if a.json:
         with open(a.json, "w") as f:
