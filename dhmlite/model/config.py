@@ -43,6 +43,7 @@ CHOICES = {
     "wrist_cut": ("none", "template", "joint"),
     "pose_init": ("keypoints", "scan", "truth"),
     "register_skinning": SKINNING_METHODS,
+    "register_start": ("closed", "fit"),
     "val_pose_init": ("train", "keypoints", "scan"),
     "scan_cut": ("joint", "template"),
     "device": None,  # "auto", "cpu", "cuda", "cuda:1", ...
@@ -121,6 +122,14 @@ class TrainConfig:
                        "template's farthest vertex along it (where the mesh ends: the wrist's stump is fitted "
                        "too)")
     scan_max_mm: float = _f(5.0, "L_S leaves out scan points farther than this from the predicted mesh, mm")
+    w_scan_reverse: float = _f(4.0, "weight of L_S's other direction (beyond the paper): the mean squared "
+                               "point-to-plane distance, mm^2, of the predicted mesh's vertices to their nearest "
+                               "of scan_reverse_points vertices of the cleaned scan (along that point's normal), "
+                               "those beyond L_S's plane, farther than scan_max_mm or facing another way left "
+                               "out. L_S and the 'agree' depth mask pull the mesh onto the scan where there is "
+                               "scan; this pulls back skin that sticks out where there is none. 0 = off")
+    scan_reverse_points: int = _f(8000, "cleaned-scan vertices (a fixed random subset) per training frame for "
+                                  "w_scan_reverse")
     w_pose_offset: float = _f(0.0, "weight of a prior on the pose corrective (beyond the paper): its mean "
                               "squared offset, mm^2. With 24 poses the pose MLP can learn each training "
                               "frame's residual by heart (pose error, scan noise) instead of what poses "
@@ -140,6 +149,16 @@ class TrainConfig:
                         "Validation and test frames keep their keypoint poses")
     register_skinning: str = _f("dqs", "how pose_init = 'scan' poses the template while it registers it: 'lbs' "
                                 "or 'dqs' (as the decoder skins, `skinning`)")
+    register_start: str = _f("fit", "where pose_init = 'scan' (and val_pose_init's 'scan') starts each frame's "
+                             "registration: 'closed' (the keypoints' closed-form solve, the paper's) or 'fit' (the "
+                             "pose solver's fit to the keypoints with the hand's joint limits: the registration ends "
+                             "closer to the true pose from a closer start; docs/accuracy.md)")
+    register_regrid: bool = _f(True, "after each frame's registration (pose_init = 'scan', and again at "
+                               "reregister_epoch), search each digit's grid about the registered pose and register "
+                               "shortly from there, kept where it fits the scan better (dhmlite.register."
+                               "register_frames): fingers curled in a fist, whose keypoints bunch up, start in a "
+                               "wrong local minimum that the registration alone keeps, a digit 15 mm off; "
+                               "docs/accuracy.md)")
     val_pose_init: str = _f("train", "the validation frames' poses: 'train' (as pose_init finds the training "
                             "poses: 'scan' if it is 'scan', else 'keypoints'), 'keypoints' (solved from their "
                             "keypoints, the paper) or 'scan' (registered to their cleaned scans as the training poses are, "

@@ -206,7 +206,8 @@ REGISTERED_POSES = Path("poses") / "registered.npz"
 
 
 def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None = None,
-                     quiet: bool = False, skinning: str = "lbs") -> tuple[torch.Tensor, torch.Tensor]:
+                     quiet: bool = False, skinning: str = "lbs",
+                     regrid: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The poses of frames ``ids`` registered to their cleaned scans
     (:func:`dhmlite.register.register_frames`) from ``quaternions (N, 22, 4)``, ``root (N,
     3)`` (their keypoint poses) on ``hand`` (the decoder's template); float64.
@@ -214,7 +215,8 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
     ``cache``: an ``.npz`` file (``RUN/poses/registered.npz``) read instead when it holds
     the same frames and the same initial poses (to 1e-9), written otherwise, with the
     per-frame reports beside it (``.json``), and registered with the same ``skinning``
-    (``RegisterSettings.skinning``). A frame whose scan does not fit keeps its keypoint
+    (``RegisterSettings.skinning``) and ``regrid`` (``register_frames``'s: each frame's digits
+    searched again after its registration). A frame whose scan does not fit keeps its keypoint
     pose and is logged (``register_frames``)."""
     q0 = torch.as_tensor(quaternions, dtype=torch.float64)
     r0 = torch.as_tensor(root, dtype=torch.float64)
@@ -223,15 +225,18 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
             same = (list(z["ids"]) == list(ids) and z["initial_quaternions"].shape == tuple(q0.shape)
                     and np.allclose(z["initial_quaternions"], q0.numpy(), atol=1e-9, rtol=0)
                     and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0)
-                    and (str(z["skinning"]) if "skinning" in z.files else "lbs") == skinning)  # fmt: skip
+                    and (str(z["skinning"]) if "skinning" in z.files else "lbs") == skinning
+                    and (bool(z["regrid"]) if "regrid" in z.files else False) == bool(regrid))  # fmt: skip
             if same:
                 log.info("%s: registered poses read from %s", subject.root, cache)
                 return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
-        log.warning("%s: holds other frames, initial poses or skinning: registering again", cache)
-    reg = register_frames(subject, ids, hand, q0, r0, RegisterSettings(skinning=skinning), progress=not quiet)
+        log.warning("%s: holds other frames, initial poses, skinning or regrid: registering again", cache)
+    reg = register_frames(subject, ids, hand, q0, r0, RegisterSettings(skinning=skinning), progress=not quiet,
+                          regrid=regrid)  # fmt: skip
     _kept(subject, reg, "their keypoint poses")
     if cache is not None:
-        _save_registrations(cache, reg, skinning, initial_quaternions=q0.numpy(), initial_root=r0.numpy())
+        _save_registrations(cache, reg, skinning, initial_quaternions=q0.numpy(), initial_root=r0.numpy(),
+                            regrid=np.array(bool(regrid)))  # fmt: skip
     return reg.quaternions, reg.root
 
 
@@ -260,7 +265,7 @@ REREGISTERED_POSES = Path("poses") / "reregistered.npz"
 
 
 def reregistered_poses(subject, ids, decoder, quaternions, root, cache: Path, skinning: str = "lbs",
-                       quiet: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                       quiet: bool = False, regrid: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The training poses ``quaternions (N, 22, 4)``, ``root (N, 3)`` registered again to
     their scans on ``decoder``'s template with its identity corrective so far as the rest
     shape (``TrainConfig.reregister_epoch``); written to ``cache`` (with the reports
@@ -270,7 +275,7 @@ def reregistered_poses(subject, ids, decoder, quaternions, root, cache: Path, sk
     offsets = None if offsets is None else offsets.detach().cpu().double().numpy()
     reg = register_frames(subject, ids, decoder.hand(), torch.as_tensor(quaternions, dtype=torch.float64),
                           torch.as_tensor(root, dtype=torch.float64), RegisterSettings(skinning=skinning),
-                          rest_offsets=offsets, progress=not quiet)  # fmt: skip
+                          rest_offsets=offsets, progress=not quiet, regrid=regrid)  # fmt: skip
     _kept(subject, reg, "the poses they had")
     _save_registrations(cache, reg, skinning)
     return reg.quaternions, reg.root
@@ -324,10 +329,15 @@ class ViewBankSource:
         scan_points: how many points to sample on each frame's cleaned scan
             (``scans/clean/<id>.ply``, evenly by area, seed 0) as ``targets["scan"]
             (B, P, 3)`` mm, for the scan term (0: none).
+        scan_dense_points: how many of each frame's cleaned-scan vertices (a fixed random
+            subset, seed 0) with their unit normals as ``targets["scan_dense"]`` and
+            ``targets["scan_dense_normals"] (B, P, 3)``, for the scan term's other direction
+            (``TrainConfig.w_scan_reverse``; 0: none).
     """
 
     def __init__(self, subject, ids, quaternions, root, stride: int = 1, truth: bool = False,
-                 cache_mb: float = 2048, forearm_cone: float = 0.0, scan_points: int = 0):
+                 cache_mb: float = 2048, forearm_cone: float = 0.0, scan_points: int = 0,
+                 scan_dense_points: int = 0):
         self.subject, self.ids = subject, list(ids)
         self.q = torch.as_tensor(quaternions)
         self.root = torch.as_tensor(root)
@@ -352,19 +362,39 @@ class ViewBankSource:
         if truth:
             self.truth = self._load_truth()
         self.scan = self._load_scans(int(scan_points)) if scan_points else None
+        self.scan_dense = self._load_scan_vertices(int(scan_dense_points)) if scan_dense_points else None
 
-    def _load_scans(self, n: int) -> torch.Tensor:
+    def _scan_paths(self) -> list[Path]:
         paths = [self.subject.root / "scans" / "clean" / f"{i}.ply" for i in self.ids]
         missing = [p for p in paths if not p.exists()]
         if missing:
             raise InputError(f"no cleaned scan for {len(missing)} of {len(paths)} training frame(s) (first: "
                              f"{missing[0].name}), which the scan term needs: run `curate clean "
-                             f"{self.subject.root}`, or train with w_scan = 0", missing[0].parent)  # fmt: skip
+                             f"{self.subject.root}`, or train with w_scan = 0 and w_scan_reverse = 0", missing[0].parent)  # fmt: skip
+        return paths
+
+    def _load_scans(self, n: int) -> torch.Tensor:
         pts = []
-        for p in paths:
+        for p in self._scan_paths():
             v, f = load_mesh(p)
             pts.append(sample_surface(v, f, n, seed=0)[0])
         return torch.as_tensor(np.stack(pts), dtype=torch.float32)
+
+    def _load_scan_vertices(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(points, normals)``, each ``(frames, n, 3)``: ``n`` vertices of each cleaned scan
+        (all of them, some repeated, where it has fewer) and their area-weighted normals."""
+        import trimesh
+
+        pts, nrm = [], []
+        for p in self._scan_paths():
+            v, f = load_mesh(p)
+            mesh = trimesh.Trimesh(v, f, process=False)
+            rng = np.random.default_rng(0)
+            pick = rng.choice(len(v), n, replace=len(v) < n)
+            pts.append(np.asarray(v, np.float64)[pick])
+            nrm.append(np.asarray(mesh.vertex_normals, np.float64)[pick])
+        return (torch.as_tensor(np.stack(pts), dtype=torch.float32),
+                torch.as_tensor(np.stack(nrm), dtype=torch.float32))  # fmt: skip
 
     def _load_truth(self):
         frames = [self.subject.frame(i) for i in self.ids]
@@ -442,6 +472,9 @@ class ViewBankSource:
             targets["truth"] = self.truth[f].to(device, dtype)
         if self.scan is not None:
             targets["scan"] = self.scan[f].to(device, dtype)
+        if self.scan_dense is not None:
+            targets["scan_dense"] = self.scan_dense[0][f].to(device, dtype)
+            targets["scan_dense_normals"] = self.scan_dense[1][f].to(device, dtype)
         return Batch(f, self.q[f].to(device, dtype), self.root[f].to(device, dtype), targets)
 
 
@@ -487,7 +520,7 @@ class DepthObjective:
         self.total = total
         self.names = (("loss",) if total else ()) + self.terms + (("vertex_mm",) if vertex_error else ())
         w = {"depth": config.w_depth, "penetration": config.w_penetration, "laplacian": config.w_laplacian,
-             "scan": getattr(config, "w_scan", 0.0)}
+             "scan": getattr(config, "w_scan", 0.0), "scan_reverse": getattr(config, "w_scan_reverse", 0.0)}
         self.weights = {k: w[k] for k in self.terms}
         self.scan_max_mm = float(getattr(config, "scan_max_mm", 5.0))
         self.bind = torch.as_tensor(hand.bind)
@@ -563,6 +596,12 @@ class DepthObjective:
             x = T["scan"]
             keep = ((x - point[:, None].to(x.dtype)) * normal[:, None].to(x.dtype)).sum(-1) < 0
             out["scan"] = self.losses.scan_loss(verts, self.faces, x, keep, self.scan_max_mm, reduction="none")
+        if "scan_reverse" in self.terms:
+            point, normal = self.wrist_plane(batch, self.scan_cut)
+            keep = ((verts.detach() - point[:, None].to(verts.dtype)) * normal[:, None].to(verts.dtype)).sum(-1) < 0
+            out["scan_reverse"] = self.losses.mesh_to_scan_loss(
+                verts, self.faces, T["scan_dense"], T["scan_dense_normals"], keep, self.scan_max_mm,
+                reduction="none")
         if self.vertex_error and "truth" in T:
             out["vertex_mm"] = (verts - T["truth"]).norm(dim=-1).mean(-1)
         if self.total:
@@ -640,17 +679,24 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
                        offsets=getattr(config, "offsets", "free"))
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
-    q, root = frame_poses(subject, ids, solver, bl)
+    start = (PoseSolver(template, dtype=torch.float64, method="fit")
+             if getattr(config, "register_start", "closed") == "fit" else solver)  # fmt: skip
+    register = {"skinning": getattr(config, "register_skinning", "lbs"),
+                "regrid": getattr(config, "register_regrid", False)}
+    scan = getattr(config, "pose_init", "keypoints") == "scan"
+    q, root = frame_poses(subject, ids, start if scan else solver, bl)
     if getattr(config, "pose_init", "keypoints") == "truth":
         q, root = true_poses(subject, ids)
     if getattr(config, "pose_init", "keypoints") == "scan":
         q, root = registered_poses(subject, ids, template, q, root,
-                                   None if run is None else Path(run) / REGISTERED_POSES, quiet,
-                                   skinning=getattr(config, "register_skinning", "lbs"))  # fmt: skip
+                                   None if run is None else Path(run) / REGISTERED_POSES, quiet, **register)
     w_scan = getattr(config, "w_scan", 0.0)
+    w_reverse = getattr(config, "w_scan_reverse", 0.0)
+    dense = getattr(config, "scan_reverse_points", 0) if w_reverse > 0 else 0
     source = ViewBankSource(subject, ids, q, root, stride=config.stride, forearm_cone=config.forearm_cone,
-                            scan_points=config.scan_points if w_scan > 0 else 0)
-    terms = ("depth", "penetration", "laplacian") + (("scan",) if w_scan > 0 else ())
+                            scan_points=config.scan_points if w_scan > 0 else 0, scan_dense_points=dense)
+    scan_terms = (("scan",) if w_scan > 0 else ()) + (("scan_reverse",) if w_reverse > 0 else ())
+    terms = ("depth", "penetration", "laplacian") + scan_terms
     objective = DepthObjective(template, decoder.faces, config, terms=terms)
     val_ids, val_from = validation_ids(subject, config.val_frames, ids)
     val_source = val_objective = None
@@ -664,19 +710,20 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
                     "validation (best.pt = the lowest training loss; `curate render SUBJECT --frames FILE` "
                     "renders more training frames)", subject.root)
     if val_ids:
-        vq, vroot = frame_poses(subject, val_ids, solver, bl)
         val_scan = val_pose_init(config) == "scan"
+        vq, vroot = frame_poses(subject, val_ids, start if val_scan else solver, bl)
         if val_scan:
             vq, vroot = registered_poses(subject, val_ids, template, vq, vroot,
                                          None if run is None else Path(run) / VAL_REGISTERED_POSES, quiet,
-                                         skinning=getattr(config, "register_skinning", "lbs"))  # fmt: skip
+                                         **register)  # fmt: skip
         val_source = ViewBankSource(subject, val_ids, vq, vroot, stride=config.stride, truth=True,
-                                    scan_points=config.scan_points if val_scan and w_scan > 0 else 0)
+                                    scan_points=config.scan_points if val_scan and w_scan > 0 else 0,
+                                    scan_dense_points=dense if val_scan else 0)  # fmt: skip
         if val_source.truth is not None and (Path(subject.root) / "truth" / "poses.npz").exists():
             # a studio: the shape's own error at the val frames' true poses, beside the one at
             # their solved poses (a diagnostic: the checkpoint is still chosen by depth)
             val_source.true_poses = tuple(x.float() for x in true_poses(subject, val_ids))
-        val_terms = ("depth", "scan") if val_scan and w_scan > 0 else ("depth",)
+        val_terms = ("depth",) + (scan_terms if val_scan else ())
         val_objective = DepthObjective(template, decoder.faces, config, terms=val_terms,
                                        vertex_error=val_source.truth is not None, total=val_scan)
     notes = {"n_train_frames": len(ids), "n_val_frames": len(val_ids), "val_source": val_from,

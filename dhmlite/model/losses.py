@@ -537,3 +537,58 @@ def scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, ke
         out.append((r * r).mean())
     per_item = torch.stack(out)
     return per_item.mean() if reduction == "mean" else per_item
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``(B, V, 3)`` unit area-weighted vertex normals of meshes ``verts (B, V, 3)``."""
+    f = faces.to(verts.device)
+    a, b, c = verts[:, f[:, 0]], verts[:, f[:, 1]], verts[:, f[:, 2]]
+    fn = torch.cross(b - a, c - a, dim=-1)  # |fn| = 2 area
+    n = torch.zeros_like(verts)
+    for k in range(3):
+        n.index_add_(1, f[:, k], fn)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def mesh_to_scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, normals: torch.Tensor,
+                      keep: torch.Tensor | None = None, max_mm: float = 5.0, min_cos: float = 0.5,
+                      reduction: str = "mean") -> torch.Tensor:
+    """The scan term's other direction, mm^2: each vertex of the meshes ``verts (B, V, 3)``
+    against its nearest scan point of ``points (B, P, 3)`` (a k-d tree, without gradient),
+    ``r = m . (v - p)`` with ``m`` that point's unit normal ``normals (B, P, 3)``.
+
+    L_S (:func:`scan_loss`) pulls the mesh onto the scan where there is scan; nothing in it
+    or in the ``agree`` depth mask pulls back skin that sticks out where the scan has none
+    (a fingertip too long, a finger too fat at its silhouette), so the learned hand grows
+    outward. This term does. Left out: vertices not in ``keep (B, V)`` (beyond the wrist
+    plane), farther than ``max_mm`` from every scan point (a hole's middle, the far
+    forearm), or whose vertex normal makes a larger angle than ``acos(min_cos)`` with the
+    point's (the facing side of a neighbouring finger).
+
+    Returns ``(B,)`` mean ``r^2`` over the vertices used (0 where none is), or its mean
+    over the batch (``reduction="mean"``).
+    """
+    from scipy.spatial import cKDTree
+
+    check_shape(verts, ("B", "V", 3), "verts")
+    check_shape(points, (verts.shape[0], "P", 3), "points")
+    check_shape(normals, tuple(points.shape), "normals")
+    vn = vertex_normals(verts.detach(), faces)
+    out = []
+    for b in range(verts.shape[0]):
+        v = verts[b]
+        x = points[b].detach().cpu().double().numpy()
+        dist, idx = cKDTree(x).query(v.detach().cpu().double().numpy(), k=1)
+        idx_t = torch.as_tensor(idx, device=v.device)
+        m = normals[b].to(v.device, v.dtype)[idx_t]
+        use = torch.as_tensor(dist <= max_mm, device=v.device) & ((vn[b] * m).sum(-1) >= min_cos)
+        if keep is not None:
+            use = use & keep[b]
+        if not bool(use.any()):
+            out.append(v.sum() * 0.0)
+            continue
+        p = points[b].to(v.device, v.dtype)[idx_t[use]]
+        r = ((v[use] - p) * m[use]).sum(-1)
+        out.append((r * r).mean())
+    per_item = torch.stack(out)
+    return per_item.mean() if reduction == "mean" else per_item

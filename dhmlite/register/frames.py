@@ -1,6 +1,12 @@
 """Register the frames of a subject: each frame's cleaned scan (``scans/clean/<id>.ply``,
 :mod:`dhmlite.curate.clean`'s output) against the template posed from its keypoints.
 
+With ``regrid``, each frame's digits are then searched again about the registered pose
+(:func:`dhmlite.register.align.regrid_digits`, as ``curate keypoints`` does) and a short
+registration runs from the digits that change, kept where it fits better: a finger that a
+keypoint start puts into a wrong local minimum (fingers curled in a fist, whose keypoints
+bunch up) is found again.
+
 A frame whose registration fails (:class:`RegistrationError`: an empty scan, a scan of
 another pose) keeps its initial pose, is marked ``"skipped"`` and is logged as a warning
 naming the frame and the reason: never a silent wrong pose.
@@ -56,8 +62,13 @@ def clean_scan_path(subject, frame_id: str) -> Path:
     return Path(subject.root) / "scans" / "clean" / f"{frame_id}.ply"
 
 
+#: the short registration after a regrid (as ``curate keypoints``' own)
+SHORT_ITERATIONS = 6
+SHORT_SIGMA_START = 4.0
+
+
 def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSettings | None = None,
-                    rest_offsets=None, progress: bool = False) -> FrameRegistrations:
+                    rest_offsets=None, progress: bool = False, regrid: bool = False) -> FrameRegistrations:
     """Register frames ``ids`` of ``subject`` from their initial poses.
 
     Args:
@@ -68,6 +79,7 @@ def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSet
         settings: :class:`RegisterSettings`.
         rest_offsets: optional ``(V, 3)`` mm added to the template's rest vertices.
         progress: a progress bar on stderr.
+        regrid: search each frame's digits again after its registration (the module docstring).
 
     Raises:
         InputError: a frame has no cleaned scan (run ``curate clean`` first).
@@ -96,6 +108,9 @@ def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSet
         try:
             points, normals = scan_from_mesh(*load_mesh(path))
             reg = register_scan(hand, q0[k], r0[k], points, normals, settings, model=model, where=str(path))
+            changed, first_fit = [], reg.fit_mm
+            if regrid:
+                reg, changed = _regrid(hand, reg, points, normals, settings, model, str(path))
         except RegistrationError as e:
             log.warning("register: skipping %s, it keeps its keypoint pose: %s", fid, e)
             status.append("skipped")
@@ -104,4 +119,25 @@ def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSet
         q[k], r[k] = reg.quaternions, reg.root
         status.append(reg.status)
         reports[fid] = reg.summary()
+        if regrid:
+            reports[fid]["regrid"] = {"digits": changed, "fit_mm_before": first_fit}
     return FrameRegistrations(ids, q, r, status, reports)
+
+
+def _regrid(hand, reg, points, normals, settings: RegisterSettings, model, where: str):
+    """``(registration, digits)``: ``reg`` or, where some digits' grid choice about it
+    differs and the short registration from there fits better, that one and the digits."""
+    from dataclasses import replace
+
+    from dhmlite.register.align import regrid_digits
+
+    q2, changed = regrid_digits(hand, points, reg.quaternions.numpy(), reg.root.numpy())
+    if not changed:
+        return reg, []
+    short = replace(settings, iterations=SHORT_ITERATIONS, rigid_iterations=0,
+                    sigma_start=min(SHORT_SIGMA_START, settings.sigma_start))  # fmt: skip
+    try:
+        reg2 = register_scan(hand, torch.as_tensor(q2), reg.root, points, normals, short, model=model, where=where)
+    except RegistrationError:
+        return reg, []
+    return (reg2, changed) if reg2.fit_mm < reg.fit_mm else (reg, [])

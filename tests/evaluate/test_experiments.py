@@ -15,7 +15,7 @@ from tests.model.test_train_subject import make_subject
 
 # the toy subject has view banks and no scans: training poses from the keypoints, no scan term
 TINY = {"stride": 1, "views": 2, "repeats": 1, "hidden": 32, "val_frames": 2, "epochs": 1, "pose_init": "keypoints",
-        "w_scan": 0.0}
+        "w_scan": 0.0, "w_scan_reverse": 0.0}
 
 
 @pytest.fixture(scope="module")

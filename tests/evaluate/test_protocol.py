@@ -19,7 +19,7 @@ from tests.model.test_train_subject import make_subject
 
 # the toy subject has view banks and no scans: training poses from the keypoints, no scan term,
 # the silhouette-aware L_DM (its fingers are 2 mm thicker, beyond the 'agree' mask's reach)
-QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2, pose_init="keypoints", w_scan=0.0,
+QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2, pose_init="keypoints", w_scan=0.0, w_scan_reverse=0.0,
              depth_mask="union", w_depth=1.0)
 
 

@@ -14,10 +14,12 @@ from dhmlite.model.losses import (
     binary_opening,
     depth_loss,
     laplacian_loss,
+    mesh_to_scan_loss,
     penetration_loss,
     penetration_spheres,
     scan_loss,
     uniform_laplacian,
+    vertex_normals,
     wrist_mask,
 )  # fmt: skip
 from dhmlite.rig.hand import JOINT_NAMES, PARENTS
@@ -586,3 +588,73 @@ def test_scan_loss_closed_form_limits_and_gradient():
         fd = (float(scan_loss(up, F, X)) - float(scan_loss(down, F, X))) / (2 * eps)
         assert abs(fd - float(grad[0, v, 2])) < 1e-4 * max(1.0, abs(fd)), (v, fd, float(grad[0, v, 2]))
     assert grad[0, :, 2].abs().max() > 1e-3
+
+
+def test_mesh_to_scan_loss_closed_form_limits_and_gradient():
+    """A flat mesh at height d over scan points of the plane z = 0 (normals +z): the loss
+    is d^2; vertices beyond max_mm of every point, outside keep, or facing away from
+    their point's normal are left out; the gradient is 2 d / V along z."""
+    verts, faces = _grid()
+    F = torch.as_tensor(faces)
+    g = np.linspace(-1, 11, 25)
+    sx, sy = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], 1)
+    X = torch.as_tensor(pts[None])
+    N = torch.zeros_like(X)
+    N[..., 2] = 1.0
+    d = 0.7
+    V = torch.tensor((verts + [0, 0, d])[None], dtype=torch.float64, requires_grad=True)
+    loss = mesh_to_scan_loss(V, F, X, N)
+    assert abs(float(loss.detach()) - d * d) < 1e-12
+    (grad,) = torch.autograd.grad(loss, V)
+    np.testing.assert_allclose(grad[0, :, 2].numpy(), 2 * d / len(verts), rtol=1e-9)
+    np.testing.assert_allclose(grad[0, :, :2].numpy(), 0.0, atol=1e-12)  # the point's normal only
+    # beyond max_mm: nothing used
+    far = mesh_to_scan_loss(V.detach() + torch.tensor([0, 0, 6.0]), F, X, N, max_mm=5.0, reduction="none")
+    assert far.shape == (1,) and float(far) == 0.0
+    # facing away: the grid's normals are +z (counter-clockwise faces) or -z; flipped scan normals
+    vn = vertex_normals(V.detach(), F)
+    assert torch.allclose(vn[0].abs(), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand_as(vn[0]))
+    flipped = -N * torch.sign(vn[0, 0, 2])
+    assert float(mesh_to_scan_loss(V.detach(), F, X, flipped)) == 0.0
+    keep = torch.zeros(1, len(verts), dtype=torch.bool)
+    keep[0, :3] = True
+    W = V.detach().clone()
+    W[0, :3, 2] = torch.tensor([0.2, -0.4, 1.1], dtype=torch.float64)
+    ref = np.mean(np.array([0.2, -0.4, 1.1]) ** 2)
+    assert abs(float(mesh_to_scan_loss(W, F, X, N, keep)) - ref) < 1e-12
+
+
+def test_mesh_to_scan_loss_matches_a_slow_loop():
+    """A bumpy sphere against noisy points of another sphere, with their normals: the term
+    equals a per-vertex loop (brute-force nearest point, the normal test by trimesh's
+    vertex normals), and its gradient matches central differences."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    rng = np.random.default_rng(4)
+    verts = sphere.vertices * (1 + rng.normal(0, 0.01, (len(sphere.vertices), 1)))
+    faces = np.asarray(sphere.faces)
+    target = trimesh.creation.icosphere(subdivisions=4, radius=10.5)
+    pts = target.vertices + rng.normal(0, 0.1, target.vertices.shape)
+    nrm = np.asarray(target.vertex_normals)
+    pts, nrm = pts[pts[:, 0] < 6], nrm[pts[:, 0] < 6]  # a scan that covers part of it
+    V = torch.tensor(verts[None], requires_grad=True)
+    F, X, N = torch.as_tensor(faces), torch.as_tensor(pts[None]), torch.as_tensor(nrm[None])
+    got = mesh_to_scan_loss(V, F, X, N, max_mm=2.0, min_cos=0.5)
+    value = float(got.detach())
+    mesh_normals = trimesh.Trimesh(verts, faces, process=False).vertex_normals
+    r2 = []
+    for v, m in zip(verts, mesh_normals, strict=True):
+        j = int(np.argmin(((pts - v) ** 2).sum(1)))
+        if np.linalg.norm(pts[j] - v) <= 2.0 and m @ nrm[j] >= 0.5:
+            r2.append(((v - pts[j]) @ nrm[j]) ** 2)
+    assert 100 < len(r2) < len(verts)  # some left out
+    assert abs(value - np.mean(r2)) < 1e-6 * np.mean(r2)
+    (grad,) = torch.autograd.grad(got, V)
+    eps = 1e-6
+    for v in rng.choice(np.flatnonzero(verts[:, 0] < 4), 5, replace=False):
+        for k in range(3):
+            up, down = V.detach().clone(), V.detach().clone()
+            up[0, v, k] += eps
+            down[0, v, k] -= eps
+            fd = (float(mesh_to_scan_loss(up, F, X, N, max_mm=2.0)) - float(mesh_to_scan_loss(down, F, X, N, max_mm=2.0))) / (2 * eps)
+            assert abs(fd - float(grad[0, v, k])) < 1e-5, (v, k, fd, float(grad[0, v, k]))

@@ -36,7 +36,7 @@ def test_paper_keeps_keypoint_poses_and_the_flag_parses():
 def test_registered_poses_are_cached_by_content(tmp_path, monkeypatch):
     calls = []
 
-    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False):
+    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False, regrid=False):
         calls.append(list(ids))
         status = ["converged"] * (len(ids) - 1) + ["skipped"]
         return FrameRegistrations(list(ids), q + 0.5, root + 1.0, status, {i: {"status": s} for i, s in zip(ids, status, strict=True)})
@@ -65,12 +65,14 @@ def test_registered_poses_are_cached_by_content(tmp_path, monkeypatch):
     assert len(calls) == 3
 
 
-def test_registration_skinning_is_part_of_the_cache(tmp_path, monkeypatch):
-    """Poses registered by LBS are not read back for a run that registers by DQS."""
+def test_registration_skinning_and_regrid_are_part_of_the_cache(tmp_path, monkeypatch):
+    """Poses registered by LBS are not read back for a run that registers by DQS, nor poses
+    registered without the digits' search for a run that searches them."""
     seen = []
 
-    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False):
-        seen.append(settings.skinning)
+    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False,
+                      regrid=False):
+        seen.append((settings.skinning, regrid))
         return FrameRegistrations(list(ids), q, root, ["converged"] * len(ids), {})
 
     monkeypatch.setattr(data, "register_frames", fake_register)
@@ -83,7 +85,9 @@ def test_registration_skinning_is_part_of_the_cache(tmp_path, monkeypatch):
     data.registered_poses(subject, ["a"], None, q, root, cache)
     data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs")
     data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs")
-    assert seen == ["lbs", "dqs"]
+    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs", regrid=True)
+    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs", regrid=True)
+    assert seen == [("lbs", False), ("dqs", False), ("dqs", True)]
 
 
 def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatch):
@@ -96,12 +100,13 @@ def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatc
     subject = make_subject(tmp_path / "toy", n_train=10, n_test=2, n_val=2, views=4, size=32)
     calls = []
 
-    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False):
-        calls.append({"ids": list(ids), "offsets": rest_offsets, "skinning": settings.skinning})
+    def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False,
+                      regrid=False):
+        calls.append({"ids": list(ids), "offsets": rest_offsets, "skinning": settings.skinning, "regrid": regrid})
         return FrameRegistrations(list(ids), q, root + 0.5, ["converged"] * len(ids), {})
 
     monkeypatch.setattr(data, "register_frames", fake_register)
-    cfg = TrainConfig(views=4, stride=1, hidden=16, repeats=1, epochs=3, w_scan=0.0, reregister_epoch=2,
+    cfg = TrainConfig(views=4, stride=1, hidden=16, repeats=1, epochs=3, w_scan=0.0, w_scan_reverse=0.0, reregister_epoch=2,
                       register_skinning="dqs", lr=3e-3)
     run = tmp_path / "run"
     train(subject, cfg, run, quiet=True)
@@ -109,7 +114,21 @@ def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatc
     # the training poses, then the validation frames' (val_pose_init = "train": as the training
     # poses), then the training poses again on the shape learned in 2 epochs
     assert [c["ids"] for c in calls] == [train_ids, val_ids, train_ids] and val_ids
-    assert all(c["skinning"] == "dqs" for c in calls)
+    assert all(c["skinning"] == "dqs" and c["regrid"] for c in calls)
+    # the registrations start from the keypoints' fit (register_start = "fit"), not the closed form
+    from dhmlite.io import load_subject
+    from dhmlite.model.run import load_run
+    from dhmlite.pose.solver import PoseSolver
+
+    hand = load_run(run, "last").hand()
+    fit_q, fit_root = data.frame_poses(load_subject(subject), train_ids,
+                                       PoseSolver(hand, dtype=torch.float64, method="fit"), hand.bone_lengths())
+    closed_q, _ = data.frame_poses(load_subject(subject), train_ids, PoseSolver(hand, dtype=torch.float64),
+                                   hand.bone_lengths())  # fmt: skip
+    with np.load(run / data.REGISTERED_POSES) as z:
+        np.testing.assert_allclose(z["initial_quaternions"], fit_q.numpy(), atol=1e-5)  # the saved template is float32
+        np.testing.assert_allclose(z["initial_root"], fit_root.numpy(), atol=1e-3)
+        assert np.abs(z["initial_quaternions"] - closed_q.numpy()).max() > 1e-3
     assert calls[0]["offsets"] is None and calls[1]["offsets"] is None
     offsets = calls[2]["offsets"]
     assert offsets.shape[1] == 3 and np.abs(offsets).max() > 0  # the identity corrective after 2 epochs

@@ -41,7 +41,7 @@ def test_the_paper_preset_is_the_paper_whatever_the_defaults():
         "keypoints", "none", "none", "both")
     named = set(tomllib.loads(preset("paper").read_text()))
     not_method = {"n_random", "val_frames", "device", "threads", "checkpoint_every", "scan_points", "scan_cut",
-                  "scan_max_mm", "refine_lr_root", "refine_lr_rotation"}
+                  "scan_max_mm", "scan_reverse_points", "refine_lr_root", "refine_lr_rotation"}
     missing = {f.name for f in dataclasses.fields(TrainConfig)} - named - not_method
     assert not missing, f"paper.toml does not name {sorted(missing)}"
     assert TrainConfig() != paper  # the defaults are not the paper's

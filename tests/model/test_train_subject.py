@@ -94,7 +94,7 @@ def subject(tmp_path_factory):
 # the toy subject has no scans: the keypoint poses, and the silhouette-aware L_DM (its
 # fingers are 2 mm thicker than the template's, beyond the 'agree' mask's reach)
 QUICK = ["--quick", "--set", "stride=1", "--set", "views=4", "--set", "repeats=3", "--set", "lr=3e-3",
-         "--set", "hidden=64", "--set", "val_frames=0", "--pose-init", "keypoints", "--w-scan", "0",
+         "--set", "hidden=64", "--set", "val_frames=0", "--pose-init", "keypoints", "--w-scan", "0", "--w-scan-reverse", "0",
          "--depth-mask", "union", "--w-depth", "1"]
 
 
@@ -231,7 +231,7 @@ def test_validation_never_on_test_frames(subject, trained, tmp_path, caplog):
     (bare / "views" / "train_0009.npz").unlink()
     assert validation_ids(load_subject(bare), 0, selected)[0] == ["train_0008", "train_0010", "train_0011"]
     # every training frame trained on: nothing left, and training goes on without validation
-    cfg = TrainConfig(frames="all", views=4, stride=1, hidden=16, pose_init="keypoints", w_scan=0.0)
+    cfg = TrainConfig(frames="all", views=4, stride=1, hidden=16, pose_init="keypoints", w_scan=0.0, w_scan_reverse=0.0)
     with caplog.at_level(logging.WARNING, logger="dhmlite.model.data"):
         setup = prepare(subject, cfg, quiet=True)
     assert setup.val_ids == [] and setup.val_source is None and setup.notes["val_source"] == VAL_NONE
@@ -298,7 +298,7 @@ def test_the_decoder_is_built_as_configured(subject):
     from dhmlite.model.data import prepare
 
     cfg = TrainConfig(pose_input="relative", pose_scale=10.0, skinning="dqs", hidden=16, val_frames=1,
-                      pose_init="keypoints", w_scan=0.0)
+                      pose_init="keypoints", w_scan=0.0, w_scan_reverse=0.0)
     spec = prepare(subject, cfg, quiet=True).decoder.spec
     assert (spec.pose_input, spec.pose_scale, spec.skinning, spec.hidden) == ("relative", 10.0, "dqs", 16)
     setup = prepare(subject, cfg.replace(skinning="lbs", pose_input="absolute", offsets="free", skeleton="mean"),

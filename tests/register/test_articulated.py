@@ -449,3 +449,46 @@ def test_registration_recovers_a_known_palm_width(hand):
             assert reg.palm_width == 1.0
     assert errs[True].mean() < 0.3, errs[True]
     assert errs[False].mean() > 1.5 * errs[True].mean()
+
+
+def test_register_frames_regrid_finds_a_curled_finger_again(hand, model, tmp_path):
+    """A ring finger curled as in a fist, started straight (a keypoint solve of a fist can
+    put a digit there): the registration alone leaves it far from its scan (every scan
+    point of it is beyond the pairing distance), the digits' grid search (``regrid``)
+    finds it; the rest of the hand stays registered either way, and the report names the
+    digit."""
+    ring = [14, 15, 16]
+    R, root = flexed(3), torch.zeros(3, dtype=D)
+    rv = np.zeros((22, 3))
+    rv[ring, 2] = -1.35  # each ring joint flexed 77 degrees toward the palm
+    R_fist = R.clone()
+    R_fist[ring] = axis_angle_to_matrix(torch.as_tensor(rv[ring]))
+    start = R.clone()
+    start[ring] = axis_angle_to_matrix(torch.as_tensor(np.tile([0.0, 0.0, -0.1], (3, 1))))
+    (tmp_path / "scans" / "clean").mkdir(parents=True)
+    scan = posed(model, R_fist, root)[0]
+    save_mesh(tmp_path / "scans" / "clean" / "a.ply", scan, hand.faces)
+    subject = SimpleNamespace(root=tmp_path)
+    q0 = matrix_to_quaternion(start)[None]
+    settings = RegisterSettings()
+    plain = register_frames(subject, ["a"], hand, q0, root[None], settings)
+    again = register_frames(subject, ["a"], hand, q0, root[None], settings, regrid=True)
+    err = {k: angles_deg(quaternion_to_matrix(out.quaternions[0]), R_fist)
+           for k, out in (("plain", plain), ("regrid", again))}  # fmt: skip
+    others = [j for j in range(22) if j not in ring and j not in FIXED]
+    assert err["plain"][ring].max() > 30  # the premise: alone it stays in the wrong minimum
+    # the proximal and middle joints found to a few degrees; the fingertip's short segment
+    # is held loosely by its small skin
+    assert err["regrid"][ring[:2]].max() < 8 and err["regrid"][ring[2]] < 25, err["regrid"][ring]
+    assert err["regrid"][others].max() < 3 and err["plain"][others].max() < 5
+    assert again.reports["a"]["regrid"]["digits"] == ["ring"]
+    assert again.reports["a"]["fit_mm"] < again.reports["a"]["regrid"]["fit_mm_before"]
+    # the surface agrees: the regridded pose lies on the scan
+    got = model.verts(quaternion_to_matrix(again.quaternions[0]), again.root[0],
+                      torch.zeros(model.n_params, dtype=D)).numpy()  # fmt: skip
+    owner = np.asarray(hand.weights).argmax(1)
+    on_ring = np.isin(owner, ring)
+    before = model.verts(quaternion_to_matrix(plain.quaternions[0]), plain.root[0],
+                         torch.zeros(model.n_params, dtype=D)).numpy()  # fmt: skip
+    d, d0 = np.linalg.norm(got - scan, axis=1), np.linalg.norm(before - scan, axis=1)
+    assert d[on_ring].mean() < 1.5 and d0[on_ring].mean() > 10 and d.mean() < 0.3
