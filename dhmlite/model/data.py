@@ -591,22 +591,27 @@ class DepthObjective:
                 self.joints(batch).to(verts.dtype), verts, self._moved("spheres", verts), reduction="none")
         if "laplacian" in self.terms:
             out["laplacian"] = self.losses.laplacian_loss(verts, self.faces.to(verts.device), reduction="none")
+        if "scan" in self.terms or "scan_reverse" in self.terms:
+            plane = self.wrist_plane(batch, self.scan_cut)
         if "scan" in self.terms:
-            point, normal = self.wrist_plane(batch, self.scan_cut)
             x = T["scan"]
-            keep = ((x - point[:, None].to(x.dtype)) * normal[:, None].to(x.dtype)).sum(-1) < 0
-            out["scan"] = self.losses.scan_loss(verts, self.faces, x, keep, self.scan_max_mm, reduction="none")
+            out["scan"] = self.losses.scan_loss(verts, self.faces, x, _hand_side(x, *plane), self.scan_max_mm,
+                                                reduction="none")  # fmt: skip
         if "scan_reverse" in self.terms:
-            point, normal = self.wrist_plane(batch, self.scan_cut)
-            keep = ((verts.detach() - point[:, None].to(verts.dtype)) * normal[:, None].to(verts.dtype)).sum(-1) < 0
             out["scan_reverse"] = self.losses.mesh_to_scan_loss(
-                verts, self.faces, T["scan_dense"], T["scan_dense_normals"], keep, self.scan_max_mm,
-                reduction="none")
+                verts, self.faces, T["scan_dense"], T["scan_dense_normals"], _hand_side(verts.detach(), *plane),
+                self.scan_max_mm, reduction="none")
         if self.vertex_error and "truth" in T:
             out["vertex_mm"] = (verts - T["truth"]).norm(dim=-1).mean(-1)
         if self.total:
             out["loss"] = sum(self.weights[k] * out[k] for k in self.terms)
         return out
+
+
+def _hand_side(x: torch.Tensor, point: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+    """``(B, N)`` bool: which of ``x (B, N, 3)`` lie on the hand's side of each item's wrist
+    plane (``point``, ``normal (B, 3)``: :meth:`DepthObjective.wrist_plane`)."""
+    return ((x - point[:, None].to(x.dtype)) * normal[:, None].to(x.dtype)).sum(-1) < 0
 
 
 # ------------------------------------------------------------------ everything from a subject
@@ -683,11 +688,11 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
              if getattr(config, "register_start", "closed") == "fit" else solver)  # fmt: skip
     register = {"skinning": getattr(config, "register_skinning", "lbs"),
                 "regrid": getattr(config, "register_regrid", False)}
-    scan = getattr(config, "pose_init", "keypoints") == "scan"
-    q, root = frame_poses(subject, ids, start if scan else solver, bl)
-    if getattr(config, "pose_init", "keypoints") == "truth":
+    pose_init = getattr(config, "pose_init", "keypoints")
+    q, root = frame_poses(subject, ids, start if pose_init == "scan" else solver, bl)
+    if pose_init == "truth":
         q, root = true_poses(subject, ids)
-    if getattr(config, "pose_init", "keypoints") == "scan":
+    if pose_init == "scan":
         q, root = registered_poses(subject, ids, template, q, root,
                                    None if run is None else Path(run) / REGISTERED_POSES, quiet, **register)
     w_scan = getattr(config, "w_scan", 0.0)

@@ -35,7 +35,7 @@ from dhmlite.cache import ContentCache
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
 from dhmlite.model.options import DEPTH_MASKS
-from dhmlite.surface import closest_on_mesh
+from dhmlite.surface import closest_on_mesh, vertex_normals
 
 # --------------------------------------------------------------------------- wrist mask
 MORPHOLOGY_ENGINES = ("doubling", "maxpool", "kornia")
@@ -539,17 +539,6 @@ def scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, ke
     return per_item.mean() if reduction == "mean" else per_item
 
 
-def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """``(B, V, 3)`` unit area-weighted vertex normals of meshes ``verts (B, V, 3)``."""
-    f = faces.to(verts.device)
-    a, b, c = verts[:, f[:, 0]], verts[:, f[:, 1]], verts[:, f[:, 2]]
-    fn = torch.cross(b - a, c - a, dim=-1)  # |fn| = 2 area
-    n = torch.zeros_like(verts)
-    for k in range(3):
-        n.index_add_(1, f[:, k], fn)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
 def mesh_to_scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Tensor, normals: torch.Tensor,
                       keep: torch.Tensor | None = None, max_mm: float = 5.0, min_cos: float = 0.5,
                       reduction: str = "mean") -> torch.Tensor:
@@ -573,15 +562,16 @@ def mesh_to_scan_loss(verts: torch.Tensor, faces: torch.Tensor, points: torch.Te
     check_shape(verts, ("B", "V", 3), "verts")
     check_shape(points, (verts.shape[0], "P", 3), "points")
     check_shape(normals, tuple(points.shape), "normals")
-    vn = vertex_normals(verts.detach(), faces)
+    f = faces.cpu().numpy()
     out = []
     for b in range(verts.shape[0]):
         v = verts[b]
-        x = points[b].detach().cpu().double().numpy()
-        dist, idx = cKDTree(x).query(v.detach().cpu().double().numpy(), k=1)
+        v_np = v.detach().cpu().double().numpy()
+        dist, idx = cKDTree(points[b].detach().cpu().double().numpy()).query(v_np, k=1)
         idx_t = torch.as_tensor(idx, device=v.device)
         m = normals[b].to(v.device, v.dtype)[idx_t]
-        use = torch.as_tensor(dist <= max_mm, device=v.device) & ((vn[b] * m).sum(-1) >= min_cos)
+        vn = torch.as_tensor(vertex_normals(v_np, f), dtype=v.dtype, device=v.device)
+        use = torch.as_tensor(dist <= max_mm, device=v.device) & ((vn * m).sum(-1) >= min_cos)
         if keep is not None:
             use = use & keep[b]
         if not bool(use.any()):

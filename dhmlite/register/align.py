@@ -28,12 +28,13 @@ does the fine work.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
 from dhmlite.errors import InputError
+from dhmlite.register.articulated import RegisterSettings, RegistrationError, register_scan
 from dhmlite.rig.hand import DIGITS
 from dhmlite.rig.kinematics import (
     forward_kinematics,
@@ -476,3 +477,29 @@ def regrid_digits(hand, points, quaternions, root, n_samples: int = 1200, cap: f
     grid, out = prob.choose_digits(R, np.asarray(root, np.float64), rounds=2, keep_current=True)
     changed = [name for name, g in zip(("thumb",) + FINGERS, grid, strict=True) if g is not None]
     return matrix_to_quaternion(torch.as_tensor(out)), changed
+
+
+def short_settings(settings: RegisterSettings) -> RegisterSettings:
+    """The short registration that follows a digits' regrid: ``settings`` with 6
+    iterations, none of them rigid, and a start scale of at most 4 mm (the start is near)."""
+    return replace(settings, iterations=6, rigid_iterations=0, sigma_start=min(4.0, settings.sigma_start))
+
+
+def regrid_registration(hand, reg, points, normals, short: RegisterSettings, model=None, where: str = "scan"):
+    """A registration ``reg`` (:class:`~dhmlite.register.articulated.Registration`) with its
+    digits searched again (:func:`regrid_digits`) and, where some digit changes, a short
+    registration (``short``: :func:`short_settings`) from there, kept if it fits better.
+
+    Returns ``(registration, digits, iterations)``: the better one, the digits that took a
+    grid pose in it (none where ``reg`` stays), and the short registration's iterations (0
+    where none ran). A short registration that fails keeps ``reg``."""
+    q2, changed = regrid_digits(hand, points, reg.quaternions.numpy(), reg.root.numpy())
+    if not changed:
+        return reg, [], 0
+    try:
+        reg2 = register_scan(hand, q2, reg.root, points, normals, short, model=model, where=where)
+    except RegistrationError:
+        return reg, [], 0
+    if reg2.fit_mm < reg.fit_mm:
+        return reg2, changed, reg2.iterations
+    return reg, [], reg2.iterations

@@ -23,6 +23,7 @@ import torch
 
 from dhmlite.errors import InputError
 from dhmlite.io.meshes import load_mesh
+from dhmlite.register.align import regrid_registration, short_settings
 from dhmlite.register.articulated import (
     ArticulatedModel,
     RegisterSettings,
@@ -60,11 +61,6 @@ class FrameRegistrations:
 def clean_scan_path(subject, frame_id: str) -> Path:
     """``SUBJECT/scans/clean/<id>.ply``, the cleaned scan of a frame."""
     return Path(subject.root) / "scans" / "clean" / f"{frame_id}.ply"
-
-
-#: the short registration after a regrid (as ``curate keypoints``' own)
-SHORT_ITERATIONS = 6
-SHORT_SIGMA_START = 4.0
 
 
 def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSettings | None = None,
@@ -110,7 +106,8 @@ def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSet
             reg = register_scan(hand, q0[k], r0[k], points, normals, settings, model=model, where=str(path))
             changed, first_fit = [], reg.fit_mm
             if regrid:
-                reg, changed = _regrid(hand, reg, points, normals, settings, model, str(path))
+                reg, changed, _ = regrid_registration(hand, reg, points, normals, short_settings(settings), model,
+                                                      str(path))  # fmt: skip
         except RegistrationError as e:
             log.warning("register: skipping %s, it keeps its keypoint pose: %s", fid, e)
             status.append("skipped")
@@ -123,21 +120,3 @@ def register_frames(subject, ids, hand, quaternions, root, settings: RegisterSet
             reports[fid]["regrid"] = {"digits": changed, "fit_mm_before": first_fit}
     return FrameRegistrations(ids, q, r, status, reports)
 
-
-def _regrid(hand, reg, points, normals, settings: RegisterSettings, model, where: str):
-    """``(registration, digits)``: ``reg`` or, where some digits' grid choice about it
-    differs and the short registration from there fits better, that one and the digits."""
-    from dataclasses import replace
-
-    from dhmlite.register.align import regrid_digits
-
-    q2, changed = regrid_digits(hand, points, reg.quaternions.numpy(), reg.root.numpy())
-    if not changed:
-        return reg, []
-    short = replace(settings, iterations=SHORT_ITERATIONS, rigid_iterations=0,
-                    sigma_start=min(SHORT_SIGMA_START, settings.sigma_start))  # fmt: skip
-    try:
-        reg2 = register_scan(hand, torch.as_tensor(q2), reg.root, points, normals, short, model=model, where=where)
-    except RegistrationError:
-        return reg, []
-    return (reg2, changed) if reg2.fit_mm < reg.fit_mm else (reg, [])

@@ -10,7 +10,7 @@ For one scan (:func:`scan_keypoints`):
    training's pose refinement uses) from the best placement, with the bone lengths as
    unknowns (``RegisterSettings.lengths``) and the pose solver's anatomy rows (hinges, soft
    joint limits) on.
-3. **Digits again** (:func:`dhmlite.register.align.regrid_digits`): about the registered
+3. **Digits again** (:func:`dhmlite.register.align.regrid_registration`): about the registered
    pose each digit's grid is searched again; where one changes, a short registration runs
    from there and is kept if it fits better.
 4. The best ``probes`` placements (and the other handedness's best) are each probed first
@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from dhmlite.errors import InputError
-from dhmlite.register.align import align_template, regrid_digits
+from dhmlite.register.align import align_template, regrid_registration, short_settings
 from dhmlite.register.articulated import RegisterSettings, RegistrationError, register_scan
 from dhmlite.rig.hand import KEYPOINT_TO_JOINT
 from dhmlite.threads import thread_map
@@ -53,7 +53,7 @@ MIRROR = np.array([-1.0, 1.0, 1.0])
 FIRST = RegisterSettings(lengths=True, palm_width=True, prior_length=0.2, anatomy=0.01, sigma_start=10.0,
                          max_points=4000, max_fit_mm=1e9, min_inliers=0.0)  # fmt: skip
 #: the short registrations: after a digit's regrid, and the subject's refit
-SHORT = replace(FIRST, iterations=6, rigid_iterations=0, sigma_start=4.0)
+SHORT = short_settings(FIRST)
 #: the probe that ranks the placements: a few iterations on few points, lengths fixed
 PROBE = replace(FIRST, lengths=False, palm_width=False, iterations=4, rigid_iterations=1, max_points=1500)
 
@@ -235,12 +235,8 @@ def scan_keypoints(hand, points, normals, settings: ScanKeypointSettings | None 
         P, N = clouds[al.mirrored]
         reg = register_scan(hand, pr.quaternions, pr.root, P, N, s.register, where=where)
         iters += reg.iterations
-        q2, changed = regrid_digits(hand, P, reg.quaternions, reg.root)
-        if changed:
-            reg2 = register_scan(hand, q2, reg.root, P, N, s.short, where=where)
-            iters += reg2.iterations
-            if reg2.fit_mm < reg.fit_mm:
-                reg = reg2
+        reg, _, short_iters = regrid_registration(hand, reg, P, N, s.short, where=where)
+        iters += short_iters
         tries += 1
         if best is None or reg.fit_mm < best[0].fit_mm:
             best = (reg, al)

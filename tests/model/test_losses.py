@@ -19,11 +19,10 @@ from dhmlite.model.losses import (
     penetration_spheres,
     scan_loss,
     uniform_laplacian,
-    vertex_normals,
     wrist_mask,
 )  # fmt: skip
 from dhmlite.rig.hand import JOINT_NAMES, PARENTS
-from dhmlite.surface import closest_on_mesh
+from dhmlite.surface import closest_on_mesh, vertex_normals
 
 
 # ------------------------------------------------------------------ opening / wrist mask
@@ -613,9 +612,9 @@ def test_mesh_to_scan_loss_closed_form_limits_and_gradient():
     far = mesh_to_scan_loss(V.detach() + torch.tensor([0, 0, 6.0]), F, X, N, max_mm=5.0, reduction="none")
     assert far.shape == (1,) and float(far) == 0.0
     # facing away: the grid's normals are +z (counter-clockwise faces) or -z; flipped scan normals
-    vn = vertex_normals(V.detach(), F)
-    assert torch.allclose(vn[0].abs(), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand_as(vn[0]))
-    flipped = -N * torch.sign(vn[0, 0, 2])
+    vn = torch.as_tensor(vertex_normals(V.detach()[0].numpy(), faces))
+    assert torch.allclose(vn.abs(), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand_as(vn))
+    flipped = -N * torch.sign(vn[0, 2])
     assert float(mesh_to_scan_loss(V.detach(), F, X, flipped)) == 0.0
     keep = torch.zeros(1, len(verts), dtype=torch.bool)
     keep[0, :3] = True
