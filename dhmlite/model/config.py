@@ -159,6 +159,14 @@ class TrainConfig:
                                "register_frames): fingers curled in a fist, whose keypoints bunch up, start in a "
                                "wrong local minimum that the registration alone keeps, a digit 15 mm off; "
                                "docs/accuracy.md)")
+    register_prior_rotation: float = _f(0.1, "the registrations' (pose_init = 'scan', reregister_epoch, "
+                                        "val_pose_init's 'scan') pull of each step's joint turns toward the "
+                                        "last pose, mm^2 per rad^2 (RegisterSettings.prior_rotation; 1 before "
+                                        "0.2.8): a weaker pull lets the short last bones reach the scan, "
+                                        "docs/accuracy.md")
+    register_anatomy: float = _f(0.01, "the weight of the pose solver's anatomy rows in those registrations "
+                                 "(RegisterSettings.anatomy: hinges that flex about their own axis, MCPs that do "
+                                 "not twist, soft joint limits; 0 = none, before 0.2.8), mm^2 per squared row")
     val_pose_init: str = _f("train", "the validation frames' poses: 'train' (as pose_init finds the training "
                             "poses: 'scan' if it is 'scan', else 'keypoints'), 'keypoints' (solved from their "
                             "keypoints, the paper) or 'scan' (registered to their cleaned scans as the training poses are, "
@@ -214,7 +222,8 @@ class TrainConfig:
         if self.refine_warmup > self.epochs:
             raise InputError(f"refine_warmup: expected at most as many warm-up epochs as epochs ({self.epochs}), "
                              f"got {self.refine_warmup} (lower refine_warmup or raise epochs)", where)
-        for name in ("w_depth", "w_penetration", "w_laplacian", "w_pose_offset", "w_tangential"):
+        for name in ("w_depth", "w_penetration", "w_laplacian", "w_pose_offset", "w_tangential",
+                     "register_prior_rotation", "register_anatomy"):
             if not getattr(self, name) >= 0:
                 raise InputError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}", where)
         return self

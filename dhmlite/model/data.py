@@ -206,8 +206,8 @@ REGISTERED_POSES = Path("poses") / "registered.npz"
 
 
 def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None = None,
-                     quiet: bool = False, skinning: str = "lbs",
-                     regrid: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                     quiet: bool = False, skinning: str = "lbs", regrid: bool = False,
+                     prior_rotation: float = 1.0, anatomy: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The poses of frames ``ids`` registered to their cleaned scans
     (:func:`dhmlite.register.register_frames`) from ``quaternions (N, 22, 4)``, ``root (N,
     3)`` (their keypoint poses) on ``hand`` (the decoder's template); float64.
@@ -215,8 +215,9 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
     ``cache``: an ``.npz`` file (``RUN/poses/registered.npz``) read instead when it holds
     the same frames and the same initial poses (to 1e-9), written otherwise, with the
     per-frame reports beside it (``.json``), and registered with the same ``skinning``
-    (``RegisterSettings.skinning``) and ``regrid`` (``register_frames``'s: each frame's digits
-    searched again after its registration). A frame whose scan does not fit keeps its keypoint
+    (``RegisterSettings.skinning``), ``regrid`` (``register_frames``'s: each frame's digits
+    searched again after its registration), ``prior_rotation`` and ``anatomy`` (``RegisterSettings``'
+    pull of each step toward the last pose and weight of the anatomy rows). A frame whose scan does not fit keeps its keypoint
     pose and is logged (``register_frames``)."""
     q0 = torch.as_tensor(quaternions, dtype=torch.float64)
     r0 = torch.as_tensor(root, dtype=torch.float64)
@@ -226,18 +227,31 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
                     and np.allclose(z["initial_quaternions"], q0.numpy(), atol=1e-9, rtol=0)
                     and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0)
                     and (str(z["skinning"]) if "skinning" in z.files else "lbs") == skinning
-                    and (bool(z["regrid"]) if "regrid" in z.files else False) == bool(regrid))  # fmt: skip
+                    and (bool(z["regrid"]) if "regrid" in z.files else False) == bool(regrid)
+                    and (float(z["prior_rotation"]) if "prior_rotation" in z.files else 1.0) == prior_rotation
+                    and (float(z["anatomy"]) if "anatomy" in z.files else 0.0) == anatomy)  # fmt: skip
             if same:
                 log.info("%s: registered poses read from %s", subject.root, cache)
                 return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
-        log.warning("%s: holds other frames, initial poses, skinning or regrid: registering again", cache)
-    reg = register_frames(subject, ids, hand, q0, r0, RegisterSettings(skinning=skinning), progress=not quiet,
-                          regrid=regrid)  # fmt: skip
+        log.warning("%s: holds other frames, initial poses or registration settings: registering again", cache)
+    settings = RegisterSettings(skinning=skinning, prior_rotation=prior_rotation, anatomy=anatomy)
+    reg = register_frames(subject, ids, hand, q0, r0, settings, progress=not quiet, regrid=regrid)
     _kept(subject, reg, "their keypoint poses")
     if cache is not None:
         _save_registrations(cache, reg, skinning, initial_quaternions=q0.numpy(), initial_root=r0.numpy(),
-                            regrid=np.array(bool(regrid)))  # fmt: skip
+                            regrid=np.array(bool(regrid)), prior_rotation=np.array(float(prior_rotation)),
+                            anatomy=np.array(float(anatomy)))  # fmt: skip
     return reg.quaternions, reg.root
+
+
+def registration_options(config) -> dict:
+    """:func:`registered_poses`' (and :func:`reregistered_poses`') keyword arguments from a
+    :class:`~dhmlite.model.config.TrainConfig` (a config without a field gets the setting
+    that came before it)."""
+    return {"skinning": getattr(config, "register_skinning", "lbs"),
+            "regrid": getattr(config, "register_regrid", False),
+            "prior_rotation": getattr(config, "register_prior_rotation", 1.0),
+            "anatomy": getattr(config, "register_anatomy", 0.0)}
 
 
 def _kept(subject, reg, what: str) -> None:
@@ -265,16 +279,18 @@ REREGISTERED_POSES = Path("poses") / "reregistered.npz"
 
 
 def reregistered_poses(subject, ids, decoder, quaternions, root, cache: Path, skinning: str = "lbs",
-                       quiet: bool = False, regrid: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                       quiet: bool = False, regrid: bool = False, prior_rotation: float = 1.0,
+                       anatomy: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The training poses ``quaternions (N, 22, 4)``, ``root (N, 3)`` registered again to
     their scans on ``decoder``'s template with its identity corrective so far as the rest
-    shape (``TrainConfig.reregister_epoch``); written to ``cache`` (with the reports
-    beside it). A frame that does not fit keeps the pose it had."""
+    shape (``TrainConfig.reregister_epoch``), with :func:`registered_poses`' settings; written
+    to ``cache`` (with the reports beside it). A frame that does not fit keeps the pose it had."""
     with torch.no_grad():
         offsets = decoder.identity_corrective()
     offsets = None if offsets is None else offsets.detach().cpu().double().numpy()
     reg = register_frames(subject, ids, decoder.hand(), torch.as_tensor(quaternions, dtype=torch.float64),
-                          torch.as_tensor(root, dtype=torch.float64), RegisterSettings(skinning=skinning),
+                          torch.as_tensor(root, dtype=torch.float64),
+                          RegisterSettings(skinning=skinning, prior_rotation=prior_rotation, anatomy=anatomy),
                           rest_offsets=offsets, progress=not quiet, regrid=regrid)  # fmt: skip
     _kept(subject, reg, "the poses they had")
     _save_registrations(cache, reg, skinning)
@@ -686,8 +702,7 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     solver = PoseSolver(template, dtype=torch.float64)
     start = (PoseSolver(template, dtype=torch.float64, method="fit")
              if getattr(config, "register_start", "closed") == "fit" else solver)  # fmt: skip
-    register = {"skinning": getattr(config, "register_skinning", "lbs"),
-                "regrid": getattr(config, "register_regrid", False)}
+    register = registration_options(config)
     pose_init = getattr(config, "pose_init", "keypoints")
     q, root = frame_poses(subject, ids, start if pose_init == "scan" else solver, bl)
     if pose_init == "truth":

@@ -611,8 +611,8 @@ def train(subject: str | os.PathLike, config: TrainConfig | None = None, out: st
                     resume=ckpt, **args)
                 q, root = data.reregistered_poses(setup.source.subject, setup.train_ids, decoder,
                                                   setup.source.q, setup.source.root, cache,
-                                                  config.register_skinning, quiet or not dist.main,
-                                                  regrid=config.register_regrid)  # fmt: skip
+                                                  quiet=quiet or not dist.main,
+                                                  **data.registration_options(config))  # fmt: skip
                 ckpt = out / "checkpoints" / "last.pt"
             else:
                 q, root = data.read_reregistered_poses(cache, setup.train_ids)

@@ -65,14 +65,15 @@ def test_registered_poses_are_cached_by_content(tmp_path, monkeypatch):
     assert len(calls) == 3
 
 
-def test_registration_skinning_and_regrid_are_part_of_the_cache(tmp_path, monkeypatch):
+def test_registration_settings_are_part_of_the_cache(tmp_path, monkeypatch):
     """Poses registered by LBS are not read back for a run that registers by DQS, nor poses
-    registered without the digits' search for a run that searches them."""
+    registered without the digits' search for a run that searches them, nor with another
+    pull toward the last pose or another weight of the anatomy rows."""
     seen = []
 
     def fake_register(subject, ids, hand, q, root, settings=None, rest_offsets=None, progress=False,
                       regrid=False):
-        seen.append((settings.skinning, regrid))
+        seen.append((settings.skinning, regrid, settings.prior_rotation, settings.anatomy))
         return FrameRegistrations(list(ids), q, root, ["converged"] * len(ids), {})
 
     monkeypatch.setattr(data, "register_frames", fake_register)
@@ -81,13 +82,24 @@ def test_registration_skinning_and_regrid_are_part_of_the_cache(tmp_path, monkey
     q[..., 0] = 1
     root = torch.zeros(1, 3, dtype=torch.float64)
     cache = tmp_path / "run" / data.REGISTERED_POSES
-    data.registered_poses(subject, ["a"], None, q, root, cache)
-    data.registered_poses(subject, ["a"], None, q, root, cache)
-    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs")
-    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs")
-    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs", regrid=True)
-    data.registered_poses(subject, ["a"], None, q, root, cache, skinning="dqs", regrid=True)
-    assert seen == [("lbs", False), ("dqs", False), ("dqs", True)]
+    for kw in ({}, {"skinning": "dqs"}, {"skinning": "dqs", "regrid": True},
+               {"skinning": "dqs", "regrid": True, "prior_rotation": 0.1},
+               {"skinning": "dqs", "regrid": True, "prior_rotation": 0.1, "anatomy": 0.01}):
+        data.registered_poses(subject, ["a"], None, q, root, cache, **kw)
+        data.registered_poses(subject, ["a"], None, q, root, cache, **kw)  # the same settings: read back
+    assert seen == [("lbs", False, 1.0, 0.0), ("dqs", False, 1.0, 0.0), ("dqs", True, 1.0, 0.0),
+                    ("dqs", True, 0.1, 0.0), ("dqs", True, 0.1, 0.01)]
+
+
+def test_registration_options_follow_the_config():
+    """`train`'s registrations get the config's settings; the paper's config keeps the
+    settings of the registration that came before them."""
+    from dhmlite.model.config import TrainConfig, load_config, preset
+
+    assert data.registration_options(TrainConfig(register_prior_rotation=0.3, register_anatomy=0.02)) == {
+        "skinning": "dqs", "regrid": True, "prior_rotation": 0.3, "anatomy": 0.02}
+    paper = data.registration_options(load_config(preset("paper")))
+    assert paper == {"skinning": "lbs", "regrid": False, "prior_rotation": 1.0, "anatomy": 0.0}
 
 
 def test_training_registers_again_with_the_learned_identity(tmp_path, monkeypatch):
