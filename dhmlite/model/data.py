@@ -204,6 +204,10 @@ def true_poses(subject, ids) -> tuple[torch.Tensor, torch.Tensor]:
 #: where a run keeps its registered training poses (TrainConfig.pose_init = "scan")
 REGISTERED_POSES = Path("poses") / "registered.npz"
 
+#: the registrations' settings that :func:`registered_poses` keeps in its cache, each with the
+#: value it had before it was a setting (what a cache or a config without it means)
+REGISTRATION_BEFORE = {"skinning": "lbs", "regrid": False, "prior_rotation": 1.0, "anatomy": 0.0}
+
 
 def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None = None,
                      quiet: bool = False, skinning: str = "lbs", regrid: bool = False,
@@ -221,15 +225,15 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
     pose and is logged (``register_frames``)."""
     q0 = torch.as_tensor(quaternions, dtype=torch.float64)
     r0 = torch.as_tensor(root, dtype=torch.float64)
+    options = {"skinning": str(skinning), "regrid": bool(regrid), "prior_rotation": float(prior_rotation),
+               "anatomy": float(anatomy)}  # fmt: skip
     if cache is not None and Path(cache).exists():
         with np.load(cache) as z:
             same = (list(z["ids"]) == list(ids) and z["initial_quaternions"].shape == tuple(q0.shape)
                     and np.allclose(z["initial_quaternions"], q0.numpy(), atol=1e-9, rtol=0)
                     and np.allclose(z["initial_root"], r0.numpy(), atol=1e-9, rtol=0)
-                    and (str(z["skinning"]) if "skinning" in z.files else "lbs") == skinning
-                    and (bool(z["regrid"]) if "regrid" in z.files else False) == bool(regrid)
-                    and (float(z["prior_rotation"]) if "prior_rotation" in z.files else 1.0) == prior_rotation
-                    and (float(z["anatomy"]) if "anatomy" in z.files else 0.0) == anatomy)  # fmt: skip
+                    and all((type(before)(z[k]) if k in z.files else before) == options[k]
+                            for k, before in REGISTRATION_BEFORE.items()))  # fmt: skip
             if same:
                 log.info("%s: registered poses read from %s", subject.root, cache)
                 return torch.as_tensor(z["quaternions"]), torch.as_tensor(z["root"])
@@ -239,19 +243,15 @@ def registered_poses(subject, ids, hand, quaternions, root, cache: Path | None =
     _kept(subject, reg, "their keypoint poses")
     if cache is not None:
         _save_registrations(cache, reg, skinning, initial_quaternions=q0.numpy(), initial_root=r0.numpy(),
-                            regrid=np.array(bool(regrid)), prior_rotation=np.array(float(prior_rotation)),
-                            anatomy=np.array(float(anatomy)))  # fmt: skip
+                            **{k: np.array(v) for k, v in options.items() if k != "skinning"})  # fmt: skip
     return reg.quaternions, reg.root
 
 
 def registration_options(config) -> dict:
     """:func:`registered_poses`' (and :func:`reregistered_poses`') keyword arguments from a
-    :class:`~dhmlite.model.config.TrainConfig` (a config without a field gets the setting
-    that came before it)."""
-    return {"skinning": getattr(config, "register_skinning", "lbs"),
-            "regrid": getattr(config, "register_regrid", False),
-            "prior_rotation": getattr(config, "register_prior_rotation", 1.0),
-            "anatomy": getattr(config, "register_anatomy", 0.0)}
+    :class:`~dhmlite.model.config.TrainConfig`'s ``register_<name>`` fields (a config without
+    a field gets :data:`REGISTRATION_BEFORE`'s setting)."""
+    return {k: getattr(config, f"register_{k}", before) for k, before in REGISTRATION_BEFORE.items()}
 
 
 def _kept(subject, reg, what: str) -> None:
