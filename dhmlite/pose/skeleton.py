@@ -21,8 +21,19 @@ the thumb's CMC, measured from the wrist: ``b_r_thumb0`` has no keypoint and nev
 it moves no keypoint) keeps the whole averaged vector: the palm's layout. Any other bone keeps
 its bind direction and takes the least-squares length along its solved direction,
 ``mean_i (x_j - x_p)_i . u_i``: a projection, not a norm, so noise across the bone does not
-lengthen it. The palm layout is then rotated back onto the template's (Kabsch about the
-wrist), so the skeleton cannot turn as a whole, and the wrist stays where it is.
+lengthen it. The palm layout is then turned about the wrist so that its hand frame is the
+template's, so the skeleton cannot turn as a whole, and the wrist stays where it is.
+
+The keypoints cannot tell a turned palm layout from a turned wrist, so that turn is a
+convention, and the one kept is anatomical: the hand's frame is the axis from the wrist to
+the middle finger's base and the palm's plane through it, the plane that also holds the
+line from the pinky's base to the index's (:func:`hand_frame`). A subject whose bones are
+longer or shorter than the template's and whose palm is wider or narrower, with the joint
+frames kept (as the studio draws its subjects), has the template's hand frame, so it
+comes back without a turn. A least-squares fit of the palm points' positions (Kabsch)
+reads uneven changes as a turn: 0.17 degrees on the studio's subject, which put its
+knuckles 0.2 to 0.3 mm from the true ones at the true poses (0.04 to 0.12 with the hand
+frame).
 """
 
 from __future__ import annotations
@@ -33,7 +44,7 @@ import torch
 from dhmlite.checks import check_finite, check_shape
 from dhmlite.errors import InputError
 from dhmlite.pose.solver import PoseSolver, keypoints_to_joints, mean_bone_lengths
-from dhmlite.rig.hand import KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS, tree_levels
+from dhmlite.rig.hand import DIGITS, KEYPOINT_TO_JOINT, N_JOINTS, N_KEYPOINTS, PARENTS, tree_levels
 from dhmlite.rig.kinematics import forward_kinematics, kabsch_rotation
 
 #: the fewest frames a skeleton is fitted to; a bone seen in fewer keeps its place
@@ -118,18 +129,45 @@ def _joint_valid(v: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _assemble(current, base, direction, palm, lengths, levels) -> np.ndarray:
-    """Rest joints from the fitted bones: ``palm {j: (3,)}`` the palm points' offsets from
-    the wrist (its children, and a joint whose parent has no keypoint: the thumb's CMC),
-    rotated about the wrist onto the template's ``base`` layout (Kabsch: the skeleton does
-    not turn as a whole), ``lengths {j: mm}`` the other bones along their bind
-    ``direction``; a bone in neither keeps its ``current`` offset (a joint without a
-    keypoint, turned with the palm)."""
-    par = np.asarray(PARENTS)
+#: the digits' bases that make the hand frame: its axis toward the middle finger's, its
+#: breadth from the pinky's to the index's
+HAND_FRAME_JOINTS = (DIGITS["middle"][0], DIGITS["pinky"][0], DIGITS["index"][0])
+
+
+def hand_frame(middle, pinky, index) -> np.ndarray:
+    """``(3, 3)`` rotation whose columns are the hand frame of the digits' bases ``middle,
+    pinky, index (3,)`` measured from the wrist: the unit axis toward the middle finger's
+    base, the breadth (pinky's base to index's) made orthogonal to it, and their normal."""
+    u = np.asarray(middle, np.float64)
+    u = u / max(np.linalg.norm(u), 1e-12)
+    b = np.asarray(index, np.float64) - np.asarray(pinky, np.float64)
+    n = np.cross(u, b)
+    n = n / max(np.linalg.norm(n), 1e-12)
+    return np.stack([u, np.cross(n, u), n], axis=1)
+
+
+def _turn(palm: dict, base: np.ndarray) -> np.ndarray:
+    """``(3, 3)``: the turn about the wrist that takes the fitted palm layout's hand frame
+    onto the template's (:func:`hand_frame`); where one of its three bases went unfitted,
+    the least-squares turn of the palm points that were (Kabsch)."""
+    if all(j in palm for j in HAND_FRAME_JOINTS):
+        return hand_frame(*(base[j] - base[0] for j in HAND_FRAME_JOINTS)) @ hand_frame(
+            *(palm[j] for j in HAND_FRAME_JOINTS)).T
     points = sorted(palm)
     a = np.stack([palm[j] for j in points])
     b = base[points] - base[0]
-    Q = kabsch_rotation(torch.as_tensor(a.T @ b)).numpy()  # maps a onto b
+    return kabsch_rotation(torch.as_tensor(a.T @ b)).numpy()  # maps a onto b
+
+
+def _assemble(current, base, direction, palm, lengths, levels) -> np.ndarray:
+    """Rest joints from the fitted bones: ``palm {j: (3,)}`` the palm points' offsets from
+    the wrist (its children, and a joint whose parent has no keypoint: the thumb's CMC),
+    turned about the wrist so that their hand frame is the template's ``base`` layout's
+    (:func:`_turn`: the skeleton does not turn as a whole), ``lengths {j: mm}`` the other bones along their bind
+    ``direction``; a bone in neither keeps its ``current`` offset (a joint without a
+    keypoint, turned with the palm)."""
+    par = np.asarray(PARENTS)
+    Q = _turn(palm, base)
     new = current.copy()
     new[0] = base[0]
     for level in levels[1:]:

@@ -11,7 +11,7 @@ import torch
 from dhmlite.errors import InputError
 from dhmlite.pose.skeleton import fit_skeleton
 from dhmlite.pose.solver import mean_bone_lengths
-from dhmlite.rig.hand import KEYPOINT_TO_JOINT, PARENTS
+from dhmlite.rig.hand import DIGITS, KEYPOINT_TO_JOINT, PARENTS
 from tests.pose.test_fit import anatomical_pose
 from tests.pose.test_solver import make_hand, pose_keypoints
 
@@ -34,18 +34,24 @@ def subject_of(template, seed: int = 0):
             k = par[k]
         p[j] += shift[k]
     # the palm's layout is known up to a turn about the wrist (the wrist's orientation is
-    # read from it): take the one without a turn from the template's, as fit_skeleton does
+    # read from it): take the one whose hand frame (the axis to the middle finger's base, the
+    # palm's plane) is the template's, as fit_skeleton does
     palm = [j for j in np.flatnonzero(par == 0) if j in KEYPOINT_TO_JOINT] + [int(np.flatnonzero(par == 1)[0])]
-    b = template.joint_positions[palm] - template.joint_positions[0]
-    for _ in range(3):
-        a = p[palm] - p[0]
-        U, _, Vt = np.linalg.svd(a.T @ b)
-        Q = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
-        move = (p[0] + a @ Q.T) - p[palm]
-        for i, j in enumerate(palm):  # each palm point carries its digit
-            sub = [c for c in range(len(par)) if _below(c, j)]
-            p[sub] += move[i]
+    Q = _frame(template.joint_positions) @ _frame(p).T
+    move = (p[0] + (p[palm] - p[0]) @ Q.T) - p[palm]
+    for i, j in enumerate(palm):  # each palm point carries its digit
+        sub = [c for c in range(len(par)) if _below(c, j)]
+        p[sub] += move[i]
     return hand.with_joint_positions(p)
+
+
+def _frame(p: np.ndarray) -> np.ndarray:
+    """The hand frame of rest joints ``p (22, 3)``, written out here as the reference."""
+    middle, pinky, index = (p[DIGITS[d][0]] - p[0] for d in ("middle", "pinky", "index"))
+    u = middle / np.linalg.norm(middle)
+    n = np.cross(u, index - pinky)
+    n /= np.linalg.norm(n)
+    return np.column_stack([u, np.cross(n, u), n])
 
 
 def _below(c: int, j: int) -> bool:
@@ -74,6 +80,31 @@ def test_exact_keypoints_give_the_skeleton(template):
     assert report["rms_mm"][-1] < 0.05
     start = template.with_bone_lengths(mean_bone_lengths(kp, template).numpy())
     assert joint_error(start, truth) > 0.5  # the lengths alone do not place the bases
+
+
+def test_a_subject_drawn_as_the_studio_draws_comes_back_unturned(template):
+    """Bones 0.92-1.08x as long and a palm 0.9-1.1x as wide, the joint frames kept (the
+    studio's subjects): its hand frame is the template's, so exact keypoints give its joints
+    back. A least-squares turn of the palm points' positions (Kabsch, the reference written
+    out here) reads the uneven changes as a turn that moves them."""
+    par = np.asarray(PARENTS)
+    palm = [j for j in np.flatnonzero(par == 0) if j in KEYPOINT_TO_JOINT] + [int(np.flatnonzero(par == 1)[0])]
+    moved = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        scale = np.ones(len(PARENTS))
+        scale[1:] = rng.uniform(0.92, 1.08, len(PARENTS) - 1)
+        truth = template.with_bone_lengths(template.bone_lengths() * scale).with_palm_width(rng.uniform(0.9, 1.1))
+        R, root = anatomical_pose(40, seed=seed + 10)
+        kp, _ = pose_keypoints(truth, R, root)
+        fitted, _ = fit_skeleton(kp.numpy(), template, iterations=6)
+        assert joint_error(fitted, truth) < 0.1, (seed, joint_error(fitted, truth))
+        a = truth.joint_positions[palm] - truth.joint_positions[0]
+        b = template.joint_positions[palm] - template.joint_positions[0]
+        U, _, Vt = np.linalg.svd(a.T @ b)
+        Q = Vt.T @ np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+        moved.append(np.linalg.norm(a @ Q.T - a, axis=1).max())
+    assert max(moved) > 0.1, moved  # what a positional fit would have turned them by, mm
 
 
 def test_noisy_keypoints_beat_mean_bone_lengths(template):
