@@ -18,9 +18,11 @@ from dhmlite.errors import InputError
 from tests.model.test_train_subject import make_subject
 
 # the toy subject has view banks and no scans: training poses from the keypoints, no scan term,
-# the silhouette-aware L_DM (its fingers are 2 mm thicker, beyond the 'agree' mask's reach)
+# the silhouette-aware L_DM (its fingers are 2 mm thicker, beyond the 'agree' mask's reach).
+# Its poses are not a hand's (no hinges, no limits), so the fitted solve a fitted skeleton is
+# read through misplaces it by millimetres: the paper's mean bone lengths (its exact ones)
 QUICK = dict(stride=1, views=4, repeats=2, lr=3e-3, hidden=64, val_frames=0, epochs=2, pose_init="keypoints", w_scan=0.0, w_scan_reverse=0.0,
-             depth_mask="union", w_depth=1.0)
+             depth_mask="union", w_depth=1.0, skeleton="mean")
 
 
 def smooth_l1(x: np.ndarray, beta: float = 1.0) -> np.ndarray:
