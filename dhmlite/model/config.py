@@ -74,7 +74,8 @@ class TrainConfig:
     skeleton: str = _f("fit", "the template's rest joints: 'mean' (the paper: the bind skeleton re-proportioned to "
                        "the mean bone lengths of the training frames' keypoints, which noise makes too long) "
                        "or 'fit' (beyond the paper: the subject's skeleton fitted to those keypoints, pose and "
-                       "skeleton alternated, the palm's layout included; dhmlite.pose.skeleton; where the "
+                       "skeleton alternated, the palm's layout included, the template's hand frame kept "
+                       "(wrist to middle finger's base, the palm's plane); dhmlite.pose.skeleton; where the "
                        "keypoints came from `curate keypoints`, the skeleton they were read off, palm width "
                        "included: SUBJECT/keypoints_report.json)")
     # ------------------------------------------------------------- model
