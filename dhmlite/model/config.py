@@ -23,6 +23,7 @@ from dhmlite.model.options import (
     DEPTH_MASKS,
     OFFSETS,
     POSE_INPUTS,
+    POSE_SUPPORTS,
     SKELETONS,
     SKINNING_METHODS,
 )
@@ -37,6 +38,7 @@ CHOICES = {
     "correctives": CORRECTIVES,
     "skinning": SKINNING_METHODS,
     "pose_input": POSE_INPUTS,
+    "pose_support": POSE_SUPPORTS,
     "offsets": OFFSETS,
     "skeleton": SKELETONS,
     "refine_pose": ("none", "root", "full"),
@@ -89,6 +91,10 @@ class TrainConfig:
                          "pose's, the wrist's rotation left out, and the corrective zero at the rest pose)")
     pose_scale: float = _f(10.0, "factor on the pose MLP's input (1 = the paper): joint rotations move the "
                            "quaternions by tenths, so at 1 the pose-dependent part of its hidden units is small")
+    pose_support: str = _f("global", "which joints a vertex's pose offset reads: 'global' (all of them, the paper) or "
+                           "'joints' (beyond the paper, as STAR's sparse pose correctives: only the joints whose "
+                           "bones its skinning weights follow, so a frame with a straight finger pins that finger's "
+                           "rest shape; needs pose_input 'relative')")
     offsets: str = _f("normal", "how the correctives move a vertex: 'free' (any direction, the paper) or 'normal' "
                       "(beyond the paper: along the template's rest vertex normal only, one number a vertex; "
                       "no depth map sees a vertex slide along the skin, so free offsets drift where "
@@ -217,6 +223,9 @@ class TrainConfig:
                      "depth_agree_mm"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name}: expected a number > 0, got {getattr(self, name)!r}", where)
+        if self.pose_support == "joints" and self.pose_input != "relative":
+            raise InputError(f"pose_support: 'joints' needs pose_input = 'relative' (each joint's rotation less "
+                             f"the rest pose's), got pose_input = {self.pose_input!r}", where)
         if self.refine_warmup and self.refine_pose == "none":
             raise InputError(f"refine_warmup: {self.refine_warmup} warm-up epochs need a pose refinement "
                              "(refine_pose = 'root' or 'full')", where)

@@ -697,7 +697,8 @@ def prepare(subject_folder: str | os.PathLike, config, quiet: bool = False, run:
     spec = DecoderSpec(correctives=config.correctives, skinning=config.skinning, code_dim=config.code_dim,
                        hidden=config.hidden, seed=config.seed, init_scale=config.init_scale,
                        pose_input=config.pose_input, pose_scale=config.pose_scale,
-                       offsets=getattr(config, "offsets", "free"))
+                       offsets=getattr(config, "offsets", "free"),
+                       pose_support=getattr(config, "pose_support", "global"))
     decoder = Decoder(template, spec, bone_lengths=bl)
     solver = PoseSolver(template, dtype=torch.float64)
     start = (PoseSolver(template, dtype=torch.float64, method="fit")

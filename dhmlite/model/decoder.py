@@ -27,7 +27,7 @@ from torch import nn
 
 from dhmlite.checks import check_shape
 from dhmlite.errors import InputError
-from dhmlite.model.options import CORRECTIVES, OFFSETS, POSE_INPUTS
+from dhmlite.model.options import CORRECTIVES, OFFSETS, POSE_INPUTS, POSE_SUPPORTS
 from dhmlite.rig.hand import HandModel, tree_levels
 from dhmlite.rig.kinematics import (
     SKINNING,
@@ -71,6 +71,16 @@ class DecoderSpec:
             skin, never along it: free offsets let vertices slide where nothing holds
             them; normal offsets cannot, so where vertices sit on the skin stays the
             template's (and the skeleton's) business.
+        pose_support: which joints a vertex's pose offset reads. ``"global"`` (the paper):
+            every hidden unit reads all 88 inputs and every vertex reads every unit.
+            ``"joints"`` (beyond the paper, as STAR's sparse pose correctives, Osman et al.
+            2020): the hidden units are shared out among the joints that carry skin, each
+            reads its own joint's quaternion alone, and a vertex reads the units of the
+            joints that bend its skin (:func:`pose_support`). A frame with a straight
+            finger then says what that finger's rest shape is, whatever the other digits
+            do; with every vertex reading every joint, no frame but the rest pose does,
+            and a rest shape fatter than the subject's is paid back by a thinning at every
+            pose trained on. Needs ``pose_input="relative"``.
     """
 
     correctives: str = "both"
@@ -82,6 +92,7 @@ class DecoderSpec:
     pose_input: str = "absolute"
     pose_scale: float = 1.0
     offsets: str = "free"
+    pose_support: str = "global"
 
     def __post_init__(self):
         if self.correctives not in CORRECTIVES:
@@ -92,6 +103,11 @@ class DecoderSpec:
             raise InputError(f"expected one of {POSE_INPUTS}, got {self.pose_input!r}", "pose_input")
         if self.offsets not in OFFSETS:
             raise InputError(f"expected one of {OFFSETS}, got {self.offsets!r}", "offsets")
+        if self.pose_support not in POSE_SUPPORTS:
+            raise InputError(f"expected one of {POSE_SUPPORTS}, got {self.pose_support!r}", "pose_support")
+        if self.pose_support == "joints" and self.pose_input != "relative":
+            raise InputError("pose_support 'joints' reads each joint's rotation less the rest pose's: "
+                             f"it needs pose_input 'relative', got {self.pose_input!r}", "pose_support")
         if not float(self.pose_scale) > 0:
             raise InputError(f"expected a number > 0, got {self.pose_scale!r}", "pose_scale")
         for name in ("code_dim", "hidden"):
@@ -139,6 +155,43 @@ def decode(rest: torch.Tensor, rotations: torch.Tensor, bind: torch.Tensor, bind
     """
     G = forward_kinematics(rotations, bind, parents, root, bind_local=bind_local, levels=levels)
     return skin(rest, weights, G @ bind_inv, method)
+
+
+#: The weight on a joint's bone above which a vertex reads that joint (``pose_support="joints"``).
+SUPPORT_WEIGHT = 0.05
+
+
+def pose_support(weights: np.ndarray, parents) -> np.ndarray:
+    """``(V, J)`` bool: the joints whose rotation may bend each vertex's skin.
+
+    Vertex ``v`` reads joint ``j`` (not the root, whose rotation is the hand's orientation)
+    if its skinning weight on ``j``'s bone is above :data:`SUPPORT_WEIGHT` (the skin beyond
+    the joint), or if its weight on the parent's bone is and it has some weight on ``j``'s
+    (the skin before the joint, where the two bones blend). A palm vertex far from a
+    knuckle does not read that finger; one by it does.
+    """
+    w = np.asarray(weights)
+    par = np.asarray(parents)
+    out = np.zeros(w.shape, dtype=bool)
+    for j in range(w.shape[1]):
+        if par[j] >= 0:
+            out[:, j] = (w[:, j] > SUPPORT_WEIGHT) | ((w[:, par[j]] > SUPPORT_WEIGHT) & (w[:, j] > 0))
+    return out
+
+
+def _support_masks(weights: np.ndarray, parents, hidden: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The masks of ``pose_support="joints"``: ``owner (H,)`` the joint each hidden unit
+    belongs to (round-robin over the joints that some vertex reads), ``inputs (H, 4 J)``
+    its quaternion's four entries, ``outputs (V, H)`` the units each vertex reads."""
+    support = pose_support(weights, parents)
+    joints = np.flatnonzero(support.any(axis=0))
+    if len(joints) == 0:
+        raise InputError("no vertex has skinning weight on any joint but the root", "pose_support")
+    owner = joints[np.arange(hidden) % len(joints)]
+    inputs = np.zeros((hidden, 4 * support.shape[1]), dtype=bool)
+    for u, j in enumerate(owner):
+        inputs[u, 4 * j:4 * j + 4] = True
+    return owner, inputs, support[:, owner]
 
 
 def _mlp(n_in: int, hidden: int, n_out: int, init_scale: float, gen: torch.Generator) -> nn.Sequential:
@@ -209,6 +262,17 @@ class Decoder(nn.Module):
                              if spec.correctives in ("both", "identity") else None)
         self.pose_mlp = (_mlp(4 * J, spec.hidden, per_vertex * V, spec.init_scale, gen)
                          if spec.correctives == "both" else None)
+        # pose_support="joints": which inputs each hidden unit reads, which units each vertex
+        # reads; derived from the template's weights, not saved
+        mask_in = mask_out = None
+        if self.pose_mlp is not None and spec.pose_support == "joints":
+            _, m_in, m_out = _support_masks(hand.weights, hand.parents, spec.hidden)
+            mask_in, mask_out = torch.as_tensor(m_in, dtype=dt), torch.as_tensor(m_out, dtype=dt)
+            with torch.no_grad():  # PyTorch's default bound for the 4 inputs a unit reads
+                self.pose_mlp[0].weight.mul_(float(np.sqrt(J)))
+                self.pose_mlp[0].bias.mul_(float(np.sqrt(J)))
+        self.register_buffer("pose_mask_in", mask_in, persistent=False)
+        self.register_buffer("pose_mask_out", mask_out, persistent=False)
         self._id_cache: tuple | None = None
         self.to(dt)
 
@@ -256,6 +320,10 @@ class Decoder(nn.Module):
             return None
         first, last = self.pose_mlp[0], self.pose_mlp[2]
         w1, b1, w2, b2 = first.weight, first.bias, last.weight, last.bias
+        if self.pose_mask_in is not None:  # pose_support="joints"
+            w1 = w1 * self.pose_mask_in
+            out = self.pose_mask_out if self.normals is not None else self.pose_mask_out.repeat_interleave(3, 0)
+            w2 = w2 * out
         if self.normals is not None:  # one output a vertex, along its normal: as 3 outputs
             w2 = (self.normals[:, :, None] * w2[:, None, :]).reshape(3 * self.n_verts, -1)
             b2 = (self.normals * b2[:, None]).reshape(-1)
@@ -311,7 +379,8 @@ class Decoder(nn.Module):
         s = self.spec
         return (f"verts={self.n_verts}, joints={self.n_joints}, correctives={s.correctives!r}, "
                 f"skinning={s.skinning!r}, code_dim={s.code_dim}, hidden={s.hidden}, "
-                f"pose_input={s.pose_input!r}, pose_scale={s.pose_scale}, offsets={s.offsets!r}")
+                f"pose_input={s.pose_input!r}, pose_scale={s.pose_scale}, offsets={s.offsets!r}, "
+                f"pose_support={s.pose_support!r}")
 
     # -------------------------------------------------------------- (de)serialisation
     def describe(self) -> dict:

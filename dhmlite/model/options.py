@@ -6,6 +6,9 @@ CORRECTIVES = ("both", "identity", "none")
 #: What the pose corrective reads: the canonical quaternions as they are (the paper), or
 #: relative to the rest pose (zero at rest).
 POSE_INPUTS = ("absolute", "relative")
+#: Which joints a vertex's pose offset reads: all of them (the paper), or only those whose
+#: bones move its skin (as STAR's sparse pose correctives).
+POSE_SUPPORTS = ("global", "joints")
 #: Skinning methods: the keys of :data:`dhmlite.rig.kinematics.SKINNING`.
 SKINNING_METHODS = ("lbs", "dqs")
 #: Which pixels the depth loss compares (:class:`dhmlite.model.losses.DepthLossSettings`).

@@ -347,3 +347,80 @@ def test_normal_offsets_move_vertices_along_the_template_normals_only(hand):
     state = Decoder.from_state(dec.describe(), dec.state_dict())
     with torch.no_grad():
         assert torch.allclose(state(q, root), dec(q, root))
+
+
+def _toy_bones(hand: HandModel, rings: int = 3, sides: int = 5):
+    """For each vertex of :func:`toy_hand`: the bone whose tube it is on, and its weight on
+    the parent's bone (from how the toy is built, not from its weights)."""
+    child = {j for j in PARENTS if j >= 0}
+    bones = [j for j in range(1, len(JOINT_NAMES)) if j in child]
+    bone = np.repeat(bones, rings * sides)
+    t = np.tile(np.repeat((np.arange(rings) + 0.5) / rings, sides), len(bones))
+    return bone, np.maximum(0.0, 0.5 - t)
+
+
+def test_joint_pose_support_against_the_skin_each_joint_bends(hand):
+    """pose_support="joints": turning one joint moves the skin of its own bone and, where it
+    blends into its parent's, the parent's (the toy's construction), nothing else; the
+    values against a NumPy loop over vertices and hidden units; zero at rest and when only
+    the wrist turns; the fast runtime and a checkpoint decode it the same."""
+    from dhmlite.runtime.fast import FastDecoder
+
+    bone, blend = _toy_bones(hand)
+    assert len(bone) == hand.n_verts and np.allclose(hand.weights[np.arange(len(bone)), bone], 1 - blend)
+    dec = Decoder(hand, DecoderSpec(pose_input="relative", pose_scale=10.0, pose_support="joints",
+                                    init_scale=0.1, hidden=40), dtype=torch.float64)
+    rest = torch.zeros(1, 22, 4, dtype=torch.float64)
+    rest[..., 0] = 1
+    for j in (2, 7, 11, 20):  # thumb1, index2, middle2, pinky3
+        q = rest.clone()
+        q[0, j] = torch.tensor([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])
+        moved = dec.pose_corrective(q)[0].norm(dim=1).detach().numpy()
+        parent_of_bone = np.asarray(PARENTS)[bone]
+        want = (bone == j) | ((parent_of_bone == j) & (blend > 0.05))
+        assert want.sum() >= 15
+        assert moved[~want].max() == 0.0, j
+        assert (moved[want] > 1e-4).all(), j
+    # the values: a loop over vertices and units, units dealt round-robin to the joints read
+    bones_read = sorted(set(bone) | {p for b, w in zip(bone, blend, strict=True) if w > 0.05
+                                      for p in [PARENTS[b]] if p > 0})
+    owner = [bones_read[u % len(bones_read)] for u in range(40)]
+    reads = [{b} | ({PARENTS[b]} if w > 0.05 and PARENTS[b] > 0 else set())
+             for b, w in zip(bone, blend, strict=True)]
+    w1, b1 = dec.pose_mlp[0].weight.detach().numpy(), dec.pose_mlp[0].bias.detach().numpy()
+    w2 = dec.pose_mlp[2].weight.detach().numpy().reshape(hand.n_verts, 3, 40)
+    q = random_quats(2, seed=21)
+    got = dec.pose_corrective(q).detach().numpy()
+    for b in range(2):
+        qn = q[b].numpy() / np.linalg.norm(q[b].numpy(), axis=1, keepdims=True)
+        x = 10.0 * (np.where(qn[:, :1] < 0, -qn, qn) - [1.0, 0.0, 0.0, 0.0])
+        h = np.array([max(0.0, w1[u, 4 * j:4 * j + 4] @ x[j] + b1[u]) - max(0.0, b1[u])
+                      for u, j in enumerate(owner)])
+        for v in range(0, hand.n_verts, 7):
+            want = sum(w2[v, :, u] * h[u] for u, j in enumerate(owner) if j in reads[v])
+            np.testing.assert_allclose(got[b, v], want, atol=1e-9)
+    q0 = rest.repeat(2, 1, 1)
+    q0[1, 0] = q[0, 0]
+    assert dec.pose_corrective(q0).abs().max() < 1e-12
+    root = torch.randn(2, 3, dtype=torch.float64)
+    with torch.no_grad():
+        fast = FastDecoder.from_decoder(dec)
+        assert torch.allclose(fast(q.float(), root.float()).double(), dec(q, root), atol=1e-3)
+        back = Decoder.from_state(dec.describe(), dec.state_dict())
+        assert back.spec.pose_support == "joints" and torch.allclose(back(q, root), dec(q, root))
+    # what is not read is not learned: the masked weights get no gradient
+    dec(q).sum().backward()
+    g1, g2 = dec.pose_mlp[0].weight.grad, dec.pose_mlp[2].weight.grad
+    assert g1[dec.pose_mask_in == 0].abs().max() == 0 and g1.abs().max() > 0
+    assert g2.view(hand.n_verts, 3, 40).permute(0, 2, 1)[dec.pose_mask_out == 0].abs().max() == 0
+
+
+def test_joint_pose_support_needs_the_relative_input(hand):
+    from dhmlite.model.config import TrainConfig
+
+    with pytest.raises(InputError, match="pose_support"):
+        DecoderSpec(pose_support="joints")  # pose_input 'absolute'
+    with pytest.raises(InputError, match="pose_support"):
+        DecoderSpec(pose_input="relative", pose_support="bones")
+    with pytest.raises(InputError, match="pose_input = 'absolute'"):
+        TrainConfig(pose_support="joints", pose_input="absolute").validate()
