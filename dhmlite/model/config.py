@@ -114,8 +114,9 @@ class TrainConfig:
                         "'template': the plane through the template's farthest vertex along that axis (where "
                         "the mesh ends); 'joint': through the wrist joint; 'none': off (the paper)")
     wrist_cut_offset: float = _f(0.0, "mm, moves the wrist_cut plane along the forearm axis (> 0: toward the elbow)")
-    w_depth: float = _f(10.0, "weight of L_DM (the paper: 1, with depth_mask = 'union', whose silhouette pixels "
-                        "cost hundreds of mm each; 'agree' counts millimetres)")
+    w_depth: float = _f(2.5, "weight of L_DM (the paper: 1, with depth_mask = 'union', whose silhouette pixels "
+                        "cost hundreds of mm each; 'agree' counts millimetres). 10 before 0.2.10: beside the "
+                        "scan terms, a lighter depth term leaves the hand less fat (docs/accuracy.md)")
     w_penetration: float = _f(1.0, "weight of L_P")
     w_laplacian: float = _f(5.0, "weight of L_L (the paper's lambda)")
     w_scan: float = _f(4.0, "weight of L_S (beyond the paper): the mean squared point-to-plane distance, mm^2, of "
