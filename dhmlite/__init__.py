@@ -11,7 +11,7 @@ studio subject).
 from dhmlite._lazy import install_aliases, lazy_exports
 from dhmlite.errors import DhmliteError, InputError
 
-__version__ = "0.2.9"
+__version__ = "0.2.10"
 
 __all__ = ["DhmliteError", "HandModel", "InputError", "__version__"]
 
