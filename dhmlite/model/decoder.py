@@ -78,9 +78,10 @@ class DecoderSpec:
             reads its own joint's quaternion alone, and a vertex reads the units of the
             joints that bend its skin (:func:`pose_support`). A frame with a straight
             finger then says what that finger's rest shape is, whatever the other digits
-            do; with every vertex reading every joint, no frame but the rest pose does,
-            and a rest shape fatter than the subject's is paid back by a thinning at every
-            pose trained on. Needs ``pose_input="relative"``.
+            do; with every vertex reading every joint, no frame but the rest pose does.
+            On the studio it takes in the fat bones of the learned rest shape but spreads
+            the fat to the others and the wrist (docs/accuracy.md, 0.2.10), so it is not
+            `train`'s default. Needs ``pose_input="relative"``.
     """
 
     correctives: str = "both"
