@@ -180,10 +180,11 @@ def pose_support(weights: np.ndarray, parents) -> np.ndarray:
     return out
 
 
-def _support_masks(weights: np.ndarray, parents, hidden: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The masks of ``pose_support="joints"``: ``owner (H,)`` the joint each hidden unit
-    belongs to (round-robin over the joints that some vertex reads), ``inputs (H, 4 J)``
-    its quaternion's four entries, ``outputs (V, H)`` the units each vertex reads."""
+def _support_masks(weights: np.ndarray, parents, hidden: int, per_vertex: int) -> tuple[np.ndarray, np.ndarray]:
+    """The masks of ``pose_support="joints"``, in the layout of the pose MLP's weights. Each
+    hidden unit belongs to one joint (dealt round-robin over the joints that some vertex
+    reads): ``inputs (H, 4 J)`` its quaternion's four entries; ``outputs (per_vertex V, H)``
+    the units each vertex's ``per_vertex`` outputs read."""
     support = pose_support(weights, parents)
     joints = np.flatnonzero(support.any(axis=0))
     if len(joints) == 0:
@@ -192,7 +193,7 @@ def _support_masks(weights: np.ndarray, parents, hidden: int) -> tuple[np.ndarra
     inputs = np.zeros((hidden, 4 * support.shape[1]), dtype=bool)
     for u, j in enumerate(owner):
         inputs[u, 4 * j:4 * j + 4] = True
-    return owner, inputs, support[:, owner]
+    return inputs, np.repeat(support[:, owner], per_vertex, axis=0)
 
 
 def _mlp(n_in: int, hidden: int, n_out: int, init_scale: float, gen: torch.Generator) -> nn.Sequential:
@@ -267,7 +268,7 @@ class Decoder(nn.Module):
         # reads; derived from the template's weights, not saved
         mask_in = mask_out = None
         if self.pose_mlp is not None and spec.pose_support == "joints":
-            _, m_in, m_out = _support_masks(hand.weights, hand.parents, spec.hidden)
+            m_in, m_out = _support_masks(hand.weights, hand.parents, spec.hidden, per_vertex)
             mask_in, mask_out = torch.as_tensor(m_in, dtype=dt), torch.as_tensor(m_out, dtype=dt)
             with torch.no_grad():  # PyTorch's default bound for the 4 inputs a unit reads
                 self.pose_mlp[0].weight.mul_(float(np.sqrt(J)))
@@ -322,9 +323,7 @@ class Decoder(nn.Module):
         first, last = self.pose_mlp[0], self.pose_mlp[2]
         w1, b1, w2, b2 = first.weight, first.bias, last.weight, last.bias
         if self.pose_mask_in is not None:  # pose_support="joints"
-            w1 = w1 * self.pose_mask_in
-            out = self.pose_mask_out if self.normals is not None else self.pose_mask_out.repeat_interleave(3, 0)
-            w2 = w2 * out
+            w1, w2 = w1 * self.pose_mask_in, w2 * self.pose_mask_out
         if self.normals is not None:  # one output a vertex, along its normal: as 3 outputs
             w2 = (self.normals[:, :, None] * w2[:, None, :]).reshape(3 * self.n_verts, -1)
             b2 = (self.normals * b2[:, None]).reshape(-1)

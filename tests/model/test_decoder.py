@@ -412,7 +412,7 @@ def test_joint_pose_support_against_the_skin_each_joint_bends(hand):
     dec(q).sum().backward()
     g1, g2 = dec.pose_mlp[0].weight.grad, dec.pose_mlp[2].weight.grad
     assert g1[dec.pose_mask_in == 0].abs().max() == 0 and g1.abs().max() > 0
-    assert g2.view(hand.n_verts, 3, 40).permute(0, 2, 1)[dec.pose_mask_out == 0].abs().max() == 0
+    assert g2[dec.pose_mask_out == 0].abs().max() == 0
 
 
 def test_joint_pose_support_needs_the_relative_input(hand):
