@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -48,7 +47,7 @@ def main(argv=None) -> int:
     if args.run is not None:
         return run_main(args)
 
-    from machine import cpu_name
+    from machine import cpu_name, emit_json
 
     from dhmlite.io import load_mesh, load_subject
     from dhmlite.model.config import TrainConfig
@@ -101,10 +100,7 @@ def main(argv=None) -> int:
         cells = "".join(f"{x:>8.4f}" + ("*" if j == k else " ") for j, x in enumerate(values))
         print(f"{name:12s}{cells}   {OFFSETS[k]:+.2f}")
         out["terms"][name] = {"values": values.tolist(), "argmin_mm": OFFSETS[k]}
-    print(json.dumps(out))
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=1))
-    return 0
+    return emit_json(out, args.json)
 
 
 RUN_OFFSETS = (-0.15, -0.1, -0.05, 0.0, 0.05, 0.1, 0.15)
@@ -121,7 +117,7 @@ def parabola_minimum(offsets, values) -> float:
 
 
 def run_main(args) -> int:
-    from machine import cpu_name
+    from machine import cpu_name, emit_json
 
     from dhmlite.model import data
     from dhmlite.model.config import TrainConfig
@@ -166,10 +162,7 @@ def run_main(args) -> int:
         best = parabola_minimum(RUN_OFFSETS, values)
         print(f"{name:13s}{cells}   {best:+.3f}")
         out["terms"][name] = {"values": values.tolist(), "argmin_mm": best}
-    print(json.dumps(out))
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=1))
-    return 0
+    return emit_json(out, args.json)
 
 
 if __name__ == "__main__":

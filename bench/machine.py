@@ -1,7 +1,9 @@
-"""The machine a benchmark ran on, for its printed header (imported by the scripts beside it)."""
+"""The machine a benchmark ran on, for its printed header, and the JSON line a benchmark ends
+with (imported by the scripts beside it)."""
 
 from __future__ import annotations
 
+import json
 import platform
 from pathlib import Path
 
@@ -15,3 +17,12 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def emit_json(out: dict, path: Path | None = None) -> int:
+    """Print ``out`` as the benchmark's closing JSON line, write it indented to ``path`` when
+    one is given, and return 0 (the script's exit status)."""
+    print(json.dumps(out))
+    if path is not None:
+        Path(path).write_text(json.dumps(out, indent=1))
+    return 0

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -54,7 +53,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run", type=Path, default=None, help="read a run's cached registered poses instead")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    from machine import cpu_name
+    from machine import cpu_name, emit_json
 
     from dhmlite.io import load_mesh, load_subject
     from dhmlite.io.hand_model import load_hand_model
@@ -91,10 +90,7 @@ def main(argv=None) -> int:
         print(f"{name:40s} {r['frames']:6d} {r['vertex_mm']:7.3f} {r['shared_mm']:7.3f} {r['spread_mm']:7.3f} "
               f"{r['wrist_deg']:9.2f}")  # fmt: skip
     out = {"subject": str(args.subject), "cpu": cpu_name(), "seconds": time.perf_counter() - t0, "rows": rows}
-    print(json.dumps(out))
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=1))
-    return 0
+    return emit_json(out, args.json)
 
 
 if __name__ == "__main__":

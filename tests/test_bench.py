@@ -88,3 +88,13 @@ def test_pose_shape_opposite_shifts_share_nothing_and_a_wrist_turn_is_its_angle(
     turned[0, 0] = torch.tensor([math.cos(half), 0.0, math.sin(half), 0.0], dtype=torch.float64)
     r = pose_shape.pose_error(hand, turned, root[:1], q[:1], root[:1])
     assert r["wrist_deg"] == pytest.approx(7.0, rel=1e-6)
+
+
+def test_emit_json_prints_one_line_and_writes_the_same_object(tmp_path, capsys):
+    import json
+
+    out = {"cpu": "x", "rows": {"a": {"vertex_mm": 0.25}}, "frames": [1, 2]}
+    assert _module("machine").emit_json(out, tmp_path / "o.json") == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 1 and json.loads(printed[0]) == out
+    assert json.loads((tmp_path / "o.json").read_text()) == out
